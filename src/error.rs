@@ -1,0 +1,121 @@
+//! The library's error type. Every failure a user can cause (a bad scenario, an invalid start,
+//! an infeasible QP under `strict`) is a value of [`Error`], printed as one line; the library
+//! never panics on bad input.
+
+use std::path::PathBuf;
+
+/// Everything that can go wrong in loading, simulating or writing a scenario.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// The scenario file could not be parsed (malformed TOML, unknown or missing field, wrong type).
+    #[error("scenario {source_name}: {why}")]
+    ScenarioSyntax {
+        /// File path or built-in name.
+        source_name: String,
+        /// One-line description, with line and column where known.
+        why: String,
+    },
+    /// A field of the scenario has a value the model cannot use.
+    #[error("scenario field `{field}`: {why}")]
+    BadScenario {
+        /// Dotted path of the field, e.g. `params.d_c`.
+        field: String,
+        /// What is wrong with it.
+        why: String,
+    },
+    /// The initial state breaks a safety constraint or the connectivity condition.
+    #[error("invalid start: {why} (use --allow-invalid-start to run anyway)")]
+    InvalidStart {
+        /// The first violated condition.
+        why: String,
+    },
+    /// A `--set` override or another command-line value is malformed.
+    #[error("option {option}: {why}")]
+    BadOption {
+        /// The option as given.
+        option: String,
+        /// What is wrong with it.
+        why: String,
+    },
+    /// A local (or centralized) QP was infeasible while the run was `strict`.
+    #[error("scenario {scenario}: QP infeasible at t = {t:.4} for {agent}; failing rows: {rows}")]
+    Infeasible {
+        /// Scenario name.
+        scenario: String,
+        /// Simulation time.
+        t: f64,
+        /// `agent 3` or `centralized`.
+        agent: String,
+        /// Rows named by kind, e.g. `pair(1,2), obstacle 3`.
+        rows: String,
+    },
+    /// A fast variable became non-finite or exceeded the divergence bound.
+    #[error(
+        "scenario {scenario}: fast variable {variable} of agent {agent} diverged at t = {t:.4} (value {value:e})"
+    )]
+    FastDiverged {
+        /// Scenario name.
+        scenario: String,
+        /// Simulation time.
+        t: f64,
+        /// Owning agent.
+        agent: usize,
+        /// Name of the variable, e.g. `y[3]`.
+        variable: String,
+        /// The offending value.
+        value: f64,
+    },
+    /// A QP could not be set up (dimensions or settings rejected by Clarabel).
+    #[error("QP setup failed: {0}")]
+    QpSetup(String),
+    /// Reading an input file failed.
+    #[error("cannot read {path}: {source}")]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// The underlying error.
+        source: std::io::Error,
+    },
+    /// Writing an output failed.
+    #[error("cannot write {path}: {why}")]
+    Write {
+        /// The file or directory.
+        path: PathBuf,
+        /// The underlying error, as text.
+        why: String,
+    },
+    /// An input JSON file (state or mismatch variables) is malformed.
+    #[error("{path}: {why}")]
+    BadInput {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong with it.
+        why: String,
+    },
+}
+
+impl Error {
+    /// Whether the error is the user's input (scenario, options, files), as opposed to an
+    /// outcome of the run. The binary exits with code 2 for input errors and 1 otherwise.
+    pub fn is_input_error(&self) -> bool {
+        matches!(
+            self,
+            Error::ScenarioSyntax { .. }
+                | Error::BadScenario { .. }
+                | Error::InvalidStart { .. }
+                | Error::BadOption { .. }
+                | Error::Read { .. }
+                | Error::BadInput { .. }
+        )
+    }
+
+    pub(crate) fn bad(field: impl Into<String>, why: impl Into<String>) -> Self {
+        Error::BadScenario {
+            field: field.into(),
+            why: why.into(),
+        }
+    }
+}
+
+/// Result with the library's [`Error`].
+pub type Result<T, E = Error> = std::result::Result<T, E>;

@@ -1,0 +1,137 @@
+//! `distcbf inspect`: every quantity of one frozen state as one JSON object.
+
+use crate::error::{Error, Result};
+use crate::model::Model;
+use crate::model::fast::FastState;
+use crate::model::rows::{LocalRows, Mismatch};
+use crate::model::terms::Terms;
+use crate::qp::central::CentralQp;
+use crate::qp::local::LocalQp;
+use crate::scenario::Scenario;
+use glam::DVec2;
+use serde::Deserialize;
+use serde_json::{Value, json};
+use std::path::Path;
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct StateFile {
+    positions: Vec<[f64; 2]>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct MismatchFile {
+    #[serde(rename = "Z")]
+    zz: Vec<Vec<f64>>,
+    zc: Vec<f64>,
+    zl: Vec<f64>,
+}
+
+fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T> {
+    let text = std::fs::read_to_string(path).map_err(|source| Error::Read {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    serde_json::from_str(&text).map_err(|e| Error::BadInput {
+        path: path.to_path_buf(),
+        why: e.to_string(),
+    })
+}
+
+/// Reads a state file `{"positions": [[x, y], ...]}` (at least 2 finite positions).
+pub fn read_state(path: &Path) -> Result<Vec<DVec2>> {
+    let s: StateFile = read_json(path)?;
+    let bad = |why: String| Error::BadInput {
+        path: path.to_path_buf(),
+        why,
+    };
+    if s.positions.len() < 2 {
+        return Err(bad(format!("positions: at least 2 agents are needed, got {}", s.positions.len())));
+    }
+    if let Some(i) = s.positions.iter().position(|p| !p.iter().all(|v| v.is_finite())) {
+        return Err(bad(format!("positions[{i}] is not finite")));
+    }
+    Ok(s.positions.iter().map(|p| DVec2::from(*p)).collect())
+}
+
+/// Reads a mismatch file `{"Z": N×N, "zc": [N], "zl": [N]}` for N agents.
+pub fn read_mismatch(path: &Path, n: usize) -> Result<Mismatch> {
+    let f: MismatchFile = read_json(path)?;
+    let bad = |why: String| Error::BadInput {
+        path: path.to_path_buf(),
+        why,
+    };
+    if f.zz.len() != n || f.zz.iter().any(|r| r.len() != n) {
+        return Err(bad(format!("Z must be {n}×{n}")));
+    }
+    if f.zc.len() != n || f.zl.len() != n {
+        return Err(bad(format!("zc and zl must have {n} entries")));
+    }
+    let zz: Vec<f64> = f.zz.concat();
+    if zz.iter().chain(&f.zc).chain(&f.zl).any(|v| !v.is_finite()) {
+        return Err(bad("every entry must be finite".into()));
+    }
+    Ok(Mismatch { n, zz, zc: f.zc, zl: f.zl })
+}
+
+fn vecs(v: &[DVec2]) -> Value {
+    json!(v.iter().map(|p| [p.x, p.y]).collect::<Vec<_>>())
+}
+
+fn square(v: &[f64], n: usize) -> Value {
+    json!(v.chunks(n).collect::<Vec<_>>())
+}
+
+/// Evaluates the state `x` of `scenario`'s world with mismatch variables `z`, and with
+/// `fast_steps` the fast variables after that many substeps from zero.
+pub fn inspect(scenario: &Scenario, x: &[DVec2], z: &Mismatch, fast_steps: Option<usize>) -> Result<Value> {
+    let mut model = Model::new(scenario);
+    model.n = x.len();
+    let n = x.len();
+    let terms = Terms::evaluate(&model, x);
+    let rows = LocalRows::build(&model, &terms, x);
+    let rho = scenario.sim.rho();
+    let central = CentralQp::new(n, model.k(), model.c, rho).solve(&model, &terms, x)?;
+    let local_solve = |z: &Mismatch| -> Result<Vec<_>> {
+        (0..n)
+            .map(|i| LocalQp::new(rows.layout, i, model.c, rho).solve(&rows, z))
+            .collect()
+    };
+    let local = local_solve(z)?;
+    let mut out = json!({
+        "lambda2": terms.lambda2(),
+        "lambda2_repeated": terms.spectrum.repeated,
+        "fiedler": terms.spectrum.fiedler,
+        "grad_lambda2": vecs(&terms.grad_lambda2),
+        "h": square(&terms.h, n),
+        "a": square(&terms.a, n),
+        "V": terms.v,
+        "hV": terms.hv,
+        "grad_hV": vecs(&terms.grad_hv),
+        "central": {
+            "u": vecs(&central.u),
+            "status": central.status.name(),
+        },
+        "local": {
+            "u": vecs(&local.iter().map(|s| s.u).collect::<Vec<_>>()),
+            "status": local.iter().map(|s| s.status.name()).collect::<Vec<_>>(),
+        },
+    });
+    if let Some(steps) = fast_steps {
+        let (_, eta) = crate::model::fast::substep_plan(scenario.sim.dt, scenario.params.tau, scenario.sim.eta);
+        let mut fast = FastState::zeros(rows.layout);
+        fast.advance(&rows, model.xi, eta, steps);
+        let u_local = local_solve(&fast.z)?;
+        out["fast"] = json!({
+            "w": vecs(&fast.w),
+            "Z": square(&fast.z.zz, n),
+            "zc": fast.z.zc,
+            "zl": fast.z.zl,
+            "y": square(&fast.y, rows.m()),
+            "u_local": vecs(&u_local.iter().map(|s| s.u).collect::<Vec<_>>()),
+            "status": u_local.iter().map(|s| s.status.name()).collect::<Vec<_>>(),
+        });
+    }
+    Ok(out)
+}

@@ -1,0 +1,224 @@
+//! The metrics of one run (SPEC §7), accumulated on the fly from every sampled state, and the
+//! time series written next to them.
+
+use crate::model::Model;
+use crate::model::terms::{Terms, binary_adjacency, binary_lambda2};
+use crate::qp::QpStatus;
+use glam::DVec2;
+use serde::Serialize;
+
+/// Slack allowed on the safety flags: `safe` holds when the closest pair is at least d0 − 1e-6
+/// and every clearance at least −1e-6 (SPEC §7).
+pub const SAFETY_TOLERANCE: f64 = 1e-6;
+
+/// The metrics of SPEC §7, under exactly those names, plus counts and flags.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Metrics {
+    /// Min over time and pairs of ‖x_i − x_j‖.
+    pub min_pair_distance: f64,
+    /// Min over time, agents and obstacles of ‖x_i − s_k‖ − r_k (null without obstacles).
+    pub min_obstacle_clearance: Option<f64>,
+    /// Min over time of λ2 of the binary graph (> 0: connected).
+    pub min_lambda2_binary: f64,
+    /// Min over time of λ2 of the weighted Laplacian.
+    pub min_lambda2_weighted: f64,
+    /// First time from which every agent stays in Ω to the end; null if none.
+    pub reach_time: Option<f64>,
+    /// Edge appearances plus disappearances of the binary graph.
+    pub edge_events: usize,
+    /// QPs solved with the CLF row relaxed.
+    pub clf_relaxed: usize,
+    /// QPs solved with safety rows relaxed (possible violation).
+    pub safety_relaxed: usize,
+    /// QPs whose solver failed other than by infeasibility.
+    pub qp_failed: usize,
+    /// Max over steps of max_i ‖w_i − ū_i‖ (distributed only).
+    pub max_tracking_error: Option<f64>,
+    /// Max over steps of ‖ū − u*‖∞ against the centralized QP (with `--gap`).
+    pub max_gap_to_centralized: Option<f64>,
+    /// Sampled states whose weighted λ2 was nearly repeated (∂λ2/∂x ill-determined).
+    pub lambda2_repeated: usize,
+    /// min_pair_distance ≥ d0 − 1e-6 and min_obstacle_clearance ≥ −1e-6.
+    pub safe: bool,
+    /// min_lambda2_binary > 0.
+    pub connected: bool,
+    /// reach_time is not null.
+    pub reached: bool,
+    /// Slow steps taken.
+    pub steps: usize,
+    /// Time at the end of the run.
+    pub final_time: f64,
+    /// Wall-clock seconds of the simulation loop.
+    pub wall_seconds: f64,
+}
+
+/// One change of the binary graph.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EdgeEvent {
+    /// Time of the first sample with the change.
+    pub t: f64,
+    /// Smaller agent index.
+    pub i: usize,
+    /// Larger agent index.
+    pub j: usize,
+    /// `added` or `removed`.
+    pub event: &'static str,
+}
+
+/// One sample of the graph series.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct GraphSample {
+    /// Time.
+    pub t: f64,
+    /// λ2 of the binary graph.
+    pub lambda2_binary: f64,
+    /// λ2 of the weighted Laplacian.
+    pub lambda2_weighted: f64,
+    /// Number of binary edges.
+    pub edges: usize,
+}
+
+/// Accumulates the metrics over the sampled states of a run.
+#[derive(Debug, Clone)]
+pub struct Observer {
+    d0: f64,
+    min_pair: f64,
+    min_clearance: Option<f64>,
+    min_l2_bin: f64,
+    min_l2_w: f64,
+    last_outside: Option<usize>,
+    samples: usize,
+    prev_adj: Option<Vec<bool>>,
+    /// Every change of the binary graph so far.
+    pub events: Vec<EdgeEvent>,
+    clf_relaxed: usize,
+    safety_relaxed: usize,
+    qp_failed: usize,
+    max_tracking: Option<f64>,
+    max_gap: Option<f64>,
+    repeated: usize,
+}
+
+impl Observer {
+    /// An observer with nothing seen yet.
+    pub fn new(model: &Model) -> Observer {
+        Observer {
+            d0: model.d0,
+            min_pair: f64::INFINITY,
+            min_clearance: None,
+            min_l2_bin: f64::INFINITY,
+            min_l2_w: f64::INFINITY,
+            last_outside: None,
+            samples: 0,
+            prev_adj: None,
+            events: Vec::new(),
+            clf_relaxed: 0,
+            safety_relaxed: 0,
+            qp_failed: 0,
+            max_tracking: None,
+            max_gap: None,
+            repeated: 0,
+        }
+    }
+
+    /// Takes in the state of sample `k` (time `t`) and returns its graph sample.
+    pub fn observe(&mut self, model: &Model, terms: &Terms, positions: &[DVec2], k: usize, t: f64) -> GraphSample {
+        let n = positions.len();
+        for i in 0..n {
+            for j in i + 1..n {
+                self.min_pair = self.min_pair.min(terms.dist[i * n + j]);
+            }
+            for o in &model.obstacles {
+                let c = positions[i].distance(o.center) - o.radius;
+                self.min_clearance = Some(self.min_clearance.map_or(c, |m| m.min(c)));
+            }
+        }
+        if positions.iter().any(|x| !model.in_target(*x)) {
+            self.last_outside = Some(k);
+        }
+        let l2b = binary_lambda2(model, positions);
+        let l2w = terms.lambda2();
+        self.min_l2_bin = self.min_l2_bin.min(l2b);
+        self.min_l2_w = self.min_l2_w.min(l2w);
+        if terms.spectrum.repeated {
+            self.repeated += 1;
+        }
+        let adj = binary_adjacency(model, positions);
+        if let Some(prev) = &self.prev_adj {
+            for i in 0..n {
+                for j in i + 1..n {
+                    let (was, is) = (prev[i * n + j], adj[i * n + j]);
+                    if was != is {
+                        self.events.push(EdgeEvent {
+                            t,
+                            i,
+                            j,
+                            event: if is { "added" } else { "removed" },
+                        });
+                    }
+                }
+            }
+        }
+        let edges = (0..n).map(|i| (i + 1..n).filter(|&j| adj[i * n + j]).count()).sum();
+        self.prev_adj = Some(adj);
+        self.samples = k + 1;
+        GraphSample {
+            t,
+            lambda2_binary: l2b,
+            lambda2_weighted: l2w,
+            edges,
+        }
+    }
+
+    /// Counts the outcome of one QP.
+    pub fn count(&mut self, status: QpStatus) {
+        match status {
+            QpStatus::Solved => {}
+            QpStatus::ClfRelaxed => self.clf_relaxed += 1,
+            QpStatus::SafetyRelaxed => self.safety_relaxed += 1,
+            QpStatus::Failed => self.qp_failed += 1,
+        }
+    }
+
+    /// Records one step's tracking error max_i ‖w_i − ū_i‖.
+    pub fn tracking(&mut self, e: f64) {
+        self.max_tracking = Some(self.max_tracking.map_or(e, |m| m.max(e)));
+    }
+
+    /// Records one step's gap ‖ū − u*‖∞ to the centralized controller.
+    pub fn gap(&mut self, e: f64) {
+        self.max_gap = Some(self.max_gap.map_or(e, |m| m.max(e)));
+    }
+
+    /// The metrics after `steps` slow steps of size `dt`.
+    pub fn finish(&self, steps: usize, dt: f64, wall_seconds: f64) -> Metrics {
+        let final_k = self.samples.saturating_sub(1);
+        let reach_time = match self.last_outside {
+            None => Some(0.0),
+            Some(k) if k >= final_k => None,
+            Some(k) => Some((k + 1) as f64 * dt),
+        };
+        let safe = self.min_pair >= self.d0 - SAFETY_TOLERANCE
+            && self.min_clearance.is_none_or(|c| c >= -SAFETY_TOLERANCE);
+        Metrics {
+            min_pair_distance: self.min_pair,
+            min_obstacle_clearance: self.min_clearance,
+            min_lambda2_binary: self.min_l2_bin,
+            min_lambda2_weighted: self.min_l2_w,
+            reach_time,
+            edge_events: self.events.len(),
+            clf_relaxed: self.clf_relaxed,
+            safety_relaxed: self.safety_relaxed,
+            qp_failed: self.qp_failed,
+            max_tracking_error: self.max_tracking,
+            max_gap_to_centralized: self.max_gap,
+            lambda2_repeated: self.repeated,
+            safe,
+            connected: self.min_l2_bin > 0.0,
+            reached: reach_time.is_some(),
+            steps,
+            final_time: steps as f64 * dt,
+            wall_seconds,
+        }
+    }
+}

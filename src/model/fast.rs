@@ -1,0 +1,148 @@
+//! The fast mismatch/dual dynamics (20) at a frozen state, in fast time s = t/tau, and their
+//! forward–backward Euler discretization (SPEC §5):
+//!
+//! - primal: `w_i += eta·(−w_i − Ψ_iᵀ y_i)`, `Z[i][j] += eta·(−xi·Z[i][j] − h_ij (Y[i][j] − Y[j][i]))`,
+//!   `zc_i += eta·(−xi·zc_i − Σ_j h_ij (yc_i − yc_j))`, `zl_i += eta·(−xi·zl_i − Σ_j W_ij (yl_i − yl_j))`,
+//!   all with the duals of the previous substep;
+//! - dual, at the new primal: `y_i = max(0, y_i + eta·g_i(w_i; z, x))`.
+
+use super::rows::{LocalRows, Mismatch, RowLayout};
+use glam::DVec2;
+
+/// A fast variable past this magnitude is reported as divergence (SPEC §5).
+pub const DIVERGENCE_BOUND: f64 = 1e12;
+
+/// The number of Euler substeps per slow step, n = ceil(dt/(tau·eta)), and the step actually
+/// used, dt/(tau·n), so that n steps span exactly dt/tau of fast time. A ratio within 1e-9
+/// (relative) of an integer counts as that integer, so round-off never adds a step.
+pub fn substep_plan(dt: f64, tau: f64, eta: f64) -> (usize, f64) {
+    let span = dt / tau;
+    let ratio = span / eta;
+    let n = ((ratio * (1.0 - 1e-9)).ceil() as usize).max(1);
+    (n, span / n as f64)
+}
+
+/// All fast variables: w_i (the primal estimate of u_i), the mismatch variables z, and the duals
+/// y_i of every local row (row-major N×M, row order of [`RowLayout`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct FastState {
+    /// Row layout.
+    pub layout: RowLayout,
+    /// w_i.
+    pub w: Vec<DVec2>,
+    /// Mismatch variables.
+    pub z: Mismatch,
+    /// y_i at `i * m + r`.
+    pub y: Vec<f64>,
+}
+
+impl FastState {
+    /// Every variable zero (the start of a run).
+    pub fn zeros(layout: RowLayout) -> FastState {
+        FastState {
+            layout,
+            w: vec![DVec2::ZERO; layout.n],
+            z: Mismatch::zeros(layout.n),
+            y: vec![0.0; layout.n * layout.m()],
+        }
+    }
+
+    /// Advances `count` forward–backward substeps of size `eta` at the frozen rows.
+    pub fn advance(&mut self, rows: &LocalRows, xi: f64, eta: f64, count: usize) {
+        for _ in 0..count {
+            self.substep(rows, xi, eta);
+        }
+    }
+
+    /// One forward–backward substep: primal with the old duals, then duals at the new primal.
+    pub fn substep(&mut self, rows: &LocalRows, xi: f64, eta: f64) {
+        let n = self.layout.n;
+        let m = self.layout.m();
+        let (conn, clf) = (self.layout.connectivity(), self.layout.clf());
+        let y = &self.y;
+        for i in 0..n {
+            let yi = &y[i * m..(i + 1) * m];
+            let psi_i = &rows.psi[i * m..(i + 1) * m];
+            let force: DVec2 = psi_i.iter().zip(yi).map(|(p, yr)| *p * *yr).sum();
+            let wi = self.w[i];
+            self.w[i] = wi + eta * (-wi - force);
+            let (mut sc, mut sl) = (0.0, 0.0);
+            for j in (0..n).filter(|&j| j != i) {
+                let ij = i * n + j;
+                let dy = yi[self.layout.pair(i, j)] - y[j * m + self.layout.pair(j, i)];
+                self.z.zz[ij] += eta * (-xi * self.z.zz[ij] - rows.h[ij] * dy);
+                sc += rows.h[ij] * (yi[conn] - y[j * m + conn]);
+                sl += rows.w[ij] * (yi[clf] - y[j * m + clf]);
+            }
+            self.z.zc[i] += eta * (-xi * self.z.zc[i] - sc);
+            self.z.zl[i] += eta * (-xi * self.z.zl[i] - sl);
+        }
+        for i in 0..n {
+            let tc = rows.theta_conn(i, &self.z.zc);
+            let tl = rows.theta_clf(i, &self.z.zl);
+            let wi = self.w[i];
+            for r in 0..m {
+                let ir = i * m + r;
+                let theta = if r < n - 1 {
+                    let j = if r < i { r } else { r + 1 };
+                    rows.h[i * n + j] * (self.z.zz[i * n + j] - self.z.zz[j * n + i])
+                } else if r == conn {
+                    tc
+                } else if r == clf {
+                    tl
+                } else {
+                    0.0
+                };
+                let g = rows.psi[ir].dot(wi) + rows.phi[ir] + theta;
+                self.y[ir] = (self.y[ir] + eta * g).max(0.0);
+            }
+        }
+    }
+
+    /// The first fast variable that is non-finite or past [`DIVERGENCE_BOUND`], as
+    /// (agent, variable name, value).
+    pub fn divergence(&self) -> Option<(usize, String, f64)> {
+        let n = self.layout.n;
+        let m = self.layout.m();
+        let bad = |v: f64| !v.is_finite() || v.abs() > DIVERGENCE_BOUND;
+        for i in 0..n {
+            for (c, v) in [self.w[i].x, self.w[i].y].into_iter().enumerate() {
+                if bad(v) {
+                    return Some((i, format!("w[{c}]"), v));
+                }
+            }
+            for j in 0..n {
+                if bad(self.z.zz[i * n + j]) {
+                    return Some((i, format!("Z[{i}][{j}]"), self.z.zz[i * n + j]));
+                }
+            }
+            if bad(self.z.zc[i]) {
+                return Some((i, "zc".into(), self.z.zc[i]));
+            }
+            if bad(self.z.zl[i]) {
+                return Some((i, "zl".into(), self.z.zl[i]));
+            }
+            for r in 0..m {
+                if bad(self.y[i * m + r]) {
+                    return Some((i, format!("y[{r}] ({})", self.layout.kind(i, r)), self.y[i * m + r]));
+                }
+            }
+        }
+        None
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn substep_plan_spans_dt_over_tau_exactly() {
+        let (n, step) = substep_plan(0.05, 0.002, 0.1);
+        assert_eq!(n, 250);
+        assert!((n as f64 * step - 25.0).abs() < 1e-12);
+        let (n, step) = substep_plan(0.05, 0.002, 0.3);
+        assert_eq!(n, 84);
+        assert!((n as f64 * step - 25.0).abs() < 1e-12 && step <= 0.3);
+    }
+}

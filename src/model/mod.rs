@@ -1,0 +1,135 @@
+//! The mathematics of the paper, written once in f64: this is the reference every backend is
+//! checked against.
+//!
+//! - [`terms`]: quantities evaluated at a frozen state (SPEC §3): truncation h_ij, Laplacian
+//!   weights a_ij and their gradients, λ2 with its Fiedler vector and ∂λ2/∂x_i, the CLF terms.
+//! - [`rows`]: the constraints built from them: the centralized QP (16) and each agent's local
+//!   rows g_i = Ψ_i u_i + Θ_i z + φ_i of (19).
+//! - [`fast`]: the fast mismatch/dual dynamics (20) with the forward–backward discretization.
+
+pub mod fast;
+pub mod rows;
+pub mod terms;
+
+use crate::scenario::Scenario;
+use glam::{DMat2, DVec2};
+
+/// A circular obstacle.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Obstacle {
+    /// Centre s_k.
+    pub center: DVec2,
+    /// Radius r_k.
+    pub radius: f64,
+}
+
+/// Everything that stays fixed during a run: parameters (resolved), target and obstacles.
+#[derive(Debug, Clone)]
+pub struct Model {
+    /// Number of agents N.
+    pub n: usize,
+    /// Communication range d_c.
+    pub d_c: f64,
+    /// R = d_c − eps_c, the range of the Laplacian weights.
+    pub r_weight: f64,
+    /// sigma of the Laplacian weights.
+    pub sigma: f64,
+    /// Connectivity threshold chi.
+    pub chi: f64,
+    /// CBF/CLF gains gamma1..gamma4.
+    pub gamma: [f64; 4],
+    /// CLF margin eps.
+    pub eps: f64,
+    /// Mismatch penalty xi.
+    pub xi: f64,
+    /// Minimum separation d0.
+    pub d0: f64,
+    /// Actuator bound c.
+    pub c: f64,
+    /// Target shape Σ.
+    pub target_sigma: DMat2,
+    /// Target centre x̄.
+    pub target_center: DVec2,
+    /// Obstacles.
+    pub obstacles: Vec<Obstacle>,
+}
+
+impl Model {
+    /// The model of a (validated) scenario.
+    pub fn new(s: &Scenario) -> Model {
+        let p = &s.params;
+        let [[a, b], [c, d]] = s.target.sigma;
+        Model {
+            n: s.agents.len(),
+            d_c: p.d_c,
+            r_weight: p.d_c - p.eps_c,
+            sigma: p.sigma(),
+            chi: p.chi,
+            gamma: [p.gamma1, p.gamma2, p.gamma3, p.gamma4],
+            eps: p.eps,
+            xi: p.xi,
+            d0: p.d0,
+            c: p.c,
+            // glam matrices are column-major: columns (a, c) and (b, d) give rows [a b], [c d].
+            target_sigma: DMat2::from_cols(DVec2::new(a, c), DVec2::new(b, d)),
+            target_center: DVec2::from(s.target.center),
+            obstacles: s
+                .obstacles
+                .iter()
+                .map(|o| Obstacle {
+                    center: DVec2::from(o.center),
+                    radius: o.radius,
+                })
+                .collect(),
+        }
+    }
+
+    /// Number of obstacles K.
+    pub fn k(&self) -> usize {
+        self.obstacles.len()
+    }
+
+    /// Whether x lies in the target region Ω.
+    pub fn in_target(&self, x: DVec2) -> bool {
+        let e = x - self.target_center;
+        e.dot(self.target_sigma * e) <= 1.0
+    }
+
+    /// The conditions of a valid start that `positions` break: a pair closer than d0, an agent
+    /// inside an obstacle, or h_c = λ2 − chi < 0. Empty for a valid start.
+    pub fn start_violations(&self, positions: &[DVec2]) -> Vec<String> {
+        let mut out = Vec::new();
+        for i in 0..positions.len() {
+            for j in i + 1..positions.len() {
+                let d = positions[i].distance(positions[j]);
+                if d < self.d0 {
+                    out.push(format!("agents {i} and {j} are {d:.6} apart, closer than d0 = {}", self.d0));
+                }
+            }
+        }
+        for (i, x) in positions.iter().enumerate() {
+            for (k, o) in self.obstacles.iter().enumerate() {
+                let d = x.distance(o.center);
+                if d < o.radius {
+                    out.push(format!(
+                        "agent {i} is inside obstacle {k} (distance {d:.6} < radius {})",
+                        o.radius
+                    ));
+                }
+            }
+        }
+        let spectrum = terms::laplacian_spectrum(&terms::weight_matrix(self, positions), positions.len());
+        if spectrum.lambda2 - self.chi < 0.0 {
+            out.push(format!(
+                "λ2 = {:.6} of the weighted graph is below chi = {} (h_c < 0)",
+                spectrum.lambda2, self.chi
+            ));
+        }
+        out
+    }
+}
+
+/// Agent positions of a scenario as vectors.
+pub fn positions(s: &Scenario) -> Vec<DVec2> {
+    s.agents.iter().map(|a| DVec2::from(a.position)).collect()
+}

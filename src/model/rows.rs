@@ -1,0 +1,372 @@
+//! Constraint rows built from [`Terms`]: the centralized QP (16) and the local rows of (19),
+//! g_i(u_i; z, x) = Ψ_i u_i + Θ_i z + φ_i ≤ 0 (SPEC §5).
+//!
+//! Local row order for agent i (M = (N−1) + K + 1 + 1 + 4 rows):
+//! pairs j ≠ i in increasing j, obstacles k, connectivity, CLF, box rows +u_x, +u_y, −u_x, −u_y.
+
+use super::Model;
+use super::terms::Terms;
+use glam::DVec2;
+use std::fmt;
+
+/// What one local row of agent i constrains.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RowKind {
+    /// Inter-agent row with partner j.
+    Pair(usize),
+    /// Obstacle k.
+    Obstacle(usize),
+    /// Connectivity row.
+    Connectivity,
+    /// CLF row.
+    Clf,
+    /// Box row 0..4: +u_x ≤ c, +u_y ≤ c, −u_x ≤ c, −u_y ≤ c.
+    Box(usize),
+}
+
+impl RowKind {
+    /// Whether the row is a safety row (pair, obstacle, connectivity).
+    pub fn is_safety(self) -> bool {
+        matches!(self, RowKind::Pair(_) | RowKind::Obstacle(_) | RowKind::Connectivity)
+    }
+}
+
+impl fmt::Display for RowKind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            RowKind::Pair(j) => write!(f, "pair with {j}"),
+            RowKind::Obstacle(k) => write!(f, "obstacle {k}"),
+            RowKind::Connectivity => write!(f, "connectivity"),
+            RowKind::Clf => write!(f, "clf"),
+            RowKind::Box(b) => write!(f, "box {b}"),
+        }
+    }
+}
+
+/// Index arithmetic of the local rows of N agents and K obstacles.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RowLayout {
+    /// Agents N.
+    pub n: usize,
+    /// Obstacles K.
+    pub k: usize,
+}
+
+impl RowLayout {
+    /// Rows per agent, M = (N−1) + K + 2 + 4.
+    pub fn m(&self) -> usize {
+        self.n - 1 + self.k + 6
+    }
+    /// Rows that are not box rows.
+    pub fn m_nonbox(&self) -> usize {
+        self.n - 1 + self.k + 2
+    }
+    /// Row index of the pair (i, j), j ≠ i.
+    pub fn pair(&self, i: usize, j: usize) -> usize {
+        debug_assert!(i != j);
+        if j < i { j } else { j - 1 }
+    }
+    /// Row index of obstacle k.
+    pub fn obstacle(&self, k: usize) -> usize {
+        self.n - 1 + k
+    }
+    /// Row index of the connectivity row.
+    pub fn connectivity(&self) -> usize {
+        self.n - 1 + self.k
+    }
+    /// Row index of the CLF row.
+    pub fn clf(&self) -> usize {
+        self.n + self.k
+    }
+    /// Row index of box row b (0..4).
+    pub fn boxed(&self, b: usize) -> usize {
+        self.n + self.k + 1 + b
+    }
+    /// What row r of agent i is.
+    pub fn kind(&self, i: usize, r: usize) -> RowKind {
+        if r < self.n - 1 {
+            RowKind::Pair(if r < i { r } else { r + 1 })
+        } else if r < self.n - 1 + self.k {
+            RowKind::Obstacle(r - (self.n - 1))
+        } else if r == self.connectivity() {
+            RowKind::Connectivity
+        } else if r == self.clf() {
+            RowKind::Clf
+        } else {
+            RowKind::Box(r - self.boxed(0))
+        }
+    }
+}
+
+/// The mismatch variables z = (Z, zc, zl): Z[i][j] = z_i^{ij} owned by agent i (row-major N×N,
+/// diagonal unused), zc_i and zl_i for the connectivity and CLF rows.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Mismatch {
+    /// Agents N.
+    pub n: usize,
+    /// Z[i][j] at `i * n + j`.
+    pub zz: Vec<f64>,
+    /// zc.
+    pub zc: Vec<f64>,
+    /// zl.
+    pub zl: Vec<f64>,
+}
+
+impl Mismatch {
+    /// All zero.
+    pub fn zeros(n: usize) -> Mismatch {
+        Mismatch {
+            n,
+            zz: vec![0.0; n * n],
+            zc: vec![0.0; n],
+            zl: vec![0.0; n],
+        }
+    }
+}
+
+/// One row as the QP solver sees it, normalised: the original row is
+/// `g(u) = scale · (dir·u − rhs)` with ‖dir‖ = 1 and scale > 0, or a constant.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum QpRow {
+    /// `dir·u ≤ rhs`.
+    Active {
+        /// Unit direction.
+        dir: DVec2,
+        /// Right-hand side in the normalised units.
+        rhs: f64,
+        /// Positive factor back to the original row (duals: y_orig = y_qp / scale).
+        scale: f64,
+    },
+    /// A row without u, `value ≤ 0`: satisfied (and left out of the solver) when value ≤ 0,
+    /// infeasible otherwise. A pair row with h_ij = 0 is `Constant { value: 0 }`.
+    Constant {
+        /// g(u), independent of u.
+        value: f64,
+    },
+}
+
+/// Normalises the row `psi·u + kappa ≤ 0`.
+pub fn normalise(psi: DVec2, kappa: f64) -> QpRow {
+    let s = psi.length();
+    if s > 0.0 && (kappa / s).is_finite() && (psi / s).is_finite() {
+        QpRow::Active {
+            dir: psi / s,
+            rhs: -kappa / s,
+            scale: s,
+        }
+    } else {
+        QpRow::Constant { value: kappa }
+    }
+}
+
+/// The local rows of every agent at one state: Ψ_i and φ_i, and the couplings h_ij, W_ij of Θ_i.
+#[derive(Debug, Clone)]
+pub struct LocalRows {
+    /// Row layout.
+    pub layout: RowLayout,
+    /// Ψ_i rows at `i * m + r`.
+    pub psi: Vec<DVec2>,
+    /// φ_i at `i * m + r`.
+    pub phi: Vec<f64>,
+    /// Truncation h_ij (N×N).
+    pub h: Vec<f64>,
+    /// W_ij = h_ij h_i h_j (N×N).
+    pub w: Vec<f64>,
+    /// D_ij = x_i − x_j (N×N), for the exact normalisation of pair rows.
+    diff: Vec<DVec2>,
+    /// ½·gamma1·(‖D_ij‖² − d0²) (N×N), the pair rows' constant without the factor h_ij.
+    pair_const: Vec<f64>,
+}
+
+impl LocalRows {
+    /// Builds Ψ_i and φ_i of every agent (SPEC §5 table).
+    pub fn build(model: &Model, terms: &Terms, positions: &[DVec2]) -> LocalRows {
+        let n = terms.n;
+        let layout = RowLayout { n, k: model.k() };
+        let m = layout.m();
+        let [g1, g2, g3, g4] = model.gamma;
+        let mut psi = vec![DVec2::ZERO; n * m];
+        let mut phi = vec![0.0; n * m];
+        let mut pair_const = vec![0.0; n * n];
+        for i in 0..n {
+            let row = |r: usize| i * m + r;
+            for j in (0..n).filter(|&j| j != i) {
+                let ij = i * n + j;
+                let hij = terms.h[ij];
+                let d = terms.diff[ij];
+                pair_const[ij] = 0.5 * g1 * (d.length_squared() - model.d0 * model.d0);
+                psi[row(layout.pair(i, j))] = -hij * 2.0 * d;
+                phi[row(layout.pair(i, j))] = -hij * pair_const[ij];
+            }
+            for (k, o) in model.obstacles.iter().enumerate() {
+                let e = positions[i] - o.center;
+                psi[row(layout.obstacle(k))] = -2.0 * e;
+                phi[row(layout.obstacle(k))] = -g2 * (e.length_squared() - o.radius * o.radius);
+            }
+            psi[row(layout.connectivity())] = -terms.grad_lambda2[i];
+            phi[row(layout.connectivity())] = -(g4 / n as f64) * (terms.lambda2() - model.chi);
+            psi[row(layout.clf())] = terms.grad_hv[i];
+            phi[row(layout.clf())] = g3 * terms.hv[i];
+            for b in 0..4 {
+                let sign = if b < 2 { 1.0 } else { -1.0 };
+                let axis = if b % 2 == 0 { DVec2::X } else { DVec2::Y };
+                psi[row(layout.boxed(b))] = sign * axis;
+                phi[row(layout.boxed(b))] = -model.c;
+            }
+        }
+        LocalRows {
+            layout,
+            psi,
+            phi,
+            h: terms.h.clone(),
+            w: terms.w.clone(),
+            diff: terms.diff.clone(),
+            pair_const,
+        }
+    }
+
+    /// Rows per agent.
+    pub fn m(&self) -> usize {
+        self.layout.m()
+    }
+
+    /// Σ_j h_ij (zc_i − zc_j), the z term of agent i's connectivity row.
+    pub fn theta_conn(&self, i: usize, zc: &[f64]) -> f64 {
+        let n = self.layout.n;
+        (0..n).map(|j| self.h[i * n + j] * (zc[i] - zc[j])).sum()
+    }
+
+    /// Σ_j W_ij (zl_i − zl_j), the z term of agent i's CLF row.
+    pub fn theta_clf(&self, i: usize, zl: &[f64]) -> f64 {
+        let n = self.layout.n;
+        (0..n).map(|j| self.w[i * n + j] * (zl[i] - zl[j])).sum()
+    }
+
+    /// (Θ_i z)_r, the z term of row r of agent i.
+    pub fn theta_z(&self, i: usize, r: usize, z: &Mismatch) -> f64 {
+        let n = self.layout.n;
+        match self.layout.kind(i, r) {
+            RowKind::Pair(j) => self.h[i * n + j] * (z.zz[i * n + j] - z.zz[j * n + i]),
+            RowKind::Connectivity => self.theta_conn(i, &z.zc),
+            RowKind::Clf => self.theta_clf(i, &z.zl),
+            RowKind::Obstacle(_) | RowKind::Box(_) => 0.0,
+        }
+    }
+
+    /// g_i(u; z, x), all M rows of agent i.
+    pub fn g(&self, i: usize, u: DVec2, z: &Mismatch) -> Vec<f64> {
+        let m = self.m();
+        (0..m)
+            .map(|r| self.psi[i * m + r].dot(u) + self.phi[i * m + r] + self.theta_z(i, r, z))
+            .collect()
+    }
+
+    /// Row r of agent i in the solver's normalised form. Pair rows are divided by h_ij·2‖D_ij‖
+    /// without forming h_ij·D_ij, so a tiny h_ij loses no precision; a row with h_ij = 0 is
+    /// `Constant { value: 0 }`.
+    pub fn qp_row(&self, i: usize, r: usize, z: &Mismatch) -> QpRow {
+        let n = self.layout.n;
+        let m = self.m();
+        if let RowKind::Pair(j) = self.layout.kind(i, r) {
+            let ij = i * n + j;
+            let hij = self.h[ij];
+            let d = self.diff[ij];
+            let len = d.length();
+            if hij == 0.0 {
+                return QpRow::Constant { value: 0.0 };
+            }
+            if len > 0.0 {
+                // g = h·(−2Dᵀu − ½γ1(‖D‖² − d0²) + Z_ij − Z_ji) = h·2‖D‖·(dir·u − rhs).
+                return QpRow::Active {
+                    dir: -d / len,
+                    rhs: (self.pair_const[ij] - (z.zz[ij] - z.zz[j * n + i])) / (2.0 * len),
+                    scale: hij * 2.0 * len,
+                };
+            }
+        }
+        normalise(self.psi[i * m + r], self.phi[i * m + r] + self.theta_z(i, r, z))
+    }
+}
+
+/// What one row of the centralized QP (16) constrains.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CentralKind {
+    /// Pair i < j with ‖x_i − x_j‖ < d_c.
+    Pair(usize, usize),
+    /// Agent i and obstacle k.
+    Obstacle(usize, usize),
+    /// Connectivity.
+    Connectivity,
+    /// CLF.
+    Clf,
+}
+
+impl fmt::Display for CentralKind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            CentralKind::Pair(i, j) => write!(f, "pair({i},{j})"),
+            CentralKind::Obstacle(i, k) => write!(f, "agent {i} obstacle {k}"),
+            CentralKind::Connectivity => write!(f, "connectivity"),
+            CentralKind::Clf => write!(f, "clf"),
+        }
+    }
+}
+
+/// One non-box row of (16) in the form Σ_a coeffs_a · u_a ≤ rhs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CentralRow {
+    /// What it constrains.
+    pub kind: CentralKind,
+    /// (agent, coefficient) pairs.
+    pub coeffs: Vec<(usize, DVec2)>,
+    /// Right-hand side.
+    pub rhs: f64,
+}
+
+impl CentralRow {
+    /// Σ coeffs·u − rhs: ≤ 0 when the row holds.
+    pub fn value(&self, u: &[DVec2]) -> f64 {
+        self.coeffs.iter().map(|(a, c)| c.dot(u[*a])).sum::<f64>() - self.rhs
+    }
+}
+
+/// The non-box rows of the centralized QP (16) at one state (SPEC §4): pairs within d_c,
+/// every agent–obstacle pair, connectivity, CLF.
+pub fn central_rows(model: &Model, terms: &Terms, positions: &[DVec2]) -> Vec<CentralRow> {
+    let n = terms.n;
+    let [g1, g2, g3, g4] = model.gamma;
+    let mut rows = Vec::new();
+    for i in 0..n {
+        for j in i + 1..n {
+            if terms.dist[i * n + j] < model.d_c {
+                let d = terms.diff[i * n + j];
+                rows.push(CentralRow {
+                    kind: CentralKind::Pair(i, j),
+                    coeffs: vec![(i, -2.0 * d), (j, 2.0 * d)],
+                    rhs: g1 * (d.length_squared() - model.d0 * model.d0),
+                });
+            }
+        }
+    }
+    for (i, x) in positions.iter().enumerate() {
+        for (k, o) in model.obstacles.iter().enumerate() {
+            let e = *x - o.center;
+            rows.push(CentralRow {
+                kind: CentralKind::Obstacle(i, k),
+                coeffs: vec![(i, -2.0 * e)],
+                rhs: g2 * (e.length_squared() - o.radius * o.radius),
+            });
+        }
+    }
+    rows.push(CentralRow {
+        kind: CentralKind::Connectivity,
+        coeffs: (0..n).map(|i| (i, -terms.grad_lambda2[i])).collect(),
+        rhs: g4 * (terms.lambda2() - model.chi),
+    });
+    rows.push(CentralRow {
+        kind: CentralKind::Clf,
+        coeffs: (0..n).map(|i| (i, terms.grad_hv[i])).collect(),
+        rhs: -g3 * terms.hv.iter().sum::<f64>(),
+    });
+    rows
+}

@@ -1,0 +1,107 @@
+//! Result files of a run, each written atomically (a temporary file in the target directory,
+//! renamed into place), `metrics.json` last. A run that fails writes nothing.
+
+use crate::error::{Error, Result};
+use crate::scenario::Scenario;
+use crate::sim::{RunOptions, RunResult};
+use serde_json::json;
+use std::io::Write;
+use std::path::Path;
+
+/// Writes `bytes` to `path` atomically.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let err = |why: String| Error::Write {
+        path: path.to_path_buf(),
+        why,
+    };
+    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let mut tmp = tempfile::NamedTempFile::new_in(dir).map_err(|e| err(e.to_string()))?;
+    tmp.write_all(bytes).map_err(|e| err(e.to_string()))?;
+    tmp.as_file().sync_all().map_err(|e| err(e.to_string()))?;
+    tmp.persist(path).map_err(|e| err(e.error.to_string()))?;
+    Ok(())
+}
+
+fn csv_bytes(header: &[&str], rows: impl Iterator<Item = Vec<String>>) -> Vec<u8> {
+    let mut w = csv::Writer::from_writer(Vec::new());
+    w.write_record(header).expect("writing to memory cannot fail");
+    for r in rows {
+        w.write_record(&r).expect("writing to memory cannot fail");
+    }
+    w.into_inner().expect("writing to memory cannot fail")
+}
+
+/// Formats a float so that it reads back exactly (shortest round-trip form).
+fn num(v: f64) -> String {
+    format!("{v}")
+}
+
+/// Formats a time k·dt without the round-off of the product (times are rounded to 1e-9, far
+/// below any step size the validation admits in practice).
+fn time(t: f64) -> String {
+    num((t * 1e9).round() / 1e9)
+}
+
+/// The `metrics.json` object: every metric at the top level, then the run's context.
+pub fn metrics_json(scenario: &Scenario, opts: &RunOptions, result: &RunResult) -> serde_json::Value {
+    let mut v = serde_json::to_value(&result.metrics).expect("metrics serialize");
+    let obj = v.as_object_mut().expect("metrics are an object");
+    let mut params = serde_json::to_value(&scenario.params).expect("params serialize");
+    params["weight_scale"] = json!(scenario.params.sigma());
+    let mut sim = serde_json::to_value(&scenario.sim).expect("sim settings serialize");
+    sim["clf_slack_weight"] = json!(scenario.sim.rho());
+    let (substeps, eta) =
+        crate::model::fast::substep_plan(scenario.sim.dt, scenario.params.tau, scenario.sim.eta);
+    obj.insert("scenario".into(), json!(scenario.name));
+    obj.insert("controller".into(), json!(scenario.sim.controller.name()));
+    obj.insert("backend".into(), json!("cpu"));
+    obj.insert("params".into(), params);
+    obj.insert("sim".into(), sim);
+    obj.insert("target".into(), serde_json::to_value(&scenario.target).expect("target serializes"));
+    obj.insert("agents".into(), serde_json::to_value(&scenario.agents).expect("agents serialize"));
+    obj.insert("obstacles".into(), serde_json::to_value(&scenario.obstacles).expect("obstacles serialize"));
+    obj.insert("fast_substeps_per_step".into(), json!(substeps));
+    obj.insert("fast_step".into(), json!(eta));
+    obj.insert("strict".into(), json!(opts.strict));
+    obj.insert("invalid_start".into(), json!(result.invalid_start));
+    obj.insert(
+        "final_positions".into(),
+        json!(result.final_positions.iter().map(|p| [p.x, p.y]).collect::<Vec<_>>()),
+    );
+    v
+}
+
+/// Writes `trajectory.csv`, `graph.csv`, `edges.csv`, `scenario.toml` and `metrics.json` into `dir`.
+pub fn write_run(dir: &Path, scenario: &Scenario, opts: &RunOptions, result: &RunResult) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(|e| Error::Write {
+        path: dir.to_path_buf(),
+        why: e.to_string(),
+    })?;
+    let traj = csv_bytes(
+        &["t", "agent", "x", "y", "ux", "uy", "V"],
+        result.trajectory.iter().map(|s| {
+            let (ux, uy) = s.u.map_or((String::new(), String::new()), |u| (num(u.x), num(u.y)));
+            vec![time(s.t), s.agent.to_string(), num(s.x.x), num(s.x.y), ux, uy, num(s.v)]
+        }),
+    );
+    write_atomic(&dir.join("trajectory.csv"), &traj)?;
+    let graph = csv_bytes(
+        &["t", "lambda2_binary", "lambda2_weighted", "edges"],
+        result.graph.iter().map(|g| {
+            vec![time(g.t), num(g.lambda2_binary), num(g.lambda2_weighted), g.edges.to_string()]
+        }),
+    );
+    write_atomic(&dir.join("graph.csv"), &graph)?;
+    let edges = csv_bytes(
+        &["t", "i", "j", "event"],
+        result
+            .edges
+            .iter()
+            .map(|e| vec![time(e.t), e.i.to_string(), e.j.to_string(), e.event.to_string()]),
+    );
+    write_atomic(&dir.join("edges.csv"), &edges)?;
+    write_atomic(&dir.join("scenario.toml"), scenario.to_toml().as_bytes())?;
+    let metrics = metrics_json(scenario, opts, result);
+    let text = serde_json::to_string_pretty(&metrics).expect("json serializes") + "\n";
+    write_atomic(&dir.join("metrics.json"), text.as_bytes())
+}

@@ -1,0 +1,128 @@
+//! The centralized QP (16) over u = col(u_1..u_N).
+
+use super::{PolicySolver, QpStatus, RowSet, RowState};
+use crate::error::Result;
+use crate::model::Model;
+use crate::model::rows::{CentralKind, central_rows};
+use crate::model::terms::Terms;
+use glam::DVec2;
+
+/// The solution of the centralized QP.
+#[derive(Debug, Clone)]
+pub struct CentralSolution {
+    /// u* per agent.
+    pub u: Vec<DVec2>,
+    /// How it was obtained.
+    pub status: QpStatus,
+    /// Rows behind an infeasibility, by name (empty when solved).
+    pub failing: Vec<String>,
+}
+
+/// The centralized QP solver, built once per run with every possible row (pairs out of range
+/// are left out through the redundant placeholder row) and reused across steps.
+pub struct CentralQp {
+    n: usize,
+    k: usize,
+    kinds: Vec<CentralKind>,
+    policy: PolicySolver,
+}
+
+impl CentralQp {
+    /// The solver for N agents and K obstacles.
+    pub fn new(n: usize, k: usize, c: f64, rho: f64) -> CentralQp {
+        let mut kinds = Vec::new();
+        let mut cols = Vec::new();
+        for i in 0..n {
+            for j in i + 1..n {
+                kinds.push(CentralKind::Pair(i, j));
+                cols.push(vec![2 * i, 2 * i + 1, 2 * j, 2 * j + 1]);
+            }
+        }
+        for i in 0..n {
+            for kk in 0..k {
+                kinds.push(CentralKind::Obstacle(i, kk));
+                cols.push(vec![2 * i, 2 * i + 1]);
+            }
+        }
+        kinds.push(CentralKind::Connectivity);
+        cols.push((0..2 * n).collect());
+        kinds.push(CentralKind::Clf);
+        cols.push((0..2 * n).collect());
+        let clf = cols.len() - 1;
+        CentralQp {
+            n,
+            k,
+            kinds,
+            policy: PolicySolver::new(RowSet::new(2 * n, c, cols, Some(clf)), rho),
+        }
+    }
+
+    fn slot(&self, kind: CentralKind) -> usize {
+        let n = self.n;
+        let pairs = n * (n - 1) / 2;
+        match kind {
+            // Pairs (i, j), i < j, in row-major order of the upper triangle.
+            CentralKind::Pair(i, j) => i * n - i * (i + 1) / 2 + (j - i - 1),
+            CentralKind::Obstacle(i, k) => pairs + i * self.k + k,
+            CentralKind::Connectivity => pairs + n * self.k,
+            CentralKind::Clf => pairs + n * self.k + 1,
+        }
+    }
+
+    /// Solves (16) at the state of `terms`.
+    pub fn solve(&mut self, model: &Model, terms: &Terms, positions: &[DVec2]) -> Result<CentralSolution> {
+        for s in self.policy.rows.state.iter_mut() {
+            *s = RowState::Satisfied;
+        }
+        for row in central_rows(model, terms, positions) {
+            let slot = self.slot(row.kind);
+            let set = &mut self.policy.rows;
+            let norm = row.coeffs.iter().map(|(_, c)| c.length_squared()).sum::<f64>().sqrt();
+            if norm > 0.0 && (row.rhs / norm).is_finite() {
+                for (e, (_, c)) in row.coeffs.iter().enumerate() {
+                    set.coef[slot][2 * e] = c.x / norm;
+                    set.coef[slot][2 * e + 1] = c.y / norm;
+                }
+                set.rhs[slot] = row.rhs / norm;
+                set.state[slot] = RowState::Active {
+                    slack: 1.0 / norm,
+                    dual_scale: norm,
+                };
+            } else if row.rhs < 0.0 {
+                set.state[slot] = RowState::Violated { value: -row.rhs };
+            }
+        }
+        let out = self.policy.solve()?;
+        let m = self.kinds.len();
+        let failing = out
+            .failing
+            .iter()
+            .map(|&r| if r < m { self.kinds[r].to_string() } else { format!("box u[{}]", (r - m) % (2 * self.n)) })
+            .collect();
+        Ok(CentralSolution {
+            u: (0..self.n).map(|i| DVec2::new(out.x[2 * i], out.x[2 * i + 1])).collect(),
+            status: out.status,
+            failing,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pair_slots_enumerate_the_upper_triangle() {
+        let qp = CentralQp::new(5, 2, 1.0, 1000.0);
+        let mut want = 0;
+        for i in 0..5 {
+            for j in i + 1..5 {
+                assert_eq!(qp.slot(CentralKind::Pair(i, j)), want);
+                assert_eq!(qp.kinds[want], CentralKind::Pair(i, j));
+                want += 1;
+            }
+        }
+        assert_eq!(qp.kinds[qp.slot(CentralKind::Obstacle(3, 1))], CentralKind::Obstacle(3, 1));
+        assert_eq!(qp.kinds[qp.slot(CentralKind::Clf)], CentralKind::Clf);
+    }
+}

@@ -1,0 +1,80 @@
+//! The local QP (19) of one agent: ū_i = argmin ½‖u_i‖² s.t. g_i(u_i; z, x) ≤ 0.
+
+use super::{PolicySolver, QpStatus, RowSet, RowState};
+use crate::error::Result;
+use crate::model::rows::{LocalRows, Mismatch, QpRow, RowKind, RowLayout};
+use glam::DVec2;
+
+/// The solution of one local QP.
+#[derive(Debug, Clone)]
+pub struct LocalSolution {
+    /// ū_i.
+    pub u: DVec2,
+    /// How it was obtained.
+    pub status: QpStatus,
+    /// Duals of all M rows of g_i in their original units (only when solved as stated).
+    pub duals: Option<Vec<f64>>,
+    /// Rows behind an infeasibility (empty when solved).
+    pub failing: Vec<RowKind>,
+}
+
+/// One agent's local QP solver, built once and reused across steps.
+pub struct LocalQp {
+    agent: usize,
+    layout: RowLayout,
+    policy: PolicySolver,
+}
+
+impl LocalQp {
+    /// The solver of agent `agent`, with actuator bound `c` and CLF slack weight `rho`.
+    pub fn new(layout: RowLayout, agent: usize, c: f64, rho: f64) -> LocalQp {
+        let m = layout.m_nonbox();
+        let rows = RowSet::new(2, c, vec![vec![0, 1]; m], Some(layout.clf()));
+        LocalQp {
+            agent,
+            layout,
+            policy: PolicySolver::new(rows, rho),
+        }
+    }
+
+    /// Solves (19) for mismatch variables `z` at the rows of the current state.
+    pub fn solve(&mut self, rows: &LocalRows, z: &Mismatch) -> Result<LocalSolution> {
+        let i = self.agent;
+        let n = self.layout.n;
+        let set = &mut self.policy.rows;
+        for r in 0..self.layout.m_nonbox() {
+            let kind = self.layout.kind(i, r);
+            // Pair rows' natural units are the CBF row without the factor h_ij.
+            let natural = match kind {
+                RowKind::Pair(j) => rows.h[i * n + j],
+                _ => 1.0,
+            };
+            match rows.qp_row(i, r, z) {
+                QpRow::Active { dir, rhs, scale } => {
+                    set.coef[r][0] = dir.x;
+                    set.coef[r][1] = dir.y;
+                    set.rhs[r] = rhs;
+                    set.state[r] = RowState::Active {
+                        slack: natural / scale,
+                        dual_scale: scale,
+                    };
+                }
+                QpRow::Constant { value } if value <= 0.0 => set.state[r] = RowState::Satisfied,
+                QpRow::Constant { value } => {
+                    set.state[r] = RowState::Violated {
+                        value: value / natural,
+                    }
+                }
+            }
+        }
+        let out = self.policy.solve()?;
+        // Outcome rows are the non-box rows, then the box rows +x, +y, −x, −y: the layout order.
+        let failing = out.failing.iter().map(|&r| self.layout.kind(i, r)).collect();
+        Ok(LocalSolution {
+            u: DVec2::new(out.x[0], out.x[1]),
+            status: out.status,
+            duals: out.duals,
+            failing,
+        })
+    }
+}

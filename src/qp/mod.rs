@@ -1,0 +1,402 @@
+//! Quadratic programs solved with Clarabel: the local QPs (19), the centralized QP (16), the
+//! joint QP (18) used as a test oracle, and the infeasibility policy of SPEC §6.
+//!
+//! How a QP is solved here:
+//! 1. The caller fills a [`RowSet`]: every non-box row normalised to a unit coefficient vector
+//!    (scaling a row by a positive number leaves its feasible set unchanged), or marked
+//!    `Satisfied` (a row without u that holds, e.g. a pair row with h_ij = 0) or `Violated`.
+//! 2. [`PolicySolver`] keeps one Clarabel solver per problem, built on the first solve with a
+//!    fixed sparsity pattern and presolve off, then reused through `update_A`/`update_b`. A
+//!    `Satisfied` row is replaced by the redundant row `u_0 ≤ 2c` (implied by the box), so that no
+//!    `0 ≤ 0` row reaches the solver and the pattern never changes.
+//! 3. If the QP is infeasible, the CLF row gets a slack δ ≥ 0 with cost ½·rho·δ²; if that is
+//!    still infeasible, every non-box row gets a slack, safety slacks weighted
+//!    [`SAFETY_SLACK_FACTOR`]·rho. Relaxed problems are rare and built fresh.
+
+pub mod central;
+pub mod joint;
+pub mod local;
+
+use crate::error::{Error, Result};
+use clarabel::algebra::CscMatrix;
+use clarabel::solver::{
+    DefaultSettings, DefaultSettingsBuilder, DefaultSolver, IPSolver, NonnegativeConeT,
+    SolverStatus,
+};
+use serde::Serialize;
+
+/// Safety-row slacks cost this many times the CLF slack weight rho in the last relaxation,
+/// so the relaxed control gives up convergence long before it gives up safety.
+pub const SAFETY_SLACK_FACTOR: f64 = 1000.0;
+
+/// Clarabel settings for every QP here.
+///
+/// - `tol_gap_abs = tol_gap_rel = 1e-10`, `tol_feas = 1e-10`: with P = I the cost is 1-strongly
+///   convex, so ‖u − u*‖² ≤ 2·(duality gap); a gap of 1e-10 bounds the control error by
+///   1.5e-5 in the worst case and the interior-point method's final quadratic steps bring it far
+///   below 1e-6 in practice (checked against an exact active-set oracle in the tests).
+/// - `presolve_enable = false`, `input_sparse_dropzeros = false`: the structure stays fixed so
+///   that data updates are accepted.
+/// - `max_iter = 100`: these QPs have at most a few hundred rows; Clarabel needs 8–20 iterations.
+/// - `verbose = false`.
+pub fn settings() -> DefaultSettings<f64> {
+    DefaultSettingsBuilder::default()
+        .verbose(false)
+        .presolve_enable(false)
+        .input_sparse_dropzeros(false)
+        .tol_gap_abs(1e-10)
+        .tol_gap_rel(1e-10)
+        .tol_feas(1e-10)
+        .max_iter(100)
+        .build()
+        .expect("the QP settings are valid")
+}
+
+/// How a QP ended, after the infeasibility policy.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum QpStatus {
+    /// Solved as stated.
+    Solved,
+    /// Infeasible as stated; solved with the CLF row relaxed.
+    ClfRelaxed,
+    /// Infeasible even with the CLF row relaxed; solved with every non-box row relaxed.
+    SafetyRelaxed,
+    /// The solver failed for a reason other than infeasibility.
+    Failed,
+}
+
+impl QpStatus {
+    /// Name used in reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            QpStatus::Solved => "solved",
+            QpStatus::ClfRelaxed => "clf_relaxed",
+            QpStatus::SafetyRelaxed => "safety_relaxed",
+            QpStatus::Failed => "failed",
+        }
+    }
+}
+
+/// The state of one non-box row for the next solve.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) enum RowState {
+    /// `coef·x ≤ rhs` with unit `coef`. `slack` is the coefficient of the row's slack in the
+    /// relaxed problems (1 / the row's scale in its natural units); `dual_scale` turns the solver's
+    /// dual into the dual of the row in its original units (y = y_solver / dual_scale).
+    Active { slack: f64, dual_scale: f64 },
+    /// A constant row that holds; left out (replaced by a redundant row).
+    Satisfied,
+    /// A constant row that fails by `value` (natural units).
+    Violated { value: f64 },
+}
+
+/// The non-box rows of one QP over `n_vars` variables with the box |x_k| ≤ `bound`.
+#[derive(Debug, Clone)]
+pub(crate) struct RowSet {
+    pub n_vars: usize,
+    pub bound: f64,
+    /// Fixed column pattern of each row.
+    pub cols: Vec<Vec<usize>>,
+    /// Current coefficients, aligned with `cols`.
+    pub coef: Vec<Vec<f64>>,
+    pub rhs: Vec<f64>,
+    pub state: Vec<RowState>,
+    /// Which row is the CLF row (relaxed first).
+    pub clf_row: Option<usize>,
+}
+
+impl RowSet {
+    pub fn new(n_vars: usize, bound: f64, cols: Vec<Vec<usize>>, clf_row: Option<usize>) -> Self {
+        let m = cols.len();
+        RowSet {
+            n_vars,
+            bound,
+            coef: cols.iter().map(|c| vec![0.0; c.len()]).collect(),
+            cols,
+            rhs: vec![0.0; m],
+            state: vec![RowState::Satisfied; m],
+            clf_row,
+        }
+    }
+
+    /// Number of non-box rows.
+    pub fn m(&self) -> usize {
+        self.cols.len()
+    }
+
+    /// Writes the value of the redundant placeholder row into row r.
+    fn placeholder(&self, r: usize) -> (Vec<f64>, f64) {
+        let mut c = vec![0.0; self.cols[r].len()];
+        c[0] = 1.0;
+        (c, 2.0 * self.bound)
+    }
+}
+
+/// The result of one QP through the policy.
+#[derive(Debug, Clone)]
+pub(crate) struct Outcome {
+    pub x: Vec<f64>,
+    pub status: QpStatus,
+    /// Duals of the non-box rows in their original units, then of the box rows (only when solved).
+    pub duals: Option<Vec<f64>>,
+    /// Rows (non-box indices, then `m + k` for box rows) named by the infeasibility certificate,
+    /// or the violated constant rows; empty when solved.
+    pub failing: Vec<usize>,
+}
+
+/// A Clarabel solver with a fixed sparsity pattern, reused through data updates.
+struct StructuredQp {
+    solver: DefaultSolver<f64>,
+    /// `nz[r][e]`: position in A's `nzval` of entry e of row r.
+    nz: Vec<Vec<usize>>,
+    nzval: Vec<f64>,
+    b: Vec<f64>,
+}
+
+/// Builds the CSC matrix of rows given by (column pattern, values); returns it and, for each
+/// row, the nzval position of each of its entries.
+fn csc_from_rows(n_cols: usize, cols: &[Vec<usize>], vals: &[Vec<f64>]) -> (CscMatrix<f64>, Vec<Vec<usize>>) {
+    let m = cols.len();
+    let mut count = vec![0usize; n_cols];
+    for row in cols {
+        for &c in row {
+            count[c] += 1;
+        }
+    }
+    let mut colptr = vec![0usize; n_cols + 1];
+    for c in 0..n_cols {
+        colptr[c + 1] = colptr[c] + count[c];
+    }
+    let nnz = colptr[n_cols];
+    let mut next = colptr.clone();
+    let mut rowval = vec![0usize; nnz];
+    let mut nzval = vec![0.0; nnz];
+    let mut nz = Vec::with_capacity(m);
+    for (r, row) in cols.iter().enumerate() {
+        let mut pos = Vec::with_capacity(row.len());
+        for (e, &c) in row.iter().enumerate() {
+            let p = next[c];
+            next[c] += 1;
+            rowval[p] = r;
+            nzval[p] = vals[r][e];
+            pos.push(p);
+        }
+        nz.push(pos);
+    }
+    (CscMatrix::new(m, n_cols, colptr, rowval, nzval), nz)
+}
+
+/// Solves min ½ xᵀ diag(p) x s.t. rows once, with a freshly built solver.
+fn solve_fresh(p_diag: &[f64], cols: &[Vec<usize>], vals: &[Vec<f64>], b: &[f64]) -> Result<(SolverStatus, Vec<f64>, Vec<f64>)> {
+    let n = p_diag.len();
+    let p = CscMatrix::new(n, n, (0..=n).collect(), (0..n).collect(), p_diag.to_vec());
+    let (a, _) = csc_from_rows(n, cols, vals);
+    let q = vec![0.0; n];
+    let cones = [NonnegativeConeT(b.len())];
+    let mut solver = DefaultSolver::new(&p, &q, &a, b, &cones, settings())
+        .map_err(|e| Error::QpSetup(e.to_string()))?;
+    solver.solve();
+    let sol = &solver.solution;
+    Ok((sol.status, sol.x.clone(), sol.z.clone()))
+}
+
+fn is_solved(s: SolverStatus) -> bool {
+    matches!(s, SolverStatus::Solved | SolverStatus::AlmostSolved)
+}
+
+fn is_infeasible(s: SolverStatus) -> bool {
+    matches!(s, SolverStatus::PrimalInfeasible | SolverStatus::AlmostPrimalInfeasible)
+}
+
+/// Solves the QPs of one [`RowSet`] shape through the policy of SPEC §6.
+pub(crate) struct PolicySolver {
+    pub rows: RowSet,
+    cached: Option<StructuredQp>,
+    rho: f64,
+}
+
+impl PolicySolver {
+    pub fn new(rows: RowSet, rho: f64) -> Self {
+        PolicySolver {
+            rows,
+            cached: None,
+            rho,
+        }
+    }
+
+    /// Box rows of variables `0..n_box` as (pattern, values, rhs) appended to `cols`, `vals`, `b`.
+    fn push_box(n_box: usize, bound: f64, cols: &mut Vec<Vec<usize>>, vals: &mut Vec<Vec<f64>>, b: &mut Vec<f64>) {
+        for sign in [1.0, -1.0] {
+            for k in 0..n_box {
+                cols.push(vec![k]);
+                vals.push(vec![sign]);
+                b.push(bound);
+            }
+        }
+    }
+
+    /// The current values of the stated problem (placeholders for satisfied rows), box included.
+    fn stated_values(&self) -> (Vec<Vec<f64>>, Vec<f64>) {
+        let rs = &self.rows;
+        let mut vals = Vec::with_capacity(rs.m() + 2 * rs.n_vars);
+        let mut b = Vec::with_capacity(rs.m() + 2 * rs.n_vars);
+        for r in 0..rs.m() {
+            match rs.state[r] {
+                RowState::Active { .. } => {
+                    vals.push(rs.coef[r].clone());
+                    b.push(rs.rhs[r]);
+                }
+                _ => {
+                    let (c, rhs) = rs.placeholder(r);
+                    vals.push(c);
+                    b.push(rhs);
+                }
+            }
+        }
+        (vals, b)
+    }
+
+    fn solve_stated(&mut self) -> Result<(SolverStatus, Vec<f64>, Vec<f64>)> {
+        let (mut vals, mut b) = self.stated_values();
+        let n = self.rows.n_vars;
+        if self.cached.is_none() {
+            let mut cols = self.rows.cols.clone();
+            Self::push_box(n, self.rows.bound, &mut cols, &mut vals, &mut b);
+            let p = CscMatrix::new(n, n, (0..=n).collect(), (0..n).collect(), vec![1.0; n]);
+            let (a, nz) = csc_from_rows(n, &cols, &vals);
+            let q = vec![0.0; n];
+            let cones = [NonnegativeConeT(b.len())];
+            let solver = DefaultSolver::new(&p, &q, &a, &b, &cones, settings())
+                .map_err(|e| Error::QpSetup(e.to_string()))?;
+            let nzval = a.nzval.clone();
+            self.cached = Some(StructuredQp { solver, nz, nzval, b });
+        } else {
+            let qp = self.cached.as_mut().expect("checked above");
+            for (r, row_vals) in vals.iter().enumerate() {
+                for (e, v) in row_vals.iter().enumerate() {
+                    qp.nzval[qp.nz[r][e]] = *v;
+                }
+                qp.b[r] = b[r];
+            }
+            qp.solver
+                .update_A(&qp.nzval)
+                .map_err(|e| Error::QpSetup(e.to_string()))?;
+            qp.solver
+                .update_b(&qp.b)
+                .map_err(|e| Error::QpSetup(e.to_string()))?;
+        }
+        let qp = self.cached.as_mut().expect("built above");
+        qp.solver.solve();
+        let sol = &qp.solver.solution;
+        Ok((sol.status, sol.x.clone(), sol.z.clone()))
+    }
+
+    /// Solves the relaxed problem: slacks on the CLF row only (`all = false`) or on every
+    /// non-box row that is not satisfied (`all = true`). Returns the status and u.
+    fn solve_relaxed(&self, all: bool) -> Result<(SolverStatus, Vec<f64>)> {
+        let rs = &self.rows;
+        let n = rs.n_vars;
+        let mut p_diag = vec![1.0; n];
+        let mut cols = Vec::new();
+        let mut vals = Vec::new();
+        let mut b = Vec::new();
+        let mut slack_rows = Vec::new();
+        for r in 0..rs.m() {
+            let relaxed = all || rs.clf_row == Some(r);
+            let weight = if rs.clf_row == Some(r) { self.rho } else { self.rho * SAFETY_SLACK_FACTOR };
+            match rs.state[r] {
+                RowState::Satisfied => {}
+                RowState::Active { slack, .. } => {
+                    let mut c = rs.cols[r].clone();
+                    let mut v = rs.coef[r].clone();
+                    if relaxed {
+                        c.push(p_diag.len());
+                        v.push(-slack);
+                        slack_rows.push(p_diag.len());
+                        p_diag.push(weight);
+                    }
+                    cols.push(c);
+                    vals.push(v);
+                    b.push(rs.rhs[r]);
+                }
+                RowState::Violated { value } => {
+                    if !relaxed {
+                        // A violated constant row that stays hard: infeasible by construction.
+                        return Ok((SolverStatus::PrimalInfeasible, vec![0.0; n]));
+                    }
+                    cols.push(vec![p_diag.len()]);
+                    vals.push(vec![-1.0]);
+                    b.push(-value);
+                    slack_rows.push(p_diag.len());
+                    p_diag.push(weight);
+                }
+            }
+        }
+        Self::push_box(n, rs.bound, &mut cols, &mut vals, &mut b);
+        for s in slack_rows {
+            cols.push(vec![s]);
+            vals.push(vec![-1.0]);
+            b.push(0.0);
+        }
+        let (status, x, _) = solve_fresh(&p_diag, &cols, &vals, &b)?;
+        Ok((status, x[..n].to_vec()))
+    }
+
+    /// Solves the current rows through the policy.
+    pub fn solve(&mut self) -> Result<Outcome> {
+        let m = self.rows.m();
+        let violated: Vec<usize> = (0..m)
+            .filter(|&r| matches!(self.rows.state[r], RowState::Violated { .. }))
+            .collect();
+        let failing;
+        if violated.is_empty() {
+            let (status, x, z) = self.solve_stated()?;
+            if is_solved(status) {
+                let mut duals = z;
+                for (r, d) in duals.iter_mut().enumerate().take(m) {
+                    *d = match self.rows.state[r] {
+                        RowState::Active { dual_scale, .. } => *d / dual_scale,
+                        _ => 0.0,
+                    };
+                }
+                return Ok(Outcome {
+                    x,
+                    status: QpStatus::Solved,
+                    duals: Some(duals),
+                    failing: Vec::new(),
+                });
+            }
+            if !is_infeasible(status) {
+                return self.fallback_failed();
+            }
+            let zmax = z.iter().fold(0.0f64, |a, v| a.max(*v));
+            failing = (0..z.len())
+                .filter(|&r| z[r] > 1e-6 * zmax && !matches!(self.rows.state.get(r), Some(RowState::Satisfied)))
+                .collect();
+        } else {
+            failing = violated;
+        }
+        if self.rows.clf_row.is_some() {
+            let (status, x) = self.solve_relaxed(false)?;
+            if is_solved(status) {
+                return Ok(Outcome { x, status: QpStatus::ClfRelaxed, duals: None, failing });
+            }
+            if !is_infeasible(status) {
+                return self.fallback_failed();
+            }
+        }
+        let (status, x) = self.solve_relaxed(true)?;
+        if is_solved(status) {
+            return Ok(Outcome { x, status: QpStatus::SafetyRelaxed, duals: None, failing });
+        }
+        self.fallback_failed()
+    }
+
+    /// A solver failure: the fully relaxed control if that solves, else zero (hold position).
+    fn fallback_failed(&self) -> Result<Outcome> {
+        let (status, x) = self.solve_relaxed(true)?;
+        let x = if is_solved(status) { x } else { vec![0.0; self.rows.n_vars] };
+        Ok(Outcome { x, status: QpStatus::Failed, duals: None, failing: Vec::new() })
+    }
+}

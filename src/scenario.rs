@@ -1,0 +1,442 @@
+//! Scenario files (SPEC §9): the TOML format, `--set` overrides, and validation at load.
+//!
+//! A scenario is parsed into [`Scenario`] with unknown fields rejected, then [`Scenario::validate`]
+//! checks every value once and names the first bad field. Nothing downstream re-validates.
+
+use crate::error::{Error, Result};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// The paper's Section VI scenario with SPEC §2 defaults, as shipped in `scenarios/paper.toml`.
+pub const PAPER_TOML: &str = include_str!("../scenarios/paper.toml");
+
+/// Which controller closes the loop.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum ControllerKind {
+    /// Local QPs (19) with mismatch variables driven by the fast dynamics (20).
+    Distributed,
+    /// One QP (16) over all agents' controls.
+    Centralized,
+}
+
+impl ControllerKind {
+    /// The lowercase name used in files and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            ControllerKind::Distributed => "distributed",
+            ControllerKind::Centralized => "centralized",
+        }
+    }
+}
+
+/// Model parameters (SPEC §2). All are required except `weight_scale`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Params {
+    /// Communication range d_c.
+    pub d_c: f64,
+    /// Connectivity margin eps_c; Laplacian weights vanish beyond R = d_c − eps_c.
+    pub eps_c: f64,
+    /// Laplacian weight scale sigma; default (d_c − eps_c)^4 / ln 2.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub weight_scale: Option<f64>,
+    /// Connectivity threshold chi: h_c = λ2 − chi.
+    pub chi: f64,
+    /// Inter-agent CBF gain.
+    pub gamma1: f64,
+    /// Obstacle CBF gain.
+    pub gamma2: f64,
+    /// CLF rate.
+    pub gamma3: f64,
+    /// Connectivity CBF gain.
+    pub gamma4: f64,
+    /// CLF margin: Ω^ε = {V ≤ 0} with V = xᵀΣx − 1 + eps.
+    pub eps: f64,
+    /// Fast time scale tau.
+    pub tau: f64,
+    /// Mismatch penalty xi.
+    pub xi: f64,
+    /// Minimum inter-agent separation d0.
+    pub d0: f64,
+    /// Actuator bound ‖u_i‖∞ ≤ c.
+    pub c: f64,
+}
+
+/// Simulation settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SimSettings {
+    /// Slow (plant) step.
+    pub dt: f64,
+    /// Horizon T.
+    pub horizon: f64,
+    /// Fast Euler step in units of tau.
+    pub eta: f64,
+    /// Controller that closes the loop.
+    pub controller: ControllerKind,
+    /// Weight rho of the CLF slack in the infeasibility policy (SPEC §6); default 1000.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub clf_slack_weight: Option<f64>,
+}
+
+/// Target region Ω = {x : (x − x̄)ᵀ Σ (x − x̄) ≤ 1}.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Target {
+    /// Σ, symmetric positive definite.
+    pub sigma: [[f64; 2]; 2],
+    /// x̄.
+    pub center: [f64; 2],
+}
+
+/// One agent's initial position.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AgentSpec {
+    /// Initial position x_i(0).
+    pub position: [f64; 2],
+}
+
+/// One circular obstacle.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ObstacleSpec {
+    /// Centre s_k.
+    pub center: [f64; 2],
+    /// Radius r_k.
+    pub radius: f64,
+}
+
+/// A whole scenario file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Scenario {
+    /// Name used in output paths and reports.
+    pub name: String,
+    /// Model parameters.
+    pub params: Params,
+    /// Simulation settings.
+    pub sim: SimSettings,
+    /// Target region.
+    pub target: Target,
+    /// Agents, at least two.
+    pub agents: Vec<AgentSpec>,
+    /// Obstacles; may be empty.
+    #[serde(default)]
+    pub obstacles: Vec<ObstacleSpec>,
+}
+
+/// Default rho of SPEC §6.
+pub const DEFAULT_CLF_SLACK_WEIGHT: f64 = 1000.0;
+
+impl Params {
+    /// sigma of SPEC §3, resolved from `weight_scale` or its default.
+    pub fn sigma(&self) -> f64 {
+        self.weight_scale
+            .unwrap_or_else(|| (self.d_c - self.eps_c).powi(4) / std::f64::consts::LN_2)
+    }
+}
+
+impl SimSettings {
+    /// rho of SPEC §6, resolved.
+    pub fn rho(&self) -> f64 {
+        self.clf_slack_weight.unwrap_or(DEFAULT_CLF_SLACK_WEIGHT)
+    }
+
+    /// Number of slow steps: the horizon rounded up to whole steps (a horizon within 1e-9 steps
+    /// of a multiple of dt is that multiple).
+    pub fn steps(&self) -> usize {
+        (self.horizon / self.dt - 1e-9).ceil().max(0.0) as usize
+    }
+}
+
+impl Scenario {
+    /// The built-in paper scenario.
+    pub fn paper() -> Scenario {
+        Scenario::from_toml_str(PAPER_TOML, "paper", &[]).expect("the built-in scenario is valid")
+    }
+
+    /// Loads `paper` (built in) or a TOML file, applies `--set` overrides, and validates.
+    pub fn load(name_or_path: &str, overrides: &[String]) -> Result<Scenario> {
+        if name_or_path == "paper" {
+            return Scenario::from_toml_str(PAPER_TOML, "paper", overrides);
+        }
+        let path = Path::new(name_or_path);
+        let text = std::fs::read_to_string(path).map_err(|source| Error::Read {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Scenario::from_toml_str(&text, name_or_path, overrides)
+    }
+
+    /// Parses TOML text, applies `section.key=value` overrides, and validates.
+    pub fn from_toml_str(text: &str, source_name: &str, overrides: &[String]) -> Result<Scenario> {
+        let syntax = |why: String| Error::ScenarioSyntax {
+            source_name: source_name.to_string(),
+            why,
+        };
+        let scenario: Scenario = if overrides.is_empty() {
+            toml::from_str(text).map_err(|e| syntax(describe_toml_error(&e, text)))?
+        } else {
+            let mut table: toml::Table =
+                toml::from_str(text).map_err(|e| syntax(describe_toml_error(&e, text)))?;
+            for o in overrides {
+                apply_override(&mut table, o)?;
+            }
+            Scenario::deserialize(table).map_err(|e| syntax(e.message().to_string()))?
+        };
+        scenario.validate()?;
+        Ok(scenario)
+    }
+
+    /// Serializes back to TOML (used to record the scenario a run used).
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("a scenario always serializes")
+    }
+
+    /// Checks every value of the scenario; the first problem is returned naming its field.
+    /// The start-state conditions are checked separately by [`crate::model::Model::start_violations`].
+    pub fn validate(&self) -> Result<()> {
+        let p = &self.params;
+        let s = &self.sim;
+        let mut floats: Vec<(String, f64)> = vec![
+            ("params.d_c".into(), p.d_c),
+            ("params.eps_c".into(), p.eps_c),
+            ("params.chi".into(), p.chi),
+            ("params.gamma1".into(), p.gamma1),
+            ("params.gamma2".into(), p.gamma2),
+            ("params.gamma3".into(), p.gamma3),
+            ("params.gamma4".into(), p.gamma4),
+            ("params.eps".into(), p.eps),
+            ("params.tau".into(), p.tau),
+            ("params.xi".into(), p.xi),
+            ("params.d0".into(), p.d0),
+            ("params.c".into(), p.c),
+            ("sim.dt".into(), s.dt),
+            ("sim.horizon".into(), s.horizon),
+            ("sim.eta".into(), s.eta),
+        ];
+        if let Some(w) = p.weight_scale {
+            floats.push(("params.weight_scale".into(), w));
+        }
+        if let Some(w) = s.clf_slack_weight {
+            floats.push(("sim.clf_slack_weight".into(), w));
+        }
+        for (r, row) in self.target.sigma.iter().enumerate() {
+            for (c, v) in row.iter().enumerate() {
+                floats.push((format!("target.sigma[{r}][{c}]"), *v));
+            }
+        }
+        for (k, v) in self.target.center.iter().enumerate() {
+            floats.push((format!("target.center[{k}]"), *v));
+        }
+        for (i, a) in self.agents.iter().enumerate() {
+            for (k, v) in a.position.iter().enumerate() {
+                floats.push((format!("agents[{i}].position[{k}]"), *v));
+            }
+        }
+        for (i, o) in self.obstacles.iter().enumerate() {
+            for (k, v) in o.center.iter().enumerate() {
+                floats.push((format!("obstacles[{i}].center[{k}]"), *v));
+            }
+            floats.push((format!("obstacles[{i}].radius"), o.radius));
+        }
+        if let Some((field, v)) = floats.iter().find(|(_, v)| !v.is_finite()) {
+            return Err(Error::bad(field, format!("must be a finite number, got {v}")));
+        }
+
+        let positive = [
+            ("params.d_c", p.d_c),
+            ("params.tau", p.tau),
+            ("params.xi", p.xi),
+            ("params.gamma1", p.gamma1),
+            ("params.gamma2", p.gamma2),
+            ("params.gamma3", p.gamma3),
+            ("params.gamma4", p.gamma4),
+            ("params.c", p.c),
+            ("sim.dt", s.dt),
+            ("sim.horizon", s.horizon),
+            ("sim.eta", s.eta),
+        ];
+        for (field, v) in positive {
+            if v <= 0.0 {
+                return Err(Error::bad(field, format!("must be positive, got {v}")));
+            }
+        }
+        if let Some(w) = p.weight_scale.filter(|w| *w <= 0.0) {
+            return Err(Error::bad("params.weight_scale", format!("must be positive, got {w}")));
+        }
+        if let Some(w) = s.clf_slack_weight.filter(|w| *w <= 0.0) {
+            return Err(Error::bad("sim.clf_slack_weight", format!("must be positive, got {w}")));
+        }
+        if p.eps_c < 0.0 {
+            return Err(Error::bad("params.eps_c", format!("must be non-negative, got {}", p.eps_c)));
+        }
+        if p.eps_c >= p.d_c {
+            return Err(Error::bad(
+                "params.eps_c",
+                format!("must be less than d_c = {}, got {}", p.d_c, p.eps_c),
+            ));
+        }
+        if p.d0 < 0.0 {
+            return Err(Error::bad("params.d0", format!("must be non-negative, got {}", p.d0)));
+        }
+        if p.d0 >= p.d_c {
+            return Err(Error::bad(
+                "params.d0",
+                format!("must be less than d_c = {}, got {}", p.d_c, p.d0),
+            ));
+        }
+        if p.chi < 0.0 {
+            return Err(Error::bad("params.chi", format!("must be non-negative, got {}", p.chi)));
+        }
+        if !(p.eps > 0.0 && p.eps < 1.0) {
+            return Err(Error::bad(
+                "params.eps",
+                format!("must lie in (0, 1) so that Ω^ε is a non-empty part of Ω, got {}", p.eps),
+            ));
+        }
+        let substeps = s.dt / (p.tau * s.eta);
+        if substeps > 1e7 {
+            return Err(Error::bad(
+                "sim.eta",
+                format!("dt/(tau·eta) = {substeps:.3e} fast substeps per slow step is too many"),
+            ));
+        }
+        if s.horizon / s.dt > 1e9 {
+            return Err(Error::bad("sim.horizon", "horizon/dt exceeds 1e9 steps"));
+        }
+
+        let [[s00, s01], [s10, s11]] = self.target.sigma;
+        let scale = s00.abs().max(s11.abs()).max(s01.abs()).max(f64::MIN_POSITIVE);
+        if (s01 - s10).abs() > 1e-12 * scale {
+            return Err(Error::bad(
+                "target.sigma",
+                format!("must be symmetric, got off-diagonal entries {s01} and {s10}"),
+            ));
+        }
+        if !(s00 > 0.0 && s00 * s11 - s01 * s10 > 0.0) {
+            return Err(Error::bad("target.sigma", "must be positive definite"));
+        }
+
+        if self.agents.len() < 2 {
+            return Err(Error::bad(
+                "agents",
+                format!("at least 2 agents are needed, got {}", self.agents.len()),
+            ));
+        }
+        for (i, o) in self.obstacles.iter().enumerate() {
+            if o.radius <= 0.0 {
+                return Err(Error::bad(
+                    format!("obstacles[{i}].radius"),
+                    format!("must be positive, got {}", o.radius),
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Applies one `section.key=value` (or `name=value`) override to a parsed scenario table. The value
+/// is read as a TOML value (`0.1`, `true`, `"x"`, `[1, 2]`), or as a bare string when it is not one
+/// (`sim.controller=centralized`).
+fn apply_override(table: &mut toml::Table, spec: &str) -> Result<()> {
+    let bad = |why: &str| Error::BadOption {
+        option: format!("--set {spec}"),
+        why: why.to_string(),
+    };
+    let (key, raw) = spec.split_once('=').ok_or_else(|| bad("expected section.key=value"))?;
+    let key = key.trim();
+    let raw = raw.trim();
+    let value = match toml::from_str::<toml::Table>(&format!("v = {raw}")) {
+        Ok(mut t) => t.remove("v").expect("the table has key v"),
+        Err(_) => toml::Value::String(raw.to_string()),
+    };
+    if value.is_table() {
+        return Err(bad("a table cannot be set; set its fields one by one"));
+    }
+    let parts: Vec<&str> = key.split('.').collect();
+    match parts.as_slice() {
+        ["name"] => {
+            table.insert("name".into(), value);
+        }
+        [section, field] if ["params", "sim", "target"].contains(section) && !field.is_empty() => {
+            let entry = table
+                .entry(section.to_string())
+                .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+            let Some(sec) = entry.as_table_mut() else {
+                return Err(bad(&format!("`{section}` is not a table in this scenario")));
+            };
+            if !sec.contains_key(*field) && !["weight_scale", "clf_slack_weight"].contains(field) {
+                return Err(bad(&format!("unknown field `{field}` in [{section}]")));
+            }
+            sec.insert(field.to_string(), value);
+        }
+        _ => {
+            return Err(bad(
+                "the key must be `name` or `params.KEY`, `sim.KEY`, `target.KEY`",
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// One line describing a TOML parse error: the line number, that line's text, and the message.
+fn describe_toml_error(e: &toml::de::Error, text: &str) -> String {
+    let msg = e.message().trim().replace('\n', " ");
+    match e.span() {
+        Some(span) => {
+            let start = span.start.min(text.len());
+            let line_no = text[..start].matches('\n').count() + 1;
+            let line = text.lines().nth(line_no - 1).unwrap_or("").trim();
+            if line.is_empty() {
+                format!("line {line_no}: {msg}")
+            } else {
+                format!("line {line_no} (`{line}`): {msg}")
+            }
+        }
+        None => msg,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn paper_scenario_loads_with_spec_defaults() {
+        let s = Scenario::paper();
+        assert_eq!(s.agents.len(), 5);
+        assert_eq!(s.obstacles.len(), 7);
+        assert_eq!(s.params.d0, 0.3);
+        assert_eq!(s.sim.steps(), 16_000);
+        let want_sigma = 0.8f64.powi(4) / std::f64::consts::LN_2;
+        assert!((s.params.sigma() - want_sigma).abs() < 1e-15);
+        assert_eq!(s.sim.rho(), 1000.0);
+    }
+
+    #[test]
+    fn overrides_change_scalars_and_reject_unknown_keys() {
+        let s = Scenario::from_toml_str(
+            PAPER_TOML,
+            "paper",
+            &["params.gamma3=0.1".into(), "sim.controller=centralized".into()],
+        )
+        .unwrap();
+        assert_eq!(s.params.gamma3, 0.1);
+        assert_eq!(s.sim.controller, ControllerKind::Centralized);
+        let e = Scenario::from_toml_str(PAPER_TOML, "paper", &["params.gamma9=1".into()])
+            .unwrap_err();
+        assert!(e.to_string().contains("gamma9"), "{e}");
+        let e = Scenario::from_toml_str(PAPER_TOML, "paper", &["params.d_c".into()]).unwrap_err();
+        assert!(e.to_string().contains("section.key=value"), "{e}");
+    }
+
+    #[test]
+    fn round_trips_through_toml() {
+        let s = Scenario::paper();
+        let back = Scenario::from_toml_str(&s.to_toml(), "copy", &[]).unwrap();
+        assert_eq!(s, back);
+    }
+}

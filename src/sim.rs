@@ -1,0 +1,301 @@
+//! The closed loop on the CPU reference path.
+//!
+//! How one slow step works (distributed controller):
+//! 1. **Terms** at the frozen state x: h_ij, a_ij, λ2 and ∂λ2/∂x, CLF terms ([`Terms`]); the
+//!    metrics of the sample x_k are taken from them.
+//! 2. **Rows**: Ψ_i, φ_i and the couplings of Θ_i ([`LocalRows`]).
+//! 3. **Fast substeps**: dt/(tau·eta) forward–backward substeps of (20), carrying w, z, y over
+//!    from the previous step ([`FastState`]).
+//! 4. **Local QPs**: every agent solves (19) with the current z through the policy of SPEC §6.
+//! 5. **Plant step**: x_i ← x_i + dt·ū_i.
+//!
+//! The centralized controller replaces 2–4 by one solve of (16).
+
+use crate::error::{Error, Result};
+use crate::metrics::{EdgeEvent, GraphSample, Metrics, Observer};
+use crate::model::fast::{FastState, substep_plan};
+use crate::model::rows::{LocalRows, RowLayout};
+use crate::model::terms::Terms;
+use crate::model::{Model, positions};
+use crate::qp::QpStatus;
+use crate::qp::central::CentralQp;
+use crate::qp::local::LocalQp;
+use crate::scenario::{ControllerKind, Scenario};
+use glam::DVec2;
+use std::time::Instant;
+
+/// How to run a scenario, beyond the scenario itself.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RunOptions {
+    /// Record the trajectory and graph series every this many steps (the final state always).
+    pub record_every: usize,
+    /// Also solve the centralized QP at every step of a distributed run and record the gap.
+    pub gap: bool,
+    /// Stop with an error at the first infeasible or failed QP instead of relaxing it.
+    pub strict: bool,
+    /// Run even if the start breaks a safety constraint or has h_c < 0.
+    pub allow_invalid_start: bool,
+}
+
+impl Default for RunOptions {
+    fn default() -> Self {
+        RunOptions {
+            record_every: 1,
+            gap: false,
+            strict: false,
+            allow_invalid_start: false,
+        }
+    }
+}
+
+/// One recorded agent state.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrajectorySample {
+    /// Time.
+    pub t: f64,
+    /// Agent index.
+    pub agent: usize,
+    /// Position.
+    pub x: DVec2,
+    /// Control applied over [t, t + dt); None at the final time.
+    pub u: Option<DVec2>,
+    /// V_i(x).
+    pub v: f64,
+}
+
+/// Everything a run produced.
+#[derive(Debug, Clone)]
+pub struct RunResult {
+    /// The metrics of SPEC §7.
+    pub metrics: Metrics,
+    /// Recorded agent states.
+    pub trajectory: Vec<TrajectorySample>,
+    /// Recorded graph samples.
+    pub graph: Vec<GraphSample>,
+    /// Every change of the binary graph.
+    pub edges: Vec<EdgeEvent>,
+    /// The start conditions the initial state broke (only with `allow_invalid_start`).
+    pub invalid_start: Vec<String>,
+    /// Final positions.
+    pub final_positions: Vec<DVec2>,
+}
+
+/// The per-step controller state.
+enum Controller {
+    Distributed {
+        fast: FastState,
+        local: Vec<LocalQp>,
+        substeps: usize,
+        eta: f64,
+        /// Only with `--gap`.
+        central: Option<CentralQp>,
+    },
+    Centralized { central: CentralQp },
+}
+
+/// A scenario being simulated on the CPU reference path.
+pub struct Simulation {
+    scenario: Scenario,
+    model: Model,
+    opts: RunOptions,
+    x: Vec<DVec2>,
+    k: usize,
+    controller: Controller,
+    observer: Observer,
+    trajectory: Vec<TrajectorySample>,
+    graph: Vec<GraphSample>,
+    invalid_start: Vec<String>,
+}
+
+impl Simulation {
+    /// Sets up a run of a validated scenario; fails on an invalid start unless allowed.
+    pub fn new(scenario: Scenario, opts: RunOptions) -> Result<Simulation> {
+        let model = Model::new(&scenario);
+        let x = positions(&scenario);
+        let invalid_start = model.start_violations(&x);
+        if let Some(first) = invalid_start.first().filter(|_| !opts.allow_invalid_start) {
+            return Err(Error::InvalidStart { why: first.clone() });
+        }
+        if opts.record_every == 0 {
+            return Err(Error::BadOption {
+                option: "--record-every".into(),
+                why: "must be at least 1".into(),
+            });
+        }
+        let rho = scenario.sim.rho();
+        let layout = RowLayout { n: model.n, k: model.k() };
+        let controller = match scenario.sim.controller {
+            ControllerKind::Distributed => {
+                let (substeps, eta) = substep_plan(scenario.sim.dt, scenario.params.tau, scenario.sim.eta);
+                Controller::Distributed {
+                    fast: FastState::zeros(layout),
+                    local: (0..model.n).map(|i| LocalQp::new(layout, i, model.c, rho)).collect(),
+                    substeps,
+                    eta,
+                    central: opts.gap.then(|| CentralQp::new(model.n, model.k(), model.c, rho)),
+                }
+            }
+            ControllerKind::Centralized => Controller::Centralized {
+                central: CentralQp::new(model.n, model.k(), model.c, rho),
+            },
+        };
+        let observer = Observer::new(&model);
+        Ok(Simulation {
+            scenario,
+            model,
+            opts,
+            x,
+            k: 0,
+            controller,
+            observer,
+            trajectory: Vec::new(),
+            graph: Vec::new(),
+            invalid_start,
+        })
+    }
+
+    /// The model being simulated.
+    pub fn model(&self) -> &Model {
+        &self.model
+    }
+
+    /// Current positions.
+    pub fn positions(&self) -> &[DVec2] {
+        &self.x
+    }
+
+    /// Current time.
+    pub fn time(&self) -> f64 {
+        self.k as f64 * self.scenario.sim.dt
+    }
+
+    fn infeasible(&self, agent: String, rows: String) -> Error {
+        Error::Infeasible {
+            scenario: self.scenario.name.clone(),
+            t: self.time(),
+            agent,
+            rows,
+        }
+    }
+
+    /// Takes the metrics of the current state and records it when due (the final state always),
+    /// with the control `u` applied from it (none at the final state).
+    fn sample(&mut self, terms: &Terms, u: Option<&[DVec2]>) {
+        let t = self.time();
+        let g = self.observer.observe(&self.model, terms, &self.x, self.k, t);
+        if self.k % self.opts.record_every == 0 || u.is_none() {
+            self.graph.push(g);
+            for (i, x) in self.x.iter().enumerate() {
+                self.trajectory.push(TrajectorySample {
+                    t,
+                    agent: i,
+                    x: *x,
+                    u: u.map(|u| u[i]),
+                    v: terms.v[i],
+                });
+            }
+        }
+    }
+
+    /// Advances one slow step (SPEC §5): terms → fast substeps → local QPs → plant step.
+    pub fn step(&mut self) -> Result<()> {
+        let terms = Terms::evaluate(&self.model, &self.x);
+        let u = self.control(&terms)?;
+        self.sample(&terms, Some(&u));
+        let dt = self.scenario.sim.dt;
+        for (x, ui) in self.x.iter_mut().zip(&u) {
+            *x += dt * *ui;
+        }
+        self.k += 1;
+        Ok(())
+    }
+
+    /// The control at the current state (terms already evaluated).
+    fn control(&mut self, terms: &Terms) -> Result<Vec<DVec2>> {
+        let strict = self.opts.strict;
+        let xi = self.model.xi;
+        match &mut self.controller {
+            Controller::Distributed {
+                fast,
+                local,
+                substeps,
+                eta,
+                central,
+            } => {
+                let rows = LocalRows::build(&self.model, terms, &self.x);
+                fast.advance(&rows, xi, *eta, *substeps);
+                if let Some((agent, variable, value)) = fast.divergence() {
+                    return Err(Error::FastDiverged {
+                        scenario: self.scenario.name.clone(),
+                        t: self.k as f64 * self.scenario.sim.dt,
+                        agent,
+                        variable,
+                        value,
+                    });
+                }
+                let mut u = Vec::with_capacity(self.model.n);
+                let mut tracking = 0.0f64;
+                let mut first_bad = None;
+                for (i, qp) in local.iter_mut().enumerate() {
+                    let sol = qp.solve(&rows, &fast.z)?;
+                    self.observer.count(sol.status);
+                    if sol.status != QpStatus::Solved && first_bad.is_none() {
+                        let names: Vec<String> = sol.failing.iter().map(|k| k.to_string()).collect();
+                        first_bad = Some((i, sol.status, names.join(", ")));
+                    }
+                    tracking = tracking.max(fast.w[i].distance(sol.u));
+                    u.push(sol.u);
+                }
+                self.observer.tracking(tracking);
+                if let Some(central) = central {
+                    let star = central.solve(&self.model, terms, &self.x)?;
+                    let gap = u
+                        .iter()
+                        .zip(&star.u)
+                        .map(|(a, b)| (*a - *b).abs().max_element())
+                        .fold(0.0, f64::max);
+                    self.observer.gap(gap);
+                }
+                if strict && let Some((i, status, rows)) = first_bad {
+                    let rows = if status == QpStatus::Failed { "solver failure".to_string() } else { rows };
+                    return Err(self.infeasible(format!("agent {i}"), rows));
+                }
+                Ok(u)
+            }
+            Controller::Centralized { central } => {
+                let sol = central.solve(&self.model, terms, &self.x)?;
+                self.observer.count(sol.status);
+                if strict && sol.status != QpStatus::Solved {
+                    let rows = if sol.status == QpStatus::Failed {
+                        "solver failure".to_string()
+                    } else {
+                        sol.failing.join(", ")
+                    };
+                    return Err(self.infeasible("centralized".into(), rows));
+                }
+                Ok(sol.u)
+            }
+        }
+    }
+
+    /// Runs to the horizon and returns the metrics and series.
+    pub fn run(mut self) -> Result<RunResult> {
+        let start = Instant::now();
+        let steps = self.scenario.sim.steps();
+        while self.k < steps {
+            self.step()?;
+        }
+        let terms = Terms::evaluate(&self.model, &self.x);
+        self.sample(&terms, None);
+        let wall = start.elapsed().as_secs_f64();
+        let metrics = self.observer.finish(steps, self.scenario.sim.dt, wall);
+        Ok(RunResult {
+            metrics,
+            trajectory: self.trajectory,
+            graph: self.graph,
+            edges: self.observer.events.clone(),
+            invalid_start: self.invalid_start,
+            final_positions: self.x,
+        })
+    }
+}
