@@ -11,6 +11,12 @@ use serde::Serialize;
 /// and every clearance at least −1e-6 (SPEC §7).
 pub const SAFETY_TOLERANCE: f64 = 1e-6;
 
+/// The time of step k, k·dt rounded to 1e-9 so that reports read `51.55`, not
+/// `51.550000000000004` (the rounding is far below any step size in use).
+pub fn step_time(k: usize, dt: f64) -> f64 {
+    (k as f64 * dt * 1e9).round() / 1e9
+}
+
 /// The metrics of SPEC §7, under exactly those names, plus counts and flags.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Metrics {
@@ -196,7 +202,7 @@ impl Observer {
         let reach_time = match self.last_outside {
             None => Some(0.0),
             Some(k) if k >= final_k => None,
-            Some(k) => Some((k + 1) as f64 * dt),
+            Some(k) => Some(step_time(k + 1, dt)),
         };
         let safe = self.min_pair >= self.d0 - SAFETY_TOLERANCE
             && self.min_clearance.is_none_or(|c| c >= -SAFETY_TOLERANCE);
@@ -217,7 +223,7 @@ impl Observer {
             connected: self.min_l2_bin > 0.0,
             reached: reach_time.is_some(),
             steps,
-            final_time: steps as f64 * dt,
+            final_time: step_time(steps, dt),
             wall_seconds,
         }
     }

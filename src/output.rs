@@ -36,12 +36,6 @@ fn num(v: f64) -> String {
     format!("{v}")
 }
 
-/// Formats a time k·dt without the round-off of the product (times are rounded to 1e-9, far
-/// below any step size the validation admits in practice).
-fn time(t: f64) -> String {
-    num((t * 1e9).round() / 1e9)
-}
-
 /// The `metrics.json` object: every metric at the top level, then the run's context.
 pub fn metrics_json(scenario: &Scenario, opts: &RunOptions, result: &RunResult) -> serde_json::Value {
     let mut v = serde_json::to_value(&result.metrics).expect("metrics serialize");
@@ -81,14 +75,14 @@ pub fn write_run(dir: &Path, scenario: &Scenario, opts: &RunOptions, result: &Ru
         &["t", "agent", "x", "y", "ux", "uy", "V"],
         result.trajectory.iter().map(|s| {
             let (ux, uy) = s.u.map_or((String::new(), String::new()), |u| (num(u.x), num(u.y)));
-            vec![time(s.t), s.agent.to_string(), num(s.x.x), num(s.x.y), ux, uy, num(s.v)]
+            vec![num(s.t), s.agent.to_string(), num(s.x.x), num(s.x.y), ux, uy, num(s.v)]
         }),
     );
     write_atomic(&dir.join("trajectory.csv"), &traj)?;
     let graph = csv_bytes(
         &["t", "lambda2_binary", "lambda2_weighted", "edges"],
         result.graph.iter().map(|g| {
-            vec![time(g.t), num(g.lambda2_binary), num(g.lambda2_weighted), g.edges.to_string()]
+            vec![num(g.t), num(g.lambda2_binary), num(g.lambda2_weighted), g.edges.to_string()]
         }),
     );
     write_atomic(&dir.join("graph.csv"), &graph)?;
@@ -97,7 +91,7 @@ pub fn write_run(dir: &Path, scenario: &Scenario, opts: &RunOptions, result: &Ru
         result
             .edges
             .iter()
-            .map(|e| vec![time(e.t), e.i.to_string(), e.j.to_string(), e.event.to_string()]),
+            .map(|e| vec![num(e.t), e.i.to_string(), e.j.to_string(), e.event.to_string()]),
     );
     write_atomic(&dir.join("edges.csv"), &edges)?;
     write_atomic(&dir.join("scenario.toml"), scenario.to_toml().as_bytes())?;

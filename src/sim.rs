@@ -166,7 +166,7 @@ impl Simulation {
 
     /// Current time.
     pub fn time(&self) -> f64 {
-        self.k as f64 * self.scenario.sim.dt
+        crate::metrics::step_time(self.k, self.scenario.sim.dt)
     }
 
     fn infeasible(&self, agent: String, rows: String) -> Error {
@@ -227,7 +227,7 @@ impl Simulation {
                 if let Some((agent, variable, value)) = fast.divergence() {
                     return Err(Error::FastDiverged {
                         scenario: self.scenario.name.clone(),
-                        t: self.k as f64 * self.scenario.sim.dt,
+                        t: crate::metrics::step_time(self.k, self.scenario.sim.dt),
                         agent,
                         variable,
                         value,

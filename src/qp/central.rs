@@ -16,6 +16,11 @@ pub struct CentralSolution {
     pub status: QpStatus,
     /// Rows behind an infeasibility, by name (empty when solved).
     pub failing: Vec<String>,
+    /// Duals of the rows of [`central_rows`] that reached the solver, in their original units
+    /// (only when solved as stated).
+    pub row_duals: Vec<(CentralKind, f64)>,
+    /// Duals of the box rows +u_0..+u_{2N−1}, then −u_0..−u_{2N−1} (only when solved as stated).
+    pub box_duals: Vec<f64>,
 }
 
 /// The centralized QP solver, built once per run with every possible row (pairs out of range
@@ -99,10 +104,22 @@ impl CentralQp {
             .iter()
             .map(|&r| if r < m { self.kinds[r].to_string() } else { format!("box u[{}]", (r - m) % (2 * self.n)) })
             .collect();
+        let (row_duals, box_duals) = match &out.duals {
+            Some(d) => (
+                (0..m)
+                    .filter(|&r| matches!(self.policy.rows.state[r], RowState::Active { .. }))
+                    .map(|r| (self.kinds[r], d[r]))
+                    .collect(),
+                d[m..].to_vec(),
+            ),
+            None => (Vec::new(), Vec::new()),
+        };
         Ok(CentralSolution {
             u: (0..self.n).map(|i| DVec2::new(out.x[2 * i], out.x[2 * i + 1])).collect(),
             status: out.status,
             failing,
+            row_duals,
+            box_duals,
         })
     }
 }

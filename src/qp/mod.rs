@@ -31,10 +31,11 @@ pub const SAFETY_SLACK_FACTOR: f64 = 1000.0;
 
 /// Clarabel settings for every QP here.
 ///
-/// - `tol_gap_abs = tol_gap_rel = 1e-10`, `tol_feas = 1e-10`: with P = I the cost is 1-strongly
-///   convex, so ‖u − u*‖² ≤ 2·(duality gap); a gap of 1e-10 bounds the control error by
-///   1.5e-5 in the worst case and the interior-point method's final quadratic steps bring it far
-///   below 1e-6 in practice (checked against an exact active-set oracle in the tests).
+/// - `tol_gap_abs = tol_gap_rel = 1e-13`, `tol_feas = 1e-10`: with P = I the cost is 1-strongly
+///   convex, so ‖u − u*‖² ≤ 2·(duality gap). Clarabel measures the relative gap against
+///   max(1, |cost|), so for these costs (≤ N·c²) both tolerances bound the gap near 1e-13 and the
+///   control error by √(2e-13) ≈ 4.5e-7 < 1e-6. (The default 1e-8 lets a control of size 1e-5
+///   sit 2e-6 off the optimum; the tests check against an exact active-set solution.)
 /// - `presolve_enable = false`, `input_sparse_dropzeros = false`: the structure stays fixed so
 ///   that data updates are accepted.
 /// - `max_iter = 100`: these QPs have at most a few hundred rows; Clarabel needs 8–20 iterations.
@@ -44,8 +45,8 @@ pub fn settings() -> DefaultSettings<f64> {
         .verbose(false)
         .presolve_enable(false)
         .input_sparse_dropzeros(false)
-        .tol_gap_abs(1e-10)
-        .tol_gap_rel(1e-10)
+        .tol_gap_abs(1e-13)
+        .tol_gap_rel(1e-13)
         .tol_feas(1e-10)
         .max_iter(100)
         .build()
