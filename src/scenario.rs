@@ -176,16 +176,19 @@ impl Scenario {
             source_name: source_name.to_string(),
             why,
         };
-        let scenario: Scenario = if overrides.is_empty() {
-            toml::from_str(text).map_err(|e| syntax(describe_toml_error(&e, text)))?
-        } else {
-            let mut table: toml::Table =
-                toml::from_str(text).map_err(|e| syntax(describe_toml_error(&e, text)))?;
+        // The file is checked on its own first, so that its errors carry its line numbers.
+        let mut scenario: Scenario =
+            toml::from_str(text).map_err(|e| syntax(describe_toml_error(&e, text)))?;
+        if !overrides.is_empty() {
+            let mut table: toml::Table = toml::from_str(text).expect("parsed above");
             for o in overrides {
                 apply_override(&mut table, o)?;
             }
-            Scenario::deserialize(table).map_err(|e| syntax(e.message().to_string()))?
-        };
+            scenario = Scenario::deserialize(table).map_err(|e| Error::BadOption {
+                option: overrides.iter().map(|o| format!("--set {o}")).collect::<Vec<_>>().join(" "),
+                why: e.message().trim().replace('\n', " "),
+            })?;
+        }
         scenario.validate()?;
         Ok(scenario)
     }

@@ -1,0 +1,195 @@
+//! Contract of the command line: every invalid scenario or start is refused with one line on
+//! stderr that names the field or condition, exit code 2, no panic and no output written;
+//! `--allow-invalid-start` runs anyway and records why in metrics.json; `run` writes the files
+//! README describes with the columns it lists; `inspect` prints every quantity it promises.
+
+use distcbf::scenario::PAPER_TOML;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_distcbf"))
+}
+
+fn tmp() -> tempfile::TempDir {
+    tempfile::tempdir().unwrap()
+}
+
+fn write(dir: &Path, name: &str, text: &str) -> PathBuf {
+    let p = dir.join(name);
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+/// The paper scenario with `from` replaced by `to` (which must occur).
+fn edited(from: &str, to: &str) -> String {
+    assert!(PAPER_TOML.contains(from), "{from} not in the paper scenario");
+    PAPER_TOML.replacen(from, to, 1)
+}
+
+fn run_scenario(text: &str, extra: &[&str]) -> (Output, PathBuf, tempfile::TempDir) {
+    let d = tmp();
+    let f = write(d.path(), "s.toml", text);
+    let out = d.path().join("out");
+    let o = bin()
+        .args(["run", "--scenario", f.to_str().unwrap(), "--out", out.to_str().unwrap()])
+        .args(extra)
+        .output()
+        .unwrap();
+    (o, out, d)
+}
+
+#[track_caller]
+fn assert_refused(text: &str, needle: &str) {
+    let (o, out, _d) = run_scenario(text, &[]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "exit code for `{needle}`; stderr: {err}");
+    assert_eq!(err.trim().lines().count(), 1, "one line for `{needle}`: {err}");
+    assert!(err.contains(needle), "stderr should name `{needle}`: {err}");
+    assert!(!err.contains("panicked"), "{err}");
+    assert!(!out.exists(), "output written for `{needle}`");
+}
+
+#[test]
+fn malformed_and_incomplete_scenarios_are_refused() {
+    assert_refused("name = \"x\"\n[params\nd_c = 0.9", "line 2");
+    assert_refused(&edited("chi = 0.1", "chi = 0.1\nfoo = 1.0"), "unknown field `foo`");
+    assert_refused(&edited("chi = 0.1\n", ""), "missing field `chi`");
+    assert_refused(&edited("d_c = 0.9", "d_c = \"far\""), "d_c");
+    assert_refused(&edited("[[agents]]\nposition = [-2.1, -0.75]", "[[agents]]\nposition = [-2.1, -0.75]\nspeed = 1"), "unknown field `speed`");
+    assert_refused(&edited("horizon = 800.0", "horizon = 800.0\nextra = true"), "unknown field `extra`");
+}
+
+#[test]
+fn bad_values_are_refused_naming_the_field() {
+    assert_refused(&edited("gamma1 = 2.0", "gamma1 = nan"), "params.gamma1");
+    assert_refused(&edited("position = [-2.0, 0.0]", "position = [-2.0, inf]"), "agents[2].position[1]");
+    assert_refused(&edited("sigma = [[2.0, 0.0], [0.0, 0.25]]", "sigma = [[2.0, 0.1], [0.0, 0.25]]"), "target.sigma");
+    assert_refused(&edited("sigma = [[2.0, 0.0], [0.0, 0.25]]", "sigma = [[2.0, 0.0], [0.0, -0.25]]"), "target.sigma");
+    for (from, to, field) in [
+        ("d_c = 0.9", "d_c = 0.0", "params.d_c"),
+        ("tau = 0.002", "tau = -0.002", "params.tau"),
+        ("dt = 0.05", "dt = 0.0", "sim.dt"),
+        ("eta = 0.1 ", "eta = -1.0 ", "sim.eta"),
+        ("xi = 0.5", "xi = 0.0", "params.xi"),
+        ("horizon = 800.0", "horizon = 0.0", "sim.horizon"),
+        ("radius = 0.22", "radius = 0.0", "obstacles[1].radius"),
+        ("eps_c = 0.1", "eps_c = 0.9", "params.eps_c"),
+        ("d0 = 0.3", "d0 = 0.95", "params.d0"),
+    ] {
+        assert_refused(&edited(from, to), field);
+    }
+    let one_agent = PAPER_TOML.split("[[agents]]").next().unwrap().to_string()
+        + "[[agents]]\nposition = [0.0, 0.0]\n";
+    assert_refused(&one_agent, "at least 2 agents");
+    let d = tmp();
+    let o = bin().args(["run", "--set", "params.gamma9=1", "--out"]).arg(d.path().join("o")).output().unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("gamma9"));
+    let o = bin().args(["run", "--scenario", "/no/such/file.toml"]).output().unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("/no/such/file.toml"));
+}
+
+#[test]
+fn invalid_starts_are_refused_unless_allowed() {
+    let close = edited("position = [-2.0, 0.0]", "position = [-1.9, -0.3]");
+    let inside = edited("position = [-2.0, 0.0]", "position = [-1.25, 0.0]");
+    // Agents spread so far apart that no two are within R: λ2 = 0 < chi.
+    let sparse = PAPER_TOML
+        .replacen("position = [-2.1, -0.75]", "position = [-3.0, -2.0]", 1)
+        .replacen("position = [-2.1, 0.75]", "position = [-3.0, 2.0]", 1);
+    for (text, needle) in [(&close, "closer than d0"), (&inside, "inside obstacle 3"), (&sparse, "below chi")] {
+        assert_refused(text, needle);
+        let (o, out, _d) = run_scenario(text, &["--allow-invalid-start", "--set", "sim.horizon=0.5"]);
+        assert!(o.status.success(), "{needle}: {}", String::from_utf8_lossy(&o.stderr));
+        let m: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("metrics.json")).unwrap()).unwrap();
+        let why = m["invalid_start"].as_array().unwrap();
+        assert!(why.iter().any(|w| w.as_str().unwrap().contains(needle)), "{needle}: {why:?}");
+    }
+}
+
+#[test]
+fn run_writes_every_output_file() {
+    let d = tmp();
+    let out = d.path().join("o");
+    let o = bin()
+        .args(["run", "--set", "sim.horizon=5", "--record-every", "10", "--gap", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    for s in ["closest pair", "relaxed QPs", "λ2 min", "gap to centralized"] {
+        assert!(stdout.contains(s), "summary lacks `{s}`: {stdout}");
+    }
+    let m: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("metrics.json")).unwrap()).unwrap();
+    for k in [
+        "min_pair_distance", "min_obstacle_clearance", "min_lambda2_binary", "min_lambda2_weighted",
+        "reach_time", "edge_events", "clf_relaxed", "safety_relaxed", "qp_failed", "max_tracking_error",
+        "max_gap_to_centralized", "safe", "connected", "reached", "steps", "final_time", "wall_seconds",
+        "scenario", "params", "sim",
+    ] {
+        assert!(m.get(k).is_some(), "metrics.json lacks {k}");
+    }
+    assert_eq!(m["steps"], 100);
+    assert_eq!(m["final_time"], 5.0);
+    assert_eq!(m["params"]["gamma3"], 0.01);
+    // max_gap_to_centralized is a real number: the distributed control differs from (16)'s.
+    let gap = m["max_gap_to_centralized"].as_f64().unwrap();
+    assert!(gap > 0.0 && gap < 0.5, "gap {gap}");
+    let traj = std::fs::read_to_string(out.join("trajectory.csv")).unwrap();
+    let mut lines = traj.lines();
+    assert_eq!(lines.next(), Some("t,agent,x,y,ux,uy,V"));
+    // Steps 0, 10, …, 90 and the final state, five agents each.
+    assert_eq!(lines.count(), 11 * 5);
+    assert!(traj.lines().last().unwrap().starts_with("5,4,"));
+    let graph = std::fs::read_to_string(out.join("graph.csv")).unwrap();
+    assert_eq!(graph.lines().next(), Some("t,lambda2_binary,lambda2_weighted,edges"));
+    assert_eq!(graph.lines().count(), 12);
+    let edges = std::fs::read_to_string(out.join("edges.csv")).unwrap();
+    assert_eq!(edges.lines().next(), Some("t,i,j,event"));
+    assert!(out.join("scenario.toml").exists());
+}
+
+#[test]
+fn inspect_prints_every_quantity() {
+    let d = tmp();
+    let state = write(d.path(), "x.json", r#"{"positions": [[-2.1,-0.75],[-2.1,0.75],[-2.0,0.0],[-1.9,-0.5],[-1.9,0.5]]}"#);
+    let mut zz = vec![vec![0.0; 5]; 5];
+    zz[0][1] = 0.05;
+    let z = serde_json::json!({"Z": zz, "zc": [0.0, 0.01, 0.0, 0.0, 0.0], "zl": [0.0, 0.0, 0.0, 0.0, 0.0]});
+    let zf = write(d.path(), "z.json", &z.to_string());
+    let o = bin()
+        .args(["inspect", "--state"])
+        .arg(&state)
+        .arg("--z")
+        .arg(&zf)
+        .args(["--fast-steps", "500"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    for k in ["lambda2", "fiedler", "grad_lambda2", "h", "a", "V", "hV", "grad_hV", "central", "local", "fast"] {
+        assert!(v.get(k).is_some(), "inspect lacks {k}");
+    }
+    assert!((v["lambda2"].as_f64().unwrap() - 0.12808).abs() < 1e-4);
+    assert_eq!(v["h"][2][2], 0.0);
+    assert_eq!(v["local"]["status"].as_array().unwrap().len(), 5);
+    assert_eq!(v["central"]["status"], "solved");
+    for k in ["w", "Z", "zc", "zl", "y", "u_local"] {
+        assert!(v["fast"].get(k).is_some(), "fast lacks {k}");
+    }
+    assert_eq!(v["fast"]["y"][0].as_array().unwrap().len(), 4 + 7 + 2 + 4);
+    // V at agent 0 = 2·2.1² + 0.25·0.75² − 1 + 0.5.
+    assert!((v["V"][0].as_f64().unwrap() - 8.460625).abs() < 1e-12);
+
+    let bad = write(d.path(), "bad.json", r#"{"positions": [[0.0, 0.0]]}"#);
+    let o = bin().args(["inspect", "--state"]).arg(&bad).output().unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("at least 2 agents"));
+    let badz = write(d.path(), "badz.json", r#"{"Z": [[0.0]], "zc": [0.0], "zl": [0.0]}"#);
+    let o = bin().args(["inspect", "--state"]).arg(&state).arg("--z").arg(&badz).output().unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("Z must be 5×5"));
+}
