@@ -47,9 +47,16 @@ pub fn read_state(path: &Path) -> Result<Vec<DVec2>> {
         why,
     };
     if s.positions.len() < 2 {
-        return Err(bad(format!("positions: at least 2 agents are needed, got {}", s.positions.len())));
+        return Err(bad(format!(
+            "positions: at least 2 agents are needed, got {}",
+            s.positions.len()
+        )));
     }
-    if let Some(i) = s.positions.iter().position(|p| !p.iter().all(|v| v.is_finite())) {
+    if let Some(i) = s
+        .positions
+        .iter()
+        .position(|p| !p.iter().all(|v| v.is_finite()))
+    {
         return Err(bad(format!("positions[{i}] is not finite")));
     }
     Ok(s.positions.iter().map(|p| DVec2::from(*p)).collect())
@@ -72,7 +79,12 @@ pub fn read_mismatch(path: &Path, n: usize) -> Result<Mismatch> {
     if zz.iter().chain(&f.zc).chain(&f.zl).any(|v| !v.is_finite()) {
         return Err(bad("every entry must be finite".into()));
     }
-    Ok(Mismatch { n, zz, zc: f.zc, zl: f.zl })
+    Ok(Mismatch {
+        n,
+        zz,
+        zc: f.zc,
+        zl: f.zl,
+    })
 }
 
 fn vecs(v: &[DVec2]) -> Value {
@@ -85,7 +97,12 @@ fn square(v: &[f64], n: usize) -> Value {
 
 /// Evaluates the state `x` of `scenario`'s world with mismatch variables `z`, and with
 /// `fast_steps` the fast variables after that many substeps from zero.
-pub fn inspect(scenario: &Scenario, x: &[DVec2], z: &Mismatch, fast_steps: Option<usize>) -> Result<Value> {
+pub fn inspect(
+    scenario: &Scenario,
+    x: &[DVec2],
+    z: &Mismatch,
+    fast_steps: Option<usize>,
+) -> Result<Value> {
     let mut model = Model::new(scenario);
     model.n = x.len();
     let n = x.len();
@@ -119,7 +136,11 @@ pub fn inspect(scenario: &Scenario, x: &[DVec2], z: &Mismatch, fast_steps: Optio
         },
     });
     if let Some(steps) = fast_steps {
-        let (_, eta) = crate::model::fast::substep_plan(scenario.sim.dt, scenario.params.tau, scenario.sim.eta);
+        let (_, eta) = crate::model::fast::substep_plan(
+            scenario.sim.dt,
+            scenario.params.tau,
+            scenario.sim.eta,
+        );
         let mut fast = FastState::zeros(rows.layout);
         fast.advance(&rows, model.xi, eta, steps);
         let u_local = local_solve(&fast.z)?;

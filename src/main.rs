@@ -8,7 +8,11 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 #[derive(Parser)]
-#[command(name = "distcbf", version, about = "Distributed CBF control of multi-agent systems: simulate, inspect, check")]
+#[command(
+    name = "distcbf",
+    version,
+    about = "Distributed CBF control of multi-agent systems: simulate, inspect, check"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -111,7 +115,10 @@ fn run(cmd: Command) -> Result<(), Error> {
                 None => Mismatch::zeros(x.len()),
             };
             let v = inspect(&s, &x, &z, fast_steps)?;
-            println!("{}", serde_json::to_string_pretty(&v).expect("json serializes"));
+            println!(
+                "{}",
+                serde_json::to_string_pretty(&v).expect("json serializes")
+            );
             Ok(())
         }
     }
@@ -123,12 +130,22 @@ fn sim_start_warnings(sim: &Simulation) -> Vec<String> {
 
 fn print_summary(s: &Scenario, r: &distcbf::RunResult, dir: &std::path::Path) {
     let m = &r.metrics;
-    println!("{} / {}: {} steps to t = {} in {:.2} s", s.name, s.sim.controller.name(), m.steps, m.final_time, m.wall_seconds);
+    println!(
+        "{} / {}: {} steps to t = {} in {:.2} s",
+        s.name,
+        s.sim.controller.name(),
+        m.steps,
+        m.final_time,
+        m.wall_seconds
+    );
     match m.reach_time {
         Some(t) => println!("  reached Ω at t = {t:.2}"),
         None => println!("  did not reach Ω within the horizon"),
     }
-    println!("  closest pair {:.6} (d0 = {}), safe: {}", m.min_pair_distance, s.params.d0, m.safe);
+    println!(
+        "  closest pair {:.6} (d0 = {}), safe: {}",
+        m.min_pair_distance, s.params.d0, m.safe
+    );
     if let Some(c) = m.min_obstacle_clearance {
         println!("  obstacle clearance min {c:.3e}");
     }

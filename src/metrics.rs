@@ -128,14 +128,21 @@ impl Observer {
     }
 
     /// Takes in the state of sample `k` (time `t`) and returns its graph sample.
-    pub fn observe(&mut self, model: &Model, terms: &Terms, positions: &[DVec2], k: usize, t: f64) -> GraphSample {
+    pub fn observe(
+        &mut self,
+        model: &Model,
+        terms: &Terms,
+        positions: &[DVec2],
+        k: usize,
+        t: f64,
+    ) -> GraphSample {
         let n = positions.len();
-        for i in 0..n {
+        for (i, x) in positions.iter().enumerate() {
             for j in i + 1..n {
                 self.min_pair = self.min_pair.min(terms.dist[i * n + j]);
             }
             for o in &model.obstacles {
-                let c = positions[i].distance(o.center) - o.radius;
+                let c = x.distance(o.center) - o.radius;
                 self.min_clearance = Some(self.min_clearance.map_or(c, |m| m.min(c)));
             }
         }
@@ -165,7 +172,9 @@ impl Observer {
                 }
             }
         }
-        let edges = (0..n).map(|i| (i + 1..n).filter(|&j| adj[i * n + j]).count()).sum();
+        let edges = (0..n)
+            .map(|i| (i + 1..n).filter(|&j| adj[i * n + j]).count())
+            .sum();
         self.prev_adj = Some(adj);
         self.samples = k + 1;
         GraphSample {

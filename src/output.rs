@@ -14,7 +14,10 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
         path: path.to_path_buf(),
         why,
     };
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
     let mut tmp = tempfile::NamedTempFile::new_in(dir).map_err(|e| err(e.to_string()))?;
     tmp.write_all(bytes).map_err(|e| err(e.to_string()))?;
     tmp.as_file().sync_all().map_err(|e| err(e.to_string()))?;
@@ -24,7 +27,8 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 
 fn csv_bytes(header: &[&str], rows: impl Iterator<Item = Vec<String>>) -> Vec<u8> {
     let mut w = csv::Writer::from_writer(Vec::new());
-    w.write_record(header).expect("writing to memory cannot fail");
+    w.write_record(header)
+        .expect("writing to memory cannot fail");
     for r in rows {
         w.write_record(&r).expect("writing to memory cannot fail");
     }
@@ -37,7 +41,11 @@ fn num(v: f64) -> String {
 }
 
 /// The `metrics.json` object: every metric at the top level, then the run's context.
-pub fn metrics_json(scenario: &Scenario, opts: &RunOptions, result: &RunResult) -> serde_json::Value {
+pub fn metrics_json(
+    scenario: &Scenario,
+    opts: &RunOptions,
+    result: &RunResult,
+) -> serde_json::Value {
     let mut v = serde_json::to_value(&result.metrics).expect("metrics serialize");
     let obj = v.as_object_mut().expect("metrics are an object");
     let mut params = serde_json::to_value(&scenario.params).expect("params serialize");
@@ -51,22 +59,42 @@ pub fn metrics_json(scenario: &Scenario, opts: &RunOptions, result: &RunResult) 
     obj.insert("backend".into(), json!("cpu"));
     obj.insert("params".into(), params);
     obj.insert("sim".into(), sim);
-    obj.insert("target".into(), serde_json::to_value(&scenario.target).expect("target serializes"));
-    obj.insert("agents".into(), serde_json::to_value(&scenario.agents).expect("agents serialize"));
-    obj.insert("obstacles".into(), serde_json::to_value(&scenario.obstacles).expect("obstacles serialize"));
+    obj.insert(
+        "target".into(),
+        serde_json::to_value(&scenario.target).expect("target serializes"),
+    );
+    obj.insert(
+        "agents".into(),
+        serde_json::to_value(&scenario.agents).expect("agents serialize"),
+    );
+    obj.insert(
+        "obstacles".into(),
+        serde_json::to_value(&scenario.obstacles).expect("obstacles serialize"),
+    );
     obj.insert("fast_substeps_per_step".into(), json!(substeps));
     obj.insert("fast_step".into(), json!(eta));
     obj.insert("strict".into(), json!(opts.strict));
     obj.insert("invalid_start".into(), json!(result.invalid_start));
     obj.insert(
         "final_positions".into(),
-        json!(result.final_positions.iter().map(|p| [p.x, p.y]).collect::<Vec<_>>()),
+        json!(
+            result
+                .final_positions
+                .iter()
+                .map(|p| [p.x, p.y])
+                .collect::<Vec<_>>()
+        ),
     );
     v
 }
 
 /// Writes `trajectory.csv`, `graph.csv`, `edges.csv`, `scenario.toml` and `metrics.json` into `dir`.
-pub fn write_run(dir: &Path, scenario: &Scenario, opts: &RunOptions, result: &RunResult) -> Result<()> {
+pub fn write_run(
+    dir: &Path,
+    scenario: &Scenario,
+    opts: &RunOptions,
+    result: &RunResult,
+) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(|e| Error::Write {
         path: dir.to_path_buf(),
         why: e.to_string(),
@@ -74,24 +102,42 @@ pub fn write_run(dir: &Path, scenario: &Scenario, opts: &RunOptions, result: &Ru
     let traj = csv_bytes(
         &["t", "agent", "x", "y", "ux", "uy", "V"],
         result.trajectory.iter().map(|s| {
-            let (ux, uy) = s.u.map_or((String::new(), String::new()), |u| (num(u.x), num(u.y)));
-            vec![num(s.t), s.agent.to_string(), num(s.x.x), num(s.x.y), ux, uy, num(s.v)]
+            let (ux, uy) =
+                s.u.map_or((String::new(), String::new()), |u| (num(u.x), num(u.y)));
+            vec![
+                num(s.t),
+                s.agent.to_string(),
+                num(s.x.x),
+                num(s.x.y),
+                ux,
+                uy,
+                num(s.v),
+            ]
         }),
     );
     write_atomic(&dir.join("trajectory.csv"), &traj)?;
     let graph = csv_bytes(
         &["t", "lambda2_binary", "lambda2_weighted", "edges"],
         result.graph.iter().map(|g| {
-            vec![num(g.t), num(g.lambda2_binary), num(g.lambda2_weighted), g.edges.to_string()]
+            vec![
+                num(g.t),
+                num(g.lambda2_binary),
+                num(g.lambda2_weighted),
+                g.edges.to_string(),
+            ]
         }),
     );
     write_atomic(&dir.join("graph.csv"), &graph)?;
     let edges = csv_bytes(
         &["t", "i", "j", "event"],
-        result
-            .edges
-            .iter()
-            .map(|e| vec![num(e.t), e.i.to_string(), e.j.to_string(), e.event.to_string()]),
+        result.edges.iter().map(|e| {
+            vec![
+                num(e.t),
+                e.i.to_string(),
+                e.j.to_string(),
+                e.event.to_string(),
+            ]
+        }),
     );
     write_atomic(&dir.join("edges.csv"), &edges)?;
     write_atomic(&dir.join("scenario.toml"), scenario.to_toml().as_bytes())?;

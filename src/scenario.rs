@@ -185,7 +185,11 @@ impl Scenario {
                 apply_override(&mut table, o)?;
             }
             scenario = Scenario::deserialize(table).map_err(|e| Error::BadOption {
-                option: overrides.iter().map(|o| format!("--set {o}")).collect::<Vec<_>>().join(" "),
+                option: overrides
+                    .iter()
+                    .map(|o| format!("--set {o}"))
+                    .collect::<Vec<_>>()
+                    .join(" "),
                 why: e.message().trim().replace('\n', " "),
             })?;
         }
@@ -246,7 +250,10 @@ impl Scenario {
             floats.push((format!("obstacles[{i}].radius"), o.radius));
         }
         if let Some((field, v)) = floats.iter().find(|(_, v)| !v.is_finite()) {
-            return Err(Error::bad(field, format!("must be a finite number, got {v}")));
+            return Err(Error::bad(
+                field,
+                format!("must be a finite number, got {v}"),
+            ));
         }
 
         let positive = [
@@ -268,13 +275,22 @@ impl Scenario {
             }
         }
         if let Some(w) = p.weight_scale.filter(|w| *w <= 0.0) {
-            return Err(Error::bad("params.weight_scale", format!("must be positive, got {w}")));
+            return Err(Error::bad(
+                "params.weight_scale",
+                format!("must be positive, got {w}"),
+            ));
         }
         if let Some(w) = s.clf_slack_weight.filter(|w| *w <= 0.0) {
-            return Err(Error::bad("sim.clf_slack_weight", format!("must be positive, got {w}")));
+            return Err(Error::bad(
+                "sim.clf_slack_weight",
+                format!("must be positive, got {w}"),
+            ));
         }
         if p.eps_c < 0.0 {
-            return Err(Error::bad("params.eps_c", format!("must be non-negative, got {}", p.eps_c)));
+            return Err(Error::bad(
+                "params.eps_c",
+                format!("must be non-negative, got {}", p.eps_c),
+            ));
         }
         if p.eps_c >= p.d_c {
             return Err(Error::bad(
@@ -283,7 +299,10 @@ impl Scenario {
             ));
         }
         if p.d0 < 0.0 {
-            return Err(Error::bad("params.d0", format!("must be non-negative, got {}", p.d0)));
+            return Err(Error::bad(
+                "params.d0",
+                format!("must be non-negative, got {}", p.d0),
+            ));
         }
         if p.d0 >= p.d_c {
             return Err(Error::bad(
@@ -292,12 +311,18 @@ impl Scenario {
             ));
         }
         if p.chi < 0.0 {
-            return Err(Error::bad("params.chi", format!("must be non-negative, got {}", p.chi)));
+            return Err(Error::bad(
+                "params.chi",
+                format!("must be non-negative, got {}", p.chi),
+            ));
         }
         if !(p.eps > 0.0 && p.eps < 1.0) {
             return Err(Error::bad(
                 "params.eps",
-                format!("must lie in (0, 1) so that Ω^ε is a non-empty part of Ω, got {}", p.eps),
+                format!(
+                    "must lie in (0, 1) so that Ω^ε is a non-empty part of Ω, got {}",
+                    p.eps
+                ),
             ));
         }
         let substeps = s.dt / (p.tau * s.eta);
@@ -312,7 +337,11 @@ impl Scenario {
         }
 
         let [[s00, s01], [s10, s11]] = self.target.sigma;
-        let scale = s00.abs().max(s11.abs()).max(s01.abs()).max(f64::MIN_POSITIVE);
+        let scale = s00
+            .abs()
+            .max(s11.abs())
+            .max(s01.abs())
+            .max(f64::MIN_POSITIVE);
         if (s01 - s10).abs() > 1e-12 * scale {
             return Err(Error::bad(
                 "target.sigma",
@@ -349,7 +378,9 @@ fn apply_override(table: &mut toml::Table, spec: &str) -> Result<()> {
         option: format!("--set {spec}"),
         why: why.to_string(),
     };
-    let (key, raw) = spec.split_once('=').ok_or_else(|| bad("expected section.key=value"))?;
+    let (key, raw) = spec
+        .split_once('=')
+        .ok_or_else(|| bad("expected section.key=value"))?;
     let key = key.trim();
     let raw = raw.trim();
     let value = match toml::from_str::<toml::Table>(&format!("v = {raw}")) {
@@ -424,13 +455,16 @@ mod tests {
         let s = Scenario::from_toml_str(
             PAPER_TOML,
             "paper",
-            &["params.gamma3=0.1".into(), "sim.controller=centralized".into()],
+            &[
+                "params.gamma3=0.1".into(),
+                "sim.controller=centralized".into(),
+            ],
         )
         .unwrap();
         assert_eq!(s.params.gamma3, 0.1);
         assert_eq!(s.sim.controller, ControllerKind::Centralized);
-        let e = Scenario::from_toml_str(PAPER_TOML, "paper", &["params.gamma9=1".into()])
-            .unwrap_err();
+        let e =
+            Scenario::from_toml_str(PAPER_TOML, "paper", &["params.gamma9=1".into()]).unwrap_err();
         assert!(e.to_string().contains("gamma9"), "{e}");
         let e = Scenario::from_toml_str(PAPER_TOML, "paper", &["params.d_c".into()]).unwrap_err();
         assert!(e.to_string().contains("section.key=value"), "{e}");

@@ -90,7 +90,9 @@ enum Controller {
         /// Only with `--gap`.
         central: Option<CentralQp>,
     },
-    Centralized { central: CentralQp },
+    Centralized {
+        central: CentralQp,
+    },
 }
 
 /// A scenario being simulated on the CPU reference path.
@@ -123,16 +125,24 @@ impl Simulation {
             });
         }
         let rho = scenario.sim.rho();
-        let layout = RowLayout { n: model.n, k: model.k() };
+        let layout = RowLayout {
+            n: model.n,
+            k: model.k(),
+        };
         let controller = match scenario.sim.controller {
             ControllerKind::Distributed => {
-                let (substeps, eta) = substep_plan(scenario.sim.dt, scenario.params.tau, scenario.sim.eta);
+                let (substeps, eta) =
+                    substep_plan(scenario.sim.dt, scenario.params.tau, scenario.sim.eta);
                 Controller::Distributed {
                     fast: FastState::zeros(layout),
-                    local: (0..model.n).map(|i| LocalQp::new(layout, i, model.c, rho)).collect(),
+                    local: (0..model.n)
+                        .map(|i| LocalQp::new(layout, i, model.c, rho))
+                        .collect(),
                     substeps,
                     eta,
-                    central: opts.gap.then(|| CentralQp::new(model.n, model.k(), model.c, rho)),
+                    central: opts
+                        .gap
+                        .then(|| CentralQp::new(model.n, model.k(), model.c, rho)),
                 }
             }
             ControllerKind::Centralized => Controller::Centralized {
@@ -182,8 +192,10 @@ impl Simulation {
     /// with the control `u` applied from it (none at the final state).
     fn sample(&mut self, terms: &Terms, u: Option<&[DVec2]>) {
         let t = self.time();
-        let g = self.observer.observe(&self.model, terms, &self.x, self.k, t);
-        if self.k % self.opts.record_every == 0 || u.is_none() {
+        let g = self
+            .observer
+            .observe(&self.model, terms, &self.x, self.k, t);
+        if self.k.is_multiple_of(self.opts.record_every) || u.is_none() {
             self.graph.push(g);
             for (i, x) in self.x.iter().enumerate() {
                 self.trajectory.push(TrajectorySample {
@@ -240,7 +252,8 @@ impl Simulation {
                     let sol = qp.solve(&rows, &fast.z)?;
                     self.observer.count(sol.status);
                     if sol.status != QpStatus::Solved && first_bad.is_none() {
-                        let names: Vec<String> = sol.failing.iter().map(|k| k.to_string()).collect();
+                        let names: Vec<String> =
+                            sol.failing.iter().map(|k| k.to_string()).collect();
                         first_bad = Some((i, sol.status, names.join(", ")));
                     }
                     tracking = tracking.max(fast.w[i].distance(sol.u));
@@ -257,7 +270,11 @@ impl Simulation {
                     self.observer.gap(gap);
                 }
                 if strict && let Some((i, status, rows)) = first_bad {
-                    let rows = if status == QpStatus::Failed { "solver failure".to_string() } else { rows };
+                    let rows = if status == QpStatus::Failed {
+                        "solver failure".to_string()
+                    } else {
+                        rows
+                    };
                     return Err(self.infeasible(format!("agent {i}"), rows));
                 }
                 Ok(u)

@@ -23,7 +23,10 @@ fn write(dir: &Path, name: &str, text: &str) -> PathBuf {
 
 /// The paper scenario with `from` replaced by `to` (which must occur).
 fn edited(from: &str, to: &str) -> String {
-    assert!(PAPER_TOML.contains(from), "{from} not in the paper scenario");
+    assert!(
+        PAPER_TOML.contains(from),
+        "{from} not in the paper scenario"
+    );
     PAPER_TOML.replacen(from, to, 1)
 }
 
@@ -32,7 +35,13 @@ fn run_scenario(text: &str, extra: &[&str]) -> (Output, PathBuf, tempfile::TempD
     let f = write(d.path(), "s.toml", text);
     let out = d.path().join("out");
     let o = bin()
-        .args(["run", "--scenario", f.to_str().unwrap(), "--out", out.to_str().unwrap()])
+        .args([
+            "run",
+            "--scenario",
+            f.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ])
         .args(extra)
         .output()
         .unwrap();
@@ -43,8 +52,16 @@ fn run_scenario(text: &str, extra: &[&str]) -> (Output, PathBuf, tempfile::TempD
 fn assert_refused(text: &str, needle: &str) {
     let (o, out, _d) = run_scenario(text, &[]);
     let err = String::from_utf8_lossy(&o.stderr);
-    assert_eq!(o.status.code(), Some(2), "exit code for `{needle}`; stderr: {err}");
-    assert_eq!(err.trim().lines().count(), 1, "one line for `{needle}`: {err}");
+    assert_eq!(
+        o.status.code(),
+        Some(2),
+        "exit code for `{needle}`; stderr: {err}"
+    );
+    assert_eq!(
+        err.trim().lines().count(),
+        1,
+        "one line for `{needle}`: {err}"
+    );
     assert!(err.contains(needle), "stderr should name `{needle}`: {err}");
     assert!(!err.contains("panicked"), "{err}");
     assert!(!out.exists(), "output written for `{needle}`");
@@ -53,19 +70,46 @@ fn assert_refused(text: &str, needle: &str) {
 #[test]
 fn malformed_and_incomplete_scenarios_are_refused() {
     assert_refused("name = \"x\"\n[params\nd_c = 0.9", "line 2");
-    assert_refused(&edited("chi = 0.1", "chi = 0.1\nfoo = 1.0"), "unknown field `foo`");
+    assert_refused(
+        &edited("chi = 0.1", "chi = 0.1\nfoo = 1.0"),
+        "unknown field `foo`",
+    );
     assert_refused(&edited("chi = 0.1\n", ""), "missing field `chi`");
     assert_refused(&edited("d_c = 0.9", "d_c = \"far\""), "d_c");
-    assert_refused(&edited("[[agents]]\nposition = [-2.1, -0.75]", "[[agents]]\nposition = [-2.1, -0.75]\nspeed = 1"), "unknown field `speed`");
-    assert_refused(&edited("horizon = 800.0", "horizon = 800.0\nextra = true"), "unknown field `extra`");
+    assert_refused(
+        &edited(
+            "[[agents]]\nposition = [-2.1, -0.75]",
+            "[[agents]]\nposition = [-2.1, -0.75]\nspeed = 1",
+        ),
+        "unknown field `speed`",
+    );
+    assert_refused(
+        &edited("horizon = 800.0", "horizon = 800.0\nextra = true"),
+        "unknown field `extra`",
+    );
 }
 
 #[test]
 fn bad_values_are_refused_naming_the_field() {
     assert_refused(&edited("gamma1 = 2.0", "gamma1 = nan"), "params.gamma1");
-    assert_refused(&edited("position = [-2.0, 0.0]", "position = [-2.0, inf]"), "agents[2].position[1]");
-    assert_refused(&edited("sigma = [[2.0, 0.0], [0.0, 0.25]]", "sigma = [[2.0, 0.1], [0.0, 0.25]]"), "target.sigma");
-    assert_refused(&edited("sigma = [[2.0, 0.0], [0.0, 0.25]]", "sigma = [[2.0, 0.0], [0.0, -0.25]]"), "target.sigma");
+    assert_refused(
+        &edited("position = [-2.0, 0.0]", "position = [-2.0, inf]"),
+        "agents[2].position[1]",
+    );
+    assert_refused(
+        &edited(
+            "sigma = [[2.0, 0.0], [0.0, 0.25]]",
+            "sigma = [[2.0, 0.1], [0.0, 0.25]]",
+        ),
+        "target.sigma",
+    );
+    assert_refused(
+        &edited(
+            "sigma = [[2.0, 0.0], [0.0, 0.25]]",
+            "sigma = [[2.0, 0.0], [0.0, -0.25]]",
+        ),
+        "target.sigma",
+    );
     for (from, to, field) in [
         ("d_c = 0.9", "d_c = 0.0", "params.d_c"),
         ("tau = 0.002", "tau = -0.002", "params.tau"),
@@ -83,10 +127,17 @@ fn bad_values_are_refused_naming_the_field() {
         + "[[agents]]\nposition = [0.0, 0.0]\n";
     assert_refused(&one_agent, "at least 2 agents");
     let d = tmp();
-    let o = bin().args(["run", "--set", "params.gamma9=1", "--out"]).arg(d.path().join("o")).output().unwrap();
+    let o = bin()
+        .args(["run", "--set", "params.gamma9=1", "--out"])
+        .arg(d.path().join("o"))
+        .output()
+        .unwrap();
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("gamma9"));
-    let o = bin().args(["run", "--scenario", "/no/such/file.toml"]).output().unwrap();
+    let o = bin()
+        .args(["run", "--scenario", "/no/such/file.toml"])
+        .output()
+        .unwrap();
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("/no/such/file.toml"));
 }
@@ -99,13 +150,26 @@ fn invalid_starts_are_refused_unless_allowed() {
     let sparse = PAPER_TOML
         .replacen("position = [-2.1, -0.75]", "position = [-3.0, -2.0]", 1)
         .replacen("position = [-2.1, 0.75]", "position = [-3.0, 2.0]", 1);
-    for (text, needle) in [(&close, "closer than d0"), (&inside, "inside obstacle 3"), (&sparse, "below chi")] {
+    for (text, needle) in [
+        (&close, "closer than d0"),
+        (&inside, "inside obstacle 3"),
+        (&sparse, "below chi"),
+    ] {
         assert_refused(text, needle);
-        let (o, out, _d) = run_scenario(text, &["--allow-invalid-start", "--set", "sim.horizon=0.5"]);
-        assert!(o.status.success(), "{needle}: {}", String::from_utf8_lossy(&o.stderr));
-        let m: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("metrics.json")).unwrap()).unwrap();
+        let (o, out, _d) =
+            run_scenario(text, &["--allow-invalid-start", "--set", "sim.horizon=0.5"]);
+        assert!(
+            o.status.success(),
+            "{needle}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        let m: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(out.join("metrics.json")).unwrap()).unwrap();
         let why = m["invalid_start"].as_array().unwrap();
-        assert!(why.iter().any(|w| w.as_str().unwrap().contains(needle)), "{needle}: {why:?}");
+        assert!(
+            why.iter().any(|w| w.as_str().unwrap().contains(needle)),
+            "{needle}: {why:?}"
+        );
     }
 }
 
@@ -114,21 +178,51 @@ fn run_writes_every_output_file() {
     let d = tmp();
     let out = d.path().join("o");
     let o = bin()
-        .args(["run", "--set", "sim.horizon=5", "--record-every", "10", "--gap", "--out"])
+        .args([
+            "run",
+            "--set",
+            "sim.horizon=5",
+            "--record-every",
+            "10",
+            "--gap",
+            "--out",
+        ])
         .arg(&out)
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let stdout = String::from_utf8_lossy(&o.stdout);
-    for s in ["closest pair", "relaxed QPs", "λ2 min", "gap to centralized"] {
+    for s in [
+        "closest pair",
+        "relaxed QPs",
+        "λ2 min",
+        "gap to centralized",
+    ] {
         assert!(stdout.contains(s), "summary lacks `{s}`: {stdout}");
     }
-    let m: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("metrics.json")).unwrap()).unwrap();
+    let m: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("metrics.json")).unwrap()).unwrap();
     for k in [
-        "min_pair_distance", "min_obstacle_clearance", "min_lambda2_binary", "min_lambda2_weighted",
-        "reach_time", "edge_events", "clf_relaxed", "safety_relaxed", "qp_failed", "max_tracking_error",
-        "max_gap_to_centralized", "safe", "connected", "reached", "steps", "final_time", "wall_seconds",
-        "scenario", "params", "sim",
+        "min_pair_distance",
+        "min_obstacle_clearance",
+        "min_lambda2_binary",
+        "min_lambda2_weighted",
+        "reach_time",
+        "edge_events",
+        "clf_relaxed",
+        "safety_relaxed",
+        "qp_failed",
+        "max_tracking_error",
+        "max_gap_to_centralized",
+        "safe",
+        "connected",
+        "reached",
+        "steps",
+        "final_time",
+        "wall_seconds",
+        "scenario",
+        "params",
+        "sim",
     ] {
         assert!(m.get(k).is_some(), "metrics.json lacks {k}");
     }
@@ -145,7 +239,10 @@ fn run_writes_every_output_file() {
     assert_eq!(lines.count(), 11 * 5);
     assert!(traj.lines().last().unwrap().starts_with("5,4,"));
     let graph = std::fs::read_to_string(out.join("graph.csv")).unwrap();
-    assert_eq!(graph.lines().next(), Some("t,lambda2_binary,lambda2_weighted,edges"));
+    assert_eq!(
+        graph.lines().next(),
+        Some("t,lambda2_binary,lambda2_weighted,edges")
+    );
     assert_eq!(graph.lines().count(), 12);
     let edges = std::fs::read_to_string(out.join("edges.csv")).unwrap();
     assert_eq!(edges.lines().next(), Some("t,i,j,event"));
@@ -155,7 +252,11 @@ fn run_writes_every_output_file() {
 #[test]
 fn inspect_prints_every_quantity() {
     let d = tmp();
-    let state = write(d.path(), "x.json", r#"{"positions": [[-2.1,-0.75],[-2.1,0.75],[-2.0,0.0],[-1.9,-0.5],[-1.9,0.5]]}"#);
+    let state = write(
+        d.path(),
+        "x.json",
+        r#"{"positions": [[-2.1,-0.75],[-2.1,0.75],[-2.0,0.0],[-1.9,-0.5],[-1.9,0.5]]}"#,
+    );
     let mut zz = vec![vec![0.0; 5]; 5];
     zz[0][1] = 0.05;
     let z = serde_json::json!({"Z": zz, "zc": [0.0, 0.01, 0.0, 0.0, 0.0], "zl": [0.0, 0.0, 0.0, 0.0, 0.0]});
@@ -170,7 +271,19 @@ fn inspect_prints_every_quantity() {
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-    for k in ["lambda2", "fiedler", "grad_lambda2", "h", "a", "V", "hV", "grad_hV", "central", "local", "fast"] {
+    for k in [
+        "lambda2",
+        "fiedler",
+        "grad_lambda2",
+        "h",
+        "a",
+        "V",
+        "hV",
+        "grad_hV",
+        "central",
+        "local",
+        "fast",
+    ] {
         assert!(v.get(k).is_some(), "inspect lacks {k}");
     }
     assert!((v["lambda2"].as_f64().unwrap() - 0.12808).abs() < 1e-4);
@@ -185,11 +298,25 @@ fn inspect_prints_every_quantity() {
     assert!((v["V"][0].as_f64().unwrap() - 8.460625).abs() < 1e-12);
 
     let bad = write(d.path(), "bad.json", r#"{"positions": [[0.0, 0.0]]}"#);
-    let o = bin().args(["inspect", "--state"]).arg(&bad).output().unwrap();
+    let o = bin()
+        .args(["inspect", "--state"])
+        .arg(&bad)
+        .output()
+        .unwrap();
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("at least 2 agents"));
-    let badz = write(d.path(), "badz.json", r#"{"Z": [[0.0]], "zc": [0.0], "zl": [0.0]}"#);
-    let o = bin().args(["inspect", "--state"]).arg(&state).arg("--z").arg(&badz).output().unwrap();
+    let badz = write(
+        d.path(),
+        "badz.json",
+        r#"{"Z": [[0.0]], "zc": [0.0], "zl": [0.0]}"#,
+    );
+    let o = bin()
+        .args(["inspect", "--state"])
+        .arg(&state)
+        .arg("--z")
+        .arg(&badz)
+        .output()
+        .unwrap();
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("Z must be 5×5"));
 }

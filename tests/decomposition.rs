@@ -27,17 +27,26 @@ fn local_rows_sum_to_the_central_constraints_for_any_z() {
         let terms = Terms::evaluate(&m, &x);
         let rows = LocalRows::build(&m, &terms, &x);
         let z = random_mismatch(&mut r, n, 1.0);
-        let u: Vec<DVec2> = (0..n).map(|_| DVec2::new(r.random_range(-1.0..1.0), r.random_range(-1.0..1.0))).collect();
+        let u: Vec<DVec2> = (0..n)
+            .map(|_| DVec2::new(r.random_range(-1.0..1.0), r.random_range(-1.0..1.0)))
+            .collect();
         let g: Vec<Vec<f64>> = (0..n).map(|i| rows.g(i, u[i], &z)).collect();
         let l = rows.layout;
         let central = central_rows(&m, &terms, &x);
-        let value = |kind: CentralKind| central.iter().find(|c| c.kind == kind).map(|c| c.value(&u));
+        let value =
+            |kind: CentralKind| central.iter().find(|c| c.kind == kind).map(|c| c.value(&u));
         for i in 0..n {
             for j in i + 1..n {
                 let sum = g[i][l.pair(i, j)] + g[j][l.pair(j, i)];
                 let h = terms.h[i * n + j];
                 match value(CentralKind::Pair(i, j)) {
-                    Some(v) => assert_close(sum, h * v, 1e-12, 1e-12, &format!("case {case} pair ({i},{j})")),
+                    Some(v) => assert_close(
+                        sum,
+                        h * v,
+                        1e-12,
+                        1e-12,
+                        &format!("case {case} pair ({i},{j})"),
+                    ),
                     None => {
                         assert!(terms.dist[i * n + j] >= m.d_c);
                         assert_eq!((g[i][l.pair(i, j)], g[j][l.pair(j, i)]), (0.0, 0.0));
@@ -46,16 +55,37 @@ fn local_rows_sum_to_the_central_constraints_for_any_z() {
             }
             for k in 0..m.k() {
                 let v = value(CentralKind::Obstacle(i, k)).unwrap();
-                assert_close(g[i][l.obstacle(k)], v, 1e-12, 1e-12, &format!("case {case} obstacle ({i},{k})"));
+                assert_close(
+                    g[i][l.obstacle(k)],
+                    v,
+                    1e-12,
+                    1e-12,
+                    &format!("case {case} obstacle ({i},{k})"),
+                );
             }
         }
         let conn: f64 = g.iter().map(|gi| gi[l.connectivity()]).sum();
-        assert_close(conn, value(CentralKind::Connectivity).unwrap(), 1e-12, 1e-12, &format!("case {case} connectivity"));
+        assert_close(
+            conn,
+            value(CentralKind::Connectivity).unwrap(),
+            1e-12,
+            1e-12,
+            &format!("case {case} connectivity"),
+        );
         let clf: f64 = g.iter().map(|gi| gi[l.clf()]).sum();
-        assert_close(clf, value(CentralKind::Clf).unwrap(), 1e-12, 1e-12, &format!("case {case} clf"));
+        assert_close(
+            clf,
+            value(CentralKind::Clf).unwrap(),
+            1e-12,
+            1e-12,
+            &format!("case {case} clf"),
+        );
         // The z terms are not all zero, so the cancellation is real.
         let zero = distcbf::model::rows::Mismatch::zeros(n);
         let g0: Vec<f64> = rows.g(0, u[0], &zero);
-        assert!(g0.iter().zip(&g[0]).any(|(a, b)| (a - b).abs() > 1e-3), "case {case}: z had no effect");
+        assert!(
+            g0.iter().zip(&g[0]).any(|(a, b)| (a - b).abs() > 1e-3),
+            "case {case}: z had no effect"
+        );
     }
 }

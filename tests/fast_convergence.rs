@@ -16,10 +16,10 @@
 mod common;
 
 use common::{assert_close, paper_model, random_valid_state, rng};
+use distcbf::model::Model;
 use distcbf::model::fast::FastState;
 use distcbf::model::rows::LocalRows;
 use distcbf::model::terms::Terms;
-use distcbf::model::Model;
 use distcbf::qp::QpStatus;
 use distcbf::qp::joint::solve_joint;
 use distcbf::qp::local::LocalQp;
@@ -56,7 +56,11 @@ fn states() -> Vec<(String, Model, Vec<DVec2>)> {
             sim.step().unwrap();
             k += 1;
         }
-        out.push((format!("paper t={}", sim.time()), Model::new(&s), sim.positions().to_vec()));
+        out.push((
+            format!("paper t={}", sim.time()),
+            Model::new(&s),
+            sim.positions().to_vec(),
+        ));
     }
     out
 }
@@ -74,8 +78,16 @@ fn fast_dynamics_converge_to_the_joint_qp_and_local_qps_recover_it() {
             let before = fast.clone();
             fast.advance(&rows, model.xi, 0.1, 1_000);
             substeps += 1_000;
-            let moved = fast.w.iter().zip(&before.w).map(|(a, b)| a.distance(*b)).fold(0.0, f64::max);
-            assert!(substeps <= 200_000, "{name}: fast dynamics still moving ({moved:e}) after {substeps} substeps");
+            let moved = fast
+                .w
+                .iter()
+                .zip(&before.w)
+                .map(|(a, b)| a.distance(*b))
+                .fold(0.0, f64::max);
+            assert!(
+                substeps <= 200_000,
+                "{name}: fast dynamics still moving ({moved:e}) after {substeps} substeps"
+            );
             if moved < 1e-12 {
                 break;
             }
@@ -91,14 +103,43 @@ fn fast_dynamics_converge_to_the_joint_qp_and_local_qps_recover_it() {
             nonzero_z += 1;
         }
         for i in 0..5 {
-            assert_close(fast.w[i].x, star.u[i].x, TOL, 0.0, &format!("{name}: w_{i}.x"));
-            assert_close(fast.w[i].y, star.u[i].y, TOL, 0.0, &format!("{name}: w_{i}.y"));
-            let local = LocalQp::new(rows.layout, i, model.c, 1000.0).solve(&rows, &fast.z).unwrap();
+            assert_close(
+                fast.w[i].x,
+                star.u[i].x,
+                TOL,
+                0.0,
+                &format!("{name}: w_{i}.x"),
+            );
+            assert_close(
+                fast.w[i].y,
+                star.u[i].y,
+                TOL,
+                0.0,
+                &format!("{name}: w_{i}.y"),
+            );
+            let local = LocalQp::new(rows.layout, i, model.c, 1000.0)
+                .solve(&rows, &fast.z)
+                .unwrap();
             assert_eq!(local.status, QpStatus::Solved, "{name}: agent {i}");
-            assert_close(local.u.x, star.u[i].x, TOL, 0.0, &format!("{name}: ū_{i}.x"));
-            assert_close(local.u.y, star.u[i].y, TOL, 0.0, &format!("{name}: ū_{i}.y"));
+            assert_close(
+                local.u.x,
+                star.u[i].x,
+                TOL,
+                0.0,
+                &format!("{name}: ū_{i}.x"),
+            );
+            assert_close(
+                local.u.y,
+                star.u[i].y,
+                TOL,
+                0.0,
+                &format!("{name}: ū_{i}.y"),
+            );
         }
         eprintln!("{name}: converged in {substeps} substeps, max |z*| {zmax:.3e}");
     }
-    assert!(nonzero_z >= 3, "only {nonzero_z} states had a mismatch variable above 1e-3");
+    assert!(
+        nonzero_z >= 3,
+        "only {nonzero_z} states had a mismatch variable above 1e-3"
+    );
 }

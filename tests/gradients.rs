@@ -17,7 +17,10 @@ const STEP: f64 = 1e-6;
 fn central_difference(f: impl Fn(DVec2) -> f64, x: DVec2) -> DVec2 {
     let dx = DVec2::new(STEP, 0.0);
     let dy = DVec2::new(0.0, STEP);
-    DVec2::new((f(x + dx) - f(x - dx)) / (2.0 * STEP), (f(x + dy) - f(x - dy)) / (2.0 * STEP))
+    DVec2::new(
+        (f(x + dx) - f(x - dx)) / (2.0 * STEP),
+        (f(x + dy) - f(x - dy)) / (2.0 * STEP),
+    )
 }
 
 #[test]
@@ -70,7 +73,12 @@ fn lambda2_gradient_matches_finite_differences() {
                 let g = terms.grad_lambda2[i];
                 assert_close(g.x, fd.x, 1e-7, 1e-6, &format!("n={n} dλ2/dx_{i}.x"));
                 assert_close(g.y, fd.y, 1e-7, 1e-6, &format!("n={n} dλ2/dx_{i}.y"));
-                assert!(g.length() > 0.0 || terms.grad_a[i * n..(i + 1) * n].iter().all(|v| *v == DVec2::ZERO));
+                assert!(
+                    g.length() > 0.0
+                        || terms.grad_a[i * n..(i + 1) * n]
+                            .iter()
+                            .all(|v| *v == DVec2::ZERO)
+                );
             }
             checked += 1;
         }

@@ -42,35 +42,81 @@ fn local_qps_meet_kkt_and_match_the_exact_solution() {
         let scale = [0.0, 0.02, 0.3][case % 3];
         let z = random_mismatch(&mut r, 5, scale);
         for i in 0..5 {
-            let sol = LocalQp::new(rows.layout, i, model.c, 1000.0).solve(&rows, &z).unwrap();
+            let sol = LocalQp::new(rows.layout, i, model.c, 1000.0)
+                .solve(&rows, &z)
+                .unwrap();
             let exact = exact_qp_2d(&solver_rows(&rows, i, &z));
-            assert!(sol.u.is_finite(), "case {case} agent {i}: non-finite control");
+            assert!(
+                sol.u.is_finite(),
+                "case {case} agent {i}: non-finite control"
+            );
             if sol.status != QpStatus::Solved {
-                assert!(exact.is_none(), "case {case} agent {i}: {:?} but the exact QP is feasible", sol.status);
+                assert!(
+                    exact.is_none(),
+                    "case {case} agent {i}: {:?} but the exact QP is feasible",
+                    sol.status
+                );
                 infeasible += 1;
                 continue;
             }
             solved += 1;
             let exact = exact.expect("a solved QP is feasible");
-            assert_close(sol.u.x, exact.x, TOL, 0.0, &format!("case {case} agent {i} u.x"));
-            assert_close(sol.u.y, exact.y, TOL, 0.0, &format!("case {case} agent {i} u.y"));
+            assert_close(
+                sol.u.x,
+                exact.x,
+                TOL,
+                0.0,
+                &format!("case {case} agent {i} u.x"),
+            );
+            assert_close(
+                sol.u.y,
+                exact.y,
+                TOL,
+                0.0,
+                &format!("case {case} agent {i} u.y"),
+            );
 
             let y = sol.duals.expect("duals of a solved QP");
             let g = rows.g(i, sol.u, &z);
             let m = rows.m();
             let mut stationarity = sol.u;
             for rr in 0..m {
-                assert!(y[rr] >= -1e-9, "case {case} agent {i} row {rr}: dual {} < 0", y[rr]);
+                assert!(
+                    y[rr] >= -1e-9,
+                    "case {case} agent {i} row {rr}: dual {} < 0",
+                    y[rr]
+                );
                 stationarity += y[rr] * rows.psi[i * m + rr];
                 if let QpRow::Active { dir, rhs, scale } = rows.qp_row(i, rr, &z) {
                     let slack = dir.dot(sol.u) - rhs;
-                    assert!(slack <= TOL, "case {case} agent {i} row {rr} violated by {slack}");
+                    assert!(
+                        slack <= TOL,
+                        "case {case} agent {i} row {rr} violated by {slack}"
+                    );
                     // y·g in original units equals (y·scale)·(dir·u − rhs).
-                    assert_close(y[rr] * g[rr], 0.0, TOL, 0.0, &format!("case {case} agent {i} row {rr} complementarity"));
-                    assert_close(g[rr], scale * slack, 1e-9 * (1.0 + g[rr].abs()), 1e-9, "row scaling");
+                    assert_close(
+                        y[rr] * g[rr],
+                        0.0,
+                        TOL,
+                        0.0,
+                        &format!("case {case} agent {i} row {rr} complementarity"),
+                    );
+                    assert_close(
+                        g[rr],
+                        scale * slack,
+                        1e-9 * (1.0 + g[rr].abs()),
+                        1e-9,
+                        "row scaling",
+                    );
                 }
             }
-            assert_close(stationarity.length(), 0.0, TOL, 0.0, &format!("case {case} agent {i} stationarity"));
+            assert_close(
+                stationarity.length(),
+                0.0,
+                TOL,
+                0.0,
+                &format!("case {case} agent {i} stationarity"),
+            );
         }
     }
     assert!(solved > 250, "only {solved} solved local QPs");
@@ -90,12 +136,26 @@ fn central_qp_meets_kkt() {
         let rows = central_rows(&model, &terms, &x);
         let mut stationarity: Vec<DVec2> = sol.u.clone();
         for (kind, y) in &sol.row_duals {
-            let row = rows.iter().find(|r| r.kind == *kind).expect("dual of an existing row");
-            let norm = row.coeffs.iter().map(|c| c.1.length_squared()).sum::<f64>().sqrt();
+            let row = rows
+                .iter()
+                .find(|r| r.kind == *kind)
+                .expect("dual of an existing row");
+            let norm = row
+                .coeffs
+                .iter()
+                .map(|c| c.1.length_squared())
+                .sum::<f64>()
+                .sqrt();
             let v = row.value(&sol.u);
             assert!(*y >= -1e-9, "case {case} {kind}: dual {y}");
             assert!(v <= TOL * norm, "case {case} {kind}: violated by {v}");
-            assert_close(y * v, 0.0, TOL, 0.0, &format!("case {case} {kind} complementarity"));
+            assert_close(
+                y * v,
+                0.0,
+                TOL,
+                0.0,
+                &format!("case {case} {kind} complementarity"),
+            );
             for (a, c) in &row.coeffs {
                 stationarity[*a] += *y * *c;
             }
@@ -103,15 +163,35 @@ fn central_qp_meets_kkt() {
         let nv = 10;
         for k in 0..nv {
             let (plus, minus) = (sol.box_duals[k], sol.box_duals[nv + k]);
-            let uk = if k % 2 == 0 { sol.u[k / 2].x } else { sol.u[k / 2].y };
+            let uk = if k % 2 == 0 {
+                sol.u[k / 2].x
+            } else {
+                sol.u[k / 2].y
+            };
             assert!(uk.abs() <= model.c + TOL);
             assert_close(plus * (uk - model.c), 0.0, TOL, 0.0, "box complementarity");
-            assert_close(minus * (-uk - model.c), 0.0, TOL, 0.0, "box complementarity");
+            assert_close(
+                minus * (-uk - model.c),
+                0.0,
+                TOL,
+                0.0,
+                "box complementarity",
+            );
             let s = &mut stationarity[k / 2];
-            if k % 2 == 0 { s.x += plus - minus } else { s.y += plus - minus }
+            if k % 2 == 0 {
+                s.x += plus - minus
+            } else {
+                s.y += plus - minus
+            }
         }
         for (a, s) in stationarity.iter().enumerate() {
-            assert_close(s.length(), 0.0, TOL, 0.0, &format!("case {case} agent {a} stationarity"));
+            assert_close(
+                s.length(),
+                0.0,
+                TOL,
+                0.0,
+                &format!("case {case} agent {a} stationarity"),
+            );
         }
     }
 }
@@ -131,9 +211,15 @@ fn infeasible_clf_row_is_relaxed_keeping_safety_rows() {
     let mut z = Mismatch::zeros(5);
     // A large zl_0 makes agent 0's CLF row demand a descent no bounded control can give.
     z.zl[0] = 1e3;
-    let sol = LocalQp::new(rows.layout, 0, model.c, 1000.0).solve(&rows, &z).unwrap();
+    let sol = LocalQp::new(rows.layout, 0, model.c, 1000.0)
+        .solve(&rows, &z)
+        .unwrap();
     assert_eq!(sol.status, QpStatus::ClfRelaxed);
-    assert!(sol.failing.contains(&RowKind::Clf), "failing rows {:?}", sol.failing);
+    assert!(
+        sol.failing.contains(&RowKind::Clf),
+        "failing rows {:?}",
+        sol.failing
+    );
     assert!(sol.u.is_finite() && sol.u.abs().max_element() <= model.c + TOL);
     for r in 0..rows.m() {
         if rows.layout.kind(0, r).is_safety()
@@ -152,12 +238,20 @@ fn infeasible_safety_row_is_relaxed_and_counted() {
     let mut z = Mismatch::zeros(5);
     // Z[2][0] − Z[0][2] = 100 asks agent 2 to move away from agent 0 at speed ≫ c.
     z.zz[2 * 5] = 100.0;
-    let sol = LocalQp::new(rows.layout, 2, model.c, 1000.0).solve(&rows, &z).unwrap();
+    let sol = LocalQp::new(rows.layout, 2, model.c, 1000.0)
+        .solve(&rows, &z)
+        .unwrap();
     assert_eq!(sol.status, QpStatus::SafetyRelaxed);
-    assert!(sol.failing.contains(&RowKind::Pair(0)), "failing rows {:?}", sol.failing);
+    assert!(
+        sol.failing.contains(&RowKind::Pair(0)),
+        "failing rows {:?}",
+        sol.failing
+    );
     assert!(sol.u.is_finite() && sol.u.abs().max_element() <= model.c + TOL);
     // The relaxed control pushes as hard as the box allows along the violated row's direction.
-    let QpRow::Active { dir, .. } = rows.qp_row(2, rows.layout.pair(2, 0), &z) else { panic!("active row") };
+    let QpRow::Active { dir, .. } = rows.qp_row(2, rows.layout.pair(2, 0), &z) else {
+        panic!("active row")
+    };
     assert!(dir.dot(sol.u) < -1.0, "dir·u = {}", dir.dot(sol.u));
 }
 
@@ -169,9 +263,20 @@ fn strict_run_stops_at_the_first_infeasible_qp_naming_it() {
         &["params.gamma3=0.1".into(), "sim.horizon=100".into()],
     )
     .unwrap();
-    let opts = RunOptions { strict: true, ..RunOptions::default() };
+    let opts = RunOptions {
+        strict: true,
+        ..RunOptions::default()
+    };
     let err = Simulation::new(s, opts).unwrap().run().unwrap_err();
-    let Error::Infeasible { scenario, t, agent, rows } = &err else { panic!("{err}") };
+    let Error::Infeasible {
+        scenario,
+        t,
+        agent,
+        rows,
+    } = &err
+    else {
+        panic!("{err}")
+    };
     assert_eq!(scenario, "paper");
     assert!(*t > 0.0 && *t < 100.0);
     assert!(agent.starts_with("agent "), "{agent}");

@@ -124,7 +124,11 @@ impl FastState {
             }
             for r in 0..m {
                 if bad(self.y[i * m + r]) {
-                    return Some((i, format!("y[{r}] ({})", self.layout.kind(i, r)), self.y[i * m + r]));
+                    return Some((
+                        i,
+                        format!("y[{r}] ({})", self.layout.kind(i, r)),
+                        self.y[i * m + r],
+                    ));
                 }
             }
         }

@@ -103,7 +103,10 @@ impl Model {
             for j in i + 1..positions.len() {
                 let d = positions[i].distance(positions[j]);
                 if d < self.d0 {
-                    out.push(format!("agents {i} and {j} are {d:.6} apart, closer than d0 = {}", self.d0));
+                    out.push(format!(
+                        "agents {i} and {j} are {d:.6} apart, closer than d0 = {}",
+                        self.d0
+                    ));
                 }
             }
         }
@@ -118,7 +121,8 @@ impl Model {
                 }
             }
         }
-        let spectrum = terms::laplacian_spectrum(&terms::weight_matrix(self, positions), positions.len());
+        let spectrum =
+            terms::laplacian_spectrum(&terms::weight_matrix(self, positions), positions.len());
         if spectrum.lambda2 - self.chi < 0.0 {
             out.push(format!(
                 "λ2 = {:.6} of the weighted graph is below chi = {} (h_c < 0)",

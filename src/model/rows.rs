@@ -27,7 +27,10 @@ pub enum RowKind {
 impl RowKind {
     /// Whether the row is a safety row (pair, obstacle, connectivity).
     pub fn is_safety(self) -> bool {
-        matches!(self, RowKind::Pair(_) | RowKind::Obstacle(_) | RowKind::Connectivity)
+        matches!(
+            self,
+            RowKind::Pair(_) | RowKind::Obstacle(_) | RowKind::Connectivity
+        )
     }
 }
 
@@ -284,7 +287,10 @@ impl LocalRows {
                 };
             }
         }
-        normalise(self.psi[i * m + r], self.phi[i * m + r] + self.theta_z(i, r, z))
+        normalise(
+            self.psi[i * m + r],
+            self.phi[i * m + r] + self.theta_z(i, r, z),
+        )
     }
 }
 

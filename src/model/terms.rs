@@ -14,7 +14,11 @@ pub const LAMBDA2_REPEAT_TOL: f64 = 1e-6;
 
 /// Truncation h_ij = exp(−1/(d_c − d)) for d < d_c, else 0.
 pub fn truncation(d_c: f64, d: f64) -> f64 {
-    if d < d_c { (-1.0 / (d_c - d)).exp() } else { 0.0 }
+    if d < d_c {
+        (-1.0 / (d_c - d)).exp()
+    } else {
+        0.0
+    }
 }
 
 /// Laplacian weight a_ij and the scalar g with ∂a_ij/∂x_i = g·(x_i − x_j), at squared distance

@@ -75,14 +75,24 @@ impl CentralQp {
     }
 
     /// Solves (16) at the state of `terms`.
-    pub fn solve(&mut self, model: &Model, terms: &Terms, positions: &[DVec2]) -> Result<CentralSolution> {
+    pub fn solve(
+        &mut self,
+        model: &Model,
+        terms: &Terms,
+        positions: &[DVec2],
+    ) -> Result<CentralSolution> {
         for s in self.policy.rows.state.iter_mut() {
             *s = RowState::Satisfied;
         }
         for row in central_rows(model, terms, positions) {
             let slot = self.slot(row.kind);
             let set = &mut self.policy.rows;
-            let norm = row.coeffs.iter().map(|(_, c)| c.length_squared()).sum::<f64>().sqrt();
+            let norm = row
+                .coeffs
+                .iter()
+                .map(|(_, c)| c.length_squared())
+                .sum::<f64>()
+                .sqrt();
             if norm > 0.0 && (row.rhs / norm).is_finite() {
                 for (e, (_, c)) in row.coeffs.iter().enumerate() {
                     set.coef[slot][2 * e] = c.x / norm;
@@ -102,7 +112,13 @@ impl CentralQp {
         let failing = out
             .failing
             .iter()
-            .map(|&r| if r < m { self.kinds[r].to_string() } else { format!("box u[{}]", (r - m) % (2 * self.n)) })
+            .map(|&r| {
+                if r < m {
+                    self.kinds[r].to_string()
+                } else {
+                    format!("box u[{}]", (r - m) % (2 * self.n))
+                }
+            })
             .collect();
         let (row_duals, box_duals) = match &out.duals {
             Some(d) => (
@@ -115,7 +131,9 @@ impl CentralQp {
             None => (Vec::new(), Vec::new()),
         };
         Ok(CentralSolution {
-            u: (0..self.n).map(|i| DVec2::new(out.x[2 * i], out.x[2 * i + 1])).collect(),
+            u: (0..self.n)
+                .map(|i| DVec2::new(out.x[2 * i], out.x[2 * i + 1]))
+                .collect(),
             status: out.status,
             failing,
             row_duals,
@@ -139,7 +157,10 @@ mod tests {
                 want += 1;
             }
         }
-        assert_eq!(qp.kinds[qp.slot(CentralKind::Obstacle(3, 1))], CentralKind::Obstacle(3, 1));
+        assert_eq!(
+            qp.kinds[qp.slot(CentralKind::Obstacle(3, 1))],
+            CentralKind::Obstacle(3, 1)
+        );
         assert_eq!(qp.kinds[qp.slot(CentralKind::Clf)], CentralKind::Clf);
     }
 }

@@ -92,13 +92,18 @@ pub fn solve_joint(rows: &LocalRows, c: f64, xi: f64) -> Result<JointSolution> {
             cols.push(vec![k]);
             vals.push(vec![sign]);
             b.push(c);
-            let (i, r) = (k / 2, layout.boxed(if sign > 0.0 { k % 2 } else { 2 + k % 2 }));
+            let (i, r) = (
+                k / 2,
+                layout.boxed(if sign > 0.0 { k % 2 } else { 2 + k % 2 }),
+            );
             origin.push((i, r, 1.0));
         }
     }
     let (status, x, z) = solve_fresh(&p_diag, &cols, &vals, &b)?;
     if !is_solved(status) {
-        return Err(Error::QpSetup(format!("problem (18) not solved: {status:?}")));
+        return Err(Error::QpSetup(format!(
+            "problem (18) not solved: {status:?}"
+        )));
     }
     let mut y = vec![0.0; n * m];
     for (row, &(i, r, scale)) in origin.iter().enumerate() {

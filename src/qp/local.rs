@@ -69,7 +69,11 @@ impl LocalQp {
         }
         let out = self.policy.solve()?;
         // Outcome rows are the non-box rows, then the box rows +x, +y, −x, −y: the layout order.
-        let failing = out.failing.iter().map(|&r| self.layout.kind(i, r)).collect();
+        let failing = out
+            .failing
+            .iter()
+            .map(|&r| self.layout.kind(i, r))
+            .collect();
         Ok(LocalSolution {
             u: DVec2::new(out.x[0], out.x[1]),
             status: out.status,

@@ -157,7 +157,11 @@ struct StructuredQp {
 
 /// Builds the CSC matrix of rows given by (column pattern, values); returns it and, for each
 /// row, the nzval position of each of its entries.
-fn csc_from_rows(n_cols: usize, cols: &[Vec<usize>], vals: &[Vec<f64>]) -> (CscMatrix<f64>, Vec<Vec<usize>>) {
+fn csc_from_rows(
+    n_cols: usize,
+    cols: &[Vec<usize>],
+    vals: &[Vec<f64>],
+) -> (CscMatrix<f64>, Vec<Vec<usize>>) {
     let m = cols.len();
     let mut count = vec![0usize; n_cols];
     for row in cols {
@@ -189,7 +193,12 @@ fn csc_from_rows(n_cols: usize, cols: &[Vec<usize>], vals: &[Vec<f64>]) -> (CscM
 }
 
 /// Solves min ½ xᵀ diag(p) x s.t. rows once, with a freshly built solver.
-fn solve_fresh(p_diag: &[f64], cols: &[Vec<usize>], vals: &[Vec<f64>], b: &[f64]) -> Result<(SolverStatus, Vec<f64>, Vec<f64>)> {
+fn solve_fresh(
+    p_diag: &[f64],
+    cols: &[Vec<usize>],
+    vals: &[Vec<f64>],
+    b: &[f64],
+) -> Result<(SolverStatus, Vec<f64>, Vec<f64>)> {
     let n = p_diag.len();
     let p = CscMatrix::new(n, n, (0..=n).collect(), (0..n).collect(), p_diag.to_vec());
     let (a, _) = csc_from_rows(n, cols, vals);
@@ -207,7 +216,10 @@ fn is_solved(s: SolverStatus) -> bool {
 }
 
 fn is_infeasible(s: SolverStatus) -> bool {
-    matches!(s, SolverStatus::PrimalInfeasible | SolverStatus::AlmostPrimalInfeasible)
+    matches!(
+        s,
+        SolverStatus::PrimalInfeasible | SolverStatus::AlmostPrimalInfeasible
+    )
 }
 
 /// Solves the QPs of one [`RowSet`] shape through the policy of SPEC §6.
@@ -227,7 +239,13 @@ impl PolicySolver {
     }
 
     /// Box rows of variables `0..n_box` as (pattern, values, rhs) appended to `cols`, `vals`, `b`.
-    fn push_box(n_box: usize, bound: f64, cols: &mut Vec<Vec<usize>>, vals: &mut Vec<Vec<f64>>, b: &mut Vec<f64>) {
+    fn push_box(
+        n_box: usize,
+        bound: f64,
+        cols: &mut Vec<Vec<usize>>,
+        vals: &mut Vec<Vec<f64>>,
+        b: &mut Vec<f64>,
+    ) {
         for sign in [1.0, -1.0] {
             for k in 0..n_box {
                 cols.push(vec![k]);
@@ -261,19 +279,7 @@ impl PolicySolver {
     fn solve_stated(&mut self) -> Result<(SolverStatus, Vec<f64>, Vec<f64>)> {
         let (mut vals, mut b) = self.stated_values();
         let n = self.rows.n_vars;
-        if self.cached.is_none() {
-            let mut cols = self.rows.cols.clone();
-            Self::push_box(n, self.rows.bound, &mut cols, &mut vals, &mut b);
-            let p = CscMatrix::new(n, n, (0..=n).collect(), (0..n).collect(), vec![1.0; n]);
-            let (a, nz) = csc_from_rows(n, &cols, &vals);
-            let q = vec![0.0; n];
-            let cones = [NonnegativeConeT(b.len())];
-            let solver = DefaultSolver::new(&p, &q, &a, &b, &cones, settings())
-                .map_err(|e| Error::QpSetup(e.to_string()))?;
-            let nzval = a.nzval.clone();
-            self.cached = Some(StructuredQp { solver, nz, nzval, b });
-        } else {
-            let qp = self.cached.as_mut().expect("checked above");
+        if let Some(qp) = self.cached.as_mut() {
             for (r, row_vals) in vals.iter().enumerate() {
                 for (e, v) in row_vals.iter().enumerate() {
                     qp.nzval[qp.nz[r][e]] = *v;
@@ -286,6 +292,22 @@ impl PolicySolver {
             qp.solver
                 .update_b(&qp.b)
                 .map_err(|e| Error::QpSetup(e.to_string()))?;
+        } else {
+            let mut cols = self.rows.cols.clone();
+            Self::push_box(n, self.rows.bound, &mut cols, &mut vals, &mut b);
+            let p = CscMatrix::new(n, n, (0..=n).collect(), (0..n).collect(), vec![1.0; n]);
+            let (a, nz) = csc_from_rows(n, &cols, &vals);
+            let q = vec![0.0; n];
+            let cones = [NonnegativeConeT(b.len())];
+            let solver = DefaultSolver::new(&p, &q, &a, &b, &cones, settings())
+                .map_err(|e| Error::QpSetup(e.to_string()))?;
+            let nzval = a.nzval.clone();
+            self.cached = Some(StructuredQp {
+                solver,
+                nz,
+                nzval,
+                b,
+            });
         }
         let qp = self.cached.as_mut().expect("built above");
         qp.solver.solve();
@@ -305,7 +327,11 @@ impl PolicySolver {
         let mut slack_rows = Vec::new();
         for r in 0..rs.m() {
             let relaxed = all || rs.clf_row == Some(r);
-            let weight = if rs.clf_row == Some(r) { self.rho } else { self.rho * SAFETY_SLACK_FACTOR };
+            let weight = if rs.clf_row == Some(r) {
+                self.rho
+            } else {
+                self.rho * SAFETY_SLACK_FACTOR
+            };
             match rs.state[r] {
                 RowState::Satisfied => {}
                 RowState::Active { slack, .. } => {
@@ -373,7 +399,10 @@ impl PolicySolver {
             }
             let zmax = z.iter().fold(0.0f64, |a, v| a.max(*v));
             failing = (0..z.len())
-                .filter(|&r| z[r] > 1e-6 * zmax && !matches!(self.rows.state.get(r), Some(RowState::Satisfied)))
+                .filter(|&r| {
+                    z[r] > 1e-6 * zmax
+                        && !matches!(self.rows.state.get(r), Some(RowState::Satisfied))
+                })
                 .collect();
         } else {
             failing = violated;
@@ -381,7 +410,12 @@ impl PolicySolver {
         if self.rows.clf_row.is_some() {
             let (status, x) = self.solve_relaxed(false)?;
             if is_solved(status) {
-                return Ok(Outcome { x, status: QpStatus::ClfRelaxed, duals: None, failing });
+                return Ok(Outcome {
+                    x,
+                    status: QpStatus::ClfRelaxed,
+                    duals: None,
+                    failing,
+                });
             }
             if !is_infeasible(status) {
                 return self.fallback_failed();
@@ -389,7 +423,12 @@ impl PolicySolver {
         }
         let (status, x) = self.solve_relaxed(true)?;
         if is_solved(status) {
-            return Ok(Outcome { x, status: QpStatus::SafetyRelaxed, duals: None, failing });
+            return Ok(Outcome {
+                x,
+                status: QpStatus::SafetyRelaxed,
+                duals: None,
+                failing,
+            });
         }
         self.fallback_failed()
     }
@@ -397,7 +436,16 @@ impl PolicySolver {
     /// A solver failure: the fully relaxed control if that solves, else zero (hold position).
     fn fallback_failed(&self) -> Result<Outcome> {
         let (status, x) = self.solve_relaxed(true)?;
-        let x = if is_solved(status) { x } else { vec![0.0; self.rows.n_vars] };
-        Ok(Outcome { x, status: QpStatus::Failed, duals: None, failing: Vec::new() })
+        let x = if is_solved(status) {
+            x
+        } else {
+            vec![0.0; self.rows.n_vars]
+        };
+        Ok(Outcome {
+            x,
+            status: QpStatus::Failed,
+            duals: None,
+            failing: Vec::new(),
+        })
     }
 }

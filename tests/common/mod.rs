@@ -34,7 +34,10 @@ pub fn paper_model() -> Model {
 /// least d0 apart, outside every obstacle, and λ2 ≥ chi.
 pub fn random_valid_state(rng: &mut ChaCha8Rng, model: &Model, n: usize) -> Vec<DVec2> {
     'retry: loop {
-        let mut x = vec![DVec2::new(rng.random_range(-2.2..-0.2), rng.random_range(-1.0..1.0))];
+        let mut x = vec![DVec2::new(
+            rng.random_range(-2.2..-0.2),
+            rng.random_range(-1.0..1.0),
+        )];
         while x.len() < n {
             let parent = x[rng.random_range(0..x.len())];
             let angle: f64 = rng.random_range(0.0..std::f64::consts::TAU);
@@ -59,7 +62,11 @@ pub fn random_mismatch(rng: &mut ChaCha8Rng, n: usize, s: f64) -> Mismatch {
     if s == 0.0 {
         return z;
     }
-    for v in z.zz.iter_mut().chain(z.zc.iter_mut()).chain(z.zl.iter_mut()) {
+    for v in
+        z.zz.iter_mut()
+            .chain(z.zc.iter_mut())
+            .chain(z.zl.iter_mut())
+    {
         *v = rng.random_range(-s..s);
     }
     for i in 0..n {
@@ -72,7 +79,10 @@ pub fn random_mismatch(rng: &mut ChaCha8Rng, n: usize, s: f64) -> Mismatch {
 /// QP in the plane has at most two active rows, so it is the feasible point of least norm among
 /// 0, the projections onto each line and the intersections of each pair of lines.
 pub fn exact_qp_2d(rows: &[(DVec2, f64)]) -> Option<DVec2> {
-    let feasible = |u: DVec2| rows.iter().all(|(a, b)| a.dot(u) <= b + 1e-9 * (1.0 + b.abs()));
+    let feasible = |u: DVec2| {
+        rows.iter()
+            .all(|(a, b)| a.dot(u) <= b + 1e-9 * (1.0 + b.abs()))
+    };
     let mut cands = vec![DVec2::ZERO];
     for (a, b) in rows {
         cands.push(*b / a.length_squared() * *a);
@@ -83,7 +93,10 @@ pub fn exact_qp_2d(rows: &[(DVec2, f64)]) -> Option<DVec2> {
             let (a2, b2) = rows[q];
             let det = a1.x * a2.y - a1.y * a2.x;
             if det.abs() > 1e-12 {
-                cands.push(DVec2::new((b1 * a2.y - b2 * a1.y) / det, (a1.x * b2 - a2.x * b1) / det));
+                cands.push(DVec2::new(
+                    (b1 * a2.y - b2 * a1.y) / det,
+                    (a1.x * b2 - a2.x * b1) / det,
+                ));
             }
         }
     }

@@ -1,0 +1,118 @@
+//! One slow step of the paper scenario on the CPU reference path, stage by stage (terms, rows,
+//! fast substeps, local QPs) and whole, and one local QP solve.
+//!
+//! `DISTCBF_BENCH_QUICK=1` shortens the measurement so the benches also run as a smoke test.
+
+use criterion::{BatchSize, Criterion, Throughput, criterion_group, criterion_main};
+use distcbf::model::fast::{FastState, substep_plan};
+use distcbf::model::rows::LocalRows;
+use distcbf::model::terms::Terms;
+use distcbf::model::{Model, positions};
+use distcbf::qp::local::LocalQp;
+use distcbf::{RunOptions, Scenario, Simulation};
+use std::hint::black_box;
+use std::time::Duration;
+
+fn config() -> Criterion {
+    let c = Criterion::default();
+    if std::env::var_os("DISTCBF_BENCH_QUICK").is_some() {
+        c.warm_up_time(Duration::from_millis(100))
+            .measurement_time(Duration::from_millis(300))
+            .sample_size(10)
+    } else {
+        c
+    }
+}
+
+/// A state along the paper run (t = 100), where barriers are active and z is non-zero.
+fn paper_state() -> (Scenario, Simulation) {
+    let s = Scenario::paper();
+    let mut sim = Simulation::new(s.clone(), RunOptions::default()).unwrap();
+    for _ in 0..2000 {
+        sim.step().unwrap();
+    }
+    (s, sim)
+}
+
+fn stages(c: &mut Criterion) {
+    let (s, sim) = paper_state();
+    let model = Model::new(&s);
+    let x = sim.positions().to_vec();
+    let terms = Terms::evaluate(&model, &x);
+    let rows = LocalRows::build(&model, &terms, &x);
+    let (substeps, eta) = substep_plan(s.sim.dt, s.params.tau, s.sim.eta);
+    let mut fast = FastState::zeros(rows.layout);
+    fast.advance(&rows, model.xi, eta, 10 * substeps);
+    let mut local: Vec<LocalQp> = (0..model.n)
+        .map(|i| LocalQp::new(rows.layout, i, model.c, 1000.0))
+        .collect();
+
+    let mut g = c.benchmark_group("paper_step");
+    g.throughput(Throughput::Elements(1));
+    g.bench_function("terms", |b| {
+        b.iter(|| Terms::evaluate(black_box(&model), black_box(&x)))
+    });
+    g.bench_function("rows", |b| {
+        b.iter(|| LocalRows::build(black_box(&model), black_box(&terms), black_box(&x)))
+    });
+    g.bench_function("fast_substeps", |b| {
+        b.iter_batched(
+            || fast.clone(),
+            |mut f| {
+                f.advance(&rows, model.xi, eta, substeps);
+                f
+            },
+            BatchSize::SmallInput,
+        )
+    });
+    g.bench_function("local_qps", |b| {
+        b.iter(|| {
+            local
+                .iter_mut()
+                .map(|qp| qp.solve(&rows, &fast.z).unwrap().u)
+                .collect::<Vec<_>>()
+        })
+    });
+    g.bench_function("whole_step", |b| {
+        b.iter_batched(
+            || paper_state_clone(&s, &x),
+            |mut sim| {
+                sim.step().unwrap();
+                sim
+            },
+            BatchSize::LargeInput,
+        )
+    });
+    g.finish();
+
+    let mut g = c.benchmark_group("local_qp");
+    g.throughput(Throughput::Elements(1));
+    g.bench_function("solve_one", |b| {
+        b.iter(|| {
+            local[2]
+                .solve(black_box(&rows), black_box(&fast.z))
+                .unwrap()
+                .u
+        })
+    });
+    g.finish();
+    let _ = positions(&s);
+}
+
+/// A fresh simulation started at `x` (its solvers built by one warm-up step).
+fn paper_state_clone(s: &Scenario, x: &[glam::DVec2]) -> Simulation {
+    let mut s = s.clone();
+    for (a, p) in s.agents.iter_mut().zip(x) {
+        a.position = [p.x, p.y];
+    }
+    let mut sim = Simulation::new(s, RunOptions::default()).unwrap();
+    sim.step().unwrap();
+    sim
+}
+
+criterion_group! {
+    name = benches;
+    config = config();
+    targets = stages
+}
+criterion_main!(benches);
