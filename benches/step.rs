@@ -7,7 +7,7 @@ use criterion::{BatchSize, Criterion, Throughput, criterion_group, criterion_mai
 use distcbf::model::fast::{FastState, substep_plan};
 use distcbf::model::rows::LocalRows;
 use distcbf::model::terms::Terms;
-use distcbf::model::{Model, positions};
+use distcbf::model::Model;
 use distcbf::qp::local::LocalQp;
 use distcbf::{RunOptions, Scenario, Simulation};
 use std::hint::black_box;
@@ -96,7 +96,6 @@ fn stages(c: &mut Criterion) {
         })
     });
     g.finish();
-    let _ = positions(&s);
 }
 
 /// A fresh simulation started at `x` (its solvers built by one warm-up step).
