@@ -4,10 +4,10 @@
 //! `DISTCBF_BENCH_QUICK=1` shortens the measurement so the benches also run as a smoke test.
 
 use criterion::{BatchSize, Criterion, Throughput, criterion_group, criterion_main};
+use distcbf::model::Model;
 use distcbf::model::fast::{FastState, substep_plan};
 use distcbf::model::rows::LocalRows;
 use distcbf::model::terms::Terms;
-use distcbf::model::Model;
 use distcbf::qp::local::LocalQp;
 use distcbf::{RunOptions, Scenario, Simulation};
 use std::hint::black_box;

@@ -143,3 +143,34 @@ fn fast_dynamics_converge_to_the_joint_qp_and_local_qps_recover_it() {
         "only {nonzero_z} states had a mismatch variable above 1e-3"
     );
 }
+
+#[test]
+fn an_unstable_fast_step_is_reported_as_divergence() {
+    // eta·σ_max ≫ 2: the forward–backward iteration blows up within the first slow steps.
+    let s = Scenario::from_toml_str(
+        distcbf::scenario::PAPER_TOML,
+        "paper",
+        &["sim.eta=5.0".into()],
+    )
+    .unwrap();
+    let err = Simulation::new(s, RunOptions::default())
+        .unwrap()
+        .run()
+        .unwrap_err();
+    let distcbf::Error::FastDiverged {
+        scenario,
+        t,
+        agent,
+        variable,
+        value,
+    } = &err
+    else {
+        panic!("{err}")
+    };
+    assert_eq!(scenario, "paper");
+    assert!(*t < 1.0, "diverged only at t = {t}");
+    assert!(*agent < 5);
+    assert!(!variable.is_empty());
+    assert!(!value.is_finite() || value.abs() > 1e12);
+    assert!(err.to_string().contains("diverged"));
+}
