@@ -65,6 +65,15 @@ pub enum Error {
         /// The offending value.
         value: f64,
     },
+    /// No usable GPU adapter (or it refused a device).
+    #[error("no usable GPU adapter: {why}")]
+    NoAdapter {
+        /// What was tried and how to get a software adapter.
+        why: String,
+    },
+    /// The scenarios of one GPU batch do not fit together or exceed the GPU path's limits.
+    #[error("GPU batch: {0}")]
+    BadBatch(String),
     /// A QP could not be set up (dimensions or settings rejected by Clarabel).
     #[error("QP setup failed: {0}")]
     QpSetup(String),
@@ -106,6 +115,8 @@ impl Error {
                 | Error::BadOption { .. }
                 | Error::Read { .. }
                 | Error::BadInput { .. }
+                | Error::NoAdapter { .. }
+                | Error::BadBatch(_)
         )
     }
 

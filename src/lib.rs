@@ -13,11 +13,13 @@
 //! - [`metrics`], [`output`], [`inspect`]: what a run reports.
 
 pub mod error;
+pub mod gpu;
 pub mod inspect;
 pub mod metrics;
 pub mod model;
 pub mod output;
 pub mod qp;
+pub mod sample;
 pub mod scenario;
 pub mod sim;
 

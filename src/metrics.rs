@@ -2,7 +2,9 @@
 //! time series written next to them.
 
 use crate::model::Model;
-use crate::model::terms::{Terms, binary_adjacency, binary_lambda2};
+use crate::model::terms::{
+    Spectrum, binary_adjacency, binary_lambda2, clf, laplacian_spectrum, weight_matrix,
+};
 use crate::qp::QpStatus;
 use glam::DVec2;
 use serde::Serialize;
@@ -127,19 +129,20 @@ impl Observer {
         }
     }
 
-    /// Takes in the state of sample `k` (time `t`) and returns its graph sample.
+    /// Takes in the state of sample `k` (time `t`), with the spectrum of its weighted Laplacian,
+    /// and returns its graph sample.
     pub fn observe(
         &mut self,
         model: &Model,
-        terms: &Terms,
         positions: &[DVec2],
+        spectrum: &Spectrum,
         k: usize,
         t: f64,
     ) -> GraphSample {
         let n = positions.len();
         for (i, x) in positions.iter().enumerate() {
-            for j in i + 1..n {
-                self.min_pair = self.min_pair.min(terms.dist[i * n + j]);
+            for y in &positions[i + 1..] {
+                self.min_pair = self.min_pair.min(x.distance(*y));
             }
             for o in &model.obstacles {
                 let c = x.distance(o.center) - o.radius;
@@ -150,10 +153,10 @@ impl Observer {
             self.last_outside = Some(k);
         }
         let l2b = binary_lambda2(model, positions);
-        let l2w = terms.lambda2();
+        let l2w = spectrum.lambda2;
         self.min_l2_bin = self.min_l2_bin.min(l2b);
         self.min_l2_w = self.min_l2_w.min(l2w);
-        if terms.spectrum.repeated {
+        if spectrum.repeated {
             self.repeated += 1;
         }
         let adj = binary_adjacency(model, positions);
@@ -235,5 +238,87 @@ impl Observer {
             final_time: step_time(steps, dt),
             wall_seconds,
         }
+    }
+}
+
+/// One recorded agent state.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrajectorySample {
+    /// Time.
+    pub t: f64,
+    /// Agent index.
+    pub agent: usize,
+    /// Position.
+    pub x: DVec2,
+    /// Control applied over [t, t + dt); None at the final time.
+    pub u: Option<DVec2>,
+    /// V_i(x).
+    pub v: f64,
+}
+
+/// The metrics and the recorded series of one run, fed one sampled state at a time. Every
+/// backend records through this, so their outputs are computed alike (in f64, from positions).
+#[derive(Debug, Clone)]
+pub struct Recorder {
+    /// The metric accumulator.
+    pub observer: Observer,
+    record_every: usize,
+    /// Recorded agent states.
+    pub trajectory: Vec<TrajectorySample>,
+    /// Recorded graph samples.
+    pub graph: Vec<GraphSample>,
+}
+
+impl Recorder {
+    /// A recorder keeping every `record_every`-th sample (and the final one).
+    pub fn new(model: &Model, record_every: usize) -> Recorder {
+        Recorder {
+            observer: Observer::new(model),
+            record_every: record_every.max(1),
+            trajectory: Vec::new(),
+            graph: Vec::new(),
+        }
+    }
+
+    /// Takes in sample `k` at time `t` with its weighted spectrum and V_i, and the control `u`
+    /// applied from it (None at the final state, which is always recorded).
+    #[allow(clippy::too_many_arguments)]
+    pub fn sample(
+        &mut self,
+        model: &Model,
+        x: &[DVec2],
+        spectrum: &Spectrum,
+        v: &[f64],
+        k: usize,
+        t: f64,
+        u: Option<&[DVec2]>,
+    ) {
+        let g = self.observer.observe(model, x, spectrum, k, t);
+        if k.is_multiple_of(self.record_every) || u.is_none() {
+            self.graph.push(g);
+            for (i, p) in x.iter().enumerate() {
+                self.trajectory.push(TrajectorySample {
+                    t,
+                    agent: i,
+                    x: *p,
+                    u: u.map(|u| u[i]),
+                    v: v[i],
+                });
+            }
+        }
+    }
+
+    /// [`Recorder::sample`] computing the spectrum and V_i from the positions (in f64).
+    pub fn sample_positions(
+        &mut self,
+        model: &Model,
+        x: &[DVec2],
+        k: usize,
+        t: f64,
+        u: Option<&[DVec2]>,
+    ) {
+        let spectrum = laplacian_spectrum(&weight_matrix(model, x), x.len());
+        let v: Vec<f64> = x.iter().map(|p| clf(model, *p).0).collect();
+        self.sample(model, x, &spectrum, &v, k, t, u);
     }
 }

@@ -12,7 +12,8 @@
 //! The centralized controller replaces 2–4 by one solve of (16).
 
 use crate::error::{Error, Result};
-use crate::metrics::{EdgeEvent, GraphSample, Metrics, Observer};
+pub use crate::metrics::TrajectorySample;
+use crate::metrics::{EdgeEvent, GraphSample, Metrics, Recorder};
 use crate::model::fast::{FastState, substep_plan};
 use crate::model::rows::{LocalRows, RowLayout};
 use crate::model::terms::Terms;
@@ -48,21 +49,6 @@ impl Default for RunOptions {
     }
 }
 
-/// One recorded agent state.
-#[derive(Debug, Clone, PartialEq)]
-pub struct TrajectorySample {
-    /// Time.
-    pub t: f64,
-    /// Agent index.
-    pub agent: usize,
-    /// Position.
-    pub x: DVec2,
-    /// Control applied over [t, t + dt); None at the final time.
-    pub u: Option<DVec2>,
-    /// V_i(x).
-    pub v: f64,
-}
-
 /// Everything a run produced.
 #[derive(Debug, Clone)]
 pub struct RunResult {
@@ -78,6 +64,27 @@ pub struct RunResult {
     pub invalid_start: Vec<String>,
     /// Final positions.
     pub final_positions: Vec<DVec2>,
+}
+
+impl RunResult {
+    /// The result of a finished run from its recorder.
+    pub fn new(
+        recorder: Recorder,
+        steps: usize,
+        dt: f64,
+        wall_seconds: f64,
+        invalid_start: Vec<String>,
+        final_positions: Vec<DVec2>,
+    ) -> RunResult {
+        RunResult {
+            metrics: recorder.observer.finish(steps, dt, wall_seconds),
+            edges: recorder.observer.events,
+            trajectory: recorder.trajectory,
+            graph: recorder.graph,
+            invalid_start,
+            final_positions,
+        }
+    }
 }
 
 /// The per-step controller state.
@@ -103,9 +110,7 @@ pub struct Simulation {
     x: Vec<DVec2>,
     k: usize,
     controller: Controller,
-    observer: Observer,
-    trajectory: Vec<TrajectorySample>,
-    graph: Vec<GraphSample>,
+    recorder: Recorder,
     invalid_start: Vec<String>,
 }
 
@@ -149,7 +154,7 @@ impl Simulation {
                 central: CentralQp::new(model.n, model.k(), model.c, rho),
             },
         };
-        let observer = Observer::new(&model);
+        let recorder = Recorder::new(&model, opts.record_every);
         Ok(Simulation {
             scenario,
             model,
@@ -157,9 +162,7 @@ impl Simulation {
             x,
             k: 0,
             controller,
-            observer,
-            trajectory: Vec::new(),
-            graph: Vec::new(),
+            recorder,
             invalid_start,
         })
     }
@@ -192,21 +195,15 @@ impl Simulation {
     /// with the control `u` applied from it (none at the final state).
     fn sample(&mut self, terms: &Terms, u: Option<&[DVec2]>) {
         let t = self.time();
-        let g = self
-            .observer
-            .observe(&self.model, terms, &self.x, self.k, t);
-        if self.k.is_multiple_of(self.opts.record_every) || u.is_none() {
-            self.graph.push(g);
-            for (i, x) in self.x.iter().enumerate() {
-                self.trajectory.push(TrajectorySample {
-                    t,
-                    agent: i,
-                    x: *x,
-                    u: u.map(|u| u[i]),
-                    v: terms.v[i],
-                });
-            }
-        }
+        self.recorder.sample(
+            &self.model,
+            &self.x,
+            &terms.spectrum,
+            &terms.v,
+            self.k,
+            t,
+            u,
+        );
     }
 
     /// Advances one slow step (SPEC §5): terms → fast substeps → local QPs → plant step.
@@ -250,7 +247,7 @@ impl Simulation {
                 let mut first_bad = None;
                 for (i, qp) in local.iter_mut().enumerate() {
                     let sol = qp.solve(&rows, &fast.z)?;
-                    self.observer.count(sol.status);
+                    self.recorder.observer.count(sol.status);
                     if sol.status != QpStatus::Solved && first_bad.is_none() {
                         let names: Vec<String> =
                             sol.failing.iter().map(|k| k.to_string()).collect();
@@ -259,7 +256,7 @@ impl Simulation {
                     tracking = tracking.max(fast.w[i].distance(sol.u));
                     u.push(sol.u);
                 }
-                self.observer.tracking(tracking);
+                self.recorder.observer.tracking(tracking);
                 if let Some(central) = central {
                     let star = central.solve(&self.model, terms, &self.x)?;
                     let gap = u
@@ -267,7 +264,7 @@ impl Simulation {
                         .zip(&star.u)
                         .map(|(a, b)| (*a - *b).abs().max_element())
                         .fold(0.0, f64::max);
-                    self.observer.gap(gap);
+                    self.recorder.observer.gap(gap);
                 }
                 if strict && let Some((i, status, rows)) = first_bad {
                     let rows = if status == QpStatus::Failed {
@@ -281,7 +278,7 @@ impl Simulation {
             }
             Controller::Centralized { central } => {
                 let sol = central.solve(&self.model, terms, &self.x)?;
-                self.observer.count(sol.status);
+                self.recorder.observer.count(sol.status);
                 if strict && sol.status != QpStatus::Solved {
                     let rows = if sol.status == QpStatus::Failed {
                         "solver failure".to_string()
@@ -305,14 +302,13 @@ impl Simulation {
         let terms = Terms::evaluate(&self.model, &self.x);
         self.sample(&terms, None);
         let wall = start.elapsed().as_secs_f64();
-        let metrics = self.observer.finish(steps, self.scenario.sim.dt, wall);
-        Ok(RunResult {
-            metrics,
-            trajectory: self.trajectory,
-            graph: self.graph,
-            edges: self.observer.events.clone(),
-            invalid_start: self.invalid_start,
-            final_positions: self.x,
-        })
+        Ok(RunResult::new(
+            self.recorder,
+            steps,
+            self.scenario.sim.dt,
+            wall,
+            self.invalid_start,
+            self.x,
+        ))
     }
 }

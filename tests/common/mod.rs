@@ -29,31 +29,10 @@ pub fn paper_model() -> Model {
     Model::new(&Scenario::paper())
 }
 
-/// A random start the scenario would accept: agents grown as a random tree, each new agent
-/// 0.32–0.8 from an earlier one (within both d_c and the weight range R = 0.8), every pair at
-/// least d0 apart, outside every obstacle, and λ2 ≥ chi.
+/// A random valid start (see `distcbf::sample::random_valid_state`).
 pub fn random_valid_state(rng: &mut ChaCha8Rng, model: &Model, n: usize) -> Vec<DVec2> {
-    'retry: loop {
-        let mut x = vec![DVec2::new(
-            rng.random_range(-2.2..-0.2),
-            rng.random_range(-1.0..1.0),
-        )];
-        while x.len() < n {
-            let parent = x[rng.random_range(0..x.len())];
-            let angle: f64 = rng.random_range(0.0..std::f64::consts::TAU);
-            let r: f64 = rng.random_range(0.32..0.6);
-            let cand = parent + r * DVec2::from_angle(angle);
-            if x.iter().all(|p| p.distance(cand) >= model.d0 + 0.01) {
-                x.push(cand);
-            }
-        }
-        let mut m = model.clone();
-        m.n = n;
-        if m.start_violations(&x).is_empty() {
-            return x;
-        }
-        continue 'retry;
-    }
+    distcbf::sample::random_valid_state(rng, model, n, 10_000)
+        .expect("a valid state within 10 000 draws")
 }
 
 /// Random mismatch variables with entries in [−s, s].

@@ -1,0 +1,69 @@
+// Declarations shared by every kernel (prepended to each kernel at build time).
+//
+// Layout of the batch: B scenarios of N agents and K obstacles; M = (N-1) + K + 2 + 4 local rows
+// per agent, the first M - 4 of them non-box. Index helpers below give the flat positions.
+
+const MAX_N: u32 = 16u;
+
+struct Globals {
+    batch: u32,
+    n: u32,
+    k: u32,
+    m: u32,
+    substeps: u32,
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
+}
+
+// One scenario's parameters (all f32, so no padding inside).
+struct Params {
+    d_c: f32,
+    r_weight: f32,
+    sigma: f32,
+    chi: f32,
+    gamma1: f32,
+    gamma2: f32,
+    gamma3: f32,
+    gamma4: f32,
+    eps: f32,
+    xi: f32,
+    d0: f32,
+    c: f32,
+    s00: f32,
+    s01: f32,
+    s10: f32,
+    s11: f32,
+    cx: f32,
+    cy: f32,
+    eta: f32,
+    _pad: f32,
+}
+
+// Per-agent terms: V_i, h_i = exp(-1/V_i), h_i V_i, the Fiedler entry v_i,
+// grad(h_i V_i) and d(lambda2)/dx_i.
+struct Agent {
+    v: f32,
+    h: f32,
+    hv: f32,
+    fiedler: f32,
+    grad_hv: vec2<f32>,
+    grad_l2: vec2<f32>,
+}
+
+// Row r of agent i's local constraints: pairs j != i (increasing j), obstacles, connectivity, CLF, box.
+fn pair_row(i: u32, j: u32) -> u32 {
+    return select(j - 1u, j, j < i);
+}
+
+fn partner(i: u32, r: u32) -> u32 {
+    return select(r + 1u, r, r < i);
+}
+
+// exp(x) - 1 without the cancellation of f32 exp near 0.
+fn expm1_f32(x: f32) -> f32 {
+    if (abs(x) < 1e-2) {
+        return x * (1.0 + x * (0.5 + x * (1.0 / 6.0 + x / 24.0)));
+    }
+    return exp(x) - 1.0;
+}

@@ -1,0 +1,415 @@
+//! B scenarios of one size on the GPU: buffers and pipelines created once; every slow step writes
+//! the positions, dispatches the five kernels in one submission and reads back the local-QP data.
+//!
+//! How one slow step runs on the GPU:
+//! 1. `weights` (B·N invocations): h_ij, a_ij, ∂a_ij/∂x_i, CLF terms;
+//! 2. `lambda2` (B): spectrum, Fiedler vector, ∂λ2/∂x_i;
+//! 3. `rows` (B·N): Ψ_i, φ_i;
+//! 4. `fast_step` (B workgroups of N): all dt/(tau·eta) substeps of (20);
+//! 5. `qp_rows` (B·N): the normalised non-box rows at the new z;
+//!
+//! then one copy of the QP rows, w and the spectrum into a staging buffer, mapped and read.
+
+use super::kernels::{self, Kernel};
+use super::layout::{Agent, Globals, MAX_N, Params};
+use crate::error::{Error, Result};
+use crate::model::Model;
+use crate::model::rows::QpRow;
+use glam::DVec2;
+use wgpu::util::DeviceExt;
+
+/// What one slow step reads back.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepData {
+    /// Normalised non-box rows, `(dir.x, dir.y, rhs, scale)` or `(0, 0, value, −1)`, at
+    /// `(b·N + i)·(M − 4) + r`.
+    pub qp: Vec<[f32; 4]>,
+    /// w_i after the fast substeps, at `b·N + i`.
+    pub w: Vec<[f32; 2]>,
+    /// (λ2, gap, repeated, λ_max) per scenario.
+    pub spectrum: Vec<[f32; 4]>,
+}
+
+impl StepData {
+    /// Row r of agent i of scenario b as the QP solver takes it (natural units: scale is the
+    /// factor back to the CBF row without h_ij for pairs, to the original row otherwise).
+    pub fn qp_row(&self, mnb: usize, n: usize, b: usize, i: usize, r: usize) -> QpRow {
+        let [x, y, rhs, scale] = self.qp[(b * n + i) * mnb + r];
+        if scale > 0.0 {
+            QpRow::Active {
+                dir: DVec2::new(x as f64, y as f64),
+                rhs: rhs as f64,
+                scale: scale as f64,
+            }
+        } else {
+            QpRow::Constant { value: rhs as f64 }
+        }
+    }
+}
+
+/// Every intermediate buffer, for the parity checks.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FullData {
+    /// (h_ij, a_ij, ∂a_ij/∂x_i) at `(b·N + i)·N + j`.
+    pub pairs: Vec<[f32; 4]>,
+    /// Agent terms at `b·N + i`.
+    pub agents: Vec<Agent>,
+    /// (Ψ.x, Ψ.y, φ, 0) at `(b·N + i)·M + r`.
+    pub rows: Vec<[f32; 4]>,
+    /// w.
+    pub w: Vec<[f32; 2]>,
+    /// Z (row-major), zc, zl per scenario.
+    pub z: Vec<f32>,
+    /// y at `(b·N + i)·M + r`.
+    pub y: Vec<f32>,
+    /// The step data.
+    pub step: StepData,
+}
+
+/// The GPU state of a batch.
+pub struct GpuBatch {
+    device: wgpu::Device,
+    queue: wgpu::Queue,
+    /// Scenarios B.
+    pub b: usize,
+    /// Agents N.
+    pub n: usize,
+    /// Obstacles K.
+    pub k: usize,
+    /// Rows per agent M.
+    pub m: usize,
+    globals: wgpu::Buffer,
+    pos: wgpu::Buffer,
+    pairs: wgpu::Buffer,
+    agents: wgpu::Buffer,
+    spectrum: wgpu::Buffer,
+    rows: wgpu::Buffer,
+    fast_w: wgpu::Buffer,
+    fast_z: wgpu::Buffer,
+    fast_y: wgpu::Buffer,
+    qp: wgpu::Buffer,
+    staging: wgpu::Buffer,
+    kernels: Vec<(Kernel, wgpu::BindGroup)>,
+    substeps: usize,
+}
+
+fn gpu_error(what: &str, e: impl std::fmt::Display) -> Error {
+    Error::NoAdapter {
+        why: format!("{what}: {e}"),
+    }
+}
+
+/// Maps the first `bytes` of `buffer` (MAP_READ), waiting for the device, and copies them out.
+fn map_read(device: &wgpu::Device, buffer: &wgpu::Buffer, bytes: u64) -> Result<Vec<u8>> {
+    let slice = buffer.slice(..bytes);
+    let (tx, rx) = std::sync::mpsc::channel();
+    slice.map_async(wgpu::MapMode::Read, move |r| {
+        let _ = tx.send(r);
+    });
+    device
+        .poll(wgpu::PollType::wait_indefinitely())
+        .map_err(|e| gpu_error("device lost while waiting", e))?;
+    rx.recv()
+        .map_err(|e| gpu_error("readback failed", e))?
+        .map_err(|e| gpu_error("readback failed", e))?;
+    let out = slice
+        .get_mapped_range()
+        .map_err(|e| gpu_error("readback failed", e))?
+        .to_vec();
+    buffer.unmap();
+    Ok(out)
+}
+
+fn storage(device: &wgpu::Device, label: &str, bytes: usize) -> wgpu::Buffer {
+    device.create_buffer(&wgpu::BufferDescriptor {
+        label: Some(label),
+        size: bytes.max(16) as u64,
+        usage: wgpu::BufferUsages::STORAGE
+            | wgpu::BufferUsages::COPY_SRC
+            | wgpu::BufferUsages::COPY_DST,
+        mapped_at_creation: false,
+    })
+}
+
+impl GpuBatch {
+    /// Buffers and pipelines for the scenarios of `models` (all with the same N and K), each
+    /// advancing `substeps` fast substeps of size `eta[b]` per slow step.
+    pub fn new(
+        device: &wgpu::Device,
+        queue: &wgpu::Queue,
+        models: &[Model],
+        substeps: usize,
+        eta: &[f64],
+    ) -> Result<GpuBatch> {
+        let b = models.len();
+        let first = models
+            .first()
+            .ok_or_else(|| Error::BadBatch("the batch is empty".into()))?;
+        let (n, k) = (first.n, first.k());
+        if n > MAX_N {
+            return Err(Error::BadBatch(format!(
+                "the GPU path supports up to {MAX_N} agents, got {n}"
+            )));
+        }
+        if let Some(bad) = models.iter().position(|m| m.n != n || m.k() != k) {
+            return Err(Error::BadBatch(format!(
+                "scenario {bad} has {} agents and {} obstacles, scenario 0 has {n} and {k}",
+                models[bad].n,
+                models[bad].k()
+            )));
+        }
+        let m = n - 1 + k + 6;
+        let params: Vec<Params> = models
+            .iter()
+            .zip(eta)
+            .map(|(md, e)| Params::new(md, *e))
+            .collect();
+        let obstacles: Vec<[f32; 4]> = models
+            .iter()
+            .flat_map(|md| {
+                md.obstacles
+                    .iter()
+                    .map(|o| [o.center.x as f32, o.center.y as f32, o.radius as f32, 0.0])
+            })
+            .collect();
+        let globals = device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+            label: Some("globals"),
+            contents: bytemuck::bytes_of(&Globals {
+                batch: b as u32,
+                n: n as u32,
+                k: k as u32,
+                m: m as u32,
+                substeps: substeps as u32,
+                _pad: [0; 3],
+            }),
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+        });
+        let params_buf = device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+            label: Some("params"),
+            contents: bytemuck::cast_slice(&params),
+            usage: wgpu::BufferUsages::STORAGE,
+        });
+        let obstacles_buf = if obstacles.is_empty() {
+            storage(device, "obstacles", 16)
+        } else {
+            device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: Some("obstacles"),
+                contents: bytemuck::cast_slice(&obstacles),
+                usage: wgpu::BufferUsages::STORAGE,
+            })
+        };
+        let f = 4;
+        let pos = storage(device, "pos", b * n * 2 * f);
+        let pairs = storage(device, "pairs", b * n * n * 4 * f);
+        let agents = storage(device, "agents", b * n * size_of::<Agent>());
+        let spectrum = storage(device, "spectrum", b * 4 * f);
+        let rows = storage(device, "rows", b * n * m * 4 * f);
+        let fast_w = storage(device, "fast_w", b * n * 2 * f);
+        let fast_z = storage(device, "fast_z", b * (n * n + 2 * n) * f);
+        let fast_y = storage(device, "fast_y", b * n * m * f);
+        let qp = storage(device, "qp", b * n * (m - 4) * 4 * f);
+        let staging = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("staging"),
+            size: (b * n * (m - 4) * 4 * f + b * n * 2 * f + b * 4 * f) as u64,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let bind = |spec, buffers: &[&wgpu::Buffer]| {
+            let kernel = Kernel::new(device, spec);
+            let group = kernel.bind(device, buffers);
+            (kernel, group)
+        };
+        let kernels = vec![
+            bind(
+                kernels::WEIGHTS,
+                &[&globals, &params_buf, &pos, &pairs, &agents],
+            ),
+            bind(kernels::LAMBDA2, &[&globals, &pairs, &agents, &spectrum]),
+            bind(
+                kernels::ROWS,
+                &[
+                    &globals,
+                    &params_buf,
+                    &obstacles_buf,
+                    &pos,
+                    &pairs,
+                    &agents,
+                    &spectrum,
+                    &rows,
+                ],
+            ),
+            bind(
+                kernels::FAST_STEP,
+                &[
+                    &globals,
+                    &params_buf,
+                    &rows,
+                    &pairs,
+                    &agents,
+                    &fast_w,
+                    &fast_z,
+                    &fast_y,
+                ],
+            ),
+            bind(
+                kernels::QP_ROWS,
+                &[
+                    &globals,
+                    &params_buf,
+                    &pos,
+                    &pairs,
+                    &agents,
+                    &rows,
+                    &fast_z,
+                    &qp,
+                ],
+            ),
+        ];
+        Ok(GpuBatch {
+            device: device.clone(),
+            queue: queue.clone(),
+            b,
+            n,
+            k,
+            m,
+            globals,
+            pos,
+            pairs,
+            agents,
+            spectrum,
+            rows,
+            fast_w,
+            fast_z,
+            fast_y,
+            qp,
+            staging,
+            kernels,
+            substeps,
+        })
+    }
+
+    /// Non-box rows per agent.
+    pub fn m_nonbox(&self) -> usize {
+        self.m - 4
+    }
+
+    /// Sets every fast variable to zero (the start of a run).
+    pub fn reset_fast(&self) {
+        let mut enc = self.device.create_command_encoder(&Default::default());
+        for buf in [&self.fast_w, &self.fast_z, &self.fast_y] {
+            enc.clear_buffer(buf, 0, None);
+        }
+        self.queue.submit([enc.finish()]);
+    }
+
+    fn set_substeps(&self, substeps: usize) {
+        let g = Globals {
+            batch: self.b as u32,
+            n: self.n as u32,
+            k: self.k as u32,
+            m: self.m as u32,
+            substeps: substeps as u32,
+            _pad: [0; 3],
+        };
+        self.queue
+            .write_buffer(&self.globals, 0, bytemuck::bytes_of(&g));
+    }
+
+    fn write_positions(&self, x: &[DVec2]) {
+        debug_assert_eq!(x.len(), self.b * self.n);
+        let p: Vec<[f32; 2]> = x.iter().map(|v| [v.x as f32, v.y as f32]).collect();
+        self.queue
+            .write_buffer(&self.pos, 0, bytemuck::cast_slice(&p));
+    }
+
+    fn encode_kernels(&self, enc: &mut wgpu::CommandEncoder) {
+        let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+            label: Some("slow step"),
+            timestamp_writes: None,
+        });
+        let per_agent = (self.b * self.n) as u32;
+        for (kernel, group) in &self.kernels {
+            let groups = match kernel.spec.name {
+                "lambda2" => (self.b as u32).div_ceil(kernel.spec.workgroup_size),
+                "fast_step" => self.b as u32,
+                _ => per_agent.div_ceil(kernel.spec.workgroup_size),
+            };
+            pass.set_pipeline(&kernel.pipeline);
+            pass.set_bind_group(0, group, &[]);
+            pass.dispatch_workgroups(groups, 1, 1);
+        }
+    }
+
+    /// One slow step at positions `x` (`b·N + i`): every kernel, one submission, one readback.
+    pub fn step(&self, x: &[DVec2]) -> Result<StepData> {
+        self.write_positions(x);
+        let mut enc = self.device.create_command_encoder(&Default::default());
+        self.encode_kernels(&mut enc);
+        let (qp_bytes, w_bytes, s_bytes) = self.step_sizes();
+        enc.copy_buffer_to_buffer(&self.qp, 0, &self.staging, 0, qp_bytes);
+        enc.copy_buffer_to_buffer(&self.fast_w, 0, &self.staging, qp_bytes, w_bytes);
+        enc.copy_buffer_to_buffer(
+            &self.spectrum,
+            0,
+            &self.staging,
+            qp_bytes + w_bytes,
+            s_bytes,
+        );
+        self.queue.submit([enc.finish()]);
+        let bytes = map_read(&self.device, &self.staging, qp_bytes + w_bytes + s_bytes)?;
+        let (q, rest) = bytes.split_at(qp_bytes as usize);
+        let (w, s) = rest.split_at(w_bytes as usize);
+        Ok(StepData {
+            qp: bytemuck::pod_collect_to_vec(q),
+            w: bytemuck::pod_collect_to_vec(w),
+            spectrum: bytemuck::pod_collect_to_vec(s),
+        })
+    }
+
+    fn step_sizes(&self) -> (u64, u64, u64) {
+        let f = 4u64;
+        let (b, n) = (self.b as u64, self.n as u64);
+        (
+            b * n * (self.m as u64 - 4) * 4 * f,
+            b * n * 2 * f,
+            b * 4 * f,
+        )
+    }
+
+    /// Every intermediate buffer after one slow step with `substeps` fast substeps from the
+    /// current fast state (for the parity checks; slower than [`GpuBatch::step`]).
+    pub fn evaluate(&self, x: &[DVec2], substeps: usize) -> Result<FullData> {
+        self.set_substeps(substeps);
+        let step = self.step(x);
+        self.set_substeps(self.substeps);
+        let step = step?;
+        let read = |buf: &wgpu::Buffer| -> Result<Vec<u8>> {
+            let size = buf.size();
+            let tmp = self.device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("readback"),
+                size,
+                usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            });
+            let mut enc = self.device.create_command_encoder(&Default::default());
+            enc.copy_buffer_to_buffer(buf, 0, &tmp, 0, size);
+            self.queue.submit([enc.finish()]);
+            let out = map_read(&self.device, &tmp, size)?;
+            Ok(out)
+        };
+        let (b, n, m) = (self.b, self.n, self.m);
+        let take = |v: Vec<u8>, len: usize| -> Vec<u8> { v[..len].to_vec() };
+        Ok(FullData {
+            pairs: bytemuck::pod_collect_to_vec(&take(read(&self.pairs)?, b * n * n * 16)),
+            agents: bytemuck::pod_collect_to_vec(&take(
+                read(&self.agents)?,
+                b * n * size_of::<Agent>(),
+            )),
+            rows: bytemuck::pod_collect_to_vec(&take(read(&self.rows)?, b * n * m * 16)),
+            w: bytemuck::pod_collect_to_vec(&take(read(&self.fast_w)?, b * n * 8)),
+            z: bytemuck::pod_collect_to_vec(&take(read(&self.fast_z)?, b * (n * n + 2 * n) * 4)),
+            y: bytemuck::pod_collect_to_vec(&take(read(&self.fast_y)?, b * n * m * 4)),
+            step,
+        })
+    }
+}

@@ -1,0 +1,209 @@
+//! The compute pipelines, one per WGSL kernel, each with its bind-group layout declared here:
+//! the layout is the signature of the CPU–GPU call and must match the bindings listed at the top
+//! of the kernel's file.
+
+/// How one binding is used.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Binding {
+    /// `var<uniform>`.
+    Uniform,
+    /// `var<storage, read>`.
+    Read,
+    /// `var<storage, read_write>`.
+    ReadWrite,
+}
+
+use Binding::{Read, ReadWrite, Uniform};
+
+/// One kernel: its source file and its bindings in order.
+#[derive(Debug, Clone, Copy)]
+pub struct KernelSpec {
+    /// Name, also the pipeline label.
+    pub name: &'static str,
+    /// WGSL source (common declarations prepended).
+    pub source: &'static str,
+    /// Bindings 0.. of group 0.
+    pub bindings: &'static [Binding],
+    /// Invocations per workgroup along x.
+    pub workgroup_size: u32,
+}
+
+macro_rules! kernel_source {
+    ($file:literal) => {
+        concat!(
+            include_str!("../../shaders/common.wgsl"),
+            "\n",
+            include_str!(concat!("../../shaders/", $file))
+        )
+    };
+}
+
+/// `weights.wgsl`: h_ij, a_ij, ∂a_ij/∂x_i and the CLF terms, per (scenario, agent).
+pub const WEIGHTS: KernelSpec = KernelSpec {
+    name: "weights",
+    source: kernel_source!("weights.wgsl"),
+    bindings: &[Uniform, Read, Read, ReadWrite, ReadWrite],
+    workgroup_size: 64,
+};
+
+/// `lambda2.wgsl`: spectrum, Fiedler vector and ∂λ2/∂x_i, per scenario.
+pub const LAMBDA2: KernelSpec = KernelSpec {
+    name: "lambda2",
+    source: kernel_source!("lambda2.wgsl"),
+    bindings: &[Uniform, Read, ReadWrite, ReadWrite],
+    workgroup_size: 64,
+};
+
+/// `rows.wgsl`: Ψ_i and φ_i, per (scenario, agent).
+pub const ROWS: KernelSpec = KernelSpec {
+    name: "rows",
+    source: kernel_source!("rows.wgsl"),
+    bindings: &[Uniform, Read, Read, Read, Read, Read, Read, ReadWrite],
+    workgroup_size: 64,
+};
+
+/// `fast_step.wgsl`: every fast substep of one slow step, one workgroup per scenario.
+pub const FAST_STEP: KernelSpec = KernelSpec {
+    name: "fast_step",
+    source: kernel_source!("fast_step.wgsl"),
+    bindings: &[
+        Uniform, Read, Read, Read, Read, ReadWrite, ReadWrite, ReadWrite,
+    ],
+    workgroup_size: 16,
+};
+
+/// `qp_rows.wgsl`: the normalised local-QP rows at the current z, per (scenario, agent).
+pub const QP_ROWS: KernelSpec = KernelSpec {
+    name: "qp_rows",
+    source: kernel_source!("qp_rows.wgsl"),
+    bindings: &[Uniform, Read, Read, Read, Read, Read, Read, ReadWrite],
+    workgroup_size: 64,
+};
+
+/// Every kernel.
+pub const ALL: [KernelSpec; 5] = [WEIGHTS, LAMBDA2, ROWS, FAST_STEP, QP_ROWS];
+
+/// A compiled kernel.
+pub struct Kernel {
+    /// What it is.
+    pub spec: KernelSpec,
+    /// Its bind-group layout.
+    pub layout: wgpu::BindGroupLayout,
+    /// Its pipeline.
+    pub pipeline: wgpu::ComputePipeline,
+}
+
+impl Kernel {
+    /// Compiles `spec` on `device`.
+    pub fn new(device: &wgpu::Device, spec: KernelSpec) -> Kernel {
+        let entries: Vec<wgpu::BindGroupLayoutEntry> = spec
+            .bindings
+            .iter()
+            .enumerate()
+            .map(|(i, b)| wgpu::BindGroupLayoutEntry {
+                binding: i as u32,
+                visibility: wgpu::ShaderStages::COMPUTE,
+                ty: wgpu::BindingType::Buffer {
+                    ty: match b {
+                        Uniform => wgpu::BufferBindingType::Uniform,
+                        Read => wgpu::BufferBindingType::Storage { read_only: true },
+                        ReadWrite => wgpu::BufferBindingType::Storage { read_only: false },
+                    },
+                    has_dynamic_offset: false,
+                    min_binding_size: None,
+                },
+                count: None,
+            })
+            .collect();
+        let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: Some(spec.name),
+            entries: &entries,
+        });
+        let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some(spec.name),
+            source: wgpu::ShaderSource::Wgsl(spec.source.into()),
+        });
+        let pipeline_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: Some(spec.name),
+            bind_group_layouts: &[Some(&layout)],
+            immediate_size: 0,
+        });
+        let pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+            label: Some(spec.name),
+            layout: Some(&pipeline_layout),
+            module: &module,
+            entry_point: Some("main"),
+            compilation_options: Default::default(),
+            cache: None,
+        });
+        Kernel {
+            spec,
+            layout,
+            pipeline,
+        }
+    }
+
+    /// A bind group of `buffers` in binding order.
+    pub fn bind(&self, device: &wgpu::Device, buffers: &[&wgpu::Buffer]) -> wgpu::BindGroup {
+        assert_eq!(
+            buffers.len(),
+            self.spec.bindings.len(),
+            "kernel {} takes {} bindings",
+            self.spec.name,
+            self.spec.bindings.len()
+        );
+        let entries: Vec<wgpu::BindGroupEntry> = buffers
+            .iter()
+            .enumerate()
+            .map(|(i, b)| wgpu::BindGroupEntry {
+                binding: i as u32,
+                resource: b.as_entire_binding(),
+            })
+            .collect();
+        device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some(self.spec.name),
+            layout: &self.layout,
+            entries: &entries,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every kernel parses and validates with naga, and its bindings agree with the declared
+    /// layout (the WGSL `var<...>` of each binding index).
+    #[test]
+    fn kernels_validate_and_bindings_match_the_layouts() {
+        for spec in ALL {
+            let module = naga::front::wgsl::parse_str(spec.source)
+                .unwrap_or_else(|e| panic!("{}: {}", spec.name, e.emit_to_string(spec.source)));
+            naga::valid::Validator::new(
+                naga::valid::ValidationFlags::all(),
+                naga::valid::Capabilities::empty(),
+            )
+            .validate(&module)
+            .unwrap_or_else(|e| panic!("{}: {e:?}", spec.name));
+            for (i, b) in spec.bindings.iter().enumerate() {
+                let want = match b {
+                    Uniform => "var<uniform>",
+                    Read => "var<storage, read>",
+                    ReadWrite => "var<storage, read_write>",
+                };
+                let decl = format!("@binding({i}) {want}");
+                assert!(
+                    spec.source.contains(&decl),
+                    "{}: binding {i} should be `{want}`",
+                    spec.name
+                );
+            }
+            let n = spec.source.matches("@binding(").count();
+            assert_eq!(n, spec.bindings.len(), "{}: binding count", spec.name);
+            assert!(
+                spec.source
+                    .contains(&format!("@workgroup_size({})", spec.workgroup_size))
+            );
+        }
+    }
+}

@@ -1,0 +1,147 @@
+//! Host-side mirrors of the WGSL structs in `shaders/common.wgsl`, one `#[repr(C)]` Pod struct per
+//! uniform or storage element, and the flat layouts of the batch buffers.
+
+use crate::model::Model;
+use bytemuck::{Pod, Zeroable};
+
+/// Largest N the kernels support (`MAX_N` in `common.wgsl`: the Jacobi matrices and the
+/// fast-step workgroup are sized by it).
+pub const MAX_N: usize = 16;
+
+/// `Globals` (uniform): batch shape and the substep count of one dispatch.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
+pub struct Globals {
+    /// Scenarios B.
+    pub batch: u32,
+    /// Agents N.
+    pub n: u32,
+    /// Obstacles K.
+    pub k: u32,
+    /// Local rows per agent M.
+    pub m: u32,
+    /// Fast substeps per `fast_step` dispatch.
+    pub substeps: u32,
+    /// Padding to WGSL's 16-byte uniform size rule.
+    pub _pad: [u32; 3],
+}
+
+/// `Params` (storage element): one scenario's parameters in f32.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
+pub struct Params {
+    pub d_c: f32,
+    pub r_weight: f32,
+    pub sigma: f32,
+    pub chi: f32,
+    pub gamma1: f32,
+    pub gamma2: f32,
+    pub gamma3: f32,
+    pub gamma4: f32,
+    pub eps: f32,
+    pub xi: f32,
+    pub d0: f32,
+    pub c: f32,
+    pub s00: f32,
+    pub s01: f32,
+    pub s10: f32,
+    pub s11: f32,
+    pub cx: f32,
+    pub cy: f32,
+    /// Fast Euler step actually used, dt/(tau·n).
+    pub eta: f32,
+    pub _pad: f32,
+}
+
+impl Params {
+    /// The f32 parameters of `model` with fast step `eta`.
+    pub fn new(model: &Model, eta: f64) -> Params {
+        let s = model.target_sigma;
+        Params {
+            d_c: model.d_c as f32,
+            r_weight: model.r_weight as f32,
+            sigma: model.sigma as f32,
+            chi: model.chi as f32,
+            gamma1: model.gamma[0] as f32,
+            gamma2: model.gamma[1] as f32,
+            gamma3: model.gamma[2] as f32,
+            gamma4: model.gamma[3] as f32,
+            eps: model.eps as f32,
+            xi: model.xi as f32,
+            d0: model.d0 as f32,
+            c: model.c as f32,
+            // Row-major Σ: glam stores columns, so row 0 is (x_axis.x, y_axis.x).
+            s00: s.x_axis.x as f32,
+            s01: s.y_axis.x as f32,
+            s10: s.x_axis.y as f32,
+            s11: s.y_axis.y as f32,
+            cx: model.target_center.x as f32,
+            cy: model.target_center.y as f32,
+            eta: eta as f32,
+            _pad: 0.0,
+        }
+    }
+}
+
+/// `Agent` (storage element): V_i, h_i, h_i V_i, the Fiedler entry, ∇(h_i V_i), ∂λ2/∂x_i.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
+pub struct Agent {
+    pub v: f32,
+    pub h: f32,
+    pub hv: f32,
+    pub fiedler: f32,
+    pub grad_hv: [f32; 2],
+    pub grad_l2: [f32; 2],
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Sizes and field offsets as WGSL lays the structs out: u32/f32 are 4-aligned, vec2<f32>
+    /// is 8-aligned, a uniform struct's size is a multiple of 16, a storage array's stride is the
+    /// struct size rounded up to its alignment.
+    #[test]
+    fn host_structs_match_the_wgsl_layout() {
+        assert_eq!(size_of::<Globals>(), 32);
+        assert_eq!(size_of::<Params>(), 20 * 4);
+        assert_eq!(std::mem::offset_of!(Params, eta), 18 * 4);
+        assert_eq!(size_of::<Agent>(), 32);
+        assert_eq!(std::mem::offset_of!(Agent, grad_hv), 16);
+        assert_eq!(std::mem::offset_of!(Agent, grad_l2), 24);
+        assert_eq!(align_of::<Agent>(), 4);
+        // The WGSL Agent has alignment 8 (vec2) and size 32: the Rust stride 32 agrees.
+        assert_eq!(size_of::<Agent>() % 8, 0);
+    }
+
+    #[test]
+    fn wgsl_declares_the_same_fields() {
+        let common = include_str!("../../shaders/common.wgsl");
+        for f in [
+            "d_c", "r_weight", "sigma", "chi", "gamma1", "gamma4", "eps", "xi", "d0", "c", "s00",
+            "s11", "cx", "cy", "eta",
+        ] {
+            assert!(
+                common.contains(&format!("    {f}: f32,")),
+                "Params.{f} missing in common.wgsl"
+            );
+        }
+        assert!(common.contains(&format!("const MAX_N: u32 = {MAX_N}u;")));
+        let fields: Vec<&str> = common
+            .split("struct Params {")
+            .nth(1)
+            .unwrap()
+            .split('}')
+            .next()
+            .unwrap()
+            .lines()
+            .filter(|l| l.contains(':'))
+            .collect();
+        assert_eq!(
+            fields.len(),
+            size_of::<Params>() / 4,
+            "field count of Params"
+        );
+    }
+}

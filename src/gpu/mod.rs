@@ -1,0 +1,157 @@
+//! The GPU backend: a headless wgpu context, the WGSL kernels of `shaders/`, and the batch that
+//! runs them for B scenarios at once.
+//!
+//! Device setup is kept apart from the work: [`GpuContext::new`] finds an adapter and a device;
+//! [`batch::GpuBatch`] takes `&Device, &Queue` from it, so tests and benches bring their own.
+
+pub mod batch;
+pub mod kernels;
+pub mod layout;
+
+use crate::error::{Error, Result};
+
+/// How to get a software adapter where there is no GPU.
+pub const SOFTWARE_ADAPTER_HINT: &str =
+    "install Mesa's software Vulkan driver: apt-get install mesa-vulkan-drivers libvulkan1";
+
+/// One adapter as `distcbf adapters` lists it.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct AdapterSummary {
+    /// Position in the enumeration (what `--adapter INDEX` takes).
+    pub index: usize,
+    /// Backend, e.g. `Vulkan`.
+    pub backend: String,
+    /// Device type, e.g. `Cpu` (software), `DiscreteGpu`.
+    pub device_type: String,
+    /// Adapter name.
+    pub name: String,
+    /// Driver name and version.
+    pub driver: String,
+    /// Whether the adapter offers SHADER_F64.
+    pub f64: bool,
+}
+
+fn instance() -> wgpu::Instance {
+    let mut desc = wgpu::InstanceDescriptor::new_without_display_handle();
+    desc.backends =
+        wgpu::Backends::VULKAN | wgpu::Backends::GL | wgpu::Backends::METAL | wgpu::Backends::DX12;
+    wgpu::Instance::new(desc)
+}
+
+fn enumerate(instance: &wgpu::Instance) -> Vec<wgpu::Adapter> {
+    // Lavapipe prints a harmless warning when XDG_RUNTIME_DIR is unset.
+    if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
+        // SAFETY: set once, before any other thread of this process reads the environment.
+        unsafe { std::env::set_var("XDG_RUNTIME_DIR", std::env::temp_dir()) };
+    }
+    pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()))
+}
+
+fn summary(index: usize, a: &wgpu::Adapter) -> AdapterSummary {
+    let info = a.get_info();
+    AdapterSummary {
+        index,
+        backend: format!("{:?}", info.backend),
+        device_type: format!("{:?}", info.device_type),
+        name: info.name.clone(),
+        driver: format!("{} {}", info.driver, info.driver_info)
+            .trim()
+            .to_string(),
+        f64: a.features().contains(wgpu::Features::SHADER_F64),
+    }
+}
+
+/// Every adapter wgpu can see.
+pub fn list_adapters() -> Vec<AdapterSummary> {
+    let inst = instance();
+    enumerate(&inst)
+        .iter()
+        .enumerate()
+        .map(|(i, a)| summary(i, a))
+        .collect()
+}
+
+/// A device and queue on one adapter.
+pub struct GpuContext {
+    /// The device.
+    pub device: wgpu::Device,
+    /// Its queue.
+    pub queue: wgpu::Queue,
+    /// The adapter it runs on.
+    pub adapter: AdapterSummary,
+}
+
+impl GpuContext {
+    /// Opens a device on the adapter named by `selector` (an index of [`list_adapters`] or a
+    /// case-insensitive part of its name); without one, the first hardware adapter, else the first
+    /// software adapter (Vulkan before GL).
+    pub fn new(selector: Option<&str>) -> Result<GpuContext> {
+        let inst = instance();
+        let adapters = enumerate(&inst);
+        let chosen = match selector {
+            Some(sel) => {
+                let by_index = sel
+                    .parse::<usize>()
+                    .ok()
+                    .and_then(|i| adapters.get(i).map(|a| (i, a)));
+                let by_name = || {
+                    let s = sel.to_lowercase();
+                    adapters
+                        .iter()
+                        .enumerate()
+                        .find(|(_, a)| a.get_info().name.to_lowercase().contains(&s))
+                };
+                by_index.or_else(by_name).ok_or_else(|| Error::NoAdapter {
+                    why: format!("no adapter matches `{sel}` (see `distcbf adapters`)"),
+                })?
+            }
+            None => {
+                let rank = |a: &wgpu::Adapter| {
+                    let info = a.get_info();
+                    let hw = match info.device_type {
+                        wgpu::DeviceType::DiscreteGpu => 0,
+                        wgpu::DeviceType::IntegratedGpu => 1,
+                        wgpu::DeviceType::VirtualGpu | wgpu::DeviceType::Other => 2,
+                        wgpu::DeviceType::Cpu => 3,
+                    };
+                    let backend = if info.backend == wgpu::Backend::Gl {
+                        1
+                    } else {
+                        0
+                    };
+                    (hw, backend)
+                };
+                adapters
+                    .iter()
+                    .enumerate()
+                    .min_by_key(|(_, a)| rank(a))
+                    .ok_or_else(|| Error::NoAdapter {
+                        why: format!("no GPU or software adapter found; {SOFTWARE_ADAPTER_HINT}"),
+                    })?
+            }
+        };
+        let (index, adapter) = chosen;
+        // The kernels bind up to 8 storage buffers and may hold large batches.
+        let mut limits = wgpu::Limits::downlevel_defaults();
+        limits.max_storage_buffers_per_shader_stage = 8;
+        limits.max_storage_buffer_binding_size = adapter.limits().max_storage_buffer_binding_size;
+        limits.max_buffer_size = adapter.limits().max_buffer_size;
+        let desc = wgpu::DeviceDescriptor {
+            label: Some("distcbf"),
+            required_features: wgpu::Features::empty(),
+            required_limits: limits,
+            experimental_features: wgpu::ExperimentalFeatures::disabled(),
+            memory_hints: wgpu::MemoryHints::Performance,
+            trace: wgpu::Trace::Off,
+        };
+        let (device, queue) =
+            pollster::block_on(adapter.request_device(&desc)).map_err(|e| Error::NoAdapter {
+                why: format!("adapter {} refused a device: {e}", adapter.get_info().name),
+            })?;
+        Ok(GpuContext {
+            device,
+            queue,
+            adapter: summary(index, adapter),
+        })
+    }
+}
