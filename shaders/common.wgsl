@@ -4,6 +4,8 @@
 // per agent, the first M - 4 of them non-box. Index helpers below give the flat positions.
 
 const MAX_N: u32 = 16u;
+// Largest M = (N-1) + K + 6 (the fast step keeps every agent's duals in workgroup memory).
+const MAX_M: u32 = 64u;
 
 struct Globals {
     batch: u32,

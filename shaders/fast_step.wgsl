@@ -6,8 +6,10 @@
 //     zc_i += eta (-xi zc_i - sum_j h_ij (yc_i - yc_j))
 //     zl_i += eta (-xi zl_i - sum_j W_ij (yl_i - yl_j)),   W_ij = h_ij h_i h_j
 //   then the duals at the new primal: y_i = max(0, y_i + eta g_i(w_i; z, x)).
-// A storage barrier separates the phases; every invocation runs the same loop so the barriers
-// stay in uniform control flow, and invocations past N only wait.
+// The scenario's y, Z, zc, zl live in workgroup memory for the whole loop (each invocation keeps
+// its own w_i, rows and couplings in private memory); a workgroup barrier separates the phases.
+// Every invocation runs the same loop so the barriers stay in uniform control flow, and
+// invocations past N only wait. Results go back to storage after the last substep.
 //
 // Bindings (group 0):
 //   0 uniform               globals   Globals              (substeps per dispatch)
@@ -28,91 +30,100 @@
 @group(0) @binding(6) var<storage, read_write> fast_z: array<f32>;
 @group(0) @binding(7) var<storage, read_write> fast_y: array<f32>;
 
-fn w_coupling(b: u32, i: u32, j: u32) -> f32 {
-    let n = globals.n;
-    return pairs[(b * n + i) * n + j].x * agents[b * n + i].h * agents[b * n + j].h;
-}
-
-fn primal(b: u32, i: u32) {
-    let n = globals.n;
-    let m = globals.m;
-    let p = params[b];
-    let yi = (b * n + i) * m;
-    var force = vec2<f32>(0.0);
-    for (var r = 0u; r < m; r++) {
-        force += rows[yi + r].xy * fast_y[yi + r];
-    }
-    let w = fast_w[b * n + i];
-    fast_w[b * n + i] = w + p.eta * (-w - force);
-    let zb = b * (n * n + 2u * n);
-    let conn = n - 1u + globals.k;
-    let clf = conn + 1u;
-    var sc = 0.0;
-    var sl = 0.0;
-    for (var j = 0u; j < n; j++) {
-        if (j == i) {
-            continue;
-        }
-        let yj = (b * n + j) * m;
-        let h = pairs[(b * n + i) * n + j].x;
-        let dy = fast_y[yi + pair_row(i, j)] - fast_y[yj + pair_row(j, i)];
-        let zij = fast_z[zb + i * n + j];
-        fast_z[zb + i * n + j] = zij + p.eta * (-p.xi * zij - h * dy);
-        sc += h * (fast_y[yi + conn] - fast_y[yj + conn]);
-        sl += w_coupling(b, i, j) * (fast_y[yi + clf] - fast_y[yj + clf]);
-    }
-    let zc = fast_z[zb + n * n + i];
-    fast_z[zb + n * n + i] = zc + p.eta * (-p.xi * zc - sc);
-    let zl = fast_z[zb + n * n + n + i];
-    fast_z[zb + n * n + n + i] = zl + p.eta * (-p.xi * zl - sl);
-}
-
-fn dual(b: u32, i: u32) {
-    let n = globals.n;
-    let m = globals.m;
-    let p = params[b];
-    let yi = (b * n + i) * m;
-    let zb = b * (n * n + 2u * n);
-    let conn = n - 1u + globals.k;
-    let clf = conn + 1u;
-    var tc = 0.0;
-    var tl = 0.0;
-    for (var j = 0u; j < n; j++) {
-        if (j != i) {
-            tc += pairs[(b * n + i) * n + j].x * (fast_z[zb + n * n + i] - fast_z[zb + n * n + j]);
-            tl += w_coupling(b, i, j) * (fast_z[zb + n * n + n + i] - fast_z[zb + n * n + n + j]);
-        }
-    }
-    let w = fast_w[b * n + i];
-    for (var r = 0u; r < m; r++) {
-        var theta = 0.0;
-        if (r < n - 1u) {
-            let j = partner(i, r);
-            theta = pairs[(b * n + i) * n + j].x * (fast_z[zb + i * n + j] - fast_z[zb + j * n + i]);
-        } else if (r == conn) {
-            theta = tc;
-        } else if (r == clf) {
-            theta = tl;
-        }
-        let row = rows[yi + r];
-        let g = dot(row.xy, w) + row.z + theta;
-        fast_y[yi + r] = max(0.0, fast_y[yi + r] + p.eta * g);
-    }
-}
+var<workgroup> sh_y: array<f32, 1024>;  // MAX_N * MAX_M
+var<workgroup> sh_z: array<f32, 256>;   // MAX_N * MAX_N
+var<workgroup> sh_zc: array<f32, 16>;
+var<workgroup> sh_zl: array<f32, 16>;
 
 @compute @workgroup_size(16)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {
     let b = wid.x;
     let i = lid.x;
-    let live = i < globals.n;
+    let n = globals.n;
+    let m = globals.m;
+    let live = i < n;
+    let p = params[b];
+    let conn = n - 1u + globals.k;
+    let clf = conn + 1u;
+    let zb = b * (n * n + 2u * n);
+    let yi = (b * n + i) * m;
+    var psi: array<vec4<f32>, 64>;
+    var hrow: array<f32, 16>;
+    var wrow: array<f32, 16>;
+    var w = vec2<f32>(0.0);
+    if (live) {
+        for (var r = 0u; r < m; r++) {
+            psi[r] = rows[yi + r];
+            sh_y[i * MAX_M + r] = fast_y[yi + r];
+        }
+        for (var j = 0u; j < n; j++) {
+            let h = pairs[(b * n + i) * n + j].x;
+            hrow[j] = h;
+            wrow[j] = h * agents[b * n + i].h * agents[b * n + j].h;
+            sh_z[i * MAX_N + j] = fast_z[zb + i * n + j];
+        }
+        sh_zc[i] = fast_z[zb + n * n + i];
+        sh_zl[i] = fast_z[zb + n * n + n + i];
+        w = fast_w[b * n + i];
+    }
+    workgroupBarrier();
     for (var s = 0u; s < globals.substeps; s++) {
         if (live) {
-            primal(b, i);
+            // Primal, with the duals of the previous substep.
+            var force = vec2<f32>(0.0);
+            for (var r = 0u; r < m; r++) {
+                force += psi[r].xy * sh_y[i * MAX_M + r];
+            }
+            w = w + p.eta * (-w - force);
+            var sc = 0.0;
+            var sl = 0.0;
+            for (var j = 0u; j < n; j++) {
+                if (j == i) {
+                    continue;
+                }
+                let dy = sh_y[i * MAX_M + pair_row(i, j)] - sh_y[j * MAX_M + pair_row(j, i)];
+                let zij = sh_z[i * MAX_N + j];
+                sh_z[i * MAX_N + j] = zij + p.eta * (-p.xi * zij - hrow[j] * dy);
+                sc += hrow[j] * (sh_y[i * MAX_M + conn] - sh_y[j * MAX_M + conn]);
+                sl += wrow[j] * (sh_y[i * MAX_M + clf] - sh_y[j * MAX_M + clf]);
+            }
+            sh_zc[i] = sh_zc[i] + p.eta * (-p.xi * sh_zc[i] - sc);
+            sh_zl[i] = sh_zl[i] + p.eta * (-p.xi * sh_zl[i] - sl);
         }
-        storageBarrier();
+        workgroupBarrier();
         if (live) {
-            dual(b, i);
+            // Duals at the new primal.
+            var tc = 0.0;
+            var tl = 0.0;
+            for (var j = 0u; j < n; j++) {
+                tc += hrow[j] * (sh_zc[i] - sh_zc[j]);
+                tl += wrow[j] * (sh_zl[i] - sh_zl[j]);
+            }
+            for (var r = 0u; r < m; r++) {
+                var theta = 0.0;
+                if (r < n - 1u) {
+                    let j = partner(i, r);
+                    theta = hrow[j] * (sh_z[i * MAX_N + j] - sh_z[j * MAX_N + i]);
+                } else if (r == conn) {
+                    theta = tc;
+                } else if (r == clf) {
+                    theta = tl;
+                }
+                let g = dot(psi[r].xy, w) + psi[r].z + theta;
+                sh_y[i * MAX_M + r] = max(0.0, sh_y[i * MAX_M + r] + p.eta * g);
+            }
         }
-        storageBarrier();
+        workgroupBarrier();
+    }
+    if (live) {
+        for (var r = 0u; r < m; r++) {
+            fast_y[yi + r] = sh_y[i * MAX_M + r];
+        }
+        for (var j = 0u; j < n; j++) {
+            fast_z[zb + i * n + j] = sh_z[i * MAX_N + j];
+        }
+        fast_z[zb + n * n + i] = sh_zc[i];
+        fast_z[zb + n * n + n + i] = sh_zl[i];
+        fast_w[b * n + i] = w;
     }
 }

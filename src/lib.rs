@@ -12,6 +12,7 @@
 //! - [`sim`]: the closed loop.
 //! - [`metrics`], [`output`], [`inspect`]: what a run reports.
 
+pub mod batch;
 pub mod error;
 pub mod gpu;
 pub mod inspect;

@@ -11,11 +11,12 @@
 //! then one copy of the QP rows, w and the spectrum into a staging buffer, mapped and read.
 
 use super::kernels::{self, Kernel};
-use super::layout::{Agent, Globals, MAX_N, Params};
+use super::layout::{Agent, Globals, MAX_M, MAX_N, Params};
 use crate::error::{Error, Result};
 use crate::model::Model;
 use crate::model::rows::QpRow;
 use glam::DVec2;
+use std::time::{Duration, Instant};
 use wgpu::util::DeviceExt;
 
 /// What one slow step reads back.
@@ -159,6 +160,11 @@ impl GpuBatch {
             )));
         }
         let m = n - 1 + k + 6;
+        if m > MAX_M {
+            return Err(Error::BadBatch(format!(
+                "the GPU path supports up to {MAX_M} local rows per agent ((N−1) + K + 6), got {m}"
+            )));
+        }
         let params: Vec<Params> = models
             .iter()
             .zip(eta)
@@ -342,7 +348,16 @@ impl GpuBatch {
 
     /// One slow step at positions `x` (`b·N + i`): every kernel, one submission, one readback.
     pub fn step(&self, x: &[DVec2]) -> Result<StepData> {
+        Ok(self.step_timed(x)?.0)
+    }
+
+    /// [`GpuBatch::step`], also returning the time spent writing the positions and the time
+    /// from submission until the device finished (the rest of the wall time is the readback).
+    pub fn step_timed(&self, x: &[DVec2]) -> Result<(StepData, Duration, Duration)> {
+        let t0 = Instant::now();
         self.write_positions(x);
+        let upload = t0.elapsed();
+        let t1 = Instant::now();
         let mut enc = self.device.create_command_encoder(&Default::default());
         self.encode_kernels(&mut enc);
         let (qp_bytes, w_bytes, s_bytes) = self.step_sizes();
@@ -356,14 +371,19 @@ impl GpuBatch {
             s_bytes,
         );
         self.queue.submit([enc.finish()]);
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| gpu_error("device lost while waiting", e))?;
+        let gpu = t1.elapsed();
         let bytes = map_read(&self.device, &self.staging, qp_bytes + w_bytes + s_bytes)?;
         let (q, rest) = bytes.split_at(qp_bytes as usize);
         let (w, s) = rest.split_at(w_bytes as usize);
-        Ok(StepData {
+        let data = StepData {
             qp: bytemuck::pod_collect_to_vec(q),
             w: bytemuck::pod_collect_to_vec(w),
             spectrum: bytemuck::pod_collect_to_vec(s),
-        })
+        };
+        Ok((data, upload, gpu))
     }
 
     fn step_sizes(&self) -> (u64, u64, u64) {

@@ -8,6 +8,10 @@ use bytemuck::{Pod, Zeroable};
 /// fast-step workgroup are sized by it).
 pub const MAX_N: usize = 16;
 
+/// Largest number of local rows per agent, M = (N−1) + K + 6 (`MAX_M` in `common.wgsl`: the
+/// fast step keeps every agent's duals in workgroup memory).
+pub const MAX_M: usize = 64;
+
 /// `Globals` (uniform): batch shape and the substep count of one dispatch.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
@@ -128,6 +132,15 @@ mod tests {
             );
         }
         assert!(common.contains(&format!("const MAX_N: u32 = {MAX_N}u;")));
+        assert!(common.contains(&format!("const MAX_M: u32 = {MAX_M}u;")));
+        // The fast step's workgroup arrays are sized MAX_N·MAX_M and MAX_N².
+        let fast = include_str!("../../shaders/fast_step.wgsl");
+        assert!(fast.contains(&format!("array<f32, {}>;  // MAX_N * MAX_M", MAX_N * MAX_M)));
+        assert!(fast.contains(&format!(
+            "array<f32, {}>;   // MAX_N * MAX_N",
+            MAX_N * MAX_N
+        )));
+        assert!(fast.contains(&format!("array<vec4<f32>, {MAX_M}>")));
         let fields: Vec<&str> = common
             .split("struct Params {")
             .nth(1)

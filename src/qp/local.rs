@@ -41,15 +41,29 @@ impl LocalQp {
     pub fn solve(&mut self, rows: &LocalRows, z: &Mismatch) -> Result<LocalSolution> {
         let i = self.agent;
         let n = self.layout.n;
-        let set = &mut self.policy.rows;
-        for r in 0..self.layout.m_nonbox() {
-            let kind = self.layout.kind(i, r);
+        let layout = self.layout;
+        self.solve_normalised(|r| {
             // Pair rows' natural units are the CBF row without the factor h_ij.
-            let natural = match kind {
+            let natural = match layout.kind(i, r) {
                 RowKind::Pair(j) => rows.h[i * n + j],
                 _ => 1.0,
             };
-            match rows.qp_row(i, r, z) {
+            (rows.qp_row(i, r, z), natural)
+        })
+    }
+
+    /// Solves (19) from its non-box rows already normalised: `row(r)` gives row r and the factor
+    /// from the row's original units to its natural units (the units its relaxation slack is
+    /// measured in: the CBF row without h_ij for pairs, the original row otherwise).
+    pub fn solve_normalised(
+        &mut self,
+        row: impl Fn(usize) -> (QpRow, f64),
+    ) -> Result<LocalSolution> {
+        let i = self.agent;
+        let set = &mut self.policy.rows;
+        for r in 0..self.layout.m_nonbox() {
+            let (q, natural) = row(r);
+            match q {
                 QpRow::Active { dir, rhs, scale } => {
                     set.coef[r][0] = dir.x;
                     set.coef[r][1] = dir.y;

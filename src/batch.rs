@@ -1,0 +1,315 @@
+//! Batches of scenarios: B instances advanced in lockstep on the GPU, or run side by side on the
+//! CPU reference path, each returning its own [`RunResult`].
+//!
+//! How one slow step of the GPU batch works:
+//! 1. **Upload** the f64 positions as f32.
+//! 2. **GPU** (one submission): terms, rows, every fast substep, normalised QP rows; read back
+//!    the QP rows, w and the spectrum ([`GpuBatch::step`]).
+//! 3. **QPs**: all B·N local QPs with Clarabel, in parallel on every core.
+//! 4. **Plant step** in f64, and the metrics of every scenario, computed in f64 from positions
+//!    exactly as on the CPU path.
+
+use crate::error::{Error, Result};
+use crate::gpu::GpuContext;
+use crate::gpu::batch::{GpuBatch, StepData};
+use crate::metrics::{Recorder, step_time};
+use crate::model::fast::substep_plan;
+use crate::model::rows::RowLayout;
+use crate::model::terms::Terms;
+use crate::model::{Model, positions};
+use crate::qp::QpStatus;
+use crate::qp::central::CentralQp;
+use crate::qp::local::{LocalQp, LocalSolution};
+use crate::scenario::{ControllerKind, Scenario};
+use crate::sim::{RunOptions, RunResult, Simulation};
+use glam::DVec2;
+use rayon::prelude::*;
+use std::time::Instant;
+
+/// Where a batch runs.
+#[derive(Clone, Copy)]
+pub enum Backend<'a> {
+    /// The f64 CPU reference path, scenarios in parallel.
+    Cpu,
+    /// The GPU kernels on this context, scenarios in lockstep.
+    Gpu(&'a GpuContext),
+}
+
+/// Runs every scenario to its horizon and returns their results in order.
+pub fn run_batch(
+    backend: Backend<'_>,
+    scenarios: &[Scenario],
+    opts: &RunOptions,
+) -> Result<Vec<RunResult>> {
+    match backend {
+        Backend::Cpu => scenarios
+            .par_iter()
+            .map(|s| Simulation::new(s.clone(), opts.clone())?.run())
+            .collect(),
+        Backend::Gpu(ctx) => GpuRunner::new(ctx, scenarios, opts)?.run(),
+    }
+}
+
+/// Seconds spent in each phase of the GPU closed loop.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
+pub struct PhaseSeconds {
+    /// Writing positions to the device.
+    pub upload: f64,
+    /// GPU work: terms, rows, fast substeps and QP rows (one submission, waited for).
+    pub gpu: f64,
+    /// Mapping and copying the results back.
+    pub readback: f64,
+    /// The local QPs on the CPU.
+    pub qp: f64,
+    /// Plant step and metrics.
+    pub plant: f64,
+}
+
+/// B distributed-controller scenarios of one size advanced in lockstep on the GPU.
+pub struct GpuRunner {
+    scenarios: Vec<Scenario>,
+    models: Vec<Model>,
+    batch: GpuBatch,
+    opts: RunOptions,
+    n: usize,
+    x: Vec<DVec2>,
+    local: Vec<LocalQp>,
+    central: Vec<CentralQp>,
+    recorders: Vec<Recorder>,
+    invalid: Vec<Vec<String>>,
+    k: usize,
+    steps: usize,
+    dt: f64,
+    /// Time per phase so far.
+    pub seconds: PhaseSeconds,
+}
+
+impl GpuRunner {
+    /// Sets up the batch: every scenario distributed, with the same N, K, dt, horizon and fast
+    /// substep count; starts checked as on the CPU path.
+    pub fn new(ctx: &GpuContext, scenarios: &[Scenario], opts: &RunOptions) -> Result<GpuRunner> {
+        let first = scenarios
+            .first()
+            .ok_or_else(|| Error::BadBatch("the batch is empty".into()))?;
+        let plan = |s: &Scenario| substep_plan(s.sim.dt, s.params.tau, s.sim.eta);
+        for (b, s) in scenarios.iter().enumerate() {
+            if s.sim.controller != ControllerKind::Distributed {
+                return Err(Error::BadBatch(format!(
+                    "scenario {b} ({}) uses the centralized controller; the GPU path runs the distributed one",
+                    s.name
+                )));
+            }
+            if s.sim.dt != first.sim.dt
+                || s.sim.steps() != first.sim.steps()
+                || plan(s).0 != plan(first).0
+            {
+                return Err(Error::BadBatch(format!(
+                    "scenario {b} ({}) differs from scenario 0 in dt, horizon or fast substeps; a batch advances in lockstep",
+                    s.name
+                )));
+            }
+        }
+        if opts.record_every == 0 {
+            return Err(Error::BadOption {
+                option: "--record-every".into(),
+                why: "must be at least 1".into(),
+            });
+        }
+        let models: Vec<Model> = scenarios.iter().map(Model::new).collect();
+        let mut invalid = Vec::new();
+        let mut x = Vec::new();
+        for (s, m) in scenarios.iter().zip(&models) {
+            let p = positions(s);
+            let why = m.start_violations(&p);
+            if let Some(first) = why.first().filter(|_| !opts.allow_invalid_start) {
+                return Err(Error::InvalidStart {
+                    why: format!("scenario {}: {first}", s.name),
+                });
+            }
+            invalid.push(why);
+            x.extend(p);
+        }
+        let etas: Vec<f64> = scenarios.iter().map(|s| plan(s).1).collect();
+        let batch = GpuBatch::new(&ctx.device, &ctx.queue, &models, plan(first).0, &etas)?;
+        batch.reset_fast();
+        let n = models[0].n;
+        let layout = RowLayout {
+            n,
+            k: models[0].k(),
+        };
+        let local = scenarios
+            .iter()
+            .zip(&models)
+            .flat_map(|(s, m)| (0..n).map(move |i| LocalQp::new(layout, i, m.c, s.sim.rho())))
+            .collect();
+        let central = if opts.gap {
+            scenarios
+                .iter()
+                .zip(&models)
+                .map(|(s, m)| CentralQp::new(n, m.k(), m.c, s.sim.rho()))
+                .collect()
+        } else {
+            Vec::new()
+        };
+        let recorders = models
+            .iter()
+            .map(|m| Recorder::new(m, opts.record_every))
+            .collect();
+        Ok(GpuRunner {
+            scenarios: scenarios.to_vec(),
+            n,
+            x,
+            local,
+            central,
+            recorders,
+            invalid,
+            k: 0,
+            steps: first.sim.steps(),
+            dt: first.sim.dt,
+            batch,
+            models,
+            opts: opts.clone(),
+            seconds: PhaseSeconds::default(),
+        })
+    }
+
+    /// Positions of every scenario, `b·N + i`.
+    pub fn positions(&self) -> &[DVec2] {
+        &self.x
+    }
+
+    /// Current time.
+    pub fn time(&self) -> f64 {
+        step_time(self.k, self.dt)
+    }
+
+    fn check_divergence(&self, data: &StepData) -> Result<()> {
+        let bad = |v: f32| !v.is_finite() || v.abs() > 1e12;
+        for (idx, w) in data.w.iter().enumerate() {
+            let q = &data.qp[idx * self.batch.m_nonbox()..(idx + 1) * self.batch.m_nonbox()];
+            let worst = w
+                .iter()
+                .copied()
+                .chain(q.iter().flatten().copied())
+                .find(|v| bad(*v));
+            if let Some(value) = worst {
+                let variable = if w.iter().any(|v| bad(*v)) {
+                    "w"
+                } else {
+                    "z (through the QP rows)"
+                };
+                return Err(Error::FastDiverged {
+                    scenario: self.scenarios[idx / self.n].name.clone(),
+                    t: self.time(),
+                    agent: idx % self.n,
+                    variable: variable.into(),
+                    value: value as f64,
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// One slow step of every scenario.
+    pub fn step(&mut self) -> Result<()> {
+        let t0 = Instant::now();
+        let (data, upload, gpu) = self.batch.step_timed(&self.x)?;
+        self.seconds.upload += upload.as_secs_f64();
+        self.seconds.gpu += gpu.as_secs_f64();
+        self.seconds.readback += (t0.elapsed() - upload - gpu).as_secs_f64();
+        self.check_divergence(&data)?;
+
+        let t1 = Instant::now();
+        let (n, mnb) = (self.n, self.batch.m_nonbox());
+        let sols: Vec<Result<LocalSolution>> = self
+            .local
+            .par_iter_mut()
+            .enumerate()
+            .map(|(idx, qp)| {
+                qp.solve_normalised(|r| (data.qp_row(mnb, n, idx / n, idx % n, r), 1.0))
+            })
+            .collect();
+        self.seconds.qp += t1.elapsed().as_secs_f64();
+
+        let t2 = Instant::now();
+        let t = self.time();
+        let mut sols = sols.into_iter();
+        for b in 0..self.scenarios.len() {
+            let model = &self.models[b];
+            let mut u = Vec::with_capacity(n);
+            let mut tracking = 0.0f64;
+            for i in 0..n {
+                let sol = sols.next().expect("one solution per agent")?;
+                let rec = &mut self.recorders[b];
+                rec.observer.count(sol.status);
+                if self.opts.strict && sol.status != QpStatus::Solved {
+                    let rows = if sol.status == QpStatus::Failed {
+                        "solver failure".to_string()
+                    } else {
+                        sol.failing
+                            .iter()
+                            .map(|k| k.to_string())
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    };
+                    return Err(Error::Infeasible {
+                        scenario: self.scenarios[b].name.clone(),
+                        t,
+                        agent: format!("agent {i}"),
+                        rows,
+                    });
+                }
+                let w = data.w[b * n + i];
+                tracking = tracking.max(DVec2::new(w[0] as f64, w[1] as f64).distance(sol.u));
+                u.push(sol.u);
+            }
+            let xb = &mut self.x[b * n..(b + 1) * n];
+            let rec = &mut self.recorders[b];
+            rec.observer.tracking(tracking);
+            if let Some(central) = self.central.get_mut(b) {
+                let terms = Terms::evaluate(model, xb);
+                let star = central.solve(model, &terms, xb)?;
+                let gap = u
+                    .iter()
+                    .zip(&star.u)
+                    .map(|(a, c)| (*a - *c).abs().max_element())
+                    .fold(0.0, f64::max);
+                rec.observer.gap(gap);
+            }
+            rec.sample_positions(model, xb, self.k, t, Some(&u));
+            for (p, ui) in xb.iter_mut().zip(&u) {
+                *p += self.dt * *ui;
+            }
+        }
+        self.k += 1;
+        self.seconds.plant += t2.elapsed().as_secs_f64();
+        Ok(())
+    }
+
+    /// Advances `count` slow steps (or to the horizon).
+    pub fn advance(&mut self, count: usize) -> Result<()> {
+        for _ in 0..count.min(self.steps - self.k) {
+            self.step()?;
+        }
+        Ok(())
+    }
+
+    /// Runs to the horizon and returns every scenario's result.
+    pub fn run(mut self) -> Result<Vec<RunResult>> {
+        let start = Instant::now();
+        while self.k < self.steps {
+            self.step()?;
+        }
+        let wall = start.elapsed().as_secs_f64();
+        let t = self.time();
+        let n = self.n;
+        let mut out = Vec::with_capacity(self.scenarios.len());
+        for (b, (rec, invalid)) in self.recorders.into_iter().zip(self.invalid).enumerate() {
+            let mut rec = rec;
+            let xb = self.x[b * n..(b + 1) * n].to_vec();
+            rec.sample_positions(&self.models[b], &xb, self.k, t, None);
+            out.push(RunResult::new(rec, self.steps, self.dt, wall, invalid, xb));
+        }
+        Ok(out)
+    }
+}
