@@ -21,7 +21,7 @@ use crate::qp::QpStatus;
 use crate::qp::central::CentralQp;
 use crate::qp::local::{LocalQp, LocalSolution};
 use crate::scenario::{ControllerKind, Scenario};
-use crate::sim::{RunOptions, RunResult, Simulation};
+use crate::sim::{PhaseSeconds, RunOptions, RunResult, Simulation};
 use glam::DVec2;
 use rayon::prelude::*;
 use std::time::Instant;
@@ -50,21 +50,6 @@ pub fn run_batch(
     }
 }
 
-/// Seconds spent in each phase of the GPU closed loop.
-#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
-pub struct PhaseSeconds {
-    /// Writing positions to the device.
-    pub upload: f64,
-    /// GPU work: terms, rows, fast substeps and QP rows (one submission, waited for).
-    pub gpu: f64,
-    /// Mapping and copying the results back.
-    pub readback: f64,
-    /// The local QPs on the CPU.
-    pub qp: f64,
-    /// Plant step and metrics.
-    pub plant: f64,
-}
-
 /// B distributed-controller scenarios of one size advanced in lockstep on the GPU.
 pub struct GpuRunner {
     scenarios: Vec<Scenario>,
@@ -80,11 +65,18 @@ pub struct GpuRunner {
     k: usize,
     steps: usize,
     dt: f64,
+    adapter: String,
     /// Time per phase so far.
     pub seconds: PhaseSeconds,
 }
 
 impl GpuRunner {
+    /// Splits the GPU time into terms and fast phases, at the cost of a second submission and
+    /// wait per step (for benchmarks).
+    pub fn split_timing(&mut self, on: bool) {
+        self.batch.split_timing = on;
+    }
+
     /// Sets up the batch: every scenario distributed, with the same N, K, dt, horizon and fast
     /// substep count; starts checked as on the CPU path.
     pub fn new(ctx: &GpuContext, scenarios: &[Scenario], opts: &RunOptions) -> Result<GpuRunner> {
@@ -169,6 +161,7 @@ impl GpuRunner {
             batch,
             models,
             opts: opts.clone(),
+            adapter: ctx.adapter.name.clone(),
             seconds: PhaseSeconds::default(),
         })
     }
@@ -212,11 +205,11 @@ impl GpuRunner {
 
     /// One slow step of every scenario.
     pub fn step(&mut self) -> Result<()> {
-        let t0 = Instant::now();
-        let (data, upload, gpu) = self.batch.step_timed(&self.x)?;
-        self.seconds.upload += upload.as_secs_f64();
-        self.seconds.gpu += gpu.as_secs_f64();
-        self.seconds.readback += (t0.elapsed() - upload - gpu).as_secs_f64();
+        let (data, timing) = self.batch.step_timed(&self.x)?;
+        self.seconds.upload += timing.upload;
+        self.seconds.terms += timing.terms;
+        self.seconds.fast += timing.fast;
+        self.seconds.readback += timing.readback;
         self.check_divergence(&data)?;
 
         let t1 = Instant::now();
@@ -308,7 +301,10 @@ impl GpuRunner {
             let mut rec = rec;
             let xb = self.x[b * n..(b + 1) * n].to_vec();
             rec.sample_positions(&self.models[b], &xb, self.k, t, None);
-            out.push(RunResult::new(rec, self.steps, self.dt, wall, invalid, xb));
+            let mut r = RunResult::new(rec, self.steps, self.dt, wall, invalid, xb);
+            r.backend = "gpu";
+            r.adapter = Some(self.adapter.clone());
+            out.push(r);
         }
         Ok(out)
     }

@@ -74,6 +74,9 @@ pub enum Error {
     /// The scenarios of one GPU batch do not fit together or exceed the GPU path's limits.
     #[error("GPU batch: {0}")]
     BadBatch(String),
+    /// `distcbf check` found quantities past their tolerances.
+    #[error("GPU/CPU parity check failed for: {0}")]
+    CheckFailed(String),
     /// A QP could not be set up (dimensions or settings rejected by Clarabel).
     #[error("QP setup failed: {0}")]
     QpSetup(String),

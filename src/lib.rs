@@ -13,6 +13,8 @@
 //! - [`metrics`], [`output`], [`inspect`]: what a run reports.
 
 pub mod batch;
+pub mod bench;
+pub mod check;
 pub mod error;
 pub mod gpu;
 pub mod inspect;

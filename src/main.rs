@@ -1,6 +1,8 @@
 //! The `distcbf` command line.
 
-use clap::{Parser, Subcommand};
+use clap::{Parser, Subcommand, ValueEnum};
+use distcbf::batch::{Backend, run_batch};
+use distcbf::gpu::{GpuContext, list_adapters};
 use distcbf::inspect::{inspect, read_mismatch, read_state};
 use distcbf::model::rows::Mismatch;
 use distcbf::{ControllerKind, Error, RunOptions, Scenario, Simulation, output};
@@ -16,6 +18,17 @@ use std::process::ExitCode;
 struct Cli {
     #[command(subcommand)]
     command: Command,
+}
+
+/// Which path simulates.
+#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum BackendArg {
+    /// The GPU when an adapter is found (distributed controller), else the CPU path.
+    Auto,
+    /// The GPU kernels (distributed controller); fails without an adapter.
+    Gpu,
+    /// The f64 CPU reference path.
+    Cpu,
 }
 
 #[derive(Subcommand)]
@@ -46,6 +59,56 @@ enum Command {
         /// Run even from a start that breaks a safety constraint or has λ2 < chi.
         #[arg(long)]
         allow_invalid_start: bool,
+        /// Where to simulate.
+        #[arg(long, value_enum, default_value_t = BackendArg::Auto)]
+        backend: BackendArg,
+        /// GPU adapter, by index or part of its name (see `distcbf adapters`).
+        #[arg(long)]
+        adapter: Option<String>,
+    },
+    /// List every GPU adapter (index, backend, device type, name, driver, f64 support).
+    Adapters,
+    /// Compare every GPU kernel and a short closed loop with the CPU reference.
+    Check {
+        /// `paper` (built in) or a scenario TOML file.
+        #[arg(long, default_value = "paper")]
+        scenario: String,
+        /// Override a scenario field (repeatable).
+        #[arg(long = "set", value_name = "SECTION.KEY=VALUE")]
+        set: Vec<String>,
+        /// Random valid states to evaluate (special states are added).
+        #[arg(long, default_value_t = 32)]
+        states: usize,
+        /// Fast substeps, and plant steps of the closed loop, S.
+        #[arg(long, default_value_t = 100)]
+        steps: usize,
+        /// Seed of the random states.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// GPU adapter, by index or part of its name.
+        #[arg(long)]
+        adapter: Option<String>,
+    },
+    /// Throughput of the GPU and CPU paths for several batch sizes; writes DIR/bench.json.
+    Bench {
+        /// `paper` (built in) or a scenario TOML file.
+        #[arg(long, default_value = "paper")]
+        scenario: String,
+        /// Output directory.
+        #[arg(long, default_value = "out/bench")]
+        out: PathBuf,
+        /// Batch sizes, comma-separated.
+        #[arg(long, default_value = "1,64,1024", value_delimiter = ',')]
+        batch: Vec<usize>,
+        /// Slow steps timed per batch size.
+        #[arg(long, default_value_t = 20)]
+        steps: usize,
+        /// GPU adapter, by index or part of its name.
+        #[arg(long)]
+        adapter: Option<String>,
+        /// Only the CPU path.
+        #[arg(long)]
+        cpu_only: bool,
     },
     /// Evaluate one frozen state and print every term as JSON.
     Inspect {
@@ -78,6 +141,8 @@ fn run(cmd: Command) -> Result<(), Error> {
             gap,
             strict,
             allow_invalid_start,
+            backend,
+            adapter,
         } => {
             let mut s = Scenario::load(&scenario, &set)?;
             if let Some(c) = controller {
@@ -92,11 +157,17 @@ fn run(cmd: Command) -> Result<(), Error> {
             let dir = out.unwrap_or_else(|| {
                 PathBuf::from("out").join(format!("{}-{}", s.name, s.sim.controller.name()))
             });
+            let ctx = gpu_for(backend, adapter.as_deref(), s.sim.controller)?;
             let sim = Simulation::new(s.clone(), opts.clone())?;
             for w in sim_start_warnings(&sim) {
                 eprintln!("warning: {w}");
             }
-            let result = sim.run()?;
+            let result = match &ctx {
+                Some(ctx) => run_batch(Backend::Gpu(ctx), std::slice::from_ref(&s), &opts)?
+                    .pop()
+                    .expect("one result per scenario"),
+                None => sim.run()?,
+            };
             output::write_run(&dir, &s, &opts, &result)?;
             print_summary(&s, &result, &dir);
             Ok(())
@@ -120,6 +191,120 @@ fn run(cmd: Command) -> Result<(), Error> {
                 serde_json::to_string_pretty(&v).expect("json serializes")
             );
             Ok(())
+        }
+        Command::Adapters => {
+            let list = list_adapters();
+            if list.is_empty() {
+                println!("no adapters; {}", distcbf::gpu::SOFTWARE_ADAPTER_HINT);
+            }
+            println!(
+                "{:<6} {:<8} {:<14} {:<40} {:<36} f64",
+                "index", "backend", "type", "name", "driver"
+            );
+            for a in list {
+                println!(
+                    "{:<6} {:<8} {:<14} {:<40} {:<36} {}",
+                    a.index,
+                    a.backend,
+                    a.device_type,
+                    a.name,
+                    a.driver,
+                    if a.f64 { "yes" } else { "no" }
+                );
+            }
+            Ok(())
+        }
+        Command::Check {
+            scenario,
+            set,
+            states,
+            steps,
+            seed,
+            adapter,
+        } => {
+            let s = Scenario::load(&scenario, &set)?;
+            let ctx = GpuContext::new(adapter.as_deref())?;
+            let report = distcbf::check::check(&ctx, &s, states, steps, seed)?;
+            print!("{}", report.table());
+            if report.pass() {
+                println!("all quantities within tolerance");
+                Ok(())
+            } else {
+                Err(Error::CheckFailed(
+                    report
+                        .rows
+                        .iter()
+                        .filter(|r| !r.pass)
+                        .map(|r| r.quantity.clone())
+                        .collect::<Vec<_>>()
+                        .join(", "),
+                ))
+            }
+        }
+        Command::Bench {
+            scenario,
+            out,
+            batch,
+            steps,
+            adapter,
+            cpu_only,
+        } => {
+            let s = Scenario::load(&scenario, &[])?;
+            let ctx = if cpu_only {
+                None
+            } else {
+                Some(GpuContext::new(adapter.as_deref())?)
+            };
+            let results = distcbf::bench::bench(ctx.as_ref(), &s, &batch, steps)?;
+            print!("{}", distcbf::bench::table(&results));
+            std::fs::create_dir_all(&out).map_err(|e| Error::Write {
+                path: out.clone(),
+                why: e.to_string(),
+            })?;
+            let json = serde_json::to_string_pretty(&serde_json::json!({ "results": results }))
+                .expect("json serializes");
+            output::write_atomic(&out.join("bench.json"), (json + "\n").as_bytes())?;
+            println!("wrote {}", out.join("bench.json").display());
+            Ok(())
+        }
+    }
+}
+
+/// The GPU context a run uses: required with `gpu`, tried with `auto` (falling back to the CPU
+/// path with a note on stderr), none with `cpu` or the centralized controller under `auto`.
+fn gpu_for(
+    backend: BackendArg,
+    adapter: Option<&str>,
+    controller: ControllerKind,
+) -> Result<Option<GpuContext>, Error> {
+    match backend {
+        BackendArg::Cpu => Ok(None),
+        BackendArg::Gpu => {
+            if controller == ControllerKind::Centralized {
+                return Err(Error::BadOption {
+                    option: "--backend gpu".into(),
+                    why: "the GPU path runs the distributed controller; use --backend cpu for the centralized one".into(),
+                });
+            }
+            GpuContext::new(adapter).map(Some)
+        }
+        BackendArg::Auto => {
+            if controller == ControllerKind::Centralized {
+                return Ok(None);
+            }
+            match GpuContext::new(adapter) {
+                Ok(ctx) => {
+                    eprintln!(
+                        "note: running on {} ({})",
+                        ctx.adapter.name, ctx.adapter.backend
+                    );
+                    Ok(Some(ctx))
+                }
+                Err(e) => {
+                    eprintln!("note: {e}; running on the CPU path");
+                    Ok(None)
+                }
+            }
         }
     }
 }

@@ -56,7 +56,8 @@ pub fn metrics_json(
         crate::model::fast::substep_plan(scenario.sim.dt, scenario.params.tau, scenario.sim.eta);
     obj.insert("scenario".into(), json!(scenario.name));
     obj.insert("controller".into(), json!(scenario.sim.controller.name()));
-    obj.insert("backend".into(), json!("cpu"));
+    obj.insert("backend".into(), json!(result.backend));
+    obj.insert("adapter".into(), json!(result.adapter));
     obj.insert("params".into(), params);
     obj.insert("sim".into(), sim);
     obj.insert(

@@ -49,6 +49,30 @@ impl Default for RunOptions {
     }
 }
 
+/// Seconds spent in each phase of a closed loop (the phases a backend does not have stay 0).
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
+pub struct PhaseSeconds {
+    /// Writing positions to the device.
+    pub upload: f64,
+    /// Terms and rows at the frozen state.
+    pub terms: f64,
+    /// The fast substeps (on the GPU: the fast step and the QP rows).
+    pub fast: f64,
+    /// Mapping and copying results back from the device.
+    pub readback: f64,
+    /// The local (or centralized) QPs.
+    pub qp: f64,
+    /// Plant step and metrics.
+    pub plant: f64,
+}
+
+impl PhaseSeconds {
+    /// The sum of the phases.
+    pub fn total(&self) -> f64 {
+        self.upload + self.terms + self.fast + self.readback + self.qp + self.plant
+    }
+}
+
 /// Everything a run produced.
 #[derive(Debug, Clone)]
 pub struct RunResult {
@@ -64,6 +88,10 @@ pub struct RunResult {
     pub invalid_start: Vec<String>,
     /// Final positions.
     pub final_positions: Vec<DVec2>,
+    /// `cpu` or `gpu`.
+    pub backend: &'static str,
+    /// The GPU adapter, on the GPU path.
+    pub adapter: Option<String>,
 }
 
 impl RunResult {
@@ -83,6 +111,8 @@ impl RunResult {
             graph: recorder.graph,
             invalid_start,
             final_positions,
+            backend: "cpu",
+            adapter: None,
         }
     }
 }
@@ -112,6 +142,8 @@ pub struct Simulation {
     controller: Controller,
     recorder: Recorder,
     invalid_start: Vec<String>,
+    /// Time per phase so far.
+    pub seconds: PhaseSeconds,
 }
 
 impl Simulation {
@@ -164,6 +196,7 @@ impl Simulation {
             controller,
             recorder,
             invalid_start,
+            seconds: PhaseSeconds::default(),
         })
     }
 
@@ -208,14 +241,18 @@ impl Simulation {
 
     /// Advances one slow step (SPEC §5): terms → fast substeps → local QPs → plant step.
     pub fn step(&mut self) -> Result<()> {
+        let t0 = Instant::now();
         let terms = Terms::evaluate(&self.model, &self.x);
+        self.seconds.terms += t0.elapsed().as_secs_f64();
         let u = self.control(&terms)?;
+        let t1 = Instant::now();
         self.sample(&terms, Some(&u));
         let dt = self.scenario.sim.dt;
         for (x, ui) in self.x.iter_mut().zip(&u) {
             *x += dt * *ui;
         }
         self.k += 1;
+        self.seconds.plant += t1.elapsed().as_secs_f64();
         Ok(())
     }
 
@@ -231,8 +268,13 @@ impl Simulation {
                 eta,
                 central,
             } => {
+                let t0 = Instant::now();
                 let rows = LocalRows::build(&self.model, terms, &self.x);
+                let t1 = Instant::now();
                 fast.advance(&rows, xi, *eta, *substeps);
+                let t2 = Instant::now();
+                self.seconds.terms += (t1 - t0).as_secs_f64();
+                self.seconds.fast += (t2 - t1).as_secs_f64();
                 if let Some((agent, variable, value)) = fast.divergence() {
                     return Err(Error::FastDiverged {
                         scenario: self.scenario.name.clone(),
@@ -257,6 +299,7 @@ impl Simulation {
                     u.push(sol.u);
                 }
                 self.recorder.observer.tracking(tracking);
+                self.seconds.qp += t2.elapsed().as_secs_f64();
                 if let Some(central) = central {
                     let star = central.solve(&self.model, terms, &self.x)?;
                     let gap = u
@@ -277,7 +320,9 @@ impl Simulation {
                 Ok(u)
             }
             Controller::Centralized { central } => {
+                let t0 = Instant::now();
                 let sol = central.solve(&self.model, terms, &self.x)?;
+                self.seconds.qp += t0.elapsed().as_secs_f64();
                 self.recorder.observer.count(sol.status);
                 if strict && sol.status != QpStatus::Solved {
                     let rows = if sol.status == QpStatus::Failed {

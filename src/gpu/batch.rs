@@ -16,7 +16,7 @@ use crate::error::{Error, Result};
 use crate::model::Model;
 use crate::model::rows::QpRow;
 use glam::DVec2;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 use wgpu::util::DeviceExt;
 
 /// What one slow step reads back.
@@ -92,6 +92,21 @@ pub struct GpuBatch {
     staging: wgpu::Buffer,
     kernels: Vec<(Kernel, wgpu::BindGroup)>,
     substeps: usize,
+    /// Submit the terms kernels apart from the fast ones, to time them separately.
+    pub split_timing: bool,
+}
+
+/// Seconds of one GPU step by phase.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct StepTiming {
+    /// Writing the positions.
+    pub upload: f64,
+    /// weights, lambda2, rows (0 unless timing is split).
+    pub terms: f64,
+    /// fast_step and qp_rows (everything on the GPU unless timing is split).
+    pub fast: f64,
+    /// Mapping and copying back.
+    pub readback: f64,
 }
 
 fn gpu_error(what: &str, e: impl std::fmt::Display) -> Error {
@@ -291,6 +306,7 @@ impl GpuBatch {
             staging,
             kernels,
             substeps,
+            split_timing: false,
         })
     }
 
@@ -328,13 +344,13 @@ impl GpuBatch {
             .write_buffer(&self.pos, 0, bytemuck::cast_slice(&p));
     }
 
-    fn encode_kernels(&self, enc: &mut wgpu::CommandEncoder) {
+    fn encode_kernels(&self, enc: &mut wgpu::CommandEncoder, which: std::ops::Range<usize>) {
         let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
             label: Some("slow step"),
             timestamp_writes: None,
         });
         let per_agent = (self.b * self.n) as u32;
-        for (kernel, group) in &self.kernels {
+        for (kernel, group) in &self.kernels[which] {
             let groups = match kernel.spec.name {
                 "lambda2" => (self.b as u32).div_ceil(kernel.spec.workgroup_size),
                 "fast_step" => self.b as u32,
@@ -351,15 +367,45 @@ impl GpuBatch {
         Ok(self.step_timed(x)?.0)
     }
 
-    /// [`GpuBatch::step`], also returning the time spent writing the positions and the time
-    /// from submission until the device finished (the rest of the wall time is the readback).
-    pub fn step_timed(&self, x: &[DVec2]) -> Result<(StepData, Duration, Duration)> {
+    /// Advances only the fast substeps `reps` times at the current rows and waits (for the
+    /// fast-phase benchmark).
+    pub fn run_fast_only(&self, reps: usize) -> Result<()> {
+        let mut enc = self.device.create_command_encoder(&Default::default());
+        for _ in 0..reps {
+            self.encode_kernels(&mut enc, 3..4);
+        }
+        self.queue.submit([enc.finish()]);
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| gpu_error("device lost while waiting", e))?;
+        Ok(())
+    }
+
+    /// [`GpuBatch::step`] with the seconds spent in each phase. With `split_timing` the terms
+    /// kernels are submitted and waited for apart from the fast kernels, so their times separate;
+    /// otherwise all GPU time is counted as `fast`.
+    pub fn step_timed(&self, x: &[DVec2]) -> Result<(StepData, StepTiming)> {
+        let wait = || {
+            self.device
+                .poll(wgpu::PollType::wait_indefinitely())
+                .map_err(|e| gpu_error("device lost while waiting", e))
+        };
         let t0 = Instant::now();
         self.write_positions(x);
-        let upload = t0.elapsed();
         let t1 = Instant::now();
+        let mut terms = 0.0;
         let mut enc = self.device.create_command_encoder(&Default::default());
-        self.encode_kernels(&mut enc);
+        if self.split_timing {
+            self.encode_kernels(&mut enc, 0..3);
+            self.queue.submit([enc.finish()]);
+            wait()?;
+            terms = t1.elapsed().as_secs_f64();
+            enc = self.device.create_command_encoder(&Default::default());
+            self.encode_kernels(&mut enc, 3..5);
+        } else {
+            self.encode_kernels(&mut enc, 0..5);
+        }
+        let t2 = Instant::now();
         let (qp_bytes, w_bytes, s_bytes) = self.step_sizes();
         enc.copy_buffer_to_buffer(&self.qp, 0, &self.staging, 0, qp_bytes);
         enc.copy_buffer_to_buffer(&self.fast_w, 0, &self.staging, qp_bytes, w_bytes);
@@ -371,10 +417,8 @@ impl GpuBatch {
             s_bytes,
         );
         self.queue.submit([enc.finish()]);
-        self.device
-            .poll(wgpu::PollType::wait_indefinitely())
-            .map_err(|e| gpu_error("device lost while waiting", e))?;
-        let gpu = t1.elapsed();
+        wait()?;
+        let t3 = Instant::now();
         let bytes = map_read(&self.device, &self.staging, qp_bytes + w_bytes + s_bytes)?;
         let (q, rest) = bytes.split_at(qp_bytes as usize);
         let (w, s) = rest.split_at(w_bytes as usize);
@@ -383,7 +427,13 @@ impl GpuBatch {
             w: bytemuck::pod_collect_to_vec(w),
             spectrum: bytemuck::pod_collect_to_vec(s),
         };
-        Ok((data, upload, gpu))
+        let timing = StepTiming {
+            upload: (t1 - t0).as_secs_f64(),
+            terms,
+            fast: (t3 - t2).as_secs_f64(),
+            readback: t3.elapsed().as_secs_f64(),
+        };
+        Ok((data, timing))
     }
 
     fn step_sizes(&self) -> (u64, u64, u64) {

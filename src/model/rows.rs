@@ -148,6 +148,31 @@ pub enum QpRow {
     },
 }
 
+/// How far below the box a row's right-hand side must lie before its direction is treated as
+/// meaningless: past it, dir·u changes the row by less than 1e-6 of its violation.
+pub const HOPELESS_FACTOR: f64 = 1e6;
+
+/// Decides the rows that the box |u|∞ ≤ c settles on its own. The half-plane dir·u ≤ rhs
+/// contains the whole box when rhs ≥ c‖dir‖₁ (the row is redundant: exactly, whatever its
+/// direction); when rhs < −1e6·c‖dir‖₁ no control in the box comes within a millionth of meeting
+/// it, and its direction (often the rounding noise of a vanishing Ψ) is dropped. Both become
+/// `Constant` rows with their value at u = 0.
+pub fn decide(row: QpRow, c: f64) -> QpRow {
+    match row {
+        QpRow::Active { dir, rhs, scale } => {
+            let reach = c * (dir.x.abs() + dir.y.abs());
+            if rhs >= reach || rhs < -HOPELESS_FACTOR * reach {
+                QpRow::Constant {
+                    value: -rhs * scale,
+                }
+            } else {
+                row
+            }
+        }
+        constant => constant,
+    }
+}
+
 /// Normalises the row `psi·u + kappa ≤ 0`.
 pub fn normalise(psi: DVec2, kappa: f64) -> QpRow {
     let s = psi.length();

@@ -2,7 +2,7 @@
 
 use super::{PolicySolver, QpStatus, RowSet, RowState};
 use crate::error::Result;
-use crate::model::rows::{LocalRows, Mismatch, QpRow, RowKind, RowLayout};
+use crate::model::rows::{LocalRows, Mismatch, QpRow, RowKind, RowLayout, decide};
 use glam::DVec2;
 
 /// The solution of one local QP.
@@ -61,9 +61,10 @@ impl LocalQp {
     ) -> Result<LocalSolution> {
         let i = self.agent;
         let set = &mut self.policy.rows;
+        let c = set.bound;
         for r in 0..self.layout.m_nonbox() {
             let (q, natural) = row(r);
-            match q {
+            match decide(q, c) {
                 QpRow::Active { dir, rhs, scale } => {
                     set.coef[r][0] = dir.x;
                     set.coef[r][1] = dir.y;

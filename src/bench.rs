@@ -1,0 +1,248 @@
+//! `distcbf bench`: throughput of the fast phase alone and of the whole closed loop, GPU path vs
+//! CPU path, for several batch sizes of perturbed copies of one scenario.
+//!
+//! The CPU path runs the scenarios in parallel on every core; its per-phase seconds are summed
+//! over the worker threads and scaled to the wall time (so they add up to it). The GPU path
+//! submits its terms kernels apart from the fast kernels here (one extra wait per step) so the
+//! two phases can be timed apart.
+
+use crate::batch::GpuRunner;
+use crate::error::{Error, Result};
+use crate::gpu::GpuContext;
+use crate::gpu::batch::GpuBatch;
+use crate::model::fast::{FastState, substep_plan};
+use crate::model::rows::LocalRows;
+use crate::model::terms::Terms;
+use crate::model::{Model, positions};
+use crate::scenario::Scenario;
+use crate::sim::{PhaseSeconds, RunOptions, Simulation};
+use glam::DVec2;
+use rand::{RngExt, SeedableRng};
+use rayon::prelude::*;
+use serde::Serialize;
+use std::time::Instant;
+
+/// The phase seconds as `bench.json` reports them.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct Phases {
+    /// Terms and rows.
+    pub terms: f64,
+    /// Fast substeps.
+    pub fast: f64,
+    /// Device readback.
+    pub readback: f64,
+    /// Local QPs.
+    pub qp: f64,
+    /// Device upload.
+    pub upload: f64,
+}
+
+/// One line of `bench.json`.
+#[derive(Debug, Clone, Serialize)]
+pub struct BenchResult {
+    /// `gpu` or `cpu`.
+    pub backend: &'static str,
+    /// Adapter name (GPU) or `cpu (T threads)`.
+    pub adapter: String,
+    /// Batch size.
+    #[serde(rename = "B")]
+    pub b: usize,
+    /// Agents per scenario.
+    #[serde(rename = "N")]
+    pub n: usize,
+    /// Slow steps timed.
+    pub steps: usize,
+    /// Wall time of the closed loop.
+    pub wall_seconds: f64,
+    /// B·steps / wall_seconds.
+    pub scenario_steps_per_s: f64,
+    /// Scenario-steps per second of the fast phase alone (all substeps of a slow step).
+    pub fast_scenario_steps_per_s: f64,
+    /// Seconds per phase.
+    pub seconds: Phases,
+}
+
+/// `b` copies of `s` with every agent moved uniformly within a disc of radius 0.01 (seeded;
+/// a draw that breaks the start conditions is redrawn), horizon `steps`·dt.
+pub fn perturbed_copies(s: &Scenario, b: usize, steps: usize, seed: u64) -> Result<Vec<Scenario>> {
+    let model = Model::new(s);
+    let mut out = Vec::with_capacity(b);
+    for idx in 0..b {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(
+            seed ^ (idx as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15),
+        );
+        let base = positions(s);
+        let mut found = None;
+        for _ in 0..1000 {
+            let x: Vec<DVec2> = base
+                .iter()
+                .map(|p| {
+                    let r = 0.01 * rng.random_range(0.0f64..1.0).sqrt();
+                    *p + r * DVec2::from_angle(rng.random_range(0.0..std::f64::consts::TAU))
+                })
+                .collect();
+            if model.start_violations(&x).is_empty() {
+                found = Some(x);
+                break;
+            }
+        }
+        let x = found.ok_or_else(|| Error::BadBatch("no valid perturbed start found".into()))?;
+        let mut c = s.clone();
+        c.name = format!("{}#{idx}", s.name);
+        c.sim.horizon = steps as f64 * s.sim.dt;
+        for (a, p) in c.agents.iter_mut().zip(&x) {
+            a.position = [p.x, p.y];
+        }
+        out.push(c);
+    }
+    Ok(out)
+}
+
+fn cpu_result(scenarios: &[Scenario], steps: usize) -> Result<BenchResult> {
+    let b = scenarios.len();
+    let opts = RunOptions::default();
+    let mut sims = scenarios
+        .iter()
+        .map(|s| Simulation::new(s.clone(), opts.clone()))
+        .collect::<Result<Vec<_>>>()?;
+    let start = Instant::now();
+    sims.par_iter_mut()
+        .try_for_each(|sim| (0..steps).try_for_each(|_| sim.step()))?;
+    let wall = start.elapsed().as_secs_f64();
+    let mut sum = PhaseSeconds::default();
+    for s in &sims {
+        sum.terms += s.seconds.terms;
+        sum.fast += s.seconds.fast;
+        sum.qp += s.seconds.qp;
+        sum.plant += s.seconds.plant;
+    }
+    let scale = wall / sum.total().max(1e-12);
+
+    // The fast phase alone: every scenario's substeps at its start rows, in parallel.
+    let s0 = &scenarios[0];
+    let model = Model::new(s0);
+    let (substeps, eta) = substep_plan(s0.sim.dt, s0.params.tau, s0.sim.eta);
+    let rows: Vec<LocalRows> = scenarios
+        .iter()
+        .map(|s| {
+            let x = positions(s);
+            LocalRows::build(&model, &Terms::evaluate(&model, &x), &x)
+        })
+        .collect();
+    let start = Instant::now();
+    rows.par_iter().for_each(|r| {
+        let mut f = FastState::zeros(r.layout);
+        for _ in 0..steps {
+            f.advance(r, model.xi, eta, substeps);
+        }
+        std::hint::black_box(&f);
+    });
+    let fast_wall = start.elapsed().as_secs_f64();
+    Ok(BenchResult {
+        backend: "cpu",
+        adapter: format!("cpu ({} threads)", rayon::current_num_threads()),
+        b,
+        n: model.n,
+        steps,
+        wall_seconds: wall,
+        scenario_steps_per_s: (b * steps) as f64 / wall,
+        fast_scenario_steps_per_s: (b * steps) as f64 / fast_wall,
+        seconds: Phases {
+            terms: sum.terms * scale,
+            fast: sum.fast * scale,
+            readback: 0.0,
+            qp: sum.qp * scale,
+            upload: 0.0,
+        },
+    })
+}
+
+fn gpu_result(ctx: &GpuContext, scenarios: &[Scenario], steps: usize) -> Result<BenchResult> {
+    let b = scenarios.len();
+    let mut runner = GpuRunner::new(ctx, scenarios, &RunOptions::default())?;
+    runner.split_timing(true);
+    let start = Instant::now();
+    runner.advance(steps)?;
+    let wall = start.elapsed().as_secs_f64();
+    let s = runner.seconds;
+
+    let s0 = &scenarios[0];
+    let (substeps, eta) = substep_plan(s0.sim.dt, s0.params.tau, s0.sim.eta);
+    let models: Vec<Model> = scenarios.iter().map(Model::new).collect();
+    let batch = GpuBatch::new(&ctx.device, &ctx.queue, &models, substeps, &vec![eta; b])?;
+    let x: Vec<DVec2> = scenarios.iter().flat_map(positions).collect();
+    batch.step(&x)?;
+    let start = Instant::now();
+    batch.run_fast_only(steps)?;
+    let fast_wall = start.elapsed().as_secs_f64();
+    Ok(BenchResult {
+        backend: "gpu",
+        adapter: ctx.adapter.name.clone(),
+        b,
+        n: models[0].n,
+        steps,
+        wall_seconds: wall,
+        scenario_steps_per_s: (b * steps) as f64 / wall,
+        fast_scenario_steps_per_s: (b * steps) as f64 / fast_wall,
+        seconds: Phases {
+            terms: s.terms,
+            fast: s.fast,
+            readback: s.readback,
+            qp: s.qp,
+            upload: s.upload,
+        },
+    })
+}
+
+/// Benchmarks every batch size on the CPU path and, with a context, the GPU path.
+pub fn bench(
+    ctx: Option<&GpuContext>,
+    scenario: &Scenario,
+    batches: &[usize],
+    steps: usize,
+) -> Result<Vec<BenchResult>> {
+    let mut out = Vec::new();
+    for &b in batches {
+        let scenarios = perturbed_copies(scenario, b, steps, 7)?;
+        if let Some(ctx) = ctx {
+            out.push(gpu_result(ctx, &scenarios, steps)?);
+        }
+        out.push(cpu_result(&scenarios, steps)?);
+    }
+    Ok(out)
+}
+
+/// The results as a table.
+pub fn table(results: &[BenchResult]) -> String {
+    let mut s = format!(
+        "{:<8} {:>6} {:>6} {:>9} {:>14} {:>14} {:>8} {:>8} {:>8} {:>8} {:>8}\n",
+        "backend",
+        "B",
+        "steps",
+        "wall s",
+        "scen-steps/s",
+        "fast scen-st/s",
+        "terms",
+        "fast",
+        "readback",
+        "qp",
+        "upload"
+    );
+    for r in results {
+        s += &format!(
+            "{:<8} {:>6} {:>6} {:>9.3} {:>14.1} {:>14.1} {:>8.3} {:>8.3} {:>8.3} {:>8.3} {:>8.3}\n",
+            r.backend,
+            r.b,
+            r.steps,
+            r.wall_seconds,
+            r.scenario_steps_per_s,
+            r.fast_scenario_steps_per_s,
+            r.seconds.terms,
+            r.seconds.fast,
+            r.seconds.readback,
+            r.seconds.qp,
+            r.seconds.upload
+        );
+    }
+    s
+}

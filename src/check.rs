@@ -1,0 +1,485 @@
+//! `distcbf check`: every GPU kernel against the f64 CPU reference on the same states, and a short
+//! closed loop on both, as a table of errors against documented tolerances.
+//!
+//! Tolerances (|gpu − cpu| ≤ abs + rel·|cpu| for every element; f32 has ε = 1.2e-7):
+//! - h_ij: abs 1e-6, rel 1e-4. exp(−1/(d_c − d)) amplifies the f32 error of d by
+//!   1/(d_c − d)², so near d_c the relative error grows while h itself vanishes (and flushes to 0
+//!   below 1e-38); an absolute error of 1e-6 in h changes a row by at most 1e-5.
+//! - a_ij, ∂a_ij/∂x_i: abs 1e-6 / 1e-5, rel 1e-4 (a handful of operations on O(1) values).
+//! - λ2: abs 1e-5 (Jacobi in f32 is accurate to ~ε·λ_max·N ≈ 1e-6 here).
+//! - ∂λ2/∂x_i: abs 1e-4, rel 1e-3: the Fiedler vector carries an error ~ε·λ_max/gap; states
+//!   whose λ2 is nearly repeated (no unique gradient) are left out.
+//! - V, hV, ∇hV: abs 1e-5, rel 1e-5.
+//! - Ψ, φ: abs 1e-4, rel 1e-4 (they carry the errors of the terms above, times factors ≤ 10).
+//! - fast variables after S substeps: abs 1e-3, rel 1e-3: the iteration contracts, so the f32
+//!   rounding of each substep (≈ ε·|state|) stays bounded instead of adding up over S substeps.
+//! - normalised QP rows: abs 1e-4, rel 1e-3. Normalising divides by ‖Ψ‖, which is small
+//!   where a row's gradient vanishes (the connectivity row across a weak cut, where
+//!   a_ij ∝ (R² − d²)² and the f32 positions put a relative error of about 4·d·δx/(R² − d²)
+//!   ≈ 3e-4 on R² − d² at d = R − 0.005); those rows are far outside the box, where only their
+//!   relaxation sees them. Local controls: abs 1e-4 (a QP's solution is Lipschitz in its data
+//!   with constants O(1) here).
+//! - positions after S plant steps: abs 1e-5 (each step moves agents by dt·|u| ≤ 0.07, and the
+//!   control error above enters once per step, damped by the barrier dynamics).
+
+use crate::batch::GpuRunner;
+use crate::error::{Error, Result};
+use crate::gpu::GpuContext;
+use crate::gpu::batch::GpuBatch;
+use crate::model::fast::{FastState, substep_plan};
+use crate::model::rows::{LocalRows, QpRow, RowKind, decide};
+use crate::model::terms::Terms;
+use crate::model::{Model, positions};
+use crate::qp::local::LocalQp;
+use crate::scenario::Scenario;
+use crate::sim::{RunOptions, Simulation};
+use glam::DVec2;
+use rand::SeedableRng;
+use serde::Serialize;
+
+/// One row of the check table.
+#[derive(Debug, Clone, Serialize)]
+pub struct CheckRow {
+    /// What was compared.
+    pub quantity: String,
+    /// Elements compared.
+    pub count: usize,
+    /// Largest |gpu − cpu|.
+    pub max_abs: f64,
+    /// Largest |gpu − cpu| / |cpu| over elements with |cpu| > 1e-12.
+    pub max_rel: f64,
+    /// Absolute tolerance.
+    pub tol_abs: f64,
+    /// Relative tolerance.
+    pub tol_rel: f64,
+    /// Where the worst violation (or the largest error) is.
+    pub worst: String,
+    /// Whether every element is within abs + rel·|cpu|.
+    pub pass: bool,
+}
+
+#[derive(Default)]
+struct Table {
+    rows: Vec<CheckRow>,
+}
+
+impl Table {
+    fn compare(
+        &mut self,
+        quantity: &str,
+        tol_abs: f64,
+        tol_rel: f64,
+        items: impl IntoIterator<Item = (f64, f64, String)>,
+    ) {
+        let mut row = CheckRow {
+            quantity: quantity.into(),
+            count: 0,
+            max_abs: 0.0,
+            max_rel: 0.0,
+            tol_abs,
+            tol_rel,
+            worst: String::new(),
+            pass: true,
+        };
+        let mut worst_excess = f64::NEG_INFINITY;
+        for (got, want, place) in items {
+            row.count += 1;
+            let err = (got - want).abs();
+            let err = if err.is_nan() { f64::INFINITY } else { err };
+            row.max_abs = row.max_abs.max(err);
+            if want.abs() > 1e-12 {
+                row.max_rel = row.max_rel.max(err / want.abs());
+            }
+            let excess = err - (tol_abs + tol_rel * want.abs());
+            if excess > worst_excess {
+                worst_excess = excess;
+                row.worst = format!("{place}: gpu {got:.6e}, cpu {want:.6e}");
+            }
+            if excess > 0.0 {
+                row.pass = false;
+            }
+        }
+        self.rows.push(row);
+    }
+}
+
+/// Deterministic states that stress the kernels: a pair just inside d_c (h ≈ 2e-22) and one
+/// where f32 flushes h to 0, a pair just above d0, an agent touching an obstacle, and a graph
+/// with a weak cut (two groups joined by one link at the edge of the weight range).
+pub fn special_states(model: &Model, base: &[DVec2]) -> Vec<(String, Vec<DVec2>)> {
+    let n = base.len();
+    let mut out = Vec::new();
+    let along = |x: &mut Vec<DVec2>, d: f64| {
+        let dir = (x[1] - x[0]).try_normalize().unwrap_or(DVec2::X);
+        x[1] = x[0] + d * dir;
+    };
+    for (name, d) in [
+        ("pair near d_c", model.d_c - 0.02),
+        ("pair where f32 h flushes to 0", model.d_c - 0.005),
+        ("pair near d0", model.d0 + 1e-4),
+    ] {
+        let mut x = base.to_vec();
+        along(&mut x, d);
+        out.push((name.to_string(), x));
+    }
+    if let Some(o) = model.obstacles.first() {
+        let mut x = base.to_vec();
+        let dir = (x[0] - o.center).try_normalize().unwrap_or(DVec2::X);
+        x[0] = o.center + (o.radius + 1e-5) * dir;
+        out.push(("agent touching obstacle 0".to_string(), x));
+    }
+    let half = n / 2;
+    let spacing = 0.35_f64.min(model.r_weight * 0.9);
+    let x: Vec<DVec2> = (0..n)
+        .map(|i| {
+            let s = if i < half {
+                i as f64 * spacing
+            } else {
+                (half as f64 - 1.0) * spacing
+                    + (model.r_weight - 0.005)
+                    + (i - half) as f64 * spacing
+            };
+            base[0] + DVec2::new(s, 0.0)
+        })
+        .collect();
+    out.push(("weak cut".to_string(), x));
+    out
+}
+
+/// A check's result.
+#[derive(Debug, Clone, Serialize)]
+pub struct CheckReport {
+    /// The adapter used.
+    pub adapter: String,
+    /// States evaluated (random and special).
+    pub states: usize,
+    /// Fast substeps and plant steps S.
+    pub steps: usize,
+    /// One row per quantity.
+    pub rows: Vec<CheckRow>,
+}
+
+impl CheckReport {
+    /// Whether every quantity is within tolerance.
+    pub fn pass(&self) -> bool {
+        self.rows.iter().all(|r| r.pass)
+    }
+
+    /// The table as text.
+    pub fn table(&self) -> String {
+        let mut s = format!(
+            "GPU vs CPU on {} ({} states, S = {})\n{:<28} {:>7} {:>11} {:>11} {:>9} {:>9}  {}\n",
+            self.adapter,
+            self.states,
+            self.steps,
+            "quantity",
+            "count",
+            "max abs",
+            "max rel",
+            "tol abs",
+            "tol rel",
+            "ok"
+        );
+        for r in &self.rows {
+            s += &format!(
+                "{:<28} {:>7} {:>11.3e} {:>11.3e} {:>9.0e} {:>9.0e}  {}\n",
+                r.quantity,
+                r.count,
+                r.max_abs,
+                r.max_rel,
+                r.tol_abs,
+                r.tol_rel,
+                if r.pass {
+                    "yes".to_string()
+                } else {
+                    format!("NO ({})", r.worst)
+                }
+            );
+        }
+        s
+    }
+}
+
+/// Compares every kernel with the CPU reference on `n_states` random valid states (seeded by
+/// `seed`) plus [`special_states`], with S = `steps` fast substeps from zero, and a closed loop of
+/// S plant steps from the scenario's start.
+pub fn check(
+    ctx: &GpuContext,
+    scenario: &Scenario,
+    n_states: usize,
+    steps: usize,
+    seed: u64,
+) -> Result<CheckReport> {
+    let model = Model::new(scenario);
+    let n = model.n;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut states: Vec<(String, Vec<DVec2>)> = Vec::new();
+    for s in 0..n_states {
+        let x =
+            crate::sample::random_valid_state(&mut rng, &model, n, 10_000).ok_or_else(|| {
+                Error::BadBatch("no valid random state found for this scenario".into())
+            })?;
+        states.push((format!("random state {s}"), x));
+    }
+    let base = states
+        .first()
+        .map(|s| s.1.clone())
+        .unwrap_or_else(|| positions(scenario));
+    states.extend(special_states(&model, &base));
+    let b = states.len();
+    let (_, eta) = substep_plan(scenario.sim.dt, scenario.params.tau, scenario.sim.eta);
+    let models = vec![model.clone(); b];
+    let batch = GpuBatch::new(&ctx.device, &ctx.queue, &models, steps, &vec![eta; b])?;
+    batch.reset_fast();
+    let x_all: Vec<DVec2> = states.iter().flat_map(|s| s.1.iter().copied()).collect();
+    let gpu = batch.evaluate(&x_all, steps)?;
+    let m = batch.m;
+    let mnb = batch.m_nonbox();
+    let rho = scenario.sim.rho();
+
+    let mut t = Table::default();
+    let cpu: Vec<(Terms, LocalRows, FastState)> = states
+        .iter()
+        .map(|(_, x)| {
+            let terms = Terms::evaluate(&model, x);
+            let rows = LocalRows::build(&model, &terms, x);
+            let mut fast = FastState::zeros(rows.layout);
+            fast.advance(&rows, model.xi, eta, steps);
+            (terms, rows, fast)
+        })
+        .collect();
+    let name = |s: usize| &states[s].0;
+    let pairs = |f: &dyn Fn(&Terms, usize) -> f64, g: &dyn Fn(&[f32; 4]) -> f64| {
+        let mut v = Vec::new();
+        for (s, (terms, _, _)) in cpu.iter().enumerate() {
+            for i in 0..n {
+                for j in (0..n).filter(|&j| j != i) {
+                    v.push((
+                        g(&gpu.pairs[(s * n + i) * n + j]),
+                        f(terms, i * n + j),
+                        format!("{}, pair ({i},{j})", name(s)),
+                    ));
+                }
+            }
+        }
+        v
+    };
+    t.compare(
+        "h_ij",
+        1e-6,
+        1e-4,
+        pairs(&|tm, ij| tm.h[ij], &|p| p[0] as f64),
+    );
+    t.compare(
+        "a_ij",
+        1e-6,
+        1e-4,
+        pairs(&|tm, ij| tm.a[ij], &|p| p[1] as f64),
+    );
+    t.compare("da_ij/dx_i", 1e-5, 1e-4, {
+        let mut v = pairs(&|tm, ij| tm.grad_a[ij].x, &|p| p[2] as f64);
+        v.extend(pairs(&|tm, ij| tm.grad_a[ij].y, &|p| p[3] as f64));
+        v
+    });
+    t.compare(
+        "lambda2",
+        1e-5,
+        0.0,
+        cpu.iter().enumerate().map(|(s, (tm, _, _))| {
+            (
+                gpu.step.spectrum[s][0] as f64,
+                tm.lambda2(),
+                name(s).clone(),
+            )
+        }),
+    );
+    let agents = |f: &dyn Fn(&Terms, usize) -> f64,
+                  g: &dyn Fn(&crate::gpu::layout::Agent) -> f64,
+                  skip_repeated: bool| {
+        let mut v = Vec::new();
+        for (s, (terms, _, _)) in cpu.iter().enumerate() {
+            if skip_repeated && terms.spectrum.repeated {
+                continue;
+            }
+            for i in 0..n {
+                v.push((
+                    g(&gpu.agents[s * n + i]),
+                    f(terms, i),
+                    format!("{}, agent {i}", name(s)),
+                ));
+            }
+        }
+        v
+    };
+    t.compare("dlambda2/dx_i", 1e-4, 1e-3, {
+        let mut v = agents(
+            &|tm, i| tm.grad_lambda2[i].x,
+            &|a| a.grad_l2[0] as f64,
+            true,
+        );
+        v.extend(agents(
+            &|tm, i| tm.grad_lambda2[i].y,
+            &|a| a.grad_l2[1] as f64,
+            true,
+        ));
+        v
+    });
+    t.compare(
+        "V",
+        1e-5,
+        1e-5,
+        agents(&|tm, i| tm.v[i], &|a| a.v as f64, false),
+    );
+    t.compare(
+        "hV",
+        1e-5,
+        1e-5,
+        agents(&|tm, i| tm.hv[i], &|a| a.hv as f64, false),
+    );
+    t.compare("grad hV", 1e-5, 1e-5, {
+        let mut v = agents(&|tm, i| tm.grad_hv[i].x, &|a| a.grad_hv[0] as f64, false);
+        v.extend(agents(
+            &|tm, i| tm.grad_hv[i].y,
+            &|a| a.grad_hv[1] as f64,
+            false,
+        ));
+        v
+    });
+    let mut psi = Vec::new();
+    let mut phi = Vec::new();
+    for (s, (_, rows, _)) in cpu.iter().enumerate() {
+        for i in 0..n {
+            for r in 0..m {
+                let g = gpu.rows[(s * n + i) * m + r];
+                let c = rows.psi[i * m + r];
+                let place = format!("{}, agent {i}, row {}", name(s), rows.layout.kind(i, r));
+                psi.push((g[0] as f64, c.x, place.clone()));
+                psi.push((g[1] as f64, c.y, place.clone()));
+                phi.push((g[2] as f64, rows.phi[i * m + r], place));
+            }
+        }
+    }
+    t.compare("rows Psi", 1e-4, 1e-4, psi);
+    t.compare("rows phi", 1e-4, 1e-4, phi);
+    let zlen = n * n + 2 * n;
+    let mut fw = Vec::new();
+    let mut fz = Vec::new();
+    let mut fy = Vec::new();
+    for (s, (_, _, fast)) in cpu.iter().enumerate() {
+        for i in 0..n {
+            fw.push((
+                gpu.w[s * n + i][0] as f64,
+                fast.w[i].x,
+                format!("{}, w_{i}.x", name(s)),
+            ));
+            fw.push((
+                gpu.w[s * n + i][1] as f64,
+                fast.w[i].y,
+                format!("{}, w_{i}.y", name(s)),
+            ));
+            for r in 0..m {
+                fy.push((
+                    gpu.y[(s * n + i) * m + r] as f64,
+                    fast.y[i * m + r],
+                    format!("{}, y_{i}[{r}]", name(s)),
+                ));
+            }
+        }
+        let cz: Vec<f64> = fast
+            .z
+            .zz
+            .iter()
+            .chain(&fast.z.zc)
+            .chain(&fast.z.zl)
+            .copied()
+            .collect();
+        for (e, c) in cz.iter().enumerate() {
+            fz.push((
+                gpu.z[s * zlen + e] as f64,
+                *c,
+                format!("{}, z[{e}]", name(s)),
+            ));
+        }
+    }
+    t.compare(&format!("fast w ({steps} substeps)"), 1e-3, 1e-3, fw);
+    t.compare(&format!("fast z ({steps} substeps)"), 1e-3, 1e-3, fz);
+    t.compare(&format!("fast y ({steps} substeps)"), 1e-3, 1e-3, fy);
+
+    let mut qd = Vec::new();
+    let mut qu = Vec::new();
+    for (s, (_, rows, fast)) in cpu.iter().enumerate() {
+        for i in 0..n {
+            for r in 0..mnb {
+                let place = format!("{}, agent {i}, row {}", name(s), rows.layout.kind(i, r));
+                // Compared as the solver takes them, after the box has decided what it can.
+                let c = decide(rows.qp_row(i, r, &fast.z), model.c);
+                let g = decide(gpu.step.qp_row(mnb, n, s, i, r), model.c);
+                match (c, g) {
+                    (
+                        QpRow::Active {
+                            dir: cd, rhs: cr, ..
+                        },
+                        QpRow::Active {
+                            dir: gd, rhs: gr, ..
+                        },
+                    ) => {
+                        qd.push((gd.x, cd.x, place.clone()));
+                        qd.push((gd.y, cd.y, place.clone()));
+                        qd.push((gr, cr, place));
+                    }
+                    (QpRow::Constant { value: cv }, QpRow::Constant { value: gv }) => {
+                        if (cv > 0.0) != (gv > 0.0) {
+                            qd.push((f64::NAN, 0.0, format!("{place}: held on one side only")));
+                        }
+                    }
+                    // f32 flushes h_ij (or h_i) to 0 where f64 still has a value below 1e-37.
+                    (QpRow::Active { .. }, QpRow::Constant { .. })
+                        if matches!(rows.layout.kind(i, r), RowKind::Pair(j) if rows.h[i * n + j] < 1e-37)
+                            || (rows.layout.kind(i, r) == RowKind::Clf
+                                && cpu[s].0.h_clf[i] < 1e-37) => {}
+                    _ => qd.push((f64::NAN, 0.0, format!("{place}: active on one side only"))),
+                }
+            }
+            let mut cq = LocalQp::new(rows.layout, i, model.c, rho);
+            let mut gq = LocalQp::new(rows.layout, i, model.c, rho);
+            let cu = cq.solve(rows, &fast.z)?.u;
+            let gu = gq
+                .solve_normalised(|r| (gpu.step.qp_row(mnb, n, s, i, r), 1.0))?
+                .u;
+            qu.push((gu.x, cu.x, format!("{}, agent {i}", name(s))));
+            qu.push((gu.y, cu.y, format!("{}, agent {i}", name(s))));
+        }
+    }
+    t.compare("QP rows (dir, rhs)", 1e-4, 1e-3, qd);
+    t.compare("local controls", 1e-4, 0.0, qu);
+
+    let mut s1 = scenario.clone();
+    s1.sim.horizon = steps as f64 * s1.sim.dt;
+    let opts = RunOptions::default();
+    let mut cpu_sim = Simulation::new(s1.clone(), opts.clone())?;
+    let mut gpu_sim = GpuRunner::new(ctx, &[s1], &opts)?;
+    for _ in 0..steps {
+        cpu_sim.step()?;
+    }
+    gpu_sim.advance(steps)?;
+    let pos: Vec<(f64, f64, String)> = cpu_sim
+        .positions()
+        .iter()
+        .zip(gpu_sim.positions())
+        .enumerate()
+        .flat_map(|(i, (c, g))| {
+            [
+                (g.x, c.x, format!("agent {i}.x")),
+                (g.y, c.y, format!("agent {i}.y")),
+            ]
+        })
+        .collect();
+    t.compare(&format!("positions ({steps} plant steps)"), 1e-5, 0.0, pos);
+
+    Ok(CheckReport {
+        adapter: ctx.adapter.name.clone(),
+        states: b,
+        steps,
+        rows: t.rows,
+    })
+}
