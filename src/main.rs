@@ -157,8 +157,8 @@ fn run(cmd: Command) -> Result<(), Error> {
             let dir = out.unwrap_or_else(|| {
                 PathBuf::from("out").join(format!("{}-{}", s.name, s.sim.controller.name()))
             });
-            let ctx = gpu_for(backend, adapter.as_deref(), s.sim.controller)?;
             let sim = Simulation::new(s.clone(), opts.clone())?;
+            let ctx = gpu_for(backend, adapter.as_deref(), s.sim.controller)?;
             for w in sim_start_warnings(&sim) {
                 eprintln!("warning: {w}");
             }
