@@ -1,0 +1,115 @@
+//! Contract: the GPU kernels agree with the f64 CPU reference within the tolerances documented in
+//! `distcbf::check` on random valid states and on states that stress them (agents near d_c and
+//! d0, touching an obstacle, a weak cut), for the paper scenario and for a scenario with a tilted
+//! target off the origin; and the paper scenario batched on the GPU (16 identical copies and 16
+//! perturbed starts, in one batch) gives the CPU path's safe/connected/reached flags and reach
+//! times within 1%.
+//!
+//! Without an adapter these tests say why and pass; with `DISTCBF_REQUIRE_GPU=1` (as in CI, on
+//! Mesa's software Vulkan driver) a missing adapter fails them.
+
+use distcbf::batch::{Backend, run_batch};
+use distcbf::check::check;
+use distcbf::gpu::GpuContext;
+use distcbf::scenario::PAPER_TOML;
+use distcbf::{RunOptions, Scenario};
+
+fn gpu() -> Option<GpuContext> {
+    match GpuContext::new(None) {
+        Ok(ctx) => Some(ctx),
+        Err(e) if std::env::var("DISTCBF_REQUIRE_GPU").as_deref() == Ok("1") => {
+            panic!("DISTCBF_REQUIRE_GPU=1 but {e}")
+        }
+        Err(e) => {
+            eprintln!("skipping GPU test: {e}");
+            None
+        }
+    }
+}
+
+fn assert_check_passes(ctx: &GpuContext, s: &Scenario, states: usize, steps: usize, seed: u64) {
+    let report = check(ctx, s, states, steps, seed).unwrap();
+    eprintln!("{}", report.table());
+    assert!(report.pass(), "parity failed:\n{}", report.table());
+    assert_eq!(report.rows.len(), 16, "every quantity is compared");
+    for r in &report.rows {
+        assert!(r.count > 0, "{} compared nothing", r.quantity);
+        assert!(r.max_abs.is_finite(), "{}", r.quantity);
+    }
+}
+
+#[test]
+fn every_kernel_matches_the_cpu_reference_on_the_paper_world() {
+    let Some(ctx) = gpu() else { return };
+    assert_check_passes(&ctx, &Scenario::paper(), 24, 250, 3);
+}
+
+#[test]
+fn every_kernel_matches_with_a_tilted_target_off_the_origin() {
+    let Some(ctx) = gpu() else { return };
+    let s = Scenario::from_toml_str(
+        PAPER_TOML,
+        "tilted",
+        &[
+            "target.sigma=[[2.0, 0.3], [0.3, 0.5]]".into(),
+            "target.center=[0.2, -0.1]".into(),
+            "params.gamma3=0.1".into(),
+            "params.xi=0.2".into(),
+        ],
+    )
+    .unwrap();
+    assert_check_passes(&ctx, &s, 16, 120, 9);
+}
+
+#[test]
+fn paper_scenario_batched_on_the_gpu_matches_the_cpu_path() {
+    let Some(ctx) = gpu() else { return };
+    // The agents reach Ω near t = 471 and stay; a horizon of 520 keeps the reach time and the
+    // flags of the full run while saving a third of the software adapter's time.
+    let s = Scenario::from_toml_str(PAPER_TOML, "paper", &["sim.horizon=520".into()]).unwrap();
+    let copies: Vec<Scenario> = (0..16).map(|_| s.clone()).collect();
+    let perturbed = distcbf::bench::perturbed_copies(&s, 16, s.sim.steps(), 11).unwrap();
+    let batch: Vec<Scenario> = copies.iter().chain(&perturbed).cloned().collect();
+    let opts = RunOptions {
+        record_every: 1000,
+        ..RunOptions::default()
+    };
+    let gpu_runs = run_batch(Backend::Gpu(&ctx), &batch, &opts).unwrap();
+    let cpu_runs = run_batch(Backend::Cpu, &[s.clone()], &opts)
+        .unwrap()
+        .into_iter()
+        .chain(run_batch(Backend::Cpu, &perturbed, &opts).unwrap())
+        .collect::<Vec<_>>();
+    for (b, g) in gpu_runs.iter().enumerate() {
+        let c = if b < 16 {
+            &cpu_runs[0]
+        } else {
+            &cpu_runs[b - 15]
+        };
+        let (gm, cm) = (&g.metrics, &c.metrics);
+        assert_eq!(g.backend, "gpu");
+        assert_eq!(
+            (gm.safe, gm.connected, gm.reached),
+            (cm.safe, cm.connected, cm.reached),
+            "run {b}: flags"
+        );
+        assert!(
+            cm.safe && cm.connected && cm.reached,
+            "run {b}: the CPU run itself failed"
+        );
+        let (gt, ct) = (gm.reach_time.unwrap(), cm.reach_time.unwrap());
+        assert!(
+            (gt - ct).abs() <= 0.01 * ct,
+            "run {b}: reach time gpu {gt} vs cpu {ct}"
+        );
+        assert_eq!(gm.safety_relaxed, 0, "run {b}");
+        assert!(
+            (gm.min_pair_distance - cm.min_pair_distance).abs() < 1e-4,
+            "run {b}: closest pair"
+        );
+    }
+    // Identical copies stay identical on the GPU.
+    for g in &gpu_runs[1..16] {
+        assert_eq!(g.final_positions, gpu_runs[0].final_positions);
+    }
+}
