@@ -75,7 +75,7 @@ fn paper_scenario_batched_on_the_gpu_matches_the_cpu_path() {
         ..RunOptions::default()
     };
     let gpu_runs = run_batch(Backend::Gpu(&ctx), &batch, &opts).unwrap();
-    let cpu_runs = run_batch(Backend::Cpu, &[s.clone()], &opts)
+    let cpu_runs = run_batch(Backend::Cpu, std::slice::from_ref(&s), &opts)
         .unwrap()
         .into_iter()
         .chain(run_batch(Backend::Cpu, &perturbed, &opts).unwrap())
