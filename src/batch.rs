@@ -4,10 +4,14 @@
 //! How one slow step of the GPU batch works:
 //! 1. **Upload** the f64 positions as f32.
 //! 2. **GPU** (one submission): terms, rows, every fast substep, normalised QP rows; read back
-//!    the QP rows, w and the spectrum ([`GpuBatch::step`]).
-//! 3. **QPs**: all B·N local QPs with Clarabel, in parallel on every core.
+//!    the QP rows, w and the spectrum ([`GpuBatch::submit`], [`GpuBatch::collect`]).
+//! 3. **QPs**: the local QPs with Clarabel, in parallel on every core.
 //! 4. **Plant step** in f64, and the metrics of every scenario, computed in f64 from positions
 //!    exactly as on the CPU path.
+//!
+//! A batch of two or more scenarios is split in two halves that take turns: as soon as one
+//! half's plant step is done its next step is submitted, so the GPU advances it while the CPU
+//! solves the other half's QPs.
 
 use crate::error::{Error, Result};
 use crate::gpu::GpuContext;
@@ -50,11 +54,20 @@ pub fn run_batch(
     }
 }
 
+/// A part of the batch with its own GPU buffers: scenarios `first..first + count`.
+struct Half {
+    batch: GpuBatch,
+    first: usize,
+    count: usize,
+}
+
 /// B distributed-controller scenarios of one size advanced in lockstep on the GPU.
 pub struct GpuRunner {
     scenarios: Vec<Scenario>,
     models: Vec<Model>,
-    batch: GpuBatch,
+    /// One batch, or two halves that take turns: while the CPU solves one half's QPs the GPU
+    /// advances the other's next step.
+    halves: Vec<Half>,
     opts: RunOptions,
     n: usize,
     x: Vec<DVec2>,
@@ -66,6 +79,7 @@ pub struct GpuRunner {
     steps: usize,
     dt: f64,
     adapter: String,
+    split: bool,
     /// Time per phase so far.
     pub seconds: PhaseSeconds,
 }
@@ -74,7 +88,10 @@ impl GpuRunner {
     /// Splits the GPU time into terms and fast phases, at the cost of a second submission and
     /// wait per step (for benchmarks).
     pub fn split_timing(&mut self, on: bool) {
-        self.batch.split_timing = on;
+        self.split = on;
+        for h in &mut self.halves {
+            h.batch.split_timing = on;
+        }
     }
 
     /// Sets up the batch: every scenario distributed, with the same N, K, dt, horizon and fast
@@ -83,6 +100,7 @@ impl GpuRunner {
         let first = scenarios
             .first()
             .ok_or_else(|| Error::BadBatch("the batch is empty".into()))?;
+        let first_scenario = first;
         let plan = |s: &Scenario| substep_plan(s.sim.dt, s.params.tau, s.sim.eta);
         for (b, s) in scenarios.iter().enumerate() {
             if s.sim.controller != ControllerKind::Distributed {
@@ -122,8 +140,28 @@ impl GpuRunner {
             x.extend(p);
         }
         let etas: Vec<f64> = scenarios.iter().map(|s| plan(s).1).collect();
-        let batch = GpuBatch::new(&ctx.device, &ctx.queue, &models, plan(first).0, &etas)?;
-        batch.reset_fast();
+        let b = scenarios.len();
+        let cuts: Vec<(usize, usize)> = if b >= 2 {
+            vec![(0, b / 2), (b / 2, b - b / 2)]
+        } else {
+            vec![(0, b)]
+        };
+        let mut halves = Vec::new();
+        for (first, count) in cuts {
+            let batch = GpuBatch::new(
+                &ctx.device,
+                &ctx.queue,
+                &models[first..first + count],
+                plan(first_scenario).0,
+                &etas[first..first + count],
+            )?;
+            batch.reset_fast();
+            halves.push(Half {
+                batch,
+                first,
+                count,
+            });
+        }
         let n = models[0].n;
         let layout = RowLayout {
             n,
@@ -158,10 +196,11 @@ impl GpuRunner {
             k: 0,
             steps: first.sim.steps(),
             dt: first.sim.dt,
-            batch,
+            halves,
             models,
             opts: opts.clone(),
             adapter: ctx.adapter.name.clone(),
+            split: false,
             seconds: PhaseSeconds::default(),
         })
     }
@@ -176,10 +215,11 @@ impl GpuRunner {
         step_time(self.k, self.dt)
     }
 
-    fn check_divergence(&self, data: &StepData) -> Result<()> {
+    fn check_divergence(&self, first: usize, data: &StepData) -> Result<()> {
         let bad = |v: f32| !v.is_finite() || v.abs() > 1e12;
+        let mnb = self.halves[0].batch.m_nonbox();
         for (idx, w) in data.w.iter().enumerate() {
-            let q = &data.qp[idx * self.batch.m_nonbox()..(idx + 1) * self.batch.m_nonbox()];
+            let q = &data.qp[idx * mnb..(idx + 1) * mnb];
             let worst = w
                 .iter()
                 .copied()
@@ -192,7 +232,7 @@ impl GpuRunner {
                     "z (through the QP rows)"
                 };
                 return Err(Error::FastDiverged {
-                    scenario: self.scenarios[idx / self.n].name.clone(),
+                    scenario: self.scenarios[first + idx / self.n].name.clone(),
                     t: self.time(),
                     agent: idx % self.n,
                     variable: variable.into(),
@@ -205,17 +245,55 @@ impl GpuRunner {
 
     /// One slow step of every scenario.
     pub fn step(&mut self) -> Result<()> {
-        let (data, timing) = self.batch.step_timed(&self.x)?;
-        self.seconds.upload += timing.upload;
-        self.seconds.terms += timing.terms;
-        self.seconds.fast += timing.fast;
-        self.seconds.readback += timing.readback;
-        self.check_divergence(&data)?;
+        if self.halves.len() == 1 || self.split {
+            for h in 0..self.halves.len() {
+                let half = &self.halves[h];
+                let x = &self.x[half.first * self.n..(half.first + half.count) * self.n];
+                let (data, timing) = half.batch.step_timed(x)?;
+                self.seconds.upload += timing.upload;
+                self.seconds.terms += timing.terms;
+                self.seconds.fast += timing.fast;
+                self.seconds.readback += timing.readback;
+                self.apply(h, &data)?;
+            }
+        } else {
+            // Two halves in turn: a half's next step is submitted as soon as its plant step is
+            // done, so the GPU works on it while the CPU solves the other half's QPs.
+            for h in 0..self.halves.len() {
+                if self.halves[h].batch.is_idle() {
+                    self.submit(h);
+                }
+            }
+            for h in 0..self.halves.len() {
+                let (data, wait, copy) = self.halves[h].batch.collect()?;
+                self.seconds.fast += wait;
+                self.seconds.readback += copy;
+                self.apply(h, &data)?;
+                if self.k + 1 < self.steps {
+                    self.submit(h);
+                }
+            }
+        }
+        self.k += 1;
+        Ok(())
+    }
 
+    fn submit(&mut self, h: usize) {
+        let t0 = Instant::now();
+        let (first, count) = (self.halves[h].first, self.halves[h].count);
+        let x = &self.x[first * self.n..(first + count) * self.n];
+        self.halves[h].batch.submit(x);
+        self.seconds.upload += t0.elapsed().as_secs_f64();
+    }
+
+    /// The QPs, plant step and metrics of half `h` from its step data.
+    fn apply(&mut self, h: usize, data: &StepData) -> Result<()> {
+        let (first, count) = (self.halves[h].first, self.halves[h].count);
+        self.check_divergence(first, data)?;
         let t1 = Instant::now();
-        let (n, mnb) = (self.n, self.batch.m_nonbox());
-        let sols: Vec<Result<LocalSolution>> = self
-            .local
+        let n = self.n;
+        let mnb = self.halves[h].batch.m_nonbox();
+        let sols: Vec<Result<LocalSolution>> = self.local[first * n..(first + count) * n]
             .par_iter_mut()
             .enumerate()
             .map(|(idx, qp)| {
@@ -227,7 +305,8 @@ impl GpuRunner {
         let t2 = Instant::now();
         let t = self.time();
         let mut sols = sols.into_iter();
-        for b in 0..self.scenarios.len() {
+        for lb in 0..count {
+            let b = first + lb;
             let model = &self.models[b];
             let mut u = Vec::with_capacity(n);
             let mut tracking = 0.0f64;
@@ -252,7 +331,7 @@ impl GpuRunner {
                         rows,
                     });
                 }
-                let w = data.w[b * n + i];
+                let w = data.w[lb * n + i];
                 tracking = tracking.max(DVec2::new(w[0] as f64, w[1] as f64).distance(sol.u));
                 u.push(sol.u);
             }
@@ -274,7 +353,6 @@ impl GpuRunner {
                 *p += self.dt * *ui;
             }
         }
-        self.k += 1;
         self.seconds.plant += t2.elapsed().as_secs_f64();
         Ok(())
     }

@@ -2,9 +2,10 @@
 //! CPU path, for several batch sizes of perturbed copies of one scenario.
 //!
 //! The CPU path runs the scenarios in parallel on every core; its per-phase seconds are summed
-//! over the worker threads and scaled to the wall time (so they add up to it). The GPU path
-//! submits its terms kernels apart from the fast kernels here (one extra wait per step) so the
-//! two phases can be timed apart.
+//! over the worker threads and scaled to the wall time (so they add up to it). The GPU path is
+//! timed twice: as it runs (two half-batches overlapping GPU work with CPU QPs) for
+//! `wall_seconds`, and phase by phase (terms kernels submitted apart from the fast kernels, no
+//! overlap) for `seconds`, which add up to `sequential_wall_seconds`.
 
 use crate::batch::GpuRunner;
 use crate::error::{Error, Result};
@@ -52,8 +53,11 @@ pub struct BenchResult {
     pub n: usize,
     /// Slow steps timed.
     pub steps: usize,
-    /// Wall time of the closed loop.
+    /// Wall time of the closed loop (on the GPU path with the two halves overlapping).
     pub wall_seconds: f64,
+    /// Wall time of the closed loop timed phase by phase, without overlap: `seconds` adds up
+    /// to it (equal to `wall_seconds` on the CPU path).
+    pub sequential_wall_seconds: f64,
     /// B·steps / wall_seconds.
     pub scenario_steps_per_s: f64,
     /// Scenario-steps per second of the fast phase alone (all substeps of a slow step).
@@ -145,6 +149,7 @@ fn cpu_result(scenarios: &[Scenario], steps: usize) -> Result<BenchResult> {
         n: model.n,
         steps,
         wall_seconds: wall,
+        sequential_wall_seconds: wall,
         scenario_steps_per_s: (b * steps) as f64 / wall,
         fast_scenario_steps_per_s: (b * steps) as f64 / fast_wall,
         seconds: Phases {
@@ -160,11 +165,15 @@ fn cpu_result(scenarios: &[Scenario], steps: usize) -> Result<BenchResult> {
 fn gpu_result(ctx: &GpuContext, scenarios: &[Scenario], steps: usize) -> Result<BenchResult> {
     let b = scenarios.len();
     let mut runner = GpuRunner::new(ctx, scenarios, &RunOptions::default())?;
-    runner.split_timing(true);
     let start = Instant::now();
     runner.advance(steps)?;
     let wall = start.elapsed().as_secs_f64();
-    let s = runner.seconds;
+    let mut split = GpuRunner::new(ctx, scenarios, &RunOptions::default())?;
+    split.split_timing(true);
+    let start = Instant::now();
+    split.advance(steps)?;
+    let sequential_wall = start.elapsed().as_secs_f64();
+    let s = split.seconds;
 
     let s0 = &scenarios[0];
     let (substeps, eta) = substep_plan(s0.sim.dt, s0.params.tau, s0.sim.eta);
@@ -182,6 +191,7 @@ fn gpu_result(ctx: &GpuContext, scenarios: &[Scenario], steps: usize) -> Result<
         n: models[0].n,
         steps,
         wall_seconds: wall,
+        sequential_wall_seconds: sequential_wall,
         scenario_steps_per_s: (b * steps) as f64 / wall,
         fast_scenario_steps_per_s: (b * steps) as f64 / fast_wall,
         seconds: Phases {
@@ -230,11 +240,12 @@ pub fn table(results: &[BenchResult]) -> String {
     );
     for r in results {
         s += &format!(
-            "{:<8} {:>6} {:>6} {:>9.3} {:>14.1} {:>14.1} {:>8.3} {:>8.3} {:>8.3} {:>8.3} {:>8.3}\n",
+            "{:<8} {:>6} {:>6} {:>9.3} {:>9.3} {:>14.1} {:>14.1} {:>8.3} {:>8.3} {:>8.3} {:>8.3} {:>8.3}\n",
             r.backend,
             r.b,
             r.steps,
             r.wall_seconds,
+            r.sequential_wall_seconds,
             r.scenario_steps_per_s,
             r.fast_scenario_steps_per_s,
             r.seconds.terms,

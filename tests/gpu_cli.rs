@@ -14,7 +14,9 @@ fn bin() -> Command {
 fn have_gpu() -> bool {
     match distcbf::gpu::GpuContext::new(None) {
         Ok(_) => true,
-        Err(e) if std::env::var("DISTCBF_REQUIRE_GPU").as_deref() == Ok("1") => panic!("DISTCBF_REQUIRE_GPU=1 but {e}"),
+        Err(e) if std::env::var("DISTCBF_REQUIRE_GPU").as_deref() == Ok("1") => {
+            panic!("DISTCBF_REQUIRE_GPU=1 but {e}")
+        }
         Err(e) => {
             eprintln!("skipping GPU test: {e}");
             false
@@ -30,18 +32,39 @@ fn metrics(dir: &std::path::Path) -> serde_json::Value {
 fn a_missing_adapter_is_an_error_for_gpu_and_a_fallback_for_auto() {
     let d = tempfile::tempdir().unwrap();
     let o = bin()
-        .args(["run", "--backend", "gpu", "--adapter", "no-such-adapter", "--set", "sim.horizon=1", "--out"])
+        .args([
+            "run",
+            "--backend",
+            "gpu",
+            "--adapter",
+            "no-such-adapter",
+            "--set",
+            "sim.horizon=1",
+            "--out",
+        ])
         .arg(d.path().join("g"))
         .output()
         .unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(2), "{err}");
     assert_eq!(err.trim().lines().count(), 1, "{err}");
-    assert!(err.contains("no adapter matches `no-such-adapter`"), "{err}");
+    assert!(
+        err.contains("no adapter matches `no-such-adapter`"),
+        "{err}"
+    );
     assert!(!d.path().join("g").exists());
 
     let o = bin()
-        .args(["run", "--backend", "auto", "--adapter", "no-such-adapter", "--set", "sim.horizon=1", "--out"])
+        .args([
+            "run",
+            "--backend",
+            "auto",
+            "--adapter",
+            "no-such-adapter",
+            "--set",
+            "sim.horizon=1",
+            "--out",
+        ])
         .arg(d.path().join("a"))
         .output()
         .unwrap();
@@ -49,7 +72,10 @@ fn a_missing_adapter_is_an_error_for_gpu_and_a_fallback_for_auto() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("running on the CPU path"));
     assert_eq!(metrics(&d.path().join("a"))["backend"], "cpu");
 
-    let o = bin().args(["run", "--backend", "gpu", "--controller", "centralized"]).output().unwrap();
+    let o = bin()
+        .args(["run", "--backend", "gpu", "--controller", "centralized"])
+        .output()
+        .unwrap();
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("distributed controller"));
 }
@@ -62,21 +88,51 @@ fn gpu_run_writes_what_the_cpu_run_writes() {
     let d = tempfile::tempdir().unwrap();
     for b in ["gpu", "cpu"] {
         let o = bin()
-            .args(["run", "--backend", b, "--set", "sim.horizon=30", "--record-every", "50", "--out"])
+            .args([
+                "run",
+                "--backend",
+                b,
+                "--set",
+                "sim.horizon=30",
+                "--record-every",
+                "50",
+                "--out",
+            ])
             .arg(d.path().join(b))
             .output()
             .unwrap();
-        assert!(o.status.success(), "{b}: {}", String::from_utf8_lossy(&o.stderr));
+        assert!(
+            o.status.success(),
+            "{b}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
     }
-    let (g, c) = (metrics(&d.path().join("gpu")), metrics(&d.path().join("cpu")));
+    let (g, c) = (
+        metrics(&d.path().join("gpu")),
+        metrics(&d.path().join("cpu")),
+    );
     assert_eq!(g["backend"], "gpu");
     assert!(g["adapter"].is_string());
     // f32 kernels: the runs agree to ~1e-8 in position over 600 steps (see distcbf::check).
-    for k in ["min_pair_distance", "min_obstacle_clearance", "min_lambda2_binary", "min_lambda2_weighted"] {
+    for k in [
+        "min_pair_distance",
+        "min_obstacle_clearance",
+        "min_lambda2_binary",
+        "min_lambda2_weighted",
+    ] {
         let (a, b) = (g[k].as_f64().unwrap(), c[k].as_f64().unwrap());
         assert!((a - b).abs() < 1e-6, "{k}: gpu {a} cpu {b}");
     }
-    for k in ["edge_events", "clf_relaxed", "safety_relaxed", "qp_failed", "safe", "connected", "reached", "steps"] {
+    for k in [
+        "edge_events",
+        "clf_relaxed",
+        "safety_relaxed",
+        "qp_failed",
+        "safe",
+        "connected",
+        "reached",
+        "steps",
+    ] {
         assert_eq!(g[k], c[k], "{k}");
     }
     let read = |b: &str, f: &str| std::fs::read_to_string(d.path().join(b).join(f)).unwrap();
@@ -102,27 +158,59 @@ fn adapters_check_and_bench_run() {
     if !have_gpu() {
         return;
     }
-    let o = bin().args(["check", "--states", "6", "--steps", "30"]).output().unwrap();
+    let o = bin()
+        .args(["check", "--states", "6", "--steps", "30"])
+        .output()
+        .unwrap();
     let out = String::from_utf8_lossy(&o.stdout);
-    assert!(o.status.success(), "{out}{}", String::from_utf8_lossy(&o.stderr));
-    for q in ["h_ij", "lambda2", "dlambda2/dx_i", "rows Psi", "fast y (30 substeps)", "local controls", "positions (30 plant steps)"] {
+    assert!(
+        o.status.success(),
+        "{out}{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    for q in [
+        "h_ij",
+        "lambda2",
+        "dlambda2/dx_i",
+        "rows Psi",
+        "fast y (30 substeps)",
+        "local controls",
+        "positions (30 plant steps)",
+    ] {
         assert!(out.contains(q), "check table lacks {q}");
     }
     let d = tempfile::tempdir().unwrap();
-    let o = bin().args(["bench", "--batch", "1,3", "--steps", "2", "--out"]).arg(d.path()).output().unwrap();
+    let o = bin()
+        .args(["bench", "--batch", "1,3", "--steps", "2", "--out"])
+        .arg(d.path())
+        .output()
+        .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(d.path().join("bench.json")).unwrap()).unwrap();
+    let v: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(d.path().join("bench.json")).unwrap()).unwrap();
     let results = v["results"].as_array().unwrap();
     assert_eq!(results.len(), 4, "gpu and cpu for B = 1 and 3");
     for r in results {
-        for k in ["backend", "adapter", "B", "N", "steps", "wall_seconds", "scenario_steps_per_s", "seconds"] {
+        for k in [
+            "backend",
+            "adapter",
+            "B",
+            "N",
+            "steps",
+            "wall_seconds",
+            "scenario_steps_per_s",
+            "seconds",
+        ] {
             assert!(r.get(k).is_some(), "bench result lacks {k}");
         }
         for k in ["terms", "fast", "readback", "qp", "upload"] {
             assert!(r["seconds"][k].as_f64().unwrap() >= 0.0);
         }
-        let wall = r["wall_seconds"].as_f64().unwrap();
-        let sum: f64 = ["terms", "fast", "readback", "qp", "upload"].iter().map(|k| r["seconds"][k].as_f64().unwrap()).sum();
+        let wall = r["sequential_wall_seconds"].as_f64().unwrap();
+        let sum: f64 = ["terms", "fast", "readback", "qp", "upload"]
+            .iter()
+            .map(|k| r["seconds"][k].as_f64().unwrap())
+            .sum();
         assert!(sum <= wall * 1.05 + 1e-3, "phases {sum} exceed wall {wall}");
         assert_eq!(r["N"], 5);
         assert!(r["scenario_steps_per_s"].as_f64().unwrap() > 0.0);

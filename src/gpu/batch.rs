@@ -94,6 +94,7 @@ pub struct GpuBatch {
     substeps: usize,
     /// Submit the terms kernels apart from the fast ones, to time them separately.
     pub split_timing: bool,
+    pending: Option<std::sync::mpsc::Receiver<std::result::Result<(), wgpu::BufferAsyncError>>>,
 }
 
 /// Seconds of one GPU step by phase.
@@ -307,6 +308,7 @@ impl GpuBatch {
             kernels,
             substeps,
             split_timing: false,
+            pending: None,
         })
     }
 
@@ -365,6 +367,71 @@ impl GpuBatch {
     /// One slow step at positions `x` (`b·N + i`): every kernel, one submission, one readback.
     pub fn step(&self, x: &[DVec2]) -> Result<StepData> {
         Ok(self.step_timed(x)?.0)
+    }
+
+    /// Starts one slow step at positions `x` without waiting: every kernel and the copy to the
+    /// staging buffer in one submission, whose mapping [`GpuBatch::collect`] waits for. Lets the
+    /// CPU work on another batch meanwhile.
+    pub fn submit(&mut self, x: &[DVec2]) {
+        self.write_positions(x);
+        let mut enc = self.device.create_command_encoder(&Default::default());
+        self.encode_kernels(&mut enc, 0..5);
+        let (qp_bytes, w_bytes, s_bytes) = self.step_sizes();
+        enc.copy_buffer_to_buffer(&self.qp, 0, &self.staging, 0, qp_bytes);
+        enc.copy_buffer_to_buffer(&self.fast_w, 0, &self.staging, qp_bytes, w_bytes);
+        enc.copy_buffer_to_buffer(
+            &self.spectrum,
+            0,
+            &self.staging,
+            qp_bytes + w_bytes,
+            s_bytes,
+        );
+        self.queue.submit([enc.finish()]);
+        let (tx, rx) = std::sync::mpsc::channel();
+        self.staging
+            .slice(..qp_bytes + w_bytes + s_bytes)
+            .map_async(wgpu::MapMode::Read, move |r| {
+                let _ = tx.send(r);
+            });
+        self.pending = Some(rx);
+    }
+
+    /// Whether no submitted step waits to be collected.
+    pub fn is_idle(&self) -> bool {
+        self.pending.is_none()
+    }
+
+    /// Waits for the step started by [`GpuBatch::submit`] and reads it back; returns the data,
+    /// the seconds spent waiting for the device and the seconds spent copying.
+    pub fn collect(&mut self) -> Result<(StepData, f64, f64)> {
+        let rx = self
+            .pending
+            .take()
+            .ok_or_else(|| gpu_error("collect", "no step was submitted"))?;
+        let t0 = Instant::now();
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| gpu_error("device lost while waiting", e))?;
+        rx.recv()
+            .map_err(|e| gpu_error("readback failed", e))?
+            .map_err(|e| gpu_error("readback failed", e))?;
+        let wait = t0.elapsed().as_secs_f64();
+        let t1 = Instant::now();
+        let (qp_bytes, w_bytes, s_bytes) = self.step_sizes();
+        let slice = self.staging.slice(..qp_bytes + w_bytes + s_bytes);
+        let bytes = slice
+            .get_mapped_range()
+            .map_err(|e| gpu_error("readback failed", e))?
+            .to_vec();
+        self.staging.unmap();
+        let (q, rest) = bytes.split_at(qp_bytes as usize);
+        let (w, s) = rest.split_at(w_bytes as usize);
+        let data = StepData {
+            qp: bytemuck::pod_collect_to_vec(q),
+            w: bytemuck::pod_collect_to_vec(w),
+            spectrum: bytemuck::pod_collect_to_vec(s),
+        };
+        Ok((data, wait, t1.elapsed().as_secs_f64()))
     }
 
     /// Advances only the fast substeps `reps` times at the current rows and waits (for the
