@@ -225,11 +225,12 @@ pub fn bench(
 /// The results as a table.
 pub fn table(results: &[BenchResult]) -> String {
     let mut s = format!(
-        "{:<8} {:>6} {:>6} {:>9} {:>14} {:>14} {:>8} {:>8} {:>8} {:>8} {:>8}\n",
+        "{:<8} {:>6} {:>6} {:>9} {:>9} {:>14} {:>14} {:>8} {:>8} {:>8} {:>8} {:>8}\n",
         "backend",
         "B",
         "steps",
         "wall s",
+        "seq s",
         "scen-steps/s",
         "fast scen-st/s",
         "terms",
