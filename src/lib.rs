@@ -18,6 +18,7 @@ pub mod check;
 pub mod error;
 pub mod gpu;
 pub mod inspect;
+pub mod mc;
 pub mod metrics;
 pub mod model;
 pub mod output;

@@ -20,6 +20,22 @@ struct Cli {
     command: Command,
 }
 
+/// How `batch` draws starts.
+#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum SamplerArg {
+    /// Each agent uniformly within a disc of radius --perturb around the scenario's start.
+    Perturb,
+    /// Every agent uniformly in the scenario's [sampler] box.
+    Box,
+}
+
+fn sampler(kind: SamplerArg, radius: f64) -> distcbf::mc::Sampler {
+    match kind {
+        SamplerArg::Perturb => distcbf::mc::Sampler::Perturb { radius },
+        SamplerArg::Box => distcbf::mc::Sampler::Box,
+    }
+}
+
 /// Which path simulates.
 #[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
 enum BackendArg {
@@ -65,6 +81,67 @@ enum Command {
         /// GPU adapter, by index or part of its name (see `distcbf adapters`).
         #[arg(long)]
         adapter: Option<String>,
+        /// Start from run INDEX of a batch with this seed (with --mc-index and the batch's
+        /// sampler options).
+        #[arg(long, requires = "mc_index")]
+        mc_seed: Option<u64>,
+        /// The batch run to reproduce.
+        #[arg(long, requires = "mc_seed")]
+        mc_index: Option<u64>,
+        /// Sampler of the batch being reproduced.
+        #[arg(long, value_enum, default_value_t = SamplerArg::Perturb)]
+        sampler: SamplerArg,
+        /// Perturbation radius of the batch being reproduced.
+        #[arg(long, default_value_t = 0.05)]
+        perturb: f64,
+    },
+    /// Monte-Carlo batch over initial conditions: runs.csv, summary.json, figures.
+    Batch {
+        /// `paper` (built in) or a scenario TOML file.
+        #[arg(long, default_value = "paper")]
+        scenario: String,
+        /// Runs in the whole batch.
+        #[arg(long)]
+        runs: usize,
+        /// Seed: run i's start depends on (seed, i) alone.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// How starts are drawn.
+        #[arg(long, value_enum, default_value_t = SamplerArg::Perturb)]
+        sampler: SamplerArg,
+        /// Radius of the perturb sampler.
+        #[arg(long, default_value_t = 0.05)]
+        perturb: f64,
+        /// Where to simulate.
+        #[arg(long, value_enum, default_value_t = BackendArg::Auto)]
+        backend: BackendArg,
+        /// GPU adapter, by index or part of its name.
+        #[arg(long)]
+        adapter: Option<String>,
+        /// Controller; overrides the scenario's `sim.controller`.
+        #[arg(long, value_enum)]
+        controller: Option<ControllerKind>,
+        /// Override a scenario field (repeatable).
+        #[arg(long = "set", value_name = "SECTION.KEY=VALUE")]
+        set: Vec<String>,
+        /// Output directory (default `out/<scenario>-batch/`); re-running with it resumes.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Run only the indices ≡ K (mod N); default from SLURM_ARRAY_TASK_ID/COUNT when set.
+        #[arg(long, value_name = "K/N")]
+        shard: Option<String>,
+        /// Runs per saved chunk (default 64 on the GPU, 8 per CPU thread).
+        #[arg(long)]
+        chunk: Option<usize>,
+    },
+    /// Merge batch shard directories into one.
+    Merge {
+        /// Shard directories.
+        #[arg(required = true)]
+        dirs: Vec<PathBuf>,
+        /// Output directory.
+        #[arg(long)]
+        out: PathBuf,
     },
     /// List every GPU adapter (index, backend, device type, name, driver, f64 support).
     Adapters,
@@ -143,8 +220,17 @@ fn run(cmd: Command) -> Result<(), Error> {
             allow_invalid_start,
             backend,
             adapter,
+            mc_seed,
+            mc_index,
+            sampler: sampler_kind,
+            perturb,
         } => {
             let mut s = Scenario::load(&scenario, &set)?;
+            if let (Some(seed), Some(index)) = (mc_seed, mc_index) {
+                let draw =
+                    distcbf::mc::draw_start(&s, sampler(sampler_kind, perturb), seed, index)?;
+                s = distcbf::mc::with_start(&s, &draw.positions);
+            }
             if let Some(c) = controller {
                 s.sim.controller = c;
             }
@@ -190,6 +276,65 @@ fn run(cmd: Command) -> Result<(), Error> {
                 "{}",
                 serde_json::to_string_pretty(&v).expect("json serializes")
             );
+            Ok(())
+        }
+        Command::Batch {
+            scenario,
+            runs,
+            seed,
+            sampler: sampler_kind,
+            perturb,
+            backend,
+            adapter,
+            controller,
+            set,
+            out,
+            shard,
+            chunk,
+        } => {
+            let mut s = Scenario::load(&scenario, &set)?;
+            if let Some(c) = controller {
+                s.sim.controller = c;
+            }
+            let shard = distcbf::mc::shard_from(shard.as_deref())?;
+            // Fail on a sampler that cannot work before opening a device.
+            distcbf::mc::draw_start(&s, sampler(sampler_kind, perturb), seed, 0)?;
+            let dir = out.unwrap_or_else(|| PathBuf::from("out").join(format!("{}-batch", s.name)));
+            let ctx = gpu_for(backend, adapter.as_deref(), s.sim.controller)?;
+            let backend = match &ctx {
+                Some(ctx) => Backend::Gpu(ctx),
+                None => Backend::Cpu,
+            };
+            let opts = distcbf::mc::BatchOptions {
+                runs,
+                seed,
+                sampler: sampler(sampler_kind, perturb),
+                shard,
+                chunk: chunk.unwrap_or(if ctx.is_some() {
+                    64
+                } else {
+                    8 * rayon::current_num_threads()
+                }),
+                path_every: 100,
+            };
+            let mut report = progress_reporter();
+            let rows = distcbf::mc::run_mc(
+                backend,
+                &s,
+                &opts,
+                &RunOptions::default(),
+                &dir,
+                &mut report,
+            )?;
+            let summary = distcbf::mc::Summary::of(&rows);
+            print!("{}", summary.table());
+            println!("wrote {}", dir.display());
+            Ok(())
+        }
+        Command::Merge { dirs, out } => {
+            let rows = distcbf::mc::merge(&dirs, &out)?;
+            print!("{}", distcbf::mc::Summary::of(&rows).table());
+            println!("wrote {}", out.display());
             Ok(())
         }
         Command::Adapters => {
@@ -266,6 +411,45 @@ fn run(cmd: Command) -> Result<(), Error> {
             output::write_atomic(&out.join("bench.json"), (json + "\n").as_bytes())?;
             println!("wrote {}", out.join("bench.json").display());
             Ok(())
+        }
+    }
+}
+
+/// Progress of a batch: a bar on a terminal, a line per saved chunk otherwise.
+fn progress_reporter() -> impl FnMut(usize, usize) {
+    use std::io::IsTerminal;
+    let start = std::time::Instant::now();
+    let mut first: Option<usize> = None;
+    let bar = std::io::stderr().is_terminal().then(|| {
+        let b = indicatif::ProgressBar::new(0);
+        b.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{bar:40} {pos}/{len} runs  {per_sec}  ETA {eta}",
+            )
+            .expect("the template is valid"),
+        );
+        b
+    });
+    move |done, total| {
+        let base = *first.get_or_insert(done);
+        match &bar {
+            Some(b) => {
+                b.set_length(total as u64);
+                b.set_position(done as u64);
+                if done == total {
+                    b.finish();
+                }
+            }
+            None => {
+                let secs = start.elapsed().as_secs_f64();
+                let rate = (done - base) as f64 / secs.max(1e-9);
+                let eta = if rate > 0.0 {
+                    (total - done) as f64 / rate
+                } else {
+                    f64::NAN
+                };
+                eprintln!("batch: {done}/{total} runs, {rate:.2} runs/s, ETA {eta:.0} s");
+            }
         }
     }
 }

@@ -108,6 +108,16 @@ pub struct ObstacleSpec {
     pub radius: f64,
 }
 
+/// The `[sampler]` table: the box `batch --sampler box` draws agents from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SamplerBox {
+    /// Lower-left corner.
+    pub box_min: [f64; 2],
+    /// Upper-right corner.
+    pub box_max: [f64; 2],
+}
+
 /// A whole scenario file.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -125,6 +135,9 @@ pub struct Scenario {
     /// Obstacles; may be empty.
     #[serde(default)]
     pub obstacles: Vec<ObstacleSpec>,
+    /// Optional: the box of `batch --sampler box`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sampler: Option<SamplerBox>,
 }
 
 /// Default rho of SPEC §6.
@@ -249,6 +262,12 @@ impl Scenario {
             }
             floats.push((format!("obstacles[{i}].radius"), o.radius));
         }
+        if let Some(b) = &self.sampler {
+            for k in 0..2 {
+                floats.push((format!("sampler.box_min[{k}]"), b.box_min[k]));
+                floats.push((format!("sampler.box_max[{k}]"), b.box_max[k]));
+            }
+        }
         if let Some((field, v)) = floats.iter().find(|(_, v)| !v.is_finite()) {
             return Err(Error::bad(
                 field,
@@ -358,6 +377,17 @@ impl Scenario {
                 format!("at least 2 agents are needed, got {}", self.agents.len()),
             ));
         }
+        if let Some(b) = &self.sampler
+            && !(b.box_min[0] < b.box_max[0] && b.box_min[1] < b.box_max[1])
+        {
+            return Err(Error::bad(
+                "sampler",
+                format!(
+                    "box_min {:?} must lie below and left of box_max {:?}",
+                    b.box_min, b.box_max
+                ),
+            ));
+        }
         for (i, o) in self.obstacles.iter().enumerate() {
             if o.radius <= 0.0 {
                 return Err(Error::bad(
@@ -395,14 +425,18 @@ fn apply_override(table: &mut toml::Table, spec: &str) -> Result<()> {
         ["name"] => {
             table.insert("name".into(), value);
         }
-        [section, field] if ["params", "sim", "target"].contains(section) && !field.is_empty() => {
+        [section, field]
+            if ["params", "sim", "target", "sampler"].contains(section) && !field.is_empty() =>
+        {
             let entry = table
                 .entry(section.to_string())
                 .or_insert_with(|| toml::Value::Table(toml::Table::new()));
             let Some(sec) = entry.as_table_mut() else {
                 return Err(bad(&format!("`{section}` is not a table in this scenario")));
             };
-            if !sec.contains_key(*field) && !["weight_scale", "clf_slack_weight"].contains(field) {
+            if !sec.contains_key(*field)
+                && !["weight_scale", "clf_slack_weight", "box_min", "box_max"].contains(field)
+            {
                 return Err(bad(&format!("unknown field `{field}` in [{section}]")));
             }
             sec.insert(field.to_string(), value);
