@@ -16,6 +16,7 @@ pub mod batch;
 pub mod bench;
 pub mod check;
 pub mod error;
+pub mod figures;
 pub mod gpu;
 pub mod inspect;
 pub mod mc;

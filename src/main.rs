@@ -94,6 +94,9 @@ enum Command {
         /// Perturbation radius of the batch being reproduced.
         #[arg(long, default_value_t = 0.05)]
         perturb: f64,
+        /// Instants whose agents and edges trajectories.png shows (the final time is added).
+        #[arg(long, value_delimiter = ',', default_value = "0,50,75,250")]
+        snapshots: Vec<f64>,
     },
     /// Monte-Carlo batch over initial conditions: runs.csv, summary.json, figures.
     Batch {
@@ -224,6 +227,7 @@ fn run(cmd: Command) -> Result<(), Error> {
             mc_index,
             sampler: sampler_kind,
             perturb,
+            snapshots,
         } => {
             let mut s = Scenario::load(&scenario, &set)?;
             if let (Some(seed), Some(index)) = (mc_seed, mc_index) {
@@ -254,7 +258,12 @@ fn run(cmd: Command) -> Result<(), Error> {
                     .expect("one result per scenario"),
                 None => sim.run()?,
             };
+            let model = distcbf::model::Model::new(&s);
+            let fig1 = distcbf::figures::trajectories(&model, &result.trajectory, &snapshots)?;
+            let fig2 = distcbf::figures::connectivity(&result.graph, s.params.chi)?;
             output::write_run(&dir, &s, &opts, &result)?;
+            fig1.write(&dir, "trajectories")?;
+            fig2.write(&dir, "connectivity")?;
             print_summary(&s, &result, &dir);
             Ok(())
         }

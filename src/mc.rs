@@ -689,6 +689,7 @@ pub fn run_mc(
         progress(done, owned.len());
     }
     write_summary(dir, &rows)?;
+    write_figures(dir, scenario, &rows)?;
     Ok(rows)
 }
 
@@ -701,6 +702,40 @@ fn read_spec(path: &Path) -> Result<BatchSpec> {
         path: path.to_path_buf(),
         why: e.to_string(),
     })
+}
+
+/// Writes the batch figures: histograms of reach time and closest-pair distance and an overlay
+/// of every run's paths (`reach_time_hist`, `closest_pair_hist`, `paths_overlay`, PNG and SVG).
+pub fn write_figures(dir: &Path, scenario: &Scenario, rows: &Rows) -> Result<()> {
+    let nums = |name: &str| -> Vec<f64> {
+        rows.column(name)
+            .iter()
+            .filter_map(|s| s.parse().ok())
+            .collect()
+    };
+    let reach = crate::figures::histogram(&nums("reach_time"), "Reach time", "t")?;
+    let pair = crate::figures::histogram(
+        &nums("min_pair_distance"),
+        "Closest pair distance",
+        "min ‖x_i − x_j‖",
+    )?;
+    let mut paths: Vec<Vec<(f64, f64)>> = Vec::new();
+    for run in rows.paths.values() {
+        let mut by_agent: BTreeMap<&str, Vec<(f64, f64)>> = BTreeMap::new();
+        for r in run {
+            if let (Some(x), Some(y)) = (
+                r.get(3).and_then(|v| v.parse().ok()),
+                r.get(4).and_then(|v| v.parse().ok()),
+            ) {
+                by_agent.entry(r[1].as_str()).or_default().push((x, y));
+            }
+        }
+        paths.extend(by_agent.into_values());
+    }
+    let overlay = crate::figures::overlay(&Model::new(scenario), rows.paths.len(), &paths)?;
+    reach.write(dir, "reach_time_hist")?;
+    pair.write(dir, "closest_pair_hist")?;
+    overlay.write(dir, "paths_overlay")
 }
 
 /// Writes `summary.json` of the rows.
@@ -769,6 +804,8 @@ pub fn merge(dirs: &[PathBuf], out: &Path) -> Result<Rows> {
     )?;
     merged.write(out)?;
     write_summary(out, &merged)?;
+    let scenario = Scenario::from_toml_str(&spec.scenario_toml, &spec.scenario, &[])?;
+    write_figures(out, &scenario, &merged)?;
     Ok(merged)
 }
 

@@ -1,0 +1,578 @@
+//! Figures, as PNG and SVG, through plotters: the paper's Fig. 1 (trajectories and communication
+//! graphs at chosen instants) and Fig. 2 (λ2 over time) for a run, and for a batch histograms of
+//! reach time and closest-pair distance and an overlay of every run's paths.
+//!
+//! Text is drawn with DejaVu Sans, bundled in `assets/fonts/` and registered at first use, so the
+//! figures read the same on a machine without fonts. Every figure is rendered in memory and
+//! written atomically.
+
+use crate::error::{Error, Result};
+use crate::metrics::{GraphSample, TrajectorySample};
+use crate::model::Model;
+use crate::output::write_atomic;
+use glam::DVec2;
+use plotters::coord::Shift;
+use plotters::prelude::*;
+use std::path::Path;
+
+static FONT: &[u8] = include_bytes!("../assets/fonts/DejaVuSans.ttf");
+
+fn register_font() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        // The bundled font is a valid TrueType file; a failure would only leave text undrawn.
+        let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, FONT);
+    });
+}
+
+/// A rendered figure.
+pub struct Figure {
+    /// PNG bytes.
+    pub png: Vec<u8>,
+    /// SVG text.
+    pub svg: String,
+}
+
+impl Figure {
+    /// Writes `DIR/STEM.png` and `DIR/STEM.svg`.
+    pub fn write(&self, dir: &Path, stem: &str) -> Result<()> {
+        write_atomic(&dir.join(format!("{stem}.png")), &self.png)?;
+        write_atomic(&dir.join(format!("{stem}.svg")), self.svg.as_bytes())
+    }
+}
+
+/// Something drawn the same way on any backend.
+trait Plot {
+    fn draw<DB: DrawingBackend>(
+        &self,
+        root: &DrawingArea<DB, Shift>,
+    ) -> std::result::Result<(), String>;
+}
+
+fn err(e: impl std::fmt::Display) -> String {
+    e.to_string()
+}
+
+fn render(p: &impl Plot, (w, h): (u32, u32)) -> Result<Figure> {
+    register_font();
+    let fail = |why: String| Error::Write {
+        path: "figure".into(),
+        why,
+    };
+    let mut buf = vec![0u8; (w * h * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+        p.draw(&root).map_err(fail)?;
+        root.present().map_err(|e| fail(e.to_string()))?;
+    }
+    let mut png = Vec::new();
+    image::codecs::png::PngEncoder::new(&mut png)
+        .write_image(&buf, w, h, image::ColorType::Rgb8)
+        .map_err(|e| fail(e.to_string()))?;
+    let mut svg = String::new();
+    {
+        let root = SVGBackend::with_string(&mut svg, (w, h)).into_drawing_area();
+        p.draw(&root).map_err(fail)?;
+        root.present().map_err(|e| fail(e.to_string()))?;
+    }
+    Ok(Figure { png, svg })
+}
+
+use image::ImageEncoder;
+
+/// The boundary of {x : (x − x̄)ᵀΣ(x − x̄) ≤ level} as a closed polygon.
+fn ellipse(model: &Model, level: f64) -> Vec<(f64, f64)> {
+    // Σ = R diag(l1, l2) Rᵀ (closed form for a symmetric 2×2 matrix).
+    let s = model.target_sigma;
+    let (a, b, d) = (s.x_axis.x, s.y_axis.x, s.y_axis.y);
+    let tr = a + d;
+    let disc = ((a - d) * (a - d) / 4.0 + b * b).sqrt();
+    let (l1, l2) = (tr / 2.0 + disc, tr / 2.0 - disc);
+    let v1 = if b.abs() > 1e-15 {
+        DVec2::new(l1 - d, b).normalize()
+    } else if a >= d {
+        DVec2::X
+    } else {
+        DVec2::Y
+    };
+    let v2 = v1.perp();
+    (0..=96)
+        .map(|k| {
+            let t = k as f64 / 96.0 * std::f64::consts::TAU;
+            let p = model.target_center
+                + (level / l1).sqrt() * t.cos() * v1
+                + (level / l2).sqrt() * t.sin() * v2;
+            (p.x, p.y)
+        })
+        .collect()
+}
+
+fn circle(c: DVec2, r: f64) -> Vec<(f64, f64)> {
+    (0..=64)
+        .map(|k| {
+            let t = k as f64 / 64.0 * std::f64::consts::TAU;
+            (c.x + r * t.cos(), c.y + r * t.sin())
+        })
+        .collect()
+}
+
+const AGENT_COLORS: [RGBColor; 8] = [
+    RGBColor(31, 119, 180),
+    RGBColor(255, 127, 14),
+    RGBColor(44, 160, 44),
+    RGBColor(214, 39, 40),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(127, 127, 127),
+];
+
+/// x and y ranges around `points`, widened so that one unit is as long on both axes for a plot
+/// area of `w`×`h` pixels.
+fn equal_ranges(
+    points: impl Iterator<Item = (f64, f64)>,
+    w: f64,
+    h: f64,
+) -> (std::ops::Range<f64>, std::ops::Range<f64>) {
+    let (mut x0, mut x1, mut y0, mut y1) = (
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+    );
+    for (x, y) in points {
+        x0 = x0.min(x);
+        x1 = x1.max(x);
+        y0 = y0.min(y);
+        y1 = y1.max(y);
+    }
+    if !x0.is_finite() {
+        return (-1.0..1.0, -1.0..1.0);
+    }
+    let pad = 0.05 * (x1 - x0).max(y1 - y0).max(1e-3);
+    let (mut x0, mut x1, mut y0, mut y1) = (x0 - pad, x1 + pad, y0 - pad, y1 + pad);
+    let scale = ((x1 - x0) / w).max((y1 - y0) / h);
+    let (cx, cy) = ((x0 + x1) / 2.0, (y0 + y1) / 2.0);
+    x0 = cx - scale * w / 2.0;
+    x1 = cx + scale * w / 2.0;
+    y0 = cy - scale * h / 2.0;
+    y1 = cy + scale * h / 2.0;
+    (x0..x1, y0..y1)
+}
+
+/// The world: obstacles, Ω (filled) and Ω^ε (dashed).
+fn draw_world<DB: DrawingBackend>(
+    chart: &mut ChartContext<
+        '_,
+        DB,
+        Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
+    >,
+    model: &Model,
+) -> std::result::Result<(), String> {
+    chart
+        .draw_series(std::iter::once(Polygon::new(
+            ellipse(model, 1.0),
+            RGBColor(120, 200, 120).mix(0.35).filled(),
+        )))
+        .map_err(err)?
+        .label("target Ω")
+        .legend(|(x, y)| {
+            Rectangle::new(
+                [(x, y - 5), (x + 12, y + 5)],
+                RGBColor(120, 200, 120).mix(0.5).filled(),
+            )
+        });
+    chart
+        .draw_series(DashedLineSeries::new(
+            ellipse(model, 1.0 - model.eps),
+            6,
+            4,
+            RGBColor(40, 120, 40).stroke_width(1),
+        ))
+        .map_err(err)?
+        .label("Ωε = {V ≤ 0}")
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 12, y)], RGBColor(40, 120, 40)));
+    for o in &model.obstacles {
+        chart
+            .draw_series(std::iter::once(Polygon::new(
+                circle(o.center, o.radius),
+                RGBColor(230, 120, 120).mix(0.45).filled(),
+            )))
+            .map_err(err)?;
+    }
+    Ok(())
+}
+
+struct Trajectories<'a> {
+    model: &'a Model,
+    samples: &'a [TrajectorySample],
+    snapshots: Vec<f64>,
+}
+
+impl Plot for Trajectories<'_> {
+    fn draw<DB: DrawingBackend>(
+        &self,
+        root: &DrawingArea<DB, Shift>,
+    ) -> std::result::Result<(), String> {
+        root.fill(&WHITE).map_err(err)?;
+        let n = self.model.n;
+        let pts = self
+            .samples
+            .iter()
+            .map(|s| (s.x.x, s.x.y))
+            .chain(
+                self.model
+                    .obstacles
+                    .iter()
+                    .flat_map(|o| circle(o.center, o.radius)),
+            )
+            .chain(ellipse(self.model, 1.0));
+        let (w, h) = root.dim_in_pixel();
+        let (xr, yr) = equal_ranges(pts, w as f64 - 80.0, h as f64 - 90.0);
+        let mut chart = ChartBuilder::on(root)
+            .caption("Trajectories and communication graphs", ("sans-serif", 22))
+            .margin(10)
+            .x_label_area_size(35)
+            .y_label_area_size(45)
+            .build_cartesian_2d(xr, yr)
+            .map_err(err)?;
+        chart
+            .configure_mesh()
+            .x_desc("x₁")
+            .y_desc("x₂")
+            .label_style(("sans-serif", 13))
+            .light_line_style(WHITE.mix(0.0))
+            .draw()
+            .map_err(err)?;
+        draw_world(&mut chart, self.model)?;
+        for i in 0..n {
+            let color = AGENT_COLORS[i % AGENT_COLORS.len()];
+            let path: Vec<(f64, f64)> = self
+                .samples
+                .iter()
+                .filter(|s| s.agent == i)
+                .map(|s| (s.x.x, s.x.y))
+                .collect();
+            chart
+                .draw_series(DashedLineSeries::new(
+                    path.clone(),
+                    4,
+                    3,
+                    color.stroke_width(1),
+                ))
+                .map_err(err)?
+                .label(format!("agent {i}"))
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 12, y)], color));
+            if let Some(last) = path.last() {
+                chart
+                    .draw_series(std::iter::once(Cross::new(*last, 6, color.stroke_width(2))))
+                    .map_err(err)?;
+            }
+        }
+        // Snapshots: the recorded state nearest each chosen instant.
+        let times: Vec<f64> = {
+            let mut t: Vec<f64> = self.samples.iter().map(|s| s.t).collect();
+            t.dedup();
+            t
+        };
+        for &want in &self.snapshots {
+            let Some(&t) = times
+                .iter()
+                .min_by(|a, b| (*a - want).abs().total_cmp(&(*b - want).abs()))
+            else {
+                continue;
+            };
+            let at: Vec<DVec2> = (0..n)
+                .map(|i| {
+                    self.samples
+                        .iter()
+                        .find(|s| s.t == t && s.agent == i)
+                        .map_or(DVec2::NAN, |s| s.x)
+                })
+                .collect();
+            for i in 0..n {
+                for j in i + 1..n {
+                    if at[i].distance(at[j]) < self.model.d_c {
+                        chart
+                            .draw_series(LineSeries::new(
+                                [(at[i].x, at[i].y), (at[j].x, at[j].y)],
+                                BLUE.stroke_width(1),
+                            ))
+                            .map_err(err)?;
+                    }
+                }
+            }
+            for (i, p) in at.iter().enumerate() {
+                let color = AGENT_COLORS[i % AGENT_COLORS.len()];
+                chart
+                    .draw_series(std::iter::once(Circle::new((p.x, p.y), 4, color.filled())))
+                    .map_err(err)?;
+            }
+            let top = at
+                .iter()
+                .fold(DVec2::new(f64::INFINITY, f64::NEG_INFINITY), |m, p| {
+                    DVec2::new(m.x.min(p.x), m.y.max(p.y))
+                });
+            chart
+                .draw_series(std::iter::once(Text::new(
+                    format!("t = {t}"),
+                    (top.x, top.y),
+                    ("sans-serif", 12).into_font(),
+                )))
+                .map_err(err)?;
+        }
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 12))
+            .position(SeriesLabelPosition::LowerRight)
+            .draw()
+            .map_err(err)?;
+        Ok(())
+    }
+}
+
+/// Fig. 1: obstacles, Ω and Ω^ε, each agent's path, agents and communication edges at the
+/// recorded states nearest `snapshots` (and the final time), final positions marked by crosses.
+pub fn trajectories(
+    model: &Model,
+    samples: &[TrajectorySample],
+    snapshots: &[f64],
+) -> Result<Figure> {
+    let mut snaps = snapshots.to_vec();
+    if let Some(last) = samples.last() {
+        snaps.push(last.t);
+    }
+    render(
+        &Trajectories {
+            model,
+            samples,
+            snapshots: snaps,
+        },
+        (900, 760),
+    )
+}
+
+struct Connectivity<'a> {
+    graph: &'a [GraphSample],
+    chi: f64,
+}
+
+impl Plot for Connectivity<'_> {
+    fn draw<DB: DrawingBackend>(
+        &self,
+        root: &DrawingArea<DB, Shift>,
+    ) -> std::result::Result<(), String> {
+        root.fill(&WHITE).map_err(err)?;
+        let t1 = self.graph.last().map_or(1.0, |g| g.t).max(1e-9);
+        let ymax = self
+            .graph
+            .iter()
+            .map(|g| g.lambda2_binary.max(g.lambda2_weighted))
+            .fold(self.chi, f64::max)
+            * 1.1
+            + 1e-9;
+        let mut chart = ChartBuilder::on(root)
+            .caption("Algebraic connectivity λ2", ("sans-serif", 22))
+            .margin(10)
+            .x_label_area_size(35)
+            .y_label_area_size(50)
+            .build_cartesian_2d(0.0..t1, 0.0..ymax)
+            .map_err(err)?;
+        chart
+            .configure_mesh()
+            .x_desc("t")
+            .y_desc("λ2")
+            .label_style(("sans-serif", 13))
+            .draw()
+            .map_err(err)?;
+        chart
+            .draw_series(LineSeries::new(
+                self.graph.iter().map(|g| (g.t, g.lambda2_binary)),
+                BLUE.stroke_width(2),
+            ))
+            .map_err(err)?
+            .label("λ2 of the binary graph")
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 14, y)], BLUE.stroke_width(2)));
+        chart
+            .draw_series(LineSeries::new(
+                self.graph.iter().map(|g| (g.t, g.lambda2_weighted)),
+                RGBColor(230, 120, 20).stroke_width(2),
+            ))
+            .map_err(err)?
+            .label("λ2 of the weighted Laplacian")
+            .legend(|(x, y)| {
+                PathElement::new(
+                    vec![(x, y), (x + 14, y)],
+                    RGBColor(230, 120, 20).stroke_width(2),
+                )
+            });
+        chart
+            .draw_series(DashedLineSeries::new(
+                [(0.0, self.chi), (t1, self.chi)],
+                8,
+                5,
+                RED.stroke_width(1),
+            ))
+            .map_err(err)?
+            .label(format!("χ = {}", self.chi))
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 14, y)], RED));
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 12))
+            .draw()
+            .map_err(err)?;
+        Ok(())
+    }
+}
+
+/// Fig. 2: λ2 of the binary graph over time, with the weighted λ2 and the threshold chi.
+pub fn connectivity(graph: &[GraphSample], chi: f64) -> Result<Figure> {
+    render(&Connectivity { graph, chi }, (900, 480))
+}
+
+struct Histogram<'a> {
+    values: &'a [f64],
+    title: &'a str,
+    xlabel: &'a str,
+}
+
+impl Plot for Histogram<'_> {
+    fn draw<DB: DrawingBackend>(
+        &self,
+        root: &DrawingArea<DB, Shift>,
+    ) -> std::result::Result<(), String> {
+        root.fill(&WHITE).map_err(err)?;
+        let (lo, hi) = self
+            .values
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
+                (a.min(*v), b.max(*v))
+            });
+        let (lo, hi) = if lo.is_finite() {
+            if hi > lo {
+                (lo, hi)
+            } else {
+                (lo - 0.5, hi + 0.5)
+            }
+        } else {
+            (0.0, 1.0)
+        };
+        let bins = ((self.values.len() as f64).sqrt().ceil() as usize).clamp(1, 40);
+        let width = (hi - lo) / bins as f64;
+        let mut counts = vec![0usize; bins];
+        for v in self.values {
+            counts[(((v - lo) / width) as usize).min(bins - 1)] += 1;
+        }
+        let top = counts.iter().copied().max().unwrap_or(0).max(1) as f64 * 1.1;
+        let mut chart = ChartBuilder::on(root)
+            .caption(self.title, ("sans-serif", 22))
+            .margin(10)
+            .x_label_area_size(35)
+            .y_label_area_size(45)
+            .build_cartesian_2d(lo..hi, 0.0..top)
+            .map_err(err)?;
+        chart
+            .configure_mesh()
+            .x_desc(self.xlabel)
+            .y_desc("runs")
+            .label_style(("sans-serif", 13))
+            .draw()
+            .map_err(err)?;
+        chart
+            .draw_series(counts.iter().enumerate().map(|(k, c)| {
+                let x0 = lo + k as f64 * width;
+                Rectangle::new(
+                    [(x0, 0.0), (x0 + width, *c as f64)],
+                    RGBColor(31, 119, 180).mix(0.8).filled(),
+                )
+            }))
+            .map_err(err)?;
+        if self.values.is_empty() {
+            chart
+                .draw_series(std::iter::once(Text::new(
+                    "no values",
+                    (lo + 0.4 * (hi - lo), top / 2.0),
+                    ("sans-serif", 18).into_font(),
+                )))
+                .map_err(err)?;
+        }
+        Ok(())
+    }
+}
+
+/// A histogram of `values` (√n bins, at most 40).
+pub fn histogram(values: &[f64], title: &str, xlabel: &str) -> Result<Figure> {
+    render(
+        &Histogram {
+            values,
+            title,
+            xlabel,
+        },
+        (800, 480),
+    )
+}
+
+struct Overlay<'a> {
+    model: &'a Model,
+    runs: usize,
+    /// One polyline per (run, agent).
+    paths: &'a [Vec<(f64, f64)>],
+}
+
+impl Plot for Overlay<'_> {
+    fn draw<DB: DrawingBackend>(
+        &self,
+        root: &DrawingArea<DB, Shift>,
+    ) -> std::result::Result<(), String> {
+        root.fill(&WHITE).map_err(err)?;
+        let pts = self
+            .paths
+            .iter()
+            .flatten()
+            .copied()
+            .chain(
+                self.model
+                    .obstacles
+                    .iter()
+                    .flat_map(|o| circle(o.center, o.radius)),
+            )
+            .chain(ellipse(self.model, 1.0));
+        let (w, h) = root.dim_in_pixel();
+        let (xr, yr) = equal_ranges(pts, w as f64 - 80.0, h as f64 - 90.0);
+        let mut chart = ChartBuilder::on(root)
+            .caption(format!("Paths of {} runs", self.runs), ("sans-serif", 22))
+            .margin(10)
+            .x_label_area_size(35)
+            .y_label_area_size(45)
+            .build_cartesian_2d(xr, yr)
+            .map_err(err)?;
+        chart
+            .configure_mesh()
+            .x_desc("x₁")
+            .y_desc("x₂")
+            .label_style(("sans-serif", 13))
+            .light_line_style(WHITE.mix(0.0))
+            .draw()
+            .map_err(err)?;
+        draw_world(&mut chart, self.model)?;
+        for (k, p) in self.paths.iter().enumerate() {
+            let color = AGENT_COLORS[k % AGENT_COLORS.len()];
+            chart
+                .draw_series(LineSeries::new(
+                    p.iter().copied(),
+                    color.mix(0.35).stroke_width(1),
+                ))
+                .map_err(err)?;
+        }
+        Ok(())
+    }
+}
+
+/// Every run's paths over the world (`paths`: one polyline per run and agent).
+pub fn overlay(model: &Model, runs: usize, paths: &[Vec<(f64, f64)>]) -> Result<Figure> {
+    render(&Overlay { model, runs, paths }, (900, 760))
+}
