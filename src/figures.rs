@@ -160,13 +160,51 @@ fn equal_ranges(
     (x0..x1, y0..y1)
 }
 
+type WorldChart<'a, DB> = ChartContext<
+    'a,
+    DB,
+    Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
+>;
+
+/// A chart of the plane at equal scale around `points`, the obstacles and Ω, with the world drawn.
+fn world_chart<'a, DB: DrawingBackend>(
+    root: &'a DrawingArea<DB, Shift>,
+    title: &str,
+    model: &Model,
+    points: impl Iterator<Item = (f64, f64)>,
+) -> std::result::Result<WorldChart<'a, DB>, String> {
+    let pts = points
+        .chain(
+            model
+                .obstacles
+                .iter()
+                .flat_map(|o| circle(o.center, o.radius)),
+        )
+        .chain(ellipse(model, 1.0));
+    let (w, h) = root.dim_in_pixel();
+    let (xr, yr) = equal_ranges(pts, w as f64 - 80.0, h as f64 - 90.0);
+    let mut chart = ChartBuilder::on(root)
+        .caption(title, ("sans-serif", 22))
+        .margin(10)
+        .x_label_area_size(35)
+        .y_label_area_size(45)
+        .build_cartesian_2d(xr, yr)
+        .map_err(err)?;
+    chart
+        .configure_mesh()
+        .x_desc("x₁")
+        .y_desc("x₂")
+        .label_style(("sans-serif", 13))
+        .light_line_style(WHITE.mix(0.0))
+        .draw()
+        .map_err(err)?;
+    draw_world(&mut chart, model)?;
+    Ok(chart)
+}
+
 /// The world: obstacles, Ω (filled) and Ω^ε (dashed).
 fn draw_world<DB: DrawingBackend>(
-    chart: &mut ChartContext<
-        '_,
-        DB,
-        Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
-    >,
+    chart: &mut WorldChart<'_, DB>,
     model: &Model,
 ) -> std::result::Result<(), String> {
     chart
@@ -216,35 +254,13 @@ impl Plot for Trajectories<'_> {
     ) -> std::result::Result<(), String> {
         root.fill(&WHITE).map_err(err)?;
         let n = self.model.n;
-        let pts = self
-            .samples
-            .iter()
-            .map(|s| (s.x.x, s.x.y))
-            .chain(
-                self.model
-                    .obstacles
-                    .iter()
-                    .flat_map(|o| circle(o.center, o.radius)),
-            )
-            .chain(ellipse(self.model, 1.0));
-        let (w, h) = root.dim_in_pixel();
-        let (xr, yr) = equal_ranges(pts, w as f64 - 80.0, h as f64 - 90.0);
-        let mut chart = ChartBuilder::on(root)
-            .caption("Trajectories and communication graphs", ("sans-serif", 22))
-            .margin(10)
-            .x_label_area_size(35)
-            .y_label_area_size(45)
-            .build_cartesian_2d(xr, yr)
-            .map_err(err)?;
-        chart
-            .configure_mesh()
-            .x_desc("x₁")
-            .y_desc("x₂")
-            .label_style(("sans-serif", 13))
-            .light_line_style(WHITE.mix(0.0))
-            .draw()
-            .map_err(err)?;
-        draw_world(&mut chart, self.model)?;
+        let pts = self.samples.iter().map(|s| (s.x.x, s.x.y));
+        let mut chart = world_chart(
+            root,
+            "Trajectories and communication graphs",
+            self.model,
+            pts,
+        )?;
         for i in 0..n {
             let color = AGENT_COLORS[i % AGENT_COLORS.len()];
             let path: Vec<(f64, f64)> = self
@@ -529,36 +545,13 @@ impl Plot for Overlay<'_> {
         root: &DrawingArea<DB, Shift>,
     ) -> std::result::Result<(), String> {
         root.fill(&WHITE).map_err(err)?;
-        let pts = self
-            .paths
-            .iter()
-            .flatten()
-            .copied()
-            .chain(
-                self.model
-                    .obstacles
-                    .iter()
-                    .flat_map(|o| circle(o.center, o.radius)),
-            )
-            .chain(ellipse(self.model, 1.0));
-        let (w, h) = root.dim_in_pixel();
-        let (xr, yr) = equal_ranges(pts, w as f64 - 80.0, h as f64 - 90.0);
-        let mut chart = ChartBuilder::on(root)
-            .caption(format!("Paths of {} runs", self.runs), ("sans-serif", 22))
-            .margin(10)
-            .x_label_area_size(35)
-            .y_label_area_size(45)
-            .build_cartesian_2d(xr, yr)
-            .map_err(err)?;
-        chart
-            .configure_mesh()
-            .x_desc("x₁")
-            .y_desc("x₂")
-            .label_style(("sans-serif", 13))
-            .light_line_style(WHITE.mix(0.0))
-            .draw()
-            .map_err(err)?;
-        draw_world(&mut chart, self.model)?;
+        let pts = self.paths.iter().flatten().copied();
+        let mut chart = world_chart(
+            root,
+            &format!("Paths of {} runs", self.runs),
+            self.model,
+            pts,
+        )?;
         for (k, p) in self.paths.iter().enumerate() {
             let color = AGENT_COLORS[k % AGENT_COLORS.len()];
             chart

@@ -376,20 +376,11 @@ impl GpuBatch {
         self.write_positions(x);
         let mut enc = self.device.create_command_encoder(&Default::default());
         self.encode_kernels(&mut enc, 0..5);
-        let (qp_bytes, w_bytes, s_bytes) = self.step_sizes();
-        enc.copy_buffer_to_buffer(&self.qp, 0, &self.staging, 0, qp_bytes);
-        enc.copy_buffer_to_buffer(&self.fast_w, 0, &self.staging, qp_bytes, w_bytes);
-        enc.copy_buffer_to_buffer(
-            &self.spectrum,
-            0,
-            &self.staging,
-            qp_bytes + w_bytes,
-            s_bytes,
-        );
+        self.encode_readback(&mut enc);
         self.queue.submit([enc.finish()]);
         let (tx, rx) = std::sync::mpsc::channel();
         self.staging
-            .slice(..qp_bytes + w_bytes + s_bytes)
+            .slice(..self.readback_bytes())
             .map_async(wgpu::MapMode::Read, move |r| {
                 let _ = tx.send(r);
             });
@@ -409,29 +400,20 @@ impl GpuBatch {
             .take()
             .ok_or_else(|| gpu_error("collect", "no step was submitted"))?;
         let t0 = Instant::now();
-        self.device
-            .poll(wgpu::PollType::wait_indefinitely())
-            .map_err(|e| gpu_error("device lost while waiting", e))?;
+        self.wait()?;
         rx.recv()
             .map_err(|e| gpu_error("readback failed", e))?
             .map_err(|e| gpu_error("readback failed", e))?;
         let wait = t0.elapsed().as_secs_f64();
         let t1 = Instant::now();
-        let (qp_bytes, w_bytes, s_bytes) = self.step_sizes();
-        let slice = self.staging.slice(..qp_bytes + w_bytes + s_bytes);
-        let bytes = slice
+        let bytes = self
+            .staging
+            .slice(..self.readback_bytes())
             .get_mapped_range()
             .map_err(|e| gpu_error("readback failed", e))?
             .to_vec();
         self.staging.unmap();
-        let (q, rest) = bytes.split_at(qp_bytes as usize);
-        let (w, s) = rest.split_at(w_bytes as usize);
-        let data = StepData {
-            qp: bytemuck::pod_collect_to_vec(q),
-            w: bytemuck::pod_collect_to_vec(w),
-            spectrum: bytemuck::pod_collect_to_vec(s),
-        };
-        Ok((data, wait, t1.elapsed().as_secs_f64()))
+        Ok((self.decode(&bytes), wait, t1.elapsed().as_secs_f64()))
     }
 
     /// Advances only the fast substeps `reps` times at the current rows and waits (for the
@@ -442,21 +424,13 @@ impl GpuBatch {
             self.encode_kernels(&mut enc, 3..4);
         }
         self.queue.submit([enc.finish()]);
-        self.device
-            .poll(wgpu::PollType::wait_indefinitely())
-            .map_err(|e| gpu_error("device lost while waiting", e))?;
-        Ok(())
+        self.wait()
     }
 
     /// [`GpuBatch::step`] with the seconds spent in each phase. With `split_timing` the terms
     /// kernels are submitted and waited for apart from the fast kernels, so their times separate;
     /// otherwise all GPU time is counted as `fast`.
     pub fn step_timed(&self, x: &[DVec2]) -> Result<(StepData, StepTiming)> {
-        let wait = || {
-            self.device
-                .poll(wgpu::PollType::wait_indefinitely())
-                .map_err(|e| gpu_error("device lost while waiting", e))
-        };
         let t0 = Instant::now();
         self.write_positions(x);
         let t1 = Instant::now();
@@ -465,7 +439,7 @@ impl GpuBatch {
         if self.split_timing {
             self.encode_kernels(&mut enc, 0..3);
             self.queue.submit([enc.finish()]);
-            wait()?;
+            self.wait()?;
             terms = t1.elapsed().as_secs_f64();
             enc = self.device.create_command_encoder(&Default::default());
             self.encode_kernels(&mut enc, 3..5);
@@ -473,6 +447,33 @@ impl GpuBatch {
             self.encode_kernels(&mut enc, 0..5);
         }
         let t2 = Instant::now();
+        self.encode_readback(&mut enc);
+        self.queue.submit([enc.finish()]);
+        self.wait()?;
+        let t3 = Instant::now();
+        let data = self.decode(&map_read(
+            &self.device,
+            &self.staging,
+            self.readback_bytes(),
+        )?);
+        let timing = StepTiming {
+            upload: (t1 - t0).as_secs_f64(),
+            terms,
+            fast: (t3 - t2).as_secs_f64(),
+            readback: t3.elapsed().as_secs_f64(),
+        };
+        Ok((data, timing))
+    }
+
+    fn wait(&self) -> Result<()> {
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| gpu_error("device lost while waiting", e))?;
+        Ok(())
+    }
+
+    /// Copies the QP rows, w and the spectrum into the staging buffer, back to back.
+    fn encode_readback(&self, enc: &mut wgpu::CommandEncoder) {
         let (qp_bytes, w_bytes, s_bytes) = self.step_sizes();
         enc.copy_buffer_to_buffer(&self.qp, 0, &self.staging, 0, qp_bytes);
         enc.copy_buffer_to_buffer(&self.fast_w, 0, &self.staging, qp_bytes, w_bytes);
@@ -483,24 +484,23 @@ impl GpuBatch {
             qp_bytes + w_bytes,
             s_bytes,
         );
-        self.queue.submit([enc.finish()]);
-        wait()?;
-        let t3 = Instant::now();
-        let bytes = map_read(&self.device, &self.staging, qp_bytes + w_bytes + s_bytes)?;
+    }
+
+    fn readback_bytes(&self) -> u64 {
+        let (q, w, s) = self.step_sizes();
+        q + w + s
+    }
+
+    /// The step data from the staging buffer's bytes.
+    fn decode(&self, bytes: &[u8]) -> StepData {
+        let (qp_bytes, w_bytes, _) = self.step_sizes();
         let (q, rest) = bytes.split_at(qp_bytes as usize);
         let (w, s) = rest.split_at(w_bytes as usize);
-        let data = StepData {
+        StepData {
             qp: bytemuck::pod_collect_to_vec(q),
             w: bytemuck::pod_collect_to_vec(w),
             spectrum: bytemuck::pod_collect_to_vec(s),
-        };
-        let timing = StepTiming {
-            upload: (t1 - t0).as_secs_f64(),
-            terms,
-            fast: (t3 - t2).as_secs_f64(),
-            readback: t3.elapsed().as_secs_f64(),
-        };
-        Ok((data, timing))
+        }
     }
 
     fn step_sizes(&self) -> (u64, u64, u64) {
