@@ -39,7 +39,7 @@ fn sampler(kind: SamplerArg, radius: f64) -> distcbf::mc::Sampler {
 /// Which path simulates.
 #[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
 enum BackendArg {
-    /// The GPU when an adapter is found (distributed controller), else the CPU path.
+    /// A hardware GPU when there is one (distributed controller), else the CPU path.
     Auto,
     /// The GPU kernels (distributed controller); fails without an adapter.
     Gpu,
@@ -463,8 +463,9 @@ fn progress_reporter() -> impl FnMut(usize, usize) {
     }
 }
 
-/// The GPU context a run uses: required with `gpu`, tried with `auto` (falling back to the CPU
-/// path with a note on stderr), none with `cpu` or the centralized controller under `auto`.
+/// The GPU context a run uses: required with `gpu`; with `auto` a hardware adapter (or the one
+/// named by `--adapter`), else the CPU path with a note on stderr; none with `cpu` or for the
+/// centralized controller under `auto`.
 fn gpu_for(
     backend: BackendArg,
     adapter: Option<&str>,
@@ -486,6 +487,16 @@ fn gpu_for(
                 return Ok(None);
             }
             match GpuContext::new(adapter) {
+                // A software adapter runs the kernels on the CPU, slower than the f64 CPU path:
+                // `auto` takes one only when it is asked for by name.
+                Ok(ctx) if ctx.adapter.device_type == "Cpu" && adapter.is_none() => {
+                    eprintln!(
+                        "note: only a software adapter ({}) was found; running on the CPU path \
+                         (--backend gpu runs on it)",
+                        ctx.adapter.name
+                    );
+                    Ok(None)
+                }
                 Ok(ctx) => {
                     eprintln!(
                         "note: running on {} ({})",

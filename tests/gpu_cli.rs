@@ -216,3 +216,53 @@ fn adapters_check_and_bench_run() {
         assert!(r["scenario_steps_per_s"].as_f64().unwrap() > 0.0);
     }
 }
+
+#[test]
+fn a_batch_on_the_gpu_matches_the_cpu_batch() {
+    if !have_gpu() {
+        return;
+    }
+    let d = tempfile::tempdir().unwrap();
+    for b in ["gpu", "cpu"] {
+        let o = bin()
+            .args([
+                "batch",
+                "--backend",
+                b,
+                "--runs",
+                "5",
+                "--seed",
+                "2",
+                "--set",
+                "sim.horizon=5",
+                "--out",
+            ])
+            .arg(d.path().join(b))
+            .output()
+            .unwrap();
+        assert!(
+            o.status.success(),
+            "{b}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+    }
+    let rows = |b: &str| -> Vec<Vec<String>> {
+        let mut r = csv::Reader::from_path(d.path().join(b).join("runs.csv")).unwrap();
+        r.records()
+            .map(|x| x.unwrap().iter().map(String::from).collect())
+            .collect()
+    };
+    let (g, c) = (rows("gpu"), rows("cpu"));
+    assert_eq!(g.len(), 5);
+    for (rg, rc) in g.iter().zip(&c) {
+        // index, seed, redraws and the start positions are drawn on the CPU: identical.
+        assert_eq!(rg[..13], rc[..13]);
+        // min_pair_distance agrees to f32 accuracy; the flags agree exactly.
+        let (a, b): (f64, f64) = (rg[13].parse().unwrap(), rc[13].parse().unwrap());
+        assert!((a - b).abs() < 1e-6, "{a} vs {b}");
+        assert_eq!(
+            rg[rg.len() - 4..rg.len() - 1],
+            rc[rc.len() - 4..rc.len() - 1]
+        );
+    }
+}
