@@ -14,7 +14,9 @@ use std::hint::black_box;
 use std::time::Duration;
 
 fn config() -> Criterion {
-    let c = Criterion::default();
+    // Plots are off: criterion's plotters backend would look for system fonts, while this
+    // project's figures register their own.
+    let c = Criterion::default().without_plots();
     if std::env::var_os("DISTCBF_BENCH_QUICK").is_some() {
         c.warm_up_time(Duration::from_millis(100))
             .measurement_time(Duration::from_millis(300))
