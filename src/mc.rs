@@ -649,6 +649,14 @@ pub fn run_mc(
         let text = serde_json::to_string_pretty(&spec).expect("spec serializes") + "\n";
         write_atomic(&spec_path, text.as_bytes())?;
     }
+    // A batch killed while writing leaves at most an unrenamed temporary file behind.
+    if let Ok(entries) = std::fs::read_dir(dir) {
+        for e in entries.flatten() {
+            if e.file_name().to_string_lossy().starts_with(".tmp") {
+                let _ = std::fs::remove_file(e.path());
+            }
+        }
+    }
     let mut rows = Rows::read(dir)?;
     let n = scenario.agents.len();
     if rows.header.is_empty() {

@@ -165,6 +165,12 @@ fn a_killed_batch_resumes_to_the_uninterrupted_result() {
     }
     batch(&cut, &args);
     assert_eq!(read(&cut.join("runs.csv")), read(&full.join("runs.csv")));
+    let stray: Vec<_> = std::fs::read_dir(&cut)
+        .unwrap()
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().starts_with(".tmp"))
+        .collect();
+    assert!(stray.is_empty(), "temporary files left: {stray:?}");
     assert_eq!(
         read(&cut.join("summary.json")),
         read(&full.join("summary.json"))
