@@ -39,11 +39,6 @@ fn instance() -> wgpu::Instance {
 }
 
 fn enumerate(instance: &wgpu::Instance) -> Vec<wgpu::Adapter> {
-    // Lavapipe prints a harmless warning when XDG_RUNTIME_DIR is unset.
-    if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
-        // SAFETY: set once, before any other thread of this process reads the environment.
-        unsafe { std::env::set_var("XDG_RUNTIME_DIR", std::env::temp_dir()) };
-    }
     pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()))
 }
 
