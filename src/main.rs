@@ -557,6 +557,12 @@ fn print_summary(s: &Scenario, r: &distcbf::RunResult, dir: &std::path::Path) {
 }
 
 fn main() -> ExitCode {
+    // Mesa's drivers print two `error:` lines about XDG_RUNTIME_DIR when it is unset, which would
+    // drown this program's own one-line errors; any directory silences them.
+    if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
+        // SAFETY: the first statement of main, before this process starts any other thread.
+        unsafe { std::env::set_var("XDG_RUNTIME_DIR", std::env::temp_dir()) };
+    }
     let cli = Cli::parse();
     match run(cli.command) {
         Ok(()) => ExitCode::SUCCESS,
