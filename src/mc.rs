@@ -514,17 +514,20 @@ impl Summary {
     /// The summary of a directory's rows.
     pub fn of(rows: &Rows) -> Summary {
         let n = rows.runs.len();
+        // A column missing from a foreign runs.csv counts as false / 0 in every row.
         let flag = |name: &str| {
-            rows.column(name)
-                .iter()
-                .map(|s| *s == "true")
-                .collect::<Vec<bool>>()
+            let mut v: Vec<bool> = rows.column(name).iter().map(|s| *s == "true").collect();
+            v.resize(n, false);
+            v
         };
         let count = |name: &str| {
-            rows.column(name)
+            let mut v: Vec<usize> = rows
+                .column(name)
                 .iter()
-                .map(|s| s.parse::<usize>().unwrap_or(0))
-                .collect::<Vec<usize>>()
+                .map(|s| s.parse().unwrap_or(0))
+                .collect();
+            v.resize(n, 0);
+            v
         };
         let (safe, conn, reached) = (flag("safe"), flag("connected"), flag("reached"));
         let clf = count("clf_relaxed");
