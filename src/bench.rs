@@ -211,6 +211,18 @@ pub fn bench(
     batches: &[usize],
     steps: usize,
 ) -> Result<Vec<BenchResult>> {
+    if let Some(bad) = batches.iter().find(|b| **b == 0) {
+        return Err(Error::BadOption {
+            option: "--batch".into(),
+            why: format!("batch sizes must be at least 1, got {bad}"),
+        });
+    }
+    if steps == 0 {
+        return Err(Error::BadOption {
+            option: "--steps".into(),
+            why: "must be at least 1".into(),
+        });
+    }
     let mut out = Vec::new();
     for &b in batches {
         let scenarios = perturbed_copies(scenario, b, steps, 7)?;
