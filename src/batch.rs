@@ -74,6 +74,8 @@ pub struct GpuRunner {
     local: Vec<LocalQp>,
     central: Vec<CentralQp>,
     recorders: Vec<Recorder>,
+    /// Steps the GPU flagged as having a nearly repeated λ2, per scenario.
+    repeated: Vec<usize>,
     invalid: Vec<Vec<String>>,
     k: usize,
     steps: usize,
@@ -192,6 +194,7 @@ impl GpuRunner {
             local,
             central,
             recorders,
+            repeated: vec![0; scenarios.len()],
             invalid,
             k: 0,
             steps: first.sim.steps(),
@@ -307,6 +310,9 @@ impl GpuRunner {
         let mut sols = sols.into_iter();
         for lb in 0..count {
             let b = first + lb;
+            if data.spectrum[lb][2] > 0.5 {
+                self.repeated[b] += 1;
+            }
             let model = &self.models[b];
             let mut u = Vec::with_capacity(n);
             let mut tracking = 0.0f64;
@@ -382,6 +388,7 @@ impl GpuRunner {
             let mut r = RunResult::new(rec, self.steps, self.dt, wall, invalid, xb);
             r.backend = "gpu";
             r.adapter = Some(self.adapter.clone());
+            r.gpu_lambda2_repeated = Some(self.repeated[b]);
             out.push(r);
         }
         Ok(out)

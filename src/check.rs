@@ -7,6 +7,8 @@
 //!   below 1e-38); an absolute error of 1e-6 in h changes a row by at most 1e-5.
 //! - a_ij, ∂a_ij/∂x_i: abs 1e-6 / 1e-5, rel 1e-4 (a handful of operations on O(1) values).
 //! - λ2: abs 1e-5 (Jacobi in f32 is accurate to ~ε·λ_max·N ≈ 1e-6 here).
+//! - the repeated-λ2 flag: exact, against the f64 spectrum judged with the GPU's tolerance; a
+//!   regular polygon (repeated λ2) is among the states.
 //! - ∂λ2/∂x_i: abs 1e-4, rel 1e-3: the Fiedler vector carries an error ~ε·λ_max/gap; states
 //!   whose λ2 is nearly repeated (no unique gradient) are left out.
 //! - V, hV, ∇hV: abs 1e-5, rel 1e-5.
@@ -28,6 +30,7 @@ use crate::batch::GpuRunner;
 use crate::error::{Error, Result};
 use crate::gpu::GpuContext;
 use crate::gpu::batch::GpuBatch;
+use crate::gpu::layout::GPU_REPEAT_TOL;
 use crate::model::fast::{FastState, substep_plan};
 use crate::model::rows::{LocalRows, QpRow, RowKind, decide};
 use crate::model::terms::Terms;
@@ -146,6 +149,16 @@ pub fn special_states(model: &Model, base: &[DVec2]) -> Vec<(String, Vec<DVec2>)
         .collect();
     out.push(("weak cut".to_string(), x));
     out
+}
+
+/// N agents on a regular polygon with side 0.35 around `center`: every agent sees the others
+/// alike, so λ2 of the weighted Laplacian is repeated (for N ≥ 3).
+pub fn regular_polygon(model: &Model, center: DVec2) -> Vec<DVec2> {
+    let n = model.n;
+    let r = 0.35 / (2.0 * (std::f64::consts::PI / n as f64).sin());
+    (0..n)
+        .map(|k| center + r * DVec2::from_angle(k as f64 / n as f64 * std::f64::consts::TAU))
+        .collect()
 }
 
 /// A check's result.
@@ -283,18 +296,63 @@ pub fn check(
         v.extend(pairs(&|tm, ij| tm.grad_a[ij].y, &|p| p[3] as f64));
         v
     });
-    t.compare(
-        "lambda2",
-        1e-5,
-        0.0,
-        cpu.iter().enumerate().map(|(s, (tm, _, _))| {
+    // A regular polygon has a repeated λ2 (its Laplacian is circulant): evaluated on its own,
+    // for the spectrum only, since its ∂λ2/∂x (and all that follows from it) is not unique.
+    let ring = regular_polygon(&model, base[0]);
+    let ring_batch = GpuBatch::new(
+        &ctx.device,
+        &ctx.queue,
+        std::slice::from_ref(&model),
+        steps,
+        &[eta],
+    )?;
+    ring_batch.reset_fast();
+    let ring_gpu = ring_batch.evaluate(&ring, steps)?;
+    let ring_terms = Terms::evaluate(&model, &ring);
+    let ring_name = "regular polygon (repeated λ2)".to_string();
+    let mut l2: Vec<(f64, f64, String)> = cpu
+        .iter()
+        .enumerate()
+        .map(|(s, (tm, _, _))| {
             (
                 gpu.step.spectrum[s][0] as f64,
                 tm.lambda2(),
                 name(s).clone(),
             )
-        }),
-    );
+        })
+        .collect();
+    l2.push((
+        ring_gpu.step.spectrum[0][0] as f64,
+        ring_terms.lambda2(),
+        ring_name.clone(),
+    ));
+    t.compare("lambda2", 1e-5, 0.0, l2);
+    // The GPU's flag against the CPU spectrum judged with the GPU's tolerance.
+    let cpu_flag = |tm: &Terms| {
+        let lmax = tm.spectrum.values.last().copied().unwrap_or(0.0).max(1.0);
+        if tm.spectrum.gap <= GPU_REPEAT_TOL * lmax {
+            1.0
+        } else {
+            0.0
+        }
+    };
+    let mut flags: Vec<(f64, f64, String)> = cpu
+        .iter()
+        .enumerate()
+        .map(|(s, (tm, _, _))| {
+            (
+                gpu.step.spectrum[s][2] as f64,
+                cpu_flag(tm),
+                name(s).clone(),
+            )
+        })
+        .collect();
+    flags.push((
+        ring_gpu.step.spectrum[0][2] as f64,
+        cpu_flag(&ring_terms),
+        ring_name,
+    ));
+    t.compare("lambda2 repeated flag", 0.0, 0.0, flags);
     let agents = |f: &dyn Fn(&Terms, usize) -> f64,
                   g: &dyn Fn(&crate::gpu::layout::Agent) -> f64,
                   skip_repeated: bool| {

@@ -66,6 +66,10 @@ pub fn metrics_json(
     obj.insert("controller".into(), json!(scenario.sim.controller.name()));
     obj.insert("backend".into(), json!(result.backend));
     obj.insert("adapter".into(), json!(result.adapter));
+    obj.insert(
+        "lambda2_repeated_gpu".into(),
+        json!(result.gpu_lambda2_repeated),
+    );
     obj.insert("params".into(), params);
     obj.insert("sim".into(), sim);
     obj.insert(

@@ -92,6 +92,8 @@ pub struct RunResult {
     pub backend: &'static str,
     /// The GPU adapter, on the GPU path.
     pub adapter: Option<String>,
+    /// Steps whose λ2 the GPU's Jacobi kernel flagged as nearly repeated (GPU path only).
+    pub gpu_lambda2_repeated: Option<usize>,
 }
 
 impl RunResult {
@@ -113,6 +115,7 @@ impl RunResult {
             final_positions,
             backend: "cpu",
             adapter: None,
+            gpu_lambda2_repeated: None,
         }
     }
 }

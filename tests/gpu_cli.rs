@@ -113,6 +113,10 @@ fn gpu_run_writes_what_the_cpu_run_writes() {
     );
     assert_eq!(g["backend"], "gpu");
     assert!(g["adapter"].is_string());
+    // The paper run's λ2 is simple throughout: neither spectrum flags a repeat.
+    assert_eq!(g["lambda2_repeated_gpu"], 0);
+    assert_eq!(c["lambda2_repeated_gpu"], serde_json::Value::Null);
+    assert_eq!(g["lambda2_repeated"], 0);
     // f32 kernels: the runs agree to ~1e-8 in position over 600 steps (see distcbf::check).
     for k in [
         "min_pair_distance",

@@ -31,7 +31,25 @@ fn assert_check_passes(ctx: &GpuContext, s: &Scenario, states: usize, steps: usi
     let report = check(ctx, s, states, steps, seed).unwrap();
     eprintln!("{}", report.table());
     assert!(report.pass(), "parity failed:\n{}", report.table());
-    assert_eq!(report.rows.len(), 16, "every quantity is compared");
+    assert_eq!(report.rows.len(), 17, "every quantity is compared");
+    let flags = report
+        .rows
+        .iter()
+        .find(|r| r.quantity == "lambda2 repeated flag")
+        .unwrap();
+    assert_eq!(
+        flags.count,
+        states + 6,
+        "every state, the stress states and the polygon"
+    );
+    // The polygon's λ2 is repeated in f64, so the exact agreement above means the GPU flagged it.
+    let model = distcbf::model::Model::new(s);
+    let ring = distcbf::check::regular_polygon(&model, glam::DVec2::new(-1.0, 0.0));
+    assert!(
+        distcbf::model::terms::Terms::evaluate(&model, &ring)
+            .spectrum
+            .repeated
+    );
     for r in &report.rows {
         assert!(r.count > 0, "{} compared nothing", r.quantity);
         assert!(r.max_abs.is_finite(), "{}", r.quantity);

@@ -12,6 +12,10 @@ pub const MAX_N: usize = 16;
 /// fast step keeps every agent's duals in workgroup memory).
 pub const MAX_M: usize = 64;
 
+/// λ2 counts as nearly repeated on the GPU when its gap is at most this times max(λ_max, 1)
+/// (`REPEAT_TOL` in `lambda2.wgsl`; f32 eigenvalues are accurate to ~1e-7·λ_max).
+pub const GPU_REPEAT_TOL: f64 = 1e-4;
+
 /// `Globals` (uniform): batch shape and the substep count of one dispatch.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
@@ -133,6 +137,8 @@ mod tests {
         }
         assert!(common.contains(&format!("const MAX_N: u32 = {MAX_N}u;")));
         assert!(common.contains(&format!("const MAX_M: u32 = {MAX_M}u;")));
+        let l2 = include_str!("../../shaders/lambda2.wgsl");
+        assert!(l2.contains(&format!("const REPEAT_TOL: f32 = {GPU_REPEAT_TOL:e};")));
         // The fast step's workgroup arrays are sized MAX_N·MAX_M and MAX_N².
         let fast = include_str!("../../shaders/fast_step.wgsl");
         assert!(fast.contains(&format!("array<f32, {}>;  // MAX_N * MAX_M", MAX_N * MAX_M)));
