@@ -131,3 +131,39 @@ fn paper_scenario_batched_on_the_gpu_matches_the_cpu_path() {
         assert_eq!(g.final_positions, gpu_runs[0].final_positions);
     }
 }
+
+#[test]
+fn one_gpu_batch_holds_different_scenarios_of_one_size() {
+    let Some(ctx) = gpu() else { return };
+    // Same N, K, dt, horizon and substeps; different gains, targets and obstacles.
+    let a = Scenario::from_toml_str(PAPER_TOML, "a", &["sim.horizon=20".into()]).unwrap();
+    let b = Scenario::from_toml_str(
+        PAPER_TOML,
+        "b",
+        &[
+            "sim.horizon=20".into(),
+            "params.gamma3=0.1".into(),
+            "target.center=[0.1, 0.2]".into(),
+        ],
+    )
+    .unwrap();
+    let mut c = a.clone();
+    c.name = "c".into();
+    c.obstacles[3].radius = 0.05;
+    c.params.xi = 0.2;
+    let batch = vec![a, b, c];
+    let opts = RunOptions::default();
+    let gpu_runs = run_batch(Backend::Gpu(&ctx), &batch, &opts).unwrap();
+    let cpu_runs = run_batch(Backend::Cpu, &batch, &opts).unwrap();
+    for (g, c) in gpu_runs.iter().zip(&cpu_runs) {
+        // f32 kernels: positions agree to ~1e-8 over 400 steps (see distcbf::check).
+        for (p, q) in g.final_positions.iter().zip(&c.final_positions) {
+            assert!(p.distance(*q) < 1e-6, "{p} vs {q}");
+        }
+        assert_eq!(g.metrics.clf_relaxed, c.metrics.clf_relaxed);
+        assert_eq!(g.edges, c.edges);
+    }
+    // The scenarios really differ: their runs do not coincide.
+    assert!(gpu_runs[0].final_positions[0].distance(gpu_runs[1].final_positions[0]) > 1e-3);
+    assert!(gpu_runs[0].final_positions[2].distance(gpu_runs[2].final_positions[2]) > 1e-6);
+}
