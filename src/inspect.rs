@@ -5,6 +5,7 @@ use crate::model::Model;
 use crate::model::fast::FastState;
 use crate::model::rows::{LocalRows, Mismatch};
 use crate::model::terms::Terms;
+use crate::output::read_json;
 use crate::qp::central::CentralQp;
 use crate::qp::local::LocalQp;
 use crate::scenario::Scenario;
@@ -26,17 +27,6 @@ struct MismatchFile {
     zz: Vec<Vec<f64>>,
     zc: Vec<f64>,
     zl: Vec<f64>,
-}
-
-fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T> {
-    let text = std::fs::read_to_string(path).map_err(|source| Error::Read {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    serde_json::from_str(&text).map_err(|e| Error::BadInput {
-        path: path.to_path_buf(),
-        why: e.to_string(),
-    })
 }
 
 /// Reads a state file `{"positions": [[x, y], ...]}` (at least 2 finite positions).

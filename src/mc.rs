@@ -705,14 +705,7 @@ pub fn run_mc(
 }
 
 fn read_spec(path: &Path) -> Result<BatchSpec> {
-    let text = std::fs::read_to_string(path).map_err(|source| Error::Read {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    serde_json::from_str(&text).map_err(|e| Error::BadInput {
-        path: path.to_path_buf(),
-        why: e.to_string(),
-    })
+    crate::output::read_json(path)
 }
 
 /// Writes the batch figures: histograms of reach time and closest-pair distance and an overlay

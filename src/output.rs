@@ -8,6 +8,18 @@ use serde_json::json;
 use std::io::Write;
 use std::path::Path;
 
+/// Reads a JSON file into `T`; a missing file or malformed JSON is one error naming the file.
+pub(crate) fn read_json<T: for<'de> serde::Deserialize<'de>>(path: &Path) -> Result<T> {
+    let text = std::fs::read_to_string(path).map_err(|source| Error::Read {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    serde_json::from_str(&text).map_err(|e| Error::BadInput {
+        path: path.to_path_buf(),
+        why: e.to_string(),
+    })
+}
+
 /// Writes `bytes` to `path` atomically.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let err = |why: String| Error::Write {
