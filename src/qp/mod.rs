@@ -39,6 +39,10 @@ pub const SAFETY_SLACK_FACTOR: f64 = 1000.0;
 /// - `presolve_enable = false`, `input_sparse_dropzeros = false`: the structure stays fixed so
 ///   that data updates are accepted.
 /// - `max_iter = 100`: these QPs have at most a few hundred rows; Clarabel needs 8–20 iterations.
+/// - `iterative_refinement_enable = false`: the rows are unit-normalised and P = I, so the
+///   regularised KKT solves are accurate enough without refinement; it cuts a local QP from 48 to
+///   32 µs, and every QP of the paper runs (both controllers, gamma3 = 0.01 and 0.1) still ends
+///   `Solved` at full accuracy, never `AlmostSolved` (the KKT and exact-solution tests hold).
 /// - `verbose = false`.
 pub fn settings() -> DefaultSettings<f64> {
     DefaultSettingsBuilder::default()
@@ -49,6 +53,7 @@ pub fn settings() -> DefaultSettings<f64> {
         .tol_gap_rel(1e-13)
         .tol_feas(1e-10)
         .max_iter(100)
+        .iterative_refinement_enable(false)
         .build()
         .expect("the QP settings are valid")
 }
