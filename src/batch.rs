@@ -16,14 +16,14 @@
 use crate::error::{Error, Result};
 use crate::gpu::GpuContext;
 use crate::gpu::batch::{GpuBatch, StepData};
-use crate::metrics::{Recorder, step_time};
+use crate::metrics::{Recorder, max_abs_gap, step_time};
 use crate::model::fast::substep_plan;
 use crate::model::rows::RowLayout;
 use crate::model::terms::Terms;
 use crate::model::{Model, positions};
-use crate::qp::QpStatus;
 use crate::qp::central::CentralQp;
 use crate::qp::local::{LocalQp, LocalSolution};
+use crate::qp::{QpStatus, failure_rows};
 use crate::scenario::{ControllerKind, Scenario};
 use crate::sim::{PhaseSeconds, RunOptions, RunResult, Simulation};
 use glam::DVec2;
@@ -321,20 +321,11 @@ impl GpuRunner {
                 let rec = &mut self.recorders[b];
                 rec.observer.count(sol.status);
                 if self.opts.strict && sol.status != QpStatus::Solved {
-                    let rows = if sol.status == QpStatus::Failed {
-                        "solver failure".to_string()
-                    } else {
-                        sol.failing
-                            .iter()
-                            .map(|k| k.to_string())
-                            .collect::<Vec<_>>()
-                            .join(", ")
-                    };
                     return Err(Error::Infeasible {
                         scenario: self.scenarios[b].name.clone(),
                         t,
                         agent: format!("agent {i}"),
-                        rows,
+                        rows: failure_rows(sol.status, &sol.failing),
                     });
                 }
                 let w = data.w[lb * n + i];
@@ -347,12 +338,7 @@ impl GpuRunner {
             if let Some(central) = self.central.get_mut(b) {
                 let terms = Terms::evaluate(model, xb);
                 let star = central.solve(model, &terms, xb)?;
-                let gap = u
-                    .iter()
-                    .zip(&star.u)
-                    .map(|(a, c)| (*a - *c).abs().max_element())
-                    .fold(0.0, f64::max);
-                rec.observer.gap(gap);
+                rec.observer.gap(max_abs_gap(&u, &star.u));
             }
             rec.sample_positions(model, xb, self.k, t, Some(&u));
             for (p, ui) in xb.iter_mut().zip(&u) {

@@ -66,6 +66,34 @@ pub struct BenchResult {
     pub seconds: Phases,
 }
 
+impl BenchResult {
+    /// A result with its throughputs derived from the batch size, steps and wall times.
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        backend: &'static str,
+        adapter: String,
+        b: usize,
+        n: usize,
+        steps: usize,
+        (wall, sequential_wall, fast_wall): (f64, f64, f64),
+        seconds: Phases,
+    ) -> BenchResult {
+        let scenario_steps = (b * steps) as f64;
+        BenchResult {
+            backend,
+            adapter,
+            b,
+            n,
+            steps,
+            wall_seconds: wall,
+            sequential_wall_seconds: sequential_wall,
+            scenario_steps_per_s: scenario_steps / wall,
+            fast_scenario_steps_per_s: scenario_steps / fast_wall,
+            seconds,
+        }
+    }
+}
+
 /// `b` copies of `s` with every agent moved uniformly within a disc of radius 0.01 (seeded;
 /// a draw that breaks the start conditions is redrawn), horizon `steps`·dt.
 pub fn perturbed_copies(s: &Scenario, b: usize, steps: usize, seed: u64) -> Result<Vec<Scenario>> {
@@ -142,24 +170,21 @@ fn cpu_result(scenarios: &[Scenario], steps: usize) -> Result<BenchResult> {
         std::hint::black_box(&f);
     });
     let fast_wall = start.elapsed().as_secs_f64();
-    Ok(BenchResult {
-        backend: "cpu",
-        adapter: format!("cpu ({} threads)", rayon::current_num_threads()),
+    Ok(BenchResult::new(
+        "cpu",
+        format!("cpu ({} threads)", rayon::current_num_threads()),
         b,
-        n: model.n,
+        model.n,
         steps,
-        wall_seconds: wall,
-        sequential_wall_seconds: wall,
-        scenario_steps_per_s: (b * steps) as f64 / wall,
-        fast_scenario_steps_per_s: (b * steps) as f64 / fast_wall,
-        seconds: Phases {
+        (wall, wall, fast_wall),
+        Phases {
             terms: sum.terms * scale,
             fast: sum.fast * scale,
             readback: 0.0,
             qp: sum.qp * scale,
             upload: 0.0,
         },
-    })
+    ))
 }
 
 fn gpu_result(ctx: &GpuContext, scenarios: &[Scenario], steps: usize) -> Result<BenchResult> {
@@ -184,24 +209,21 @@ fn gpu_result(ctx: &GpuContext, scenarios: &[Scenario], steps: usize) -> Result<
     let start = Instant::now();
     batch.run_fast_only(steps)?;
     let fast_wall = start.elapsed().as_secs_f64();
-    Ok(BenchResult {
-        backend: "gpu",
-        adapter: ctx.adapter.name.clone(),
+    Ok(BenchResult::new(
+        "gpu",
+        ctx.adapter.name.clone(),
         b,
-        n: models[0].n,
+        models[0].n,
         steps,
-        wall_seconds: wall,
-        sequential_wall_seconds: sequential_wall,
-        scenario_steps_per_s: (b * steps) as f64 / wall,
-        fast_scenario_steps_per_s: (b * steps) as f64 / fast_wall,
-        seconds: Phases {
+        (wall, sequential_wall, fast_wall),
+        Phases {
             terms: s.terms,
             fast: s.fast,
             readback: s.readback,
             qp: s.qp,
             upload: s.upload,
         },
-    })
+    ))
 }
 
 /// Benchmarks every batch size on the CPU path and, with a context, the GPU path.

@@ -19,6 +19,14 @@ pub fn step_time(k: usize, dt: f64) -> f64 {
     (k as f64 * dt * 1e9).round() / 1e9
 }
 
+/// ‖a − b‖∞ over all agents' controls (the gap to the centralized controller).
+pub fn max_abs_gap(a: &[DVec2], b: &[DVec2]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(p, q)| (*p - *q).abs().max_element())
+        .fold(0.0, f64::max)
+}
+
 /// The metrics of SPEC §7, under exactly those names, plus counts and flags.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Metrics {

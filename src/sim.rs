@@ -13,14 +13,14 @@
 
 use crate::error::{Error, Result};
 pub use crate::metrics::TrajectorySample;
-use crate::metrics::{EdgeEvent, GraphSample, Metrics, Recorder};
+use crate::metrics::{EdgeEvent, GraphSample, Metrics, Recorder, max_abs_gap};
 use crate::model::fast::{FastState, substep_plan};
 use crate::model::rows::{LocalRows, RowLayout};
 use crate::model::terms::Terms;
 use crate::model::{Model, positions};
-use crate::qp::QpStatus;
 use crate::qp::central::CentralQp;
 use crate::qp::local::LocalQp;
+use crate::qp::{QpStatus, failure_rows};
 use crate::scenario::{ControllerKind, Scenario};
 use glam::DVec2;
 use std::time::Instant;
@@ -294,9 +294,7 @@ impl Simulation {
                     let sol = qp.solve(&rows, &fast.z)?;
                     self.recorder.observer.count(sol.status);
                     if sol.status != QpStatus::Solved && first_bad.is_none() {
-                        let names: Vec<String> =
-                            sol.failing.iter().map(|k| k.to_string()).collect();
-                        first_bad = Some((i, sol.status, names.join(", ")));
+                        first_bad = Some((i, failure_rows(sol.status, &sol.failing)));
                     }
                     tracking = tracking.max(fast.w[i].distance(sol.u));
                     u.push(sol.u);
@@ -305,19 +303,9 @@ impl Simulation {
                 self.seconds.qp += t2.elapsed().as_secs_f64();
                 if let Some(central) = central {
                     let star = central.solve(&self.model, terms, &self.x)?;
-                    let gap = u
-                        .iter()
-                        .zip(&star.u)
-                        .map(|(a, b)| (*a - *b).abs().max_element())
-                        .fold(0.0, f64::max);
-                    self.recorder.observer.gap(gap);
+                    self.recorder.observer.gap(max_abs_gap(&u, &star.u));
                 }
-                if strict && let Some((i, status, rows)) = first_bad {
-                    let rows = if status == QpStatus::Failed {
-                        "solver failure".to_string()
-                    } else {
-                        rows
-                    };
+                if strict && let Some((i, rows)) = first_bad {
                     return Err(self.infeasible(format!("agent {i}"), rows));
                 }
                 Ok(u)
@@ -328,11 +316,7 @@ impl Simulation {
                 self.seconds.qp += t0.elapsed().as_secs_f64();
                 self.recorder.observer.count(sol.status);
                 if strict && sol.status != QpStatus::Solved {
-                    let rows = if sol.status == QpStatus::Failed {
-                        "solver failure".to_string()
-                    } else {
-                        sol.failing.join(", ")
-                    };
+                    let rows = failure_rows(sol.status, &sol.failing);
                     return Err(self.infeasible("centralized".into(), rows));
                 }
                 Ok(sol.u)

@@ -84,6 +84,18 @@ impl QpStatus {
     }
 }
 
+/// How a strict-mode error names what failed: the rows behind an infeasibility, or the solver.
+pub fn failure_rows<T: ToString>(status: QpStatus, rows: impl IntoIterator<Item = T>) -> String {
+    if status == QpStatus::Failed {
+        "solver failure".to_string()
+    } else {
+        rows.into_iter()
+            .map(|r| r.to_string())
+            .collect::<Vec<_>>()
+            .join(", ")
+    }
+}
+
 /// The state of one non-box row for the next solve.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(crate) enum RowState {
