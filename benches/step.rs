@@ -46,7 +46,15 @@ fn stages(c: &mut Criterion) {
     let mut fast = FastState::zeros(rows.layout);
     fast.advance(&rows, model.xi, eta, 10 * substeps);
     let mut local: Vec<LocalQp> = (0..model.n)
-        .map(|i| LocalQp::new(rows.layout, i, model.c, 1000.0))
+        .map(|i| {
+            LocalQp::new(
+                rows.layout,
+                i,
+                model.c,
+                1000.0,
+                distcbf::qp::QpSolver::Clarabel,
+            )
+        })
         .collect();
 
     let mut g = c.benchmark_group("paper_step");

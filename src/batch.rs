@@ -39,6 +39,16 @@ pub enum Backend<'a> {
     Gpu(&'a GpuContext),
 }
 
+impl Backend<'_> {
+    /// `cpu` or `gpu`, as files record it.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Backend::Cpu => "cpu",
+            Backend::Gpu(_) => "gpu",
+        }
+    }
+}
+
 /// Runs every scenario to its horizon and returns their results in order.
 pub fn run_batch(
     backend: Backend<'_>,
@@ -172,7 +182,9 @@ impl GpuRunner {
         let local = scenarios
             .iter()
             .zip(&models)
-            .flat_map(|(s, m)| (0..n).map(move |i| LocalQp::new(layout, i, m.c, s.sim.rho())))
+            .flat_map(|(s, m)| {
+                (0..n).map(move |i| LocalQp::new(layout, i, m.c, s.sim.rho(), s.sim.qp))
+            })
             .collect();
         let central = if opts.gap {
             scenarios

@@ -508,8 +508,8 @@ pub fn check(
                     _ => qd.push((f64::NAN, 0.0, format!("{place}: active on one side only"))),
                 }
             }
-            let mut cq = LocalQp::new(rows.layout, i, model.c, rho);
-            let mut gq = LocalQp::new(rows.layout, i, model.c, rho);
+            let mut cq = LocalQp::new(rows.layout, i, model.c, rho, scenario.sim.qp);
+            let mut gq = LocalQp::new(rows.layout, i, model.c, rho, scenario.sim.qp);
             let cu = cq.solve(rows, &fast.z)?.u;
             let gu = gq
                 .solve_normalised(|r| (gpu.step.qp_row(mnb, n, s, i, r), 1.0))?

@@ -102,7 +102,7 @@ pub fn inspect(
     let central = CentralQp::new(n, model.k(), model.c, rho).solve(&model, &terms, x)?;
     let local_solve = |z: &Mismatch| -> Result<Vec<_>> {
         (0..n)
-            .map(|i| LocalQp::new(rows.layout, i, model.c, rho).solve(&rows, z))
+            .map(|i| LocalQp::new(rows.layout, i, model.c, rho, scenario.sim.qp).solve(&rows, z))
             .collect()
     };
     let local = local_solve(z)?;

@@ -5,6 +5,7 @@ use distcbf::batch::{Backend, run_batch};
 use distcbf::gpu::{GpuContext, list_adapters};
 use distcbf::inspect::{inspect, read_mismatch, read_state};
 use distcbf::model::rows::Mismatch;
+use distcbf::qp::QpSolver;
 use distcbf::{ControllerKind, Error, RunOptions, Scenario, Simulation, output};
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -57,6 +58,9 @@ enum Command {
         /// Controller; overrides the scenario's `sim.controller`.
         #[arg(long, value_enum)]
         controller: Option<ControllerKind>,
+        /// Solver of the local QPs; overrides the scenario's `sim.qp` (default clarabel).
+        #[arg(long, value_enum)]
+        qp: Option<QpSolver>,
         /// Output directory (default `out/<scenario>-<controller>/`).
         #[arg(long)]
         out: Option<PathBuf>,
@@ -124,6 +128,9 @@ enum Command {
         /// Controller; overrides the scenario's `sim.controller`.
         #[arg(long, value_enum)]
         controller: Option<ControllerKind>,
+        /// Solver of the local QPs; overrides the scenario's `sim.qp` (default clarabel).
+        #[arg(long, value_enum)]
+        qp: Option<QpSolver>,
         /// Override a scenario field (repeatable).
         #[arg(long = "set", value_name = "SECTION.KEY=VALUE")]
         set: Vec<String>,
@@ -156,6 +163,9 @@ enum Command {
         /// Override a scenario field (repeatable).
         #[arg(long = "set", value_name = "SECTION.KEY=VALUE")]
         set: Vec<String>,
+        /// Solver of the local QPs; overrides the scenario's `sim.qp` (default clarabel).
+        #[arg(long, value_enum)]
+        qp: Option<QpSolver>,
         /// Random valid states to evaluate (special states are added).
         #[arg(long, default_value_t = 32)]
         states: usize,
@@ -215,6 +225,7 @@ fn run(cmd: Command) -> Result<(), Error> {
         Command::Run {
             scenario,
             controller,
+            qp,
             out,
             set,
             record_every,
@@ -237,6 +248,9 @@ fn run(cmd: Command) -> Result<(), Error> {
             }
             if let Some(c) = controller {
                 s.sim.controller = c;
+            }
+            if let Some(q) = qp {
+                s.sim.qp = q;
             }
             let opts = RunOptions {
                 record_every,
@@ -296,6 +310,7 @@ fn run(cmd: Command) -> Result<(), Error> {
             backend,
             adapter,
             controller,
+            qp,
             set,
             out,
             shard,
@@ -304,6 +319,9 @@ fn run(cmd: Command) -> Result<(), Error> {
             let mut s = Scenario::load(&scenario, &set)?;
             if let Some(c) = controller {
                 s.sim.controller = c;
+            }
+            if let Some(q) = qp {
+                s.sim.qp = q;
             }
             let shard = distcbf::mc::shard_from(shard.as_deref())?;
             // Fail on a sampler that cannot work before opening a device.
@@ -371,12 +389,16 @@ fn run(cmd: Command) -> Result<(), Error> {
         Command::Check {
             scenario,
             set,
+            qp,
             states,
             steps,
             seed,
             adapter,
         } => {
-            let s = Scenario::load(&scenario, &set)?;
+            let mut s = Scenario::load(&scenario, &set)?;
+            if let Some(q) = qp {
+                s.sim.qp = q;
+            }
             let ctx = GpuContext::new(adapter.as_deref())?;
             let report = distcbf::check::check(&ctx, &s, states, steps, seed)?;
             print!("{}", report.table());

@@ -124,6 +124,10 @@ pub struct BatchSpec {
     pub sampler: Sampler,
     /// This directory's shard (K, N): runs with index ≡ K (mod N); None after a merge.
     pub shard: Option<(usize, usize)>,
+    /// Where the runs were simulated: `cpu` or `gpu` (their rows differ in the last digits).
+    pub backend: String,
+    /// The local-QP solver, `clarabel` or `exact`.
+    pub qp: String,
 }
 
 impl BatchSpec {
@@ -132,11 +136,40 @@ impl BatchSpec {
         self.shard.is_none_or(|(k, n)| index % n == k)
     }
 
-    fn same_batch(&self, other: &BatchSpec) -> bool {
-        self.scenario_toml == other.scenario_toml
-            && self.runs == other.runs
-            && self.seed == other.seed
-            && self.sampler == other.sampler
+    /// The first field in which `other` is another batch than this one (the shard aside), as
+    /// "FIELD (THIS vs OTHER)"; `None` when they are shards of one batch.
+    fn batch_difference(&self, other: &BatchSpec) -> Option<String> {
+        let differ =
+            |field: &str, a: String, b: String| (a != b).then(|| format!("{field} ({a} vs {b})"));
+        if self.scenario_toml != other.scenario_toml {
+            return Some(format!(
+                "scenario ({} vs {}, or its values)",
+                self.scenario, other.scenario
+            ));
+        }
+        differ("runs", self.runs.to_string(), other.runs.to_string())
+            .or_else(|| differ("seed", self.seed.to_string(), other.seed.to_string()))
+            .or_else(|| {
+                differ(
+                    "sampler",
+                    format!("{:?}", self.sampler),
+                    format!("{:?}", other.sampler),
+                )
+            })
+            .or_else(|| differ("backend", self.backend.clone(), other.backend.clone()))
+            .or_else(|| differ("qp", self.qp.clone(), other.qp.clone()))
+    }
+
+    /// The first field in which `other` differs from this one, the shard included.
+    fn difference(&self, other: &BatchSpec) -> Option<String> {
+        let shard = |s: &BatchSpec| match s.shard {
+            Some((k, n)) => format!("{k}/{n}"),
+            None => "none".into(),
+        };
+        self.batch_difference(other).or_else(|| {
+            (self.shard != other.shard)
+                .then(|| format!("shard ({} vs {})", shard(self), shard(other)))
+        })
     }
 }
 
@@ -631,6 +664,8 @@ pub fn run_mc(
         seed: opts.seed,
         sampler: opts.sampler,
         shard: opts.shard,
+        backend: backend.name().into(),
+        qp: scenario.sim.qp.name().into(),
     };
     std::fs::create_dir_all(dir).map_err(|e| Error::Write {
         path: dir.to_path_buf(),
@@ -639,11 +674,11 @@ pub fn run_mc(
     let spec_path = dir.join("batch.json");
     if spec_path.exists() {
         let old = read_spec(&spec_path)?;
-        if old != spec {
+        if let Some(what) = old.difference(&spec) {
             return Err(Error::BadOption {
                 option: "--out".into(),
                 why: format!(
-                    "{} holds a different batch (scenario, seed, sampler, runs or shard differ)",
+                    "{} holds a different batch: {what}, its batch.json vs this command",
                     dir.display()
                 ),
             });
@@ -655,7 +690,10 @@ pub fn run_mc(
     // A batch killed while writing leaves at most an unrenamed temporary file behind.
     if let Ok(entries) = std::fs::read_dir(dir) {
         for e in entries.flatten() {
-            if e.file_name().to_string_lossy().starts_with(".tmp") {
+            if e.file_name()
+                .to_string_lossy()
+                .starts_with(crate::output::TEMP_PREFIX)
+            {
                 let _ = std::fs::remove_file(e.path());
             }
         }
@@ -750,6 +788,36 @@ pub fn write_summary(dir: &Path, rows: &Rows) -> Result<Summary> {
     Ok(summary)
 }
 
+/// Refuses a merge into one of its inputs, or into a directory that holds another batch (or the
+/// same batch's shard) — merging there would overwrite its rows.
+fn refuse_merge_target(dirs: &[PathBuf], out: &Path, spec: &BatchSpec) -> Result<()> {
+    let refuse = |why: String| Error::BadOption {
+        option: "--out".into(),
+        why,
+    };
+    let same = |a: &Path, b: &Path| match (a.canonicalize(), b.canonicalize()) {
+        (Ok(a), Ok(b)) => a == b,
+        _ => false,
+    };
+    if let Some(d) = dirs.iter().find(|d| same(d, out)) {
+        return Err(refuse(format!(
+            "{} is one of the directories being merged; merge into a new directory",
+            d.display()
+        )));
+    }
+    let existing = out.join("batch.json");
+    if existing.exists() {
+        let old = read_spec(&existing)?;
+        if let Some(what) = old.difference(spec) {
+            return Err(refuse(format!(
+                "{} holds a different batch: {what}, its batch.json vs the merged shards",
+                out.display()
+            )));
+        }
+    }
+    Ok(())
+}
+
 /// Merges shard directories into `out`: they must hold the same batch (scenario, seed, sampler,
 /// runs) and disjoint runs.
 pub fn merge(dirs: &[PathBuf], out: &Path) -> Result<Rows> {
@@ -758,14 +826,19 @@ pub fn merge(dirs: &[PathBuf], out: &Path) -> Result<Rows> {
         why: "give at least one directory".into(),
     })?;
     let spec0 = read_spec(&first.join("batch.json"))?;
+    let merged_spec = BatchSpec {
+        shard: None,
+        ..spec0.clone()
+    };
+    refuse_merge_target(dirs, out, &merged_spec)?;
     let mut merged = Rows::default();
     for d in dirs {
         let spec = read_spec(&d.join("batch.json"))?;
-        if !spec.same_batch(&spec0) {
+        if let Some(what) = spec0.batch_difference(&spec) {
             return Err(Error::BadOption {
                 option: "merge".into(),
                 why: format!(
-                    "{} holds a different batch than {} (scenario, seed, sampler or number of runs differ)",
+                    "{} holds a different batch than {}: {what}",
                     d.display(),
                     first.display()
                 ),
@@ -798,10 +871,7 @@ pub fn merge(dirs: &[PathBuf], out: &Path) -> Result<Rows> {
         path: out.to_path_buf(),
         why: e.to_string(),
     })?;
-    let spec = BatchSpec {
-        shard: None,
-        ..spec0
-    };
+    let spec = merged_spec;
     write_atomic(
         &out.join("batch.json"),
         (serde_json::to_string_pretty(&spec).expect("spec serializes") + "\n").as_bytes(),

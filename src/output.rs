@@ -20,7 +20,12 @@ pub(crate) fn read_json<T: for<'de> serde::Deserialize<'de>>(path: &Path) -> Res
     })
 }
 
-/// Writes `bytes` to `path` atomically.
+/// The prefix of this program's temporary files: a file with it is one that `write_atomic` did
+/// not rename into place (a killed process), and only such files are ever cleaned up.
+pub const TEMP_PREFIX: &str = ".distcbf-tmp";
+
+/// Writes `bytes` to `path` atomically: a temporary file named with [`TEMP_PREFIX`] in the same
+/// directory, synced, then renamed over `path`.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let err = |why: String| Error::Write {
         path: path.to_path_buf(),
@@ -30,7 +35,10 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
         .parent()
         .filter(|p| !p.as_os_str().is_empty())
         .unwrap_or(Path::new("."));
-    let mut tmp = tempfile::NamedTempFile::new_in(dir).map_err(|e| err(e.to_string()))?;
+    let mut tmp = tempfile::Builder::new()
+        .prefix(TEMP_PREFIX)
+        .tempfile_in(dir)
+        .map_err(|e| err(e.to_string()))?;
     tmp.write_all(bytes).map_err(|e| err(e.to_string()))?;
     tmp.as_file().sync_all().map_err(|e| err(e.to_string()))?;
     // A temporary file is created private; results are ordinary files.

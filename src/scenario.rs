@@ -4,6 +4,7 @@
 //! checks every value once and names the first bad field. Nothing downstream re-validates.
 
 use crate::error::{Error, Result};
+use crate::qp::QpSolver;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
@@ -78,6 +79,9 @@ pub struct SimSettings {
     /// Weight rho of the CLF slack in the infeasibility policy (SPEC §6); default 1000.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub clf_slack_weight: Option<f64>,
+    /// Solver of the local QPs (19); default Clarabel, the reference.
+    #[serde(default)]
+    pub qp: QpSolver,
 }
 
 /// Target region Ω = {x : (x − x̄)ᵀ Σ (x − x̄) ≤ 1}.

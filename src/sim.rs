@@ -176,7 +176,7 @@ impl Simulation {
                 Controller::Distributed {
                     fast: FastState::zeros(layout),
                     local: (0..model.n)
-                        .map(|i| LocalQp::new(layout, i, model.c, rho))
+                        .map(|i| LocalQp::new(layout, i, model.c, rho, scenario.sim.qp))
                         .collect(),
                     substeps,
                     eta,

@@ -117,9 +117,15 @@ fn fast_dynamics_converge_to_the_joint_qp_and_local_qps_recover_it() {
                 0.0,
                 &format!("{name}: w_{i}.y"),
             );
-            let local = LocalQp::new(rows.layout, i, model.c, 1000.0)
-                .solve(&rows, &fast.z)
-                .unwrap();
+            let local = LocalQp::new(
+                rows.layout,
+                i,
+                model.c,
+                1000.0,
+                distcbf::qp::QpSolver::Clarabel,
+            )
+            .solve(&rows, &fast.z)
+            .unwrap();
             assert_eq!(local.status, QpStatus::Solved, "{name}: agent {i}");
             assert_close(
                 local.u.x,

@@ -168,7 +168,7 @@ fn a_killed_batch_resumes_to_the_uninterrupted_result() {
     let stray: Vec<_> = std::fs::read_dir(&cut)
         .unwrap()
         .flatten()
-        .filter(|e| e.file_name().to_string_lossy().starts_with(".tmp"))
+        .filter(|e| e.file_name().to_string_lossy().starts_with(".distcbf-tmp"))
         .collect();
     assert!(stray.is_empty(), "temporary files left: {stray:?}");
     assert_eq!(

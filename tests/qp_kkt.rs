@@ -1,4 +1,5 @@
-//! Contract: every QP solved with Clarabel meets its KKT conditions (feasibility, stationarity,
+//! Contract: every QP solved with Clarabel (and every local QP solved by the exact solver) meets
+//! its KKT conditions (feasibility, stationarity,
 //! complementarity) to 1e-6, local QPs agree with an exact active-set solution of the same
 //! two-variable problem, and an infeasible QP goes through the policy of SPEC §6 (CLF slack,
 //! then all slacks) without a panic or a NaN.
@@ -12,9 +13,9 @@ mod common;
 use common::{assert_close, exact_qp_2d, paper_model, random_mismatch, random_valid_state, rng};
 use distcbf::model::rows::{LocalRows, Mismatch, QpRow, RowKind, central_rows};
 use distcbf::model::terms::Terms;
-use distcbf::qp::QpStatus;
 use distcbf::qp::central::CentralQp;
 use distcbf::qp::local::LocalQp;
+use distcbf::qp::{QpSolver, QpStatus};
 use distcbf::{Error, RunOptions, Scenario, Simulation};
 use glam::DVec2;
 
@@ -32,6 +33,12 @@ fn solver_rows(rows: &LocalRows, i: usize, z: &Mismatch) -> Vec<(DVec2, f64)> {
 
 #[test]
 fn local_qps_meet_kkt_and_match_the_exact_solution() {
+    for solver in [QpSolver::Clarabel, QpSolver::Exact] {
+        local_qps_meet_kkt_and_match_the_exact_solution_with(solver);
+    }
+}
+
+fn local_qps_meet_kkt_and_match_the_exact_solution_with(solver: QpSolver) {
     let model = paper_model();
     let mut r = rng(21);
     let (mut solved, mut infeasible) = (0, 0);
@@ -42,7 +49,7 @@ fn local_qps_meet_kkt_and_match_the_exact_solution() {
         let scale = [0.0, 0.02, 0.3][case % 3];
         let z = random_mismatch(&mut r, 5, scale);
         for i in 0..5 {
-            let sol = LocalQp::new(rows.layout, i, model.c, 1000.0)
+            let sol = LocalQp::new(rows.layout, i, model.c, 1000.0, solver)
                 .solve(&rows, &z)
                 .unwrap();
             let exact = exact_qp_2d(&solver_rows(&rows, i, &z));
@@ -53,7 +60,7 @@ fn local_qps_meet_kkt_and_match_the_exact_solution() {
             if sol.status != QpStatus::Solved {
                 assert!(
                     exact.is_none(),
-                    "case {case} agent {i}: {:?} but the exact QP is feasible",
+                    "{solver:?} case {case} agent {i}: {:?} but the exact QP is feasible",
                     sol.status
                 );
                 infeasible += 1;
@@ -207,11 +214,17 @@ fn paper_rows() -> (distcbf::model::Model, Vec<DVec2>, LocalRows) {
 
 #[test]
 fn infeasible_clf_row_is_relaxed_keeping_safety_rows() {
+    for solver in [QpSolver::Clarabel, QpSolver::Exact] {
+        infeasible_clf_row_is_relaxed_keeping_safety_rows_with(solver);
+    }
+}
+
+fn infeasible_clf_row_is_relaxed_keeping_safety_rows_with(solver: QpSolver) {
     let (model, _, rows) = paper_rows();
     let mut z = Mismatch::zeros(5);
     // A large zl_0 makes agent 0's CLF row demand a descent no bounded control can give.
     z.zl[0] = 1e3;
-    let sol = LocalQp::new(rows.layout, 0, model.c, 1000.0)
+    let sol = LocalQp::new(rows.layout, 0, model.c, 1000.0, solver)
         .solve(&rows, &z)
         .unwrap();
     assert_eq!(sol.status, QpStatus::ClfRelaxed);
@@ -234,11 +247,17 @@ fn infeasible_clf_row_is_relaxed_keeping_safety_rows() {
 
 #[test]
 fn infeasible_safety_row_is_relaxed_and_counted() {
+    for solver in [QpSolver::Clarabel, QpSolver::Exact] {
+        infeasible_safety_row_is_relaxed_and_counted_with(solver);
+    }
+}
+
+fn infeasible_safety_row_is_relaxed_and_counted_with(solver: QpSolver) {
     let (model, _, rows) = paper_rows();
     let mut z = Mismatch::zeros(5);
     // Z[2][0] − Z[0][2] = 100 asks agent 2 to move away from agent 0 at speed ≫ c.
     z.zz[2 * 5] = 100.0;
-    let sol = LocalQp::new(rows.layout, 2, model.c, 1000.0)
+    let sol = LocalQp::new(rows.layout, 2, model.c, 1000.0, solver)
         .solve(&rows, &z)
         .unwrap();
     assert_eq!(sol.status, QpStatus::SafetyRelaxed);

@@ -1,6 +1,6 @@
 //! The centralized QP (16) over u = col(u_1..u_N).
 
-use super::{PolicySolver, QpStatus, RowSet, RowState};
+use super::{PolicySolver, QpSolver, QpStatus, RowSet, RowState};
 use crate::error::Result;
 use crate::model::Model;
 use crate::model::rows::{CentralKind, central_rows};
@@ -107,7 +107,7 @@ impl CentralQp {
                 set.state[slot] = RowState::Violated { value: -row.rhs };
             }
         }
-        let out = self.policy.solve()?;
+        let out = self.policy.solve(QpSolver::Clarabel)?;
         let m = self.kinds.len();
         let failing = out
             .failing

@@ -1,6 +1,6 @@
 //! The local QP (19) of one agent: ū_i = argmin ½‖u_i‖² s.t. g_i(u_i; z, x) ≤ 0.
 
-use super::{PolicySolver, QpStatus, RowSet, RowState};
+use super::{PolicySolver, QpSolver, QpStatus, RowSet, RowState};
 use crate::error::Result;
 use crate::model::rows::{LocalRows, Mismatch, QpRow, RowKind, RowLayout, decide};
 use glam::DVec2;
@@ -23,17 +23,20 @@ pub struct LocalQp {
     agent: usize,
     layout: RowLayout,
     policy: PolicySolver,
+    solver: QpSolver,
 }
 
 impl LocalQp {
-    /// The solver of agent `agent`, with actuator bound `c` and CLF slack weight `rho`.
-    pub fn new(layout: RowLayout, agent: usize, c: f64, rho: f64) -> LocalQp {
+    /// The solver of agent `agent`, with actuator bound `c` and CLF slack weight `rho`, solving
+    /// with `solver`.
+    pub fn new(layout: RowLayout, agent: usize, c: f64, rho: f64, solver: QpSolver) -> LocalQp {
         let m = layout.m_nonbox();
         let rows = RowSet::new(2, c, vec![vec![0, 1]; m], Some(layout.clf()));
         LocalQp {
             agent,
             layout,
             policy: PolicySolver::new(rows, rho),
+            solver,
         }
     }
 
@@ -82,7 +85,7 @@ impl LocalQp {
                 }
             }
         }
-        let out = self.policy.solve()?;
+        let out = self.policy.solve(self.solver)?;
         // Outcome rows are the non-box rows, then the box rows +x, +y, −x, −y: the layout order.
         let failing = out
             .failing

@@ -12,8 +12,13 @@
 //! 3. If the QP is infeasible, the CLF row gets a slack δ ≥ 0 with cost ½·rho·δ²; if that is
 //!    still infeasible, every non-box row gets a slack, safety slacks weighted
 //!    [`SAFETY_SLACK_FACTOR`]·rho. Relaxed problems are rare and built fresh.
+//!
+//! A two-variable QP (the local QP (19)) may instead be solved by [`exact`] ([`QpSolver::Exact`]):
+//! the stated and the CLF-relaxed problems exactly, the all-rows-relaxed one still with Clarabel.
+//! Clarabel is the default and the reference; `check` holds the two against each other.
 
 pub mod central;
+pub mod exact;
 pub mod joint;
 pub mod local;
 
@@ -56,6 +61,29 @@ pub fn settings() -> DefaultSettings<f64> {
         .iterative_refinement_enable(false)
         .build()
         .expect("the QP settings are valid")
+}
+
+/// Which solver takes the local QPs (19). The centralized and joint QPs are always Clarabel's.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, serde::Deserialize, clap::ValueEnum,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum QpSolver {
+    /// Clarabel's interior-point method: the reference.
+    #[default]
+    Clarabel,
+    /// The exact two-dimensional solver of [`exact`].
+    Exact,
+}
+
+impl QpSolver {
+    /// The lowercase name used in files and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            QpSolver::Clarabel => "clarabel",
+            QpSolver::Exact => "exact",
+        }
+    }
 }
 
 /// How a QP ended, after the infeasibility policy.
@@ -239,6 +267,16 @@ fn is_infeasible(s: SolverStatus) -> bool {
     )
 }
 
+/// How the stated problem ended.
+enum Stated {
+    /// Solved: the solution and the duals (non-box rows in original units, then box rows).
+    Solved { x: Vec<f64>, duals: Vec<f64> },
+    /// Infeasible, with the rows of the certificate.
+    Infeasible(Vec<usize>),
+    /// The solver failed otherwise.
+    Failed,
+}
+
 /// Solves the QPs of one [`RowSet`] shape through the policy of SPEC §6.
 pub(crate) struct PolicySolver {
     pub rows: RowSet,
@@ -387,45 +425,43 @@ impl PolicySolver {
         Ok((status, x[..n].to_vec()))
     }
 
-    /// Solves the current rows through the policy.
-    pub fn solve(&mut self) -> Result<Outcome> {
+    /// Solves the current rows through the policy, the stated and CLF-relaxed problems with
+    /// `solver` ([`QpSolver::Exact`] only for two variables), the all-rows-relaxed one with
+    /// Clarabel.
+    pub fn solve(&mut self, solver: QpSolver) -> Result<Outcome> {
         let m = self.rows.m();
         let violated: Vec<usize> = (0..m)
             .filter(|&r| matches!(self.rows.state[r], RowState::Violated { .. }))
             .collect();
-        let failing;
-        if violated.is_empty() {
-            let (status, x, z) = self.solve_stated()?;
-            if is_solved(status) {
-                let mut duals = z;
-                for (r, d) in duals.iter_mut().enumerate().take(m) {
-                    *d = match self.rows.state[r] {
-                        RowState::Active { dual_scale, .. } => *d / dual_scale,
-                        _ => 0.0,
-                    };
+        let failing = if violated.is_empty() {
+            let stated = match solver {
+                QpSolver::Clarabel => self.stated_clarabel()?,
+                QpSolver::Exact => self.stated_exact(),
+            };
+            match stated {
+                Stated::Solved { x, duals } => {
+                    return Ok(Outcome {
+                        x,
+                        status: QpStatus::Solved,
+                        duals: Some(duals),
+                        failing: Vec::new(),
+                    });
                 }
-                return Ok(Outcome {
-                    x,
-                    status: QpStatus::Solved,
-                    duals: Some(duals),
-                    failing: Vec::new(),
-                });
+                Stated::Infeasible(rows) => rows,
+                Stated::Failed => return self.fallback_failed(),
             }
-            if !is_infeasible(status) {
-                return self.fallback_failed();
-            }
-            let zmax = z.iter().fold(0.0f64, |a, v| a.max(*v));
-            failing = (0..z.len())
-                .filter(|&r| {
-                    z[r] > 1e-6 * zmax
-                        && !matches!(self.rows.state.get(r), Some(RowState::Satisfied))
-                })
-                .collect();
         } else {
-            failing = violated;
-        }
+            violated
+        };
         if self.rows.clf_row.is_some() {
-            let (status, x) = self.solve_relaxed(false)?;
+            let relaxed = match solver {
+                QpSolver::Clarabel => self.solve_relaxed(false)?,
+                QpSolver::Exact => match self.clf_relaxed_exact() {
+                    Some(x) => (SolverStatus::Solved, x),
+                    None => (SolverStatus::PrimalInfeasible, vec![0.0; self.rows.n_vars]),
+                },
+            };
+            let (status, x) = relaxed;
             if is_solved(status) {
                 return Ok(Outcome {
                     x,
@@ -448,6 +484,120 @@ impl PolicySolver {
             });
         }
         self.fallback_failed()
+    }
+
+    /// The stated problem with Clarabel.
+    fn stated_clarabel(&mut self) -> Result<Stated> {
+        let m = self.rows.m();
+        let (status, x, z) = self.solve_stated()?;
+        if is_solved(status) {
+            let mut duals = z;
+            for (r, d) in duals.iter_mut().enumerate().take(m) {
+                *d = match self.rows.state[r] {
+                    RowState::Active { dual_scale, .. } => *d / dual_scale,
+                    _ => 0.0,
+                };
+            }
+            return Ok(Stated::Solved { x, duals });
+        }
+        if !is_infeasible(status) {
+            return Ok(Stated::Failed);
+        }
+        let zmax = z.iter().fold(0.0f64, |a, v| a.max(*v));
+        Ok(Stated::Infeasible(
+            (0..z.len())
+                .filter(|&r| {
+                    z[r] > 1e-6 * zmax
+                        && !matches!(self.rows.state.get(r), Some(RowState::Satisfied))
+                })
+                .collect(),
+        ))
+    }
+
+    /// The active rows as half-planes, the box first (for [`exact::min_norm`]), with each
+    /// half-plane's row index in the outcome's numbering (non-box rows, then `m + k` for box k).
+    /// The CLF row is left out when `without_clf`.
+    fn half_planes(&self, without_clf: bool) -> (Vec<exact::HalfPlane>, Vec<usize>) {
+        let rs = &self.rows;
+        debug_assert_eq!(rs.n_vars, 2, "the exact solver takes two-variable QPs");
+        let m = rs.m();
+        let mut planes = exact::box_rows(rs.bound).to_vec();
+        let mut index: Vec<usize> = (m..m + 4).collect();
+        for r in 0..m {
+            if without_clf && rs.clf_row == Some(r) {
+                continue;
+            }
+            if let RowState::Active { .. } = rs.state[r] {
+                planes.push(exact::HalfPlane {
+                    dir: glam::DVec2::new(rs.coef[r][0], rs.coef[r][1]),
+                    rhs: rs.rhs[r],
+                });
+                index.push(r);
+            }
+        }
+        (planes, index)
+    }
+
+    /// The stated problem with the exact solver (no violated constant row).
+    fn stated_exact(&self) -> Stated {
+        let (planes, index) = self.half_planes(false);
+        match exact::min_norm(&planes, exact::FEASIBILITY_MARGIN) {
+            exact::MinNorm::Solved { u, active } => {
+                let mut lambda = vec![0.0; planes.len()];
+                exact::multipliers(&planes, u, active, &mut lambda);
+                let m = self.rows.m();
+                let mut duals = vec![0.0; m + 4];
+                for (p, &r) in index.iter().enumerate() {
+                    duals[r] = match self.rows.state.get(r) {
+                        Some(RowState::Active { dual_scale, .. }) => lambda[p] / dual_scale,
+                        _ => lambda[p],
+                    };
+                }
+                Stated::Solved {
+                    x: vec![u.x, u.y],
+                    duals,
+                }
+            }
+            exact::MinNorm::Infeasible { rows } => {
+                let mut failing: Vec<usize> = rows.iter().flatten().map(|&p| index[p]).collect();
+                failing.sort_unstable();
+                Stated::Infeasible(failing)
+            }
+        }
+    }
+
+    /// The CLF-relaxed problem with the exact solver: min ½‖u‖² + ½·rho·δ² with the CLF row
+    /// `coef·u − slack·δ ≤ rhs`, δ ≥ 0, i.e. the cost ½‖u‖² + ½·(rho/slack²)·[coef·u − rhs]₊²
+    /// over the other rows. A violated constant CLF row costs a constant. `None` when the other
+    /// rows are infeasible.
+    fn clf_relaxed_exact(&self) -> Option<Vec<f64>> {
+        let rs = &self.rows;
+        let clf = rs.clf_row?;
+        let others_violated =
+            (0..rs.m()).any(|r| r != clf && matches!(rs.state[r], RowState::Violated { .. }));
+        if others_violated {
+            return None;
+        }
+        let (hard, _) = self.half_planes(true);
+        let u = match rs.state[clf] {
+            RowState::Active { slack, .. } => {
+                let soft = exact::HalfPlane {
+                    dir: glam::DVec2::new(rs.coef[clf][0], rs.coef[clf][1]),
+                    rhs: rs.rhs[clf],
+                };
+                exact::min_relaxed(
+                    &hard,
+                    soft,
+                    self.rho / (slack * slack),
+                    exact::FEASIBILITY_MARGIN,
+                )?
+            }
+            _ => match exact::min_norm(&hard, exact::FEASIBILITY_MARGIN) {
+                exact::MinNorm::Solved { u, .. } => u,
+                exact::MinNorm::Infeasible { .. } => return None,
+            },
+        };
+        Some(vec![u.x, u.y])
     }
 
     /// A solver failure: the fully relaxed control if that solves, else zero (hold position).

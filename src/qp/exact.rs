@@ -1,0 +1,468 @@
+//! The exact solver of the local QP (19): min ½‖u‖² over u ∈ R² subject to unit half-planes
+//! dir·u ≤ rhs and the box |u|∞ ≤ c (docs/maths.md, "Local QP").
+//!
+//! How it works:
+//! 1. [`min_norm`] is Seidel's incremental method for a strongly convex objective in two
+//!    dimensions. The box rows come first (the origin, the unconstrained minimiser, satisfies
+//!    them). Each further row that the current optimum violates moves the optimum onto that
+//!    row's line (the optimum of a convex problem whose last constraint cuts off the previous
+//!    optimum lies on that constraint's boundary), where a one-dimensional problem over the
+//!    previous rows is solved in closed form: minimise t² over an interval. The answer is the
+//!    exact minimiser — the origin, the projection of the origin onto one row's line, or the
+//!    vertex of two rows — up to rounding, in O(m²) operations at worst.
+//! 2. Infeasibility is decided there, exactly: the previous rows are feasible (they have an
+//!    optimum), so an empty interval on the line proves that the rows so far have no common
+//!    point, and the line's row with the two rows that bound the interval (or the parallel row
+//!    that misses it) is a certificate of three rows or fewer.
+//! 3. [`min_relaxed`] solves the CLF-relaxed problem of the infeasibility policy:
+//!    min ½‖u‖² + ½·kappa·[a·u − b]₊² over the hard rows. On each side of the soft row's line
+//!    the cost is a quadratic; the side a·u ≥ b is turned into a min-norm problem by the change
+//!    of variables that makes its Hessian I + kappa·aaᵀ the identity, and the better of the two
+//!    sides' minimisers is the minimiser (they partition the feasible set).
+//!
+//! Nearly parallel rows: the one-dimensional bound of row q on the line of row r is
+//! t·(dir_q·d_r) ≤ slack with d_r the line's unit direction. Only when |dir_q·d_r| ≤
+//! [`PARALLEL`] (below rounding for unit vectors) is row q treated as parallel, a condition on
+//! the line's position alone; otherwise the division gives a bound that may be huge but is
+//! finite, and the box rows, always among the previous rows, keep t within the box. The two
+//! rows that meet at a vertex are never solved as a 2×2 system: the vertex is the point of the
+//! line at the bound t, so no determinant is ever divided by.
+
+use glam::DVec2;
+
+/// Margin of the feasibility decision, in the normalised units of the rows (a distance in u,
+/// since every direction is a unit vector): a QP whose rows can all be met to within this margin
+/// counts as feasible and is solved, the answer violating a row by at most the margin; otherwise
+/// it is infeasible. It is well below any control that matters (c is of order 1) and well above
+/// the rounding of the rows (about 1e-16·max(|rhs|, c)). `check` counts separately the QPs whose
+/// infeasibility depth lies within 10 margins of zero, where Clarabel's own tolerances (1e-8 on
+/// its infeasibility certificates) may decide the other way.
+pub const FEASIBILITY_MARGIN: f64 = 1e-9;
+
+/// Two unit directions whose sine is at most this are treated as parallel (see the module
+/// documentation): f64's rounding of a unit vector, so the position error this causes along a
+/// line within the box is below 1e-16·(|rhs| + √2·c).
+pub const PARALLEL: f64 = f64::EPSILON;
+
+/// A half-plane dir·u ≤ rhs with ‖dir‖ = 1.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HalfPlane {
+    /// Unit direction.
+    pub dir: DVec2,
+    /// Right-hand side.
+    pub rhs: f64,
+}
+
+impl HalfPlane {
+    /// dir·u − rhs: ≤ 0 where the row holds.
+    pub fn value(&self, u: DVec2) -> f64 {
+        self.dir.dot(u) - self.rhs
+    }
+}
+
+/// The four box rows |u|∞ ≤ c in the layout's order: +u_x, +u_y, −u_x, −u_y.
+pub fn box_rows(c: f64) -> [HalfPlane; 4] {
+    [DVec2::X, DVec2::Y, -DVec2::X, -DVec2::Y].map(|dir| HalfPlane { dir, rhs: c })
+}
+
+/// The answer of [`min_norm`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum MinNorm {
+    /// The minimiser and the rows that determine it (none: the origin; one: the projection onto
+    /// its line; two: their vertex).
+    Solved {
+        /// The minimiser.
+        u: DVec2,
+        /// Indices of the determining rows.
+        active: [Option<usize>; 2],
+    },
+    /// No point meets every row to within the margin; the indices of three rows or fewer that
+    /// have no common point.
+    Infeasible {
+        /// The certificate.
+        rows: [Option<usize>; 3],
+    },
+}
+
+/// min ½‖u‖² subject to `rows` (unit directions), each met to within `margin`.
+///
+/// The first rows should be the box (or any rows the origin meets), so that every line is cut to
+/// a bounded segment; the answer does not depend on the order of the rows.
+pub fn min_norm(rows: &[HalfPlane], margin: f64) -> MinNorm {
+    let mut u = DVec2::ZERO;
+    let mut active = [None, None];
+    for (r, row) in rows.iter().enumerate() {
+        if row.value(u) <= 0.0 {
+            continue;
+        }
+        // The optimum over rows 0..=r lies on row r's line p0 + t·d; minimise t² there.
+        let p0 = row.rhs * row.dir;
+        let d = row.dir.perp();
+        let (mut lo, mut lo_row, mut lo_den) = (f64::NEG_INFINITY, None, 0.0);
+        let (mut hi, mut hi_row, mut hi_den) = (f64::INFINITY, None, 0.0);
+        for (q, prev) in rows[..r].iter().enumerate() {
+            let den = prev.dir.dot(d);
+            let slack = prev.rhs - prev.dir.dot(p0);
+            if den.abs() <= PARALLEL {
+                if slack < -margin {
+                    return MinNorm::Infeasible {
+                        rows: [Some(q), Some(r), None],
+                    };
+                }
+                continue;
+            }
+            let t = slack / den;
+            if den > 0.0 {
+                if t < hi {
+                    (hi, hi_row, hi_den) = (t, Some(q), den);
+                }
+            } else if t > lo {
+                (lo, lo_row, lo_den) = (t, Some(q), -den);
+            }
+        }
+        let t = if lo <= hi {
+            0.0f64.max(lo).min(hi)
+        } else {
+            // The two bounding rows cross: at the point of the line where their violations are
+            // equal, each is violated by lo_den·hi_den·(lo − hi)/(lo_den + hi_den).
+            let excess = lo_den * hi_den * (lo - hi) / (lo_den + hi_den);
+            if excess.is_nan() || excess > margin {
+                return MinNorm::Infeasible {
+                    rows: [lo_row, Some(r), hi_row],
+                };
+            }
+            (hi_den * hi + lo_den * lo) / (hi_den + lo_den)
+        };
+        u = p0 + t * d;
+        let binding = if lo > hi || t == lo {
+            lo_row
+        } else if t == hi {
+            hi_row
+        } else {
+            None
+        };
+        active = [Some(r), binding];
+    }
+    MinNorm::Solved { u, active }
+}
+
+/// The multipliers λ ≥ 0 of the determining rows of a [`MinNorm::Solved`] answer, from the
+/// stationarity condition u + Σ λ_r dir_r = 0, written into `duals` (which must be zeroed).
+pub fn multipliers(rows: &[HalfPlane], u: DVec2, active: [Option<usize>; 2], duals: &mut [f64]) {
+    match active {
+        [Some(r), None] => duals[r] = (-rows[r].dir.dot(u)).max(0.0),
+        [Some(r), Some(q)] => {
+            // λ_r dir_r + λ_q dir_q = −u, by Cramer's rule; the rows are not parallel (their sine
+            // exceeds PARALLEL, or the solver would not have paired them).
+            let (a, b) = (rows[r].dir, rows[q].dir);
+            let det = a.perp_dot(b);
+            duals[r] = ((-u).perp_dot(b) / det).max(0.0);
+            duals[q] = (a.perp_dot(-u) / det).max(0.0);
+        }
+        _ => {}
+    }
+}
+
+/// min ½‖u‖² + ½·kappa·[soft.value(u)]₊² subject to the `hard` rows (the box first), each met
+/// to within `margin`; `None` when the hard rows are infeasible or kappa is not a positive
+/// finite number.
+pub fn min_relaxed(hard: &[HalfPlane], soft: HalfPlane, kappa: f64, margin: f64) -> Option<DVec2> {
+    if !(kappa.is_finite() && kappa > 0.0) {
+        return None;
+    }
+    let cost = |u: DVec2| 0.5 * u.length_squared() + 0.5 * kappa * soft.value(u).max(0.0).powi(2);
+    // The side soft.value(u) ≤ 0, where the cost is ½‖u‖².
+    let mut rows = hard.to_vec();
+    rows.push(soft);
+    let inside = match min_norm(&rows, margin) {
+        MinNorm::Solved { u, .. } => Some(u),
+        MinNorm::Infeasible { .. } => None,
+    };
+    // The side soft.value(u) ≥ 0. With u = α·a + β·a⊥ (a = soft.dir) the cost is
+    // ½α² + ½β² + ½kappa(α − b)², which in v = (s·α − kappa·b/s, β), s = √(1 + kappa), is
+    // ½‖v‖² + const. A row c·u ≤ e becomes (c·a/s, c·a⊥)·v ≤ e − (c·a)·kappa·b/(1 + kappa).
+    let (a, p, b) = (soft.dir, soft.dir.perp(), soft.rhs);
+    let s = (1.0 + kappa).sqrt();
+    let shift = kappa * b / (1.0 + kappa);
+    let to_v = |row: HalfPlane| {
+        let (ca, cp) = (row.dir.dot(a), row.dir.dot(p));
+        let dir = DVec2::new(ca / s, cp);
+        let len = dir.length();
+        HalfPlane {
+            dir: dir / len,
+            rhs: (row.rhs - ca * shift) / len,
+        }
+    };
+    let mut rows: Vec<HalfPlane> = hard.iter().map(|&r| to_v(r)).collect();
+    rows.push(to_v(HalfPlane { dir: -a, rhs: -b }));
+    let outside = match min_norm(&rows, margin) {
+        MinNorm::Solved { u: v, .. } => Some((v.x / s + shift) * a + v.y * p),
+        MinNorm::Infeasible { .. } => None,
+    };
+    match (inside, outside) {
+        (Some(i), Some(o)) => Some(if cost(i) <= cost(o) { i } else { o }),
+        (one, other) => one.or(other),
+    }
+}
+
+/// How far the rows are from having a common point: the smallest δ such that every row relaxed
+/// by δ (rhs + δ) has a common point, found by bisection on [`min_norm`]'s exact test to within
+/// 1e-12·(1 + |δ|). Negative when the rows hold with room to spare. For `check`, which uses it
+/// to tell disagreements inside the feasibility margin from real ones.
+pub fn infeasibility_depth(rows: &[HalfPlane]) -> f64 {
+    let feasible = |delta: f64| {
+        let relaxed: Vec<HalfPlane> = rows
+            .iter()
+            .map(|r| HalfPlane {
+                dir: r.dir,
+                rhs: r.rhs + delta,
+            })
+            .collect();
+        // A margin at the rounding of the rows, so that duplicate rows are not told apart.
+        matches!(min_norm(&relaxed, 1e-13), MinNorm::Solved { .. })
+    };
+    // Rows meet at the origin once relaxed by their largest violation there.
+    let mut hi = rows.iter().map(|r| -r.rhs).fold(0.0f64, f64::max) + 1.0;
+    let mut lo = -rows.iter().map(|r| r.rhs.abs()).fold(0.0f64, f64::max) - 1.0;
+    if feasible(lo) {
+        return lo;
+    }
+    while hi - lo > 1e-12 * (1.0 + hi.abs().max(lo.abs())) {
+        let mid = 0.5 * (lo + hi);
+        if feasible(mid) {
+            hi = mid;
+        } else {
+            lo = mid;
+        }
+    }
+    0.5 * (lo + hi)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{RngExt, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    fn hp(x: f64, y: f64, rhs: f64) -> HalfPlane {
+        let d = DVec2::new(x, y);
+        HalfPlane {
+            dir: d / d.length(),
+            rhs: rhs / d.length(),
+        }
+    }
+
+    fn with_box(rows: &[HalfPlane], c: f64) -> Vec<HalfPlane> {
+        box_rows(c).iter().chain(rows).copied().collect()
+    }
+
+    /// Brute force: the feasible candidate (origin, line projections, pairwise vertices) of
+    /// least norm.
+    fn brute(rows: &[HalfPlane]) -> Option<DVec2> {
+        let ok = |u: DVec2| rows.iter().all(|r| r.value(u) <= 1e-12);
+        let mut cands = vec![DVec2::ZERO];
+        for (i, a) in rows.iter().enumerate() {
+            cands.push(a.rhs * a.dir);
+            for b in &rows[i + 1..] {
+                let det = a.dir.perp_dot(b.dir);
+                if det.abs() > 1e-12 {
+                    let x = (a.rhs * b.dir.y - b.rhs * a.dir.y) / det;
+                    let y = (a.dir.x * b.rhs - b.dir.x * a.rhs) / det;
+                    cands.push(DVec2::new(x, y));
+                }
+            }
+        }
+        cands
+            .into_iter()
+            .filter(|&u| ok(u))
+            .min_by(|a, b| a.length_squared().total_cmp(&b.length_squared()))
+    }
+
+    #[test]
+    fn origin_projection_and_vertex() {
+        let c = 1.0;
+        let solve = |rows: &[HalfPlane]| match min_norm(&with_box(rows, c), FEASIBILITY_MARGIN) {
+            MinNorm::Solved { u, .. } => u,
+            other => panic!("expected a solution, got {other:?}"),
+        };
+        // Origin feasible.
+        assert_eq!(solve(&[hp(1.0, 0.0, 0.5)]), DVec2::ZERO);
+        // Projection onto x ≥ 0.3 (−x ≤ −0.3).
+        assert!((solve(&[hp(-1.0, 0.0, -0.3)]) - DVec2::new(0.3, 0.0)).length() < 1e-15);
+        // Vertex of x ≥ 0.3 and y ≥ 0.4.
+        let u = solve(&[hp(-1.0, 0.0, -0.3), hp(0.0, -1.0, -0.4)]);
+        assert!((u - DVec2::new(0.3, 0.4)).length() < 1e-15);
+        // A vertex at the origin: x ≥ 0 and y ≥ 0 cut exactly through it.
+        assert_eq!(
+            solve(&[hp(-1.0, 0.0, 0.0), hp(0.0, -1.0, 0.0)]),
+            DVec2::ZERO
+        );
+        // Duplicate and parallel rows.
+        let u = solve(&[
+            hp(-1.0, 0.0, -0.3),
+            hp(-1.0, 0.0, -0.3),
+            hp(-2.0, 0.0, -0.4),
+        ]);
+        assert!((u - DVec2::new(0.3, 0.0)).length() < 1e-15);
+        // The box clips a projection: x ≥ 0.5 + y·1e-9-ish, projected inside [−1, 1]².
+        let u = solve(&[hp(-1.0, -1.0, -1.5)]);
+        assert!((u - DVec2::new(0.75, 0.75)).length() < 1e-15);
+    }
+
+    #[test]
+    fn infeasible_with_certificate() {
+        // x ≥ 0.5 and x ≤ 0.2: parallel and disjoint.
+        let rows = with_box(&[hp(-1.0, 0.0, -0.5), hp(1.0, 0.0, 0.2)], 1.0);
+        match min_norm(&rows, FEASIBILITY_MARGIN) {
+            MinNorm::Infeasible { rows: cert } => {
+                let named: Vec<usize> = cert.iter().flatten().copied().collect();
+                assert!(named.contains(&4) && named.contains(&5), "{named:?}");
+            }
+            other => panic!("expected infeasible, got {other:?}"),
+        }
+        // Outside the box: x ≥ 1.5.
+        let rows = with_box(&[hp(-1.0, 0.0, -1.5)], 1.0);
+        assert!(matches!(
+            min_norm(&rows, FEASIBILITY_MARGIN),
+            MinNorm::Infeasible { .. }
+        ));
+        // Within the margin: x ≥ 1 + margin/2 counts as feasible, x ≥ 1 + 2·margin does not.
+        let rows = with_box(&[hp(-1.0, 0.0, -(1.0 + 0.5 * FEASIBILITY_MARGIN))], 1.0);
+        assert!(matches!(
+            min_norm(&rows, FEASIBILITY_MARGIN),
+            MinNorm::Solved { .. }
+        ));
+        let rows = with_box(&[hp(-1.0, 0.0, -(1.0 + 2.0 * FEASIBILITY_MARGIN))], 1.0);
+        assert!(matches!(
+            min_norm(&rows, FEASIBILITY_MARGIN),
+            MinNorm::Infeasible { .. }
+        ));
+    }
+
+    #[test]
+    fn nearly_parallel_rows_do_not_blow_up() {
+        // Two lines crossing at a tiny angle far outside the box, both feasible inside it.
+        let e = 1e-13;
+        let rows = with_box(&[hp(-1.0, e, -0.5), hp(-1.0, -e, -0.5)], 1.0);
+        match min_norm(&rows, FEASIBILITY_MARGIN) {
+            MinNorm::Solved { u, .. } => {
+                assert!(u.is_finite());
+                assert!((u - DVec2::new(0.5, 0.0)).length() < 1e-12, "{u}");
+            }
+            other => panic!("{other:?}"),
+        }
+    }
+
+    /// On random problems (feasible and infeasible, with duplicate and parallel rows), the
+    /// solver agrees with brute-force enumeration: the same feasibility and the same minimiser
+    /// to 1e-9 (the brute force's vertex formula loses digits on nearly parallel pairs).
+    #[test]
+    fn agrees_with_enumeration() {
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let (mut solved, mut infeasible) = (0, 0);
+        for _ in 0..20_000 {
+            let m = rng.random_range(1..12);
+            let mut rows = Vec::new();
+            for _ in 0..m {
+                let ang: f64 = rng.random_range(0.0..std::f64::consts::TAU);
+                let rhs: f64 = rng.random_range(-1.2..0.8);
+                rows.push(HalfPlane {
+                    dir: DVec2::new(ang.cos(), ang.sin()),
+                    rhs,
+                });
+                if rng.random_bool(0.1) {
+                    rows.push(*rows.last().unwrap());
+                }
+            }
+            let all = with_box(&rows, 1.0);
+            let want = brute(&all);
+            // A margin at the rounding of these rows (1e-16): exact up to it.
+            match (min_norm(&all, 1e-12), want) {
+                (MinNorm::Solved { u, active }, Some(w)) => {
+                    solved += 1;
+                    assert!((u - w).length() < 1e-9, "{u} vs {w} on {all:?}");
+                    // KKT: multipliers make u + Σλ dir vanish.
+                    let mut duals = vec![0.0; all.len()];
+                    multipliers(&all, u, active, &mut duals);
+                    let resid = u + all
+                        .iter()
+                        .zip(&duals)
+                        .map(|(r, l)| *l * r.dir)
+                        .sum::<DVec2>();
+                    assert!(resid.length() < 1e-9, "stationarity {resid} on {all:?}");
+                }
+                (MinNorm::Infeasible { rows: cert }, None) => {
+                    infeasible += 1;
+                    let sub: Vec<HalfPlane> = cert.iter().flatten().map(|&i| all[i]).collect();
+                    assert!(brute(&sub).is_none(), "certificate {cert:?} is feasible");
+                }
+                (got, want) => {
+                    // A disagreement is allowed only within rounding of the boundary.
+                    let depth = infeasibility_depth(&all);
+                    assert!(depth.abs() < 1e-9, "{got:?} vs {want:?}, depth {depth}");
+                }
+            }
+        }
+        assert!(
+            solved > 5_000 && infeasible > 1_000,
+            "{solved} {infeasible}"
+        );
+    }
+
+    /// The relaxed problem against a dense grid search refined by the exact quadratic pieces:
+    /// its cost is no larger than any feasible grid point's, and its hard rows hold.
+    #[test]
+    fn relaxed_minimises_the_piecewise_cost() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        for _ in 0..300 {
+            let mut hard = box_rows(1.0).to_vec();
+            for _ in 0..rng.random_range(0..4) {
+                let ang: f64 = rng.random_range(0.0..std::f64::consts::TAU);
+                hard.push(HalfPlane {
+                    dir: DVec2::new(ang.cos(), ang.sin()),
+                    rhs: rng.random_range(-0.5..0.8),
+                });
+            }
+            let ang: f64 = rng.random_range(0.0..std::f64::consts::TAU);
+            let soft = HalfPlane {
+                dir: DVec2::new(ang.cos(), ang.sin()),
+                rhs: rng.random_range(-2.0..0.0),
+            };
+            let kappa = 10f64.powf(rng.random_range(-2.0..3.0));
+            let cost =
+                |u: DVec2| 0.5 * u.length_squared() + 0.5 * kappa * soft.value(u).max(0.0).powi(2);
+            let feasible = |u: DVec2| hard.iter().all(|r| r.value(u) <= 1e-12);
+            let got = min_relaxed(&hard, soft, kappa, 0.0);
+            let mut best = f64::INFINITY;
+            let steps = 200;
+            for i in 0..=steps {
+                for j in 0..=steps {
+                    let u = DVec2::new(
+                        -1.0 + 2.0 * i as f64 / steps as f64,
+                        -1.0 + 2.0 * j as f64 / steps as f64,
+                    );
+                    if feasible(u) {
+                        best = best.min(cost(u));
+                    }
+                }
+            }
+            match got {
+                Some(u) => {
+                    assert!(hard.iter().all(|r| r.value(u) <= 1e-9), "{u}");
+                    assert!(cost(u) <= best + 1e-12, "{} > grid {}", cost(u), best);
+                    // The grid is within 0.01 of the minimiser, so within the cost's Lipschitz
+                    // bound (≤ (1.5 + kappa·3)·0.015) of it.
+                    assert!(
+                        best - cost(u) <= (1.5 + 3.0 * kappa) * 0.015,
+                        "{}",
+                        best - cost(u)
+                    );
+                }
+                None => assert!(
+                    best.is_infinite(),
+                    "relaxed infeasible but grid found {best}"
+                ),
+            }
+        }
+    }
+}

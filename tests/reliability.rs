@@ -1,0 +1,144 @@
+//! Contract: a batch directory is never mixed or destroyed by a command that would not produce
+//! the same rows. A resumed batch with another local-QP solver is refused naming the field; a
+//! user's own dot-files in the directory survive the clean-up of temporary files; `merge`
+//! refuses to write into one of its inputs or over a directory that holds another batch, and
+//! leaves that directory exactly as it was.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn bin() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_distcbf"));
+    c.env_remove("SLURM_ARRAY_TASK_ID")
+        .env_remove("SLURM_ARRAY_TASK_COUNT")
+        .env_remove("SLURM_ARRAY_TASK_MIN");
+    c
+}
+
+fn batch(dir: &Path, extra: &[&str]) -> Output {
+    bin()
+        .args([
+            "batch",
+            "--backend",
+            "cpu",
+            "--set",
+            "sim.horizon=1",
+            "--out",
+        ])
+        .arg(dir)
+        .args(extra)
+        .output()
+        .unwrap()
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// Every file of a directory with its bytes, for "left exactly as it was".
+fn snapshot(dir: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut files: Vec<_> = std::fs::read_dir(dir)
+        .unwrap()
+        .flatten()
+        .map(|e| {
+            (
+                e.file_name().to_string_lossy().into_owned(),
+                std::fs::read(e.path()).unwrap(),
+            )
+        })
+        .collect();
+    files.sort();
+    files
+}
+
+#[test]
+fn resuming_with_another_qp_solver_is_refused_naming_it() {
+    let d = tempfile::tempdir().unwrap();
+    let dir = d.path().join("b");
+    let o = batch(&dir, &["--runs", "2", "--qp", "exact"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let spec = std::fs::read_to_string(dir.join("batch.json")).unwrap();
+    assert!(
+        spec.contains("\"qp\": \"exact\"") && spec.contains("\"backend\": \"cpu\""),
+        "{spec}"
+    );
+    let before = snapshot(&dir);
+    let o = batch(&dir, &["--runs", "2"]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    let e = stderr(&o);
+    assert!(
+        e.contains("holds a different batch") && e.contains("scenario"),
+        "{e}"
+    );
+    // Naming the default solver explicitly is another batch all the same.
+    let o = batch(&dir, &["--runs", "2", "--qp", "clarabel"]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert_eq!(
+        snapshot(&dir),
+        before,
+        "a refused resume changed the directory"
+    );
+    // The same command resumes (nothing to do) and succeeds.
+    let o = batch(&dir, &["--runs", "2", "--qp", "exact"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+}
+
+#[test]
+fn a_users_dot_files_survive_the_temporary_file_clean_up() {
+    let d = tempfile::tempdir().unwrap();
+    let dir = d.path().join("b");
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join(".tmprc"), "mine").unwrap();
+    std::fs::write(dir.join(".distcbf-tmpXYZ"), "left by a killed batch").unwrap();
+    let o = batch(&dir, &["--runs", "2"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(std::fs::read_to_string(dir.join(".tmprc")).unwrap(), "mine");
+    assert!(
+        !dir.join(".distcbf-tmpXYZ").exists(),
+        "stale temporary file kept"
+    );
+}
+
+#[test]
+fn merge_refuses_its_inputs_and_other_batches_as_output() {
+    let d = tempfile::tempdir().unwrap();
+    let (s0, s1) = (d.path().join("s0"), d.path().join("s1"));
+    for (k, s) in [&s0, &s1].iter().enumerate() {
+        let o = batch(s, &["--runs", "4", "--shard", &format!("{k}/2")]);
+        assert!(o.status.success(), "{}", stderr(&o));
+    }
+    let other = d.path().join("other");
+    let o = batch(&other, &["--runs", "3", "--seed", "5"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let merge = |out: &Path| {
+        bin()
+            .arg("merge")
+            .arg(&s0)
+            .arg(&s1)
+            .arg("--out")
+            .arg(out)
+            .output()
+            .unwrap()
+    };
+    for (target, what) in [
+        (&s0, "one of the directories being merged"),
+        (&other, "holds a different batch"),
+    ] {
+        let before = snapshot(target);
+        let o = merge(target);
+        assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+        assert!(stderr(&o).contains(what), "{}", stderr(&o));
+        assert_eq!(
+            &snapshot(target),
+            &before,
+            "a refused merge changed {}",
+            target.display()
+        );
+    }
+    // A fresh directory, and the same merged batch again, are fine.
+    let all = d.path().join("all");
+    for _ in 0..2 {
+        let o = merge(&all);
+        assert!(o.status.success(), "{}", stderr(&o));
+    }
+}
