@@ -95,16 +95,18 @@ fn stages(c: &mut Criterion) {
     });
     g.finish();
 
+    // One local QP with each solver on the same rows (agent 2, which has active rows here).
     let mut g = c.benchmark_group("local_qp");
     g.throughput(Throughput::Elements(1));
-    g.bench_function("solve_one", |b| {
-        b.iter(|| {
-            local[2]
-                .solve(black_box(&rows), black_box(&fast.z))
-                .unwrap()
-                .u
-        })
-    });
+    for solver in [
+        distcbf::qp::QpSolver::Clarabel,
+        distcbf::qp::QpSolver::Exact,
+    ] {
+        let mut qp = LocalQp::new(rows.layout, 2, model.c, 1000.0, solver);
+        g.bench_function(solver.name(), |b| {
+            b.iter(|| qp.solve(black_box(&rows), black_box(&fast.z)).unwrap().u)
+        });
+    }
     g.finish();
 }
 

@@ -15,6 +15,7 @@ use crate::model::fast::{FastState, substep_plan};
 use crate::model::rows::LocalRows;
 use crate::model::terms::Terms;
 use crate::model::{Model, positions};
+use crate::qp::QpSolver;
 use crate::scenario::Scenario;
 use crate::sim::{PhaseSeconds, RunOptions, Simulation};
 use glam::DVec2;
@@ -43,6 +44,8 @@ pub struct Phases {
 pub struct BenchResult {
     /// `gpu` or `cpu`.
     pub backend: &'static str,
+    /// The local-QP solver, `clarabel` or `exact`.
+    pub qp: &'static str,
     /// Adapter name (GPU) or `cpu (T threads)`.
     pub adapter: String,
     /// Batch size.
@@ -71,6 +74,7 @@ impl BenchResult {
     #[allow(clippy::too_many_arguments)]
     fn new(
         backend: &'static str,
+        qp: QpSolver,
         adapter: String,
         b: usize,
         n: usize,
@@ -81,6 +85,7 @@ impl BenchResult {
         let scenario_steps = (b * steps) as f64;
         BenchResult {
             backend,
+            qp: qp.name(),
             adapter,
             b,
             n,
@@ -172,6 +177,7 @@ fn cpu_result(scenarios: &[Scenario], steps: usize) -> Result<BenchResult> {
     let fast_wall = start.elapsed().as_secs_f64();
     Ok(BenchResult::new(
         "cpu",
+        s0.sim.qp,
         format!("cpu ({} threads)", rayon::current_num_threads()),
         b,
         model.n,
@@ -211,6 +217,7 @@ fn gpu_result(ctx: &GpuContext, scenarios: &[Scenario], steps: usize) -> Result<
     let fast_wall = start.elapsed().as_secs_f64();
     Ok(BenchResult::new(
         "gpu",
+        s0.sim.qp,
         ctx.adapter.name.clone(),
         b,
         models[0].n,
@@ -226,13 +233,21 @@ fn gpu_result(ctx: &GpuContext, scenarios: &[Scenario], steps: usize) -> Result<
     ))
 }
 
-/// Benchmarks every batch size on the CPU path and, with a context, the GPU path.
+/// Benchmarks every batch size with every local-QP solver on the CPU path and, with a context,
+/// the GPU path.
 pub fn bench(
     ctx: Option<&GpuContext>,
     scenario: &Scenario,
     batches: &[usize],
     steps: usize,
+    solvers: &[QpSolver],
 ) -> Result<Vec<BenchResult>> {
+    if solvers.is_empty() {
+        return Err(Error::BadOption {
+            option: "--qp".into(),
+            why: "name at least one solver".into(),
+        });
+    }
     if let Some(bad) = batches.iter().find(|b| **b == 0) {
         return Err(Error::BadOption {
             option: "--batch".into(),
@@ -247,11 +262,16 @@ pub fn bench(
     }
     let mut out = Vec::new();
     for &b in batches {
-        let scenarios = perturbed_copies(scenario, b, steps, 7)?;
-        if let Some(ctx) = ctx {
-            out.push(gpu_result(ctx, &scenarios, steps)?);
+        for &qp in solvers {
+            let mut scenarios = perturbed_copies(scenario, b, steps, 7)?;
+            for s in &mut scenarios {
+                s.sim.qp = qp;
+            }
+            if let Some(ctx) = ctx {
+                out.push(gpu_result(ctx, &scenarios, steps)?);
+            }
+            out.push(cpu_result(&scenarios, steps)?);
         }
-        out.push(cpu_result(&scenarios, steps)?);
     }
     Ok(out)
 }
@@ -259,8 +279,9 @@ pub fn bench(
 /// The results as a table.
 pub fn table(results: &[BenchResult]) -> String {
     let mut s = format!(
-        "{:<8} {:>6} {:>6} {:>9} {:>9} {:>14} {:>14} {:>8} {:>8} {:>8} {:>8} {:>8}\n",
+        "{:<8} {:<9} {:>6} {:>6} {:>9} {:>9} {:>14} {:>14} {:>8} {:>8} {:>8} {:>8} {:>8}\n",
         "backend",
+        "qp",
         "B",
         "steps",
         "wall s",
@@ -275,8 +296,9 @@ pub fn table(results: &[BenchResult]) -> String {
     );
     for r in results {
         s += &format!(
-            "{:<8} {:>6} {:>6} {:>9.3} {:>9.3} {:>14.1} {:>14.1} {:>8.3} {:>8.3} {:>8.3} {:>8.3} {:>8.3}\n",
+            "{:<8} {:<9} {:>6} {:>6} {:>9.3} {:>9.3} {:>14.1} {:>14.1} {:>8.3} {:>8.3} {:>8.3} {:>8.3} {:>8.3}\n",
             r.backend,
+            r.qp,
             r.b,
             r.steps,
             r.wall_seconds,

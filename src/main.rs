@@ -178,6 +178,12 @@ enum Command {
         /// GPU adapter, by index or part of its name.
         #[arg(long)]
         adapter: Option<String>,
+        /// Local QPs solved with both solvers, exact against Clarabel (0 skips the section).
+        #[arg(long, default_value_t = 100_000)]
+        qps: usize,
+        /// Only the QP section (no GPU needed).
+        #[arg(long)]
+        cpu_only: bool,
     },
     /// Throughput of the GPU and CPU paths for several batch sizes; writes DIR/bench.json.
     Bench {
@@ -199,6 +205,9 @@ enum Command {
         /// Only the CPU path.
         #[arg(long)]
         cpu_only: bool,
+        /// Local-QP solvers, comma-separated: a row per (backend, solver, B).
+        #[arg(long, value_enum, default_value = "clarabel", value_delimiter = ',')]
+        qp: Vec<QpSolver>,
     },
     /// Evaluate one frozen state and print every term as JSON.
     Inspect {
@@ -394,27 +403,48 @@ fn run(cmd: Command) -> Result<(), Error> {
             steps,
             seed,
             adapter,
+            qps,
+            cpu_only,
         } => {
             let mut s = Scenario::load(&scenario, &set)?;
             if let Some(q) = qp {
                 s.sim.qp = q;
             }
-            let ctx = GpuContext::new(adapter.as_deref())?;
-            let report = distcbf::check::check(&ctx, &s, states, steps, seed)?;
-            print!("{}", report.table());
-            if report.pass() {
-                println!("all quantities within tolerance");
-                Ok(())
-            } else {
-                Err(Error::CheckFailed(
+            if cpu_only && qps == 0 {
+                return Err(Error::BadOption {
+                    option: "--cpu-only".into(),
+                    why: "with --qps 0 there is nothing to check".into(),
+                });
+            }
+            let mut failed = Vec::new();
+            if !cpu_only {
+                let ctx = GpuContext::new(adapter.as_deref())?;
+                let report = distcbf::check::check(&ctx, &s, states, steps, seed)?;
+                print!("{}", report.table());
+                failed.extend(
                     report
                         .rows
                         .iter()
                         .filter(|r| !r.pass)
-                        .map(|r| r.quantity.clone())
-                        .collect::<Vec<_>>()
-                        .join(", "),
-                ))
+                        .map(|r| r.quantity.clone()),
+                );
+            }
+            if qps > 0 {
+                let report = distcbf::check::qp::compare_solvers(&s, qps, seed)?;
+                print!("{}", report.table());
+                failed.extend(
+                    report
+                        .rows
+                        .iter()
+                        .filter(|r| !r.pass)
+                        .map(|r| format!("QP {}", r.quantity)),
+                );
+            }
+            if failed.is_empty() {
+                println!("all quantities within tolerance");
+                Ok(())
+            } else {
+                Err(Error::CheckFailed(failed.join(", ")))
             }
         }
         Command::Bench {
@@ -424,6 +454,7 @@ fn run(cmd: Command) -> Result<(), Error> {
             steps,
             adapter,
             cpu_only,
+            qp,
         } => {
             let s = Scenario::load(&scenario, &[])?;
             let ctx = if cpu_only {
@@ -431,7 +462,7 @@ fn run(cmd: Command) -> Result<(), Error> {
             } else {
                 Some(GpuContext::new(adapter.as_deref())?)
             };
-            let results = distcbf::bench::bench(ctx.as_ref(), &s, &batch, steps)?;
+            let results = distcbf::bench::bench(ctx.as_ref(), &s, &batch, steps, &qp)?;
             print!("{}", distcbf::bench::table(&results));
             std::fs::create_dir_all(&out).map_err(|e| Error::Write {
                 path: out.clone(),

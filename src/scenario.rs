@@ -144,6 +144,37 @@ pub struct Scenario {
     pub sampler: Option<SamplerBox>,
 }
 
+/// The longest scenario name: it becomes one component of an output path.
+pub const MAX_NAME_LEN: usize = 64;
+
+/// A scenario name becomes a directory name (`out/<name>-<controller>/`), so it must be a safe
+/// file name: 1 to [`MAX_NAME_LEN`] ASCII letters, digits, `-`, `_`, `.` or `+`, not starting
+/// with `.` (no path separators, no `..`, nothing hidden, nothing a shell or a file system
+/// treats specially). Rejected, not rewritten: the name is the user's handle on the results.
+fn validate_name(name: &str) -> Result<()> {
+    let why = if name.is_empty() {
+        "must not be empty".to_string()
+    } else if name.len() > MAX_NAME_LEN {
+        format!(
+            "must be at most {MAX_NAME_LEN} characters, got {}",
+            name.len()
+        )
+    } else if name.starts_with('.') {
+        format!("must not start with '.', got {name:?}")
+    } else if let Some(c) = name
+        .chars()
+        .find(|c| !(c.is_ascii_alphanumeric() || "-_.+".contains(*c)))
+    {
+        format!(
+            "may hold only ASCII letters, digits, '-', '_', '.' and '+' (it names the output \
+             directory); {c:?} in {name:?} is not allowed"
+        )
+    } else {
+        return Ok(());
+    };
+    Err(Error::bad("name", why))
+}
+
 /// Default rho of SPEC §6.
 pub const DEFAULT_CLF_SLACK_WEIGHT: f64 = 1000.0;
 
@@ -222,6 +253,7 @@ impl Scenario {
     /// Checks every value of the scenario; the first problem is returned naming its field.
     /// The start-state conditions are checked separately by [`crate::model::Model::start_violations`].
     pub fn validate(&self) -> Result<()> {
+        validate_name(&self.name)?;
         let p = &self.params;
         let s = &self.sim;
         let mut floats: Vec<(String, f64)> = vec![
@@ -389,6 +421,18 @@ impl Scenario {
                 format!(
                     "box_min {:?} must lie below and left of box_max {:?}",
                     b.box_min, b.box_max
+                ),
+            ));
+        }
+        // The sampler draws uniformly across the box: its width must be a finite number too.
+        if let Some(b) = &self.sampler
+            && let Some(k) = (0..2).find(|&k| !(b.box_max[k] - b.box_min[k]).is_finite())
+        {
+            return Err(Error::bad(
+                "sampler",
+                format!(
+                    "the box is too wide: box_max[{k}] − box_min[{k}] = {} − ({}) overflows",
+                    b.box_max[k], b.box_min[k]
                 ),
             ));
         }

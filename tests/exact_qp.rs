@@ -67,3 +67,39 @@ fn relaxed_clf_rows_with_the_exact_solver_match_clarabel() {
     assert!(exact.metrics.clf_relaxed > 0, "no relaxed QP to compare");
     assert_same_run(&clarabel, &exact);
 }
+
+/// `check`'s QP section at a smaller count than its default 100,000: both solvers on the same
+/// random-state and stress QPs, every row within tolerance, infeasible QPs among them.
+#[test]
+fn check_holds_the_exact_solver_against_clarabel() {
+    let report = distcbf::check::qp::compare_solvers(&Scenario::paper(), 6_000, 3).unwrap();
+    assert!(
+        report.qps >= 6_000 && report.synthetic >= 1_000,
+        "{report:?}"
+    );
+    assert!(
+        report.infeasible.0 > 100,
+        "too few infeasible QPs: {report:?}"
+    );
+    assert!(report.pass(), "{}", report.table());
+    let row = |q: &str| report.rows.iter().find(|r| r.quantity == q).unwrap();
+    assert!(row("u, solved as stated").count > 1_000);
+    assert!(row("u, CLF-relaxed / Clarabel's bound").count > 50);
+    assert_eq!(row("status disagreements").max_abs, 0.0);
+
+    // Through the binary, without a GPU.
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_distcbf"))
+        .args(["check", "--cpu-only", "--qps", "2000"])
+        .output()
+        .unwrap();
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success(),
+        "{out}{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(
+        out.contains("exact vs Clarabel on") && out.contains("KKT residual, exact"),
+        "{out}"
+    );
+}

@@ -142,3 +142,108 @@ fn merge_refuses_its_inputs_and_other_batches_as_output() {
         assert!(o.status.success(), "{}", stderr(&o));
     }
 }
+
+/// A scenario name that is not a safe file name is refused at load (exit 2, naming `name`),
+/// so no default output path can leave `out/`: nothing is written anywhere.
+#[test]
+fn unsafe_scenario_names_are_refused_and_nothing_is_written() {
+    let d = tempfile::tempdir().unwrap();
+    for name in ["../../escaped", "/tmp/abs", "", ".hidden", "a b", "x\u{0}y"] {
+        let o = bin()
+            .current_dir(d.path())
+            .args([
+                "run",
+                "--backend",
+                "cpu",
+                "--set",
+                "sim.horizon=0.1",
+                "--set",
+            ])
+            .arg(format!("name=\"{}\"", name.replace('\u{0}', "\\u0000")))
+            .output()
+            .unwrap();
+        assert_eq!(o.status.code(), Some(2), "{name:?}: {}", stderr(&o));
+        let e = stderr(&o);
+        assert!(e.contains("name"), "{name:?}: {e}");
+        assert!(!e.contains('\u{0}'), "a raw NUL in the message");
+        assert_eq!(e.trim_end().lines().count(), 1, "{e}");
+    }
+    let left: Vec<_> = std::fs::read_dir(d.path()).unwrap().flatten().collect();
+    assert!(left.is_empty(), "files written: {left:?}");
+    assert!(!d.path().join("../../escaped-distributed").exists());
+    // A safe name runs into out/<name>-<controller>/.
+    let o = bin()
+        .current_dir(d.path())
+        .args([
+            "run",
+            "--backend",
+            "cpu",
+            "--set",
+            "sim.horizon=0.1",
+            "--set",
+            "name=paper-v2.1",
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        d.path()
+            .join("out/paper-v2.1-distributed/metrics.json")
+            .exists()
+    );
+}
+
+/// A sampler box whose width overflows f64 is refused at load, naming `sampler`, instead of
+/// panicking in the uniform draw.
+#[test]
+fn a_sampler_box_too_wide_to_draw_from_is_refused() {
+    let d = tempfile::tempdir().unwrap();
+    let wide = [
+        "--set",
+        "sampler.box_min=[-1e308,-1e308]",
+        "--set",
+        "sampler.box_max=[1e308,1e308]",
+    ];
+    let o = bin()
+        .args([
+            "batch",
+            "--backend",
+            "cpu",
+            "--runs",
+            "2",
+            "--sampler",
+            "box",
+            "--out",
+        ])
+        .arg(d.path().join("b"))
+        .args(wide)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("sampler") && stderr(&o).contains("overflows"),
+        "{}",
+        stderr(&o)
+    );
+    assert!(
+        !d.path().join("b").exists(),
+        "a refused batch created its directory"
+    );
+    let o = bin()
+        .current_dir(d.path())
+        .args([
+            "run",
+            "--backend",
+            "cpu",
+            "--mc-seed",
+            "1",
+            "--mc-index",
+            "0",
+            "--sampler",
+            "box",
+        ])
+        .args(wide)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+}

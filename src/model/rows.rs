@@ -173,9 +173,11 @@ pub fn decide(row: QpRow, c: f64) -> QpRow {
     }
 }
 
-/// Normalises the row `psi·u + kappa ≤ 0`.
+/// Normalises the row `psi·u + kappa ≤ 0`. The length is taken with `hypot`, which neither
+/// underflows nor overflows: squaring coefficients below 1e-154 would lose them to subnormals
+/// and give a direction that is not of unit length.
 pub fn normalise(psi: DVec2, kappa: f64) -> QpRow {
-    let s = psi.length();
+    let s = psi.x.hypot(psi.y);
     if s > 0.0 && (kappa / s).is_finite() && (psi / s).is_finite() {
         QpRow::Active {
             dir: psi / s,

@@ -1,5 +1,5 @@
 //! The exact solver of the local QP (19): min ½‖u‖² over u ∈ R² subject to unit half-planes
-//! dir·u ≤ rhs and the box |u|∞ ≤ c (docs/maths.md, "Local QP").
+//! dir·u ≤ rhs and the box |u|∞ ≤ c.
 //!
 //! How it works:
 //! 1. [`min_norm`] is Seidel's incremental method for a strongly convex objective in two
@@ -54,6 +54,19 @@ pub struct HalfPlane {
 }
 
 impl HalfPlane {
+    /// The half-plane `coef·u ≤ rhs` with its direction scaled to unit length (the set is the
+    /// same). Rows arrive normalised; this removes the rounding of a normalisation done in f32
+    /// or from coefficients near the bottom of f64's range, which the solver would otherwise see
+    /// as a row of slightly wrong length. A zero `coef` gives a non-finite row: callers pass
+    /// active rows only.
+    pub fn unit(coef: DVec2, rhs: f64) -> HalfPlane {
+        let len = coef.x.hypot(coef.y);
+        HalfPlane {
+            dir: coef / len,
+            rhs: rhs / len,
+        }
+    }
+
     /// dir·u − rhs: ≤ 0 where the row holds.
     pub fn value(&self, u: DVec2) -> f64 {
         self.dir.dot(u) - self.rhs
@@ -164,11 +177,18 @@ pub fn multipliers(rows: &[HalfPlane], u: DVec2, active: [Option<usize>; 2], dua
 }
 
 /// min ½‖u‖² + ½·kappa·[soft.value(u)]₊² subject to the `hard` rows (the box first), each met
-/// to within `margin`; `None` when the hard rows are infeasible or kappa is not a positive
-/// finite number.
+/// to within `margin`; `None` when the hard rows are infeasible or kappa is not a finite
+/// number ≥ 0. With kappa = 0 (a slack weight that underflowed: the soft row is free) the
+/// soft row is left out.
 pub fn min_relaxed(hard: &[HalfPlane], soft: HalfPlane, kappa: f64, margin: f64) -> Option<DVec2> {
-    if !(kappa.is_finite() && kappa > 0.0) {
+    if !(kappa.is_finite() && kappa >= 0.0) {
         return None;
+    }
+    if kappa == 0.0 {
+        return match min_norm(hard, margin) {
+            MinNorm::Solved { u, .. } => Some(u),
+            MinNorm::Infeasible { .. } => None,
+        };
     }
     let cost = |u: DVec2| 0.5 * u.length_squared() + 0.5 * kappa * soft.value(u).max(0.0).powi(2);
     // The side soft.value(u) ≤ 0, where the cost is ½‖u‖².

@@ -253,8 +253,25 @@ fn solve_fresh(
         .map_err(|e| Error::QpSetup(e.to_string()))?;
     solver.solve();
     let sol = &solver.solution;
-    Ok((sol.status, sol.x.clone(), sol.z.clone()))
+    // An answer that breaks its own rows is no answer: seen as `AlmostSolved` with a control
+    // far outside the box on relaxed problems whose hard rows were infeasible.
+    let worst = cols
+        .iter()
+        .zip(vals)
+        .zip(b)
+        .map(|((c, v), b)| c.iter().zip(v).map(|(&j, a)| a * sol.x[j]).sum::<f64>() - b)
+        .fold(0.0f64, f64::max);
+    let status = if is_solved(sol.status) && (worst.is_nan() || worst > ANSWER_TOL) {
+        SolverStatus::NumericalError
+    } else {
+        sol.status
+    };
+    Ok((status, sol.x.clone(), sol.z.clone()))
 }
+
+/// How far (in the rows' normalised units) a freshly solved relaxed QP's answer may break its
+/// own rows before it counts as a solver failure: the accuracy the simulator promises.
+const ANSWER_TOL: f64 = 1e-6;
 
 fn is_solved(s: SolverStatus) -> bool {
     matches!(s, SolverStatus::Solved | SolverStatus::AlmostSolved)
@@ -393,10 +410,15 @@ impl PolicySolver {
                     let mut c = rs.cols[r].clone();
                     let mut v = rs.coef[r].clone();
                     if relaxed {
+                        // The slack is measured in the row's normalised units, δ' = slack·δ, so
+                        // that it enters the row with coefficient 1 and costs
+                        // ½·(weight/slack²)·δ'² = ½·weight·δ²: the same problem, but one
+                        // Clarabel solves to full accuracy (a coefficient of 1e-3 beside a
+                        // weight of 1e3 left it `AlmostSolved` off the box).
                         c.push(p_diag.len());
-                        v.push(-slack);
+                        v.push(-1.0);
                         slack_rows.push(p_diag.len());
-                        p_diag.push(weight);
+                        p_diag.push(weight / (slack * slack));
                     }
                     cols.push(c);
                     vals.push(v);
@@ -528,10 +550,10 @@ impl PolicySolver {
                 continue;
             }
             if let RowState::Active { .. } = rs.state[r] {
-                planes.push(exact::HalfPlane {
-                    dir: glam::DVec2::new(rs.coef[r][0], rs.coef[r][1]),
-                    rhs: rs.rhs[r],
-                });
+                planes.push(exact::HalfPlane::unit(
+                    glam::DVec2::new(rs.coef[r][0], rs.coef[r][1]),
+                    rs.rhs[r],
+                ));
                 index.push(r);
             }
         }
@@ -581,10 +603,10 @@ impl PolicySolver {
         let (hard, _) = self.half_planes(true);
         let u = match rs.state[clf] {
             RowState::Active { slack, .. } => {
-                let soft = exact::HalfPlane {
-                    dir: glam::DVec2::new(rs.coef[clf][0], rs.coef[clf][1]),
-                    rhs: rs.rhs[clf],
-                };
+                let soft = exact::HalfPlane::unit(
+                    glam::DVec2::new(rs.coef[clf][0], rs.coef[clf][1]),
+                    rs.rhs[clf],
+                );
                 exact::min_relaxed(
                     &hard,
                     soft,

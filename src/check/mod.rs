@@ -26,6 +26,8 @@
 //! - positions after S plant steps: abs 1e-5 (each step moves agents by dt·|u| ≤ 0.07, and the
 //!   control error above enters once per step, damped by the barrier dynamics).
 
+pub mod qp;
+
 use crate::batch::GpuRunner;
 use crate::error::{Error, Result};
 use crate::gpu::GpuContext;
@@ -63,9 +65,20 @@ pub struct CheckRow {
     pub pass: bool,
 }
 
-#[derive(Default)]
+/// Rows of a comparison of `labels.0` (the side being checked) against `labels.1` (the
+/// reference).
 struct Table {
     rows: Vec<CheckRow>,
+    labels: (&'static str, &'static str),
+}
+
+impl Default for Table {
+    fn default() -> Self {
+        Table {
+            rows: Vec::new(),
+            labels: ("gpu", "cpu"),
+        }
+    }
 }
 
 impl Table {
@@ -98,7 +111,8 @@ impl Table {
             let excess = err - (tol_abs + tol_rel * want.abs());
             if excess > worst_excess {
                 worst_excess = excess;
-                row.worst = format!("{place}: gpu {got:.6e}, cpu {want:.6e}");
+                let (a, b) = self.labels;
+                row.worst = format!("{place}: {a} {got:.6e}, {b} {want:.6e}");
             }
             if excess > 0.0 {
                 row.pass = false;
@@ -182,37 +196,39 @@ impl CheckReport {
 
     /// The table as text.
     pub fn table(&self) -> String {
-        let mut s = format!(
-            "GPU vs CPU on {} ({} states, S = {})\n{:<28} {:>7} {:>11} {:>11} {:>9} {:>9}  {}\n",
+        format!(
+            "GPU vs CPU on {} ({} states, S = {})\n{}",
             self.adapter,
             self.states,
             self.steps,
-            "quantity",
-            "count",
-            "max abs",
-            "max rel",
-            "tol abs",
-            "tol rel",
-            "ok"
-        );
-        for r in &self.rows {
-            s += &format!(
-                "{:<28} {:>7} {:>11.3e} {:>11.3e} {:>9.0e} {:>9.0e}  {}\n",
-                r.quantity,
-                r.count,
-                r.max_abs,
-                r.max_rel,
-                r.tol_abs,
-                r.tol_rel,
-                if r.pass {
-                    "yes".to_string()
-                } else {
-                    format!("NO ({})", r.worst)
-                }
-            );
-        }
-        s
+            rows_table(&self.rows)
+        )
     }
+}
+
+/// Check rows as a text table with a header line.
+fn rows_table(rows: &[CheckRow]) -> String {
+    let mut s = format!(
+        "{:<36} {:>7} {:>11} {:>11} {:>9} {:>9}  {}\n",
+        "quantity", "count", "max abs", "max rel", "tol abs", "tol rel", "ok"
+    );
+    for r in rows {
+        s += &format!(
+            "{:<36} {:>7} {:>11.3e} {:>11.3e} {:>9.0e} {:>9.0e}  {}\n",
+            r.quantity,
+            r.count,
+            r.max_abs,
+            r.max_rel,
+            r.tol_abs,
+            r.tol_rel,
+            if r.pass {
+                "yes".to_string()
+            } else {
+                format!("NO ({})", r.worst)
+            }
+        );
+    }
+    s
 }
 
 /// Compares every kernel with the CPU reference on `n_states` random valid states (seeded by
