@@ -160,19 +160,25 @@ pub fn min_norm(rows: &[HalfPlane], margin: f64) -> MinNorm {
 }
 
 /// The multipliers λ ≥ 0 of the determining rows of a [`MinNorm::Solved`] answer, from the
-/// stationarity condition u + Σ λ_r dir_r = 0, written into `duals` (which must be zeroed).
-pub fn multipliers(rows: &[HalfPlane], u: DVec2, active: [Option<usize>; 2], duals: &mut [f64]) {
+/// stationarity condition u + Σ λ_r dir_r = 0, as (row, λ) pairs; every other row's is zero.
+pub fn multipliers(
+    rows: &[HalfPlane],
+    u: DVec2,
+    active: [Option<usize>; 2],
+) -> [Option<(usize, f64)>; 2] {
     match active {
-        [Some(r), None] => duals[r] = (-rows[r].dir.dot(u)).max(0.0),
+        [Some(r), None] => [Some((r, (-rows[r].dir.dot(u)).max(0.0))), None],
         [Some(r), Some(q)] => {
             // λ_r dir_r + λ_q dir_q = −u, by Cramer's rule; the rows are not parallel (their sine
             // exceeds PARALLEL, or the solver would not have paired them).
             let (a, b) = (rows[r].dir, rows[q].dir);
             let det = a.perp_dot(b);
-            duals[r] = ((-u).perp_dot(b) / det).max(0.0);
-            duals[q] = (a.perp_dot(-u) / det).max(0.0);
+            [
+                Some((r, ((-u).perp_dot(b) / det).max(0.0))),
+                Some((q, (a.perp_dot(-u) / det).max(0.0))),
+            ]
         }
-        _ => {}
+        _ => [None, None],
     }
 }
 
@@ -403,7 +409,9 @@ mod tests {
                     assert!((u - w).length() < 1e-9, "{u} vs {w} on {all:?}");
                     // KKT: multipliers make u + Σλ dir vanish.
                     let mut duals = vec![0.0; all.len()];
-                    multipliers(&all, u, active, &mut duals);
+                    for (r, l) in multipliers(&all, u, active).into_iter().flatten() {
+                        duals[r] = l;
+                    }
                     let resid = u + all
                         .iter()
                         .zip(&duals)

@@ -299,6 +299,9 @@ pub(crate) struct PolicySolver {
     pub rows: RowSet,
     cached: Option<StructuredQp>,
     rho: f64,
+    /// The exact solver's half-planes and their row indices, reused from solve to solve.
+    planes: Vec<exact::HalfPlane>,
+    index: Vec<usize>,
 }
 
 impl PolicySolver {
@@ -307,6 +310,8 @@ impl PolicySolver {
             rows,
             cached: None,
             rho,
+            planes: Vec::new(),
+            index: Vec::new(),
         }
     }
 
@@ -539,12 +544,15 @@ impl PolicySolver {
     /// The active rows as half-planes, the box first (for [`exact::min_norm`]), with each
     /// half-plane's row index in the outcome's numbering (non-box rows, then `m + k` for box k).
     /// The CLF row is left out when `without_clf`.
-    fn half_planes(&self, without_clf: bool) -> (Vec<exact::HalfPlane>, Vec<usize>) {
+    fn half_planes(&mut self, without_clf: bool) {
         let rs = &self.rows;
         debug_assert_eq!(rs.n_vars, 2, "the exact solver takes two-variable QPs");
         let m = rs.m();
-        let mut planes = exact::box_rows(rs.bound).to_vec();
-        let mut index: Vec<usize> = (m..m + 4).collect();
+        let (planes, index) = (&mut self.planes, &mut self.index);
+        planes.clear();
+        index.clear();
+        planes.extend(exact::box_rows(rs.bound));
+        index.extend(m..m + 4);
         for r in 0..m {
             if without_clf && rs.clf_row == Some(r) {
                 continue;
@@ -557,22 +565,21 @@ impl PolicySolver {
                 index.push(r);
             }
         }
-        (planes, index)
     }
 
     /// The stated problem with the exact solver (no violated constant row).
-    fn stated_exact(&self) -> Stated {
-        let (planes, index) = self.half_planes(false);
-        match exact::min_norm(&planes, exact::FEASIBILITY_MARGIN) {
+    fn stated_exact(&mut self) -> Stated {
+        self.half_planes(false);
+        let (planes, index) = (&self.planes, &self.index);
+        match exact::min_norm(planes, exact::FEASIBILITY_MARGIN) {
             exact::MinNorm::Solved { u, active } => {
-                let mut lambda = vec![0.0; planes.len()];
-                exact::multipliers(&planes, u, active, &mut lambda);
                 let m = self.rows.m();
                 let mut duals = vec![0.0; m + 4];
-                for (p, &r) in index.iter().enumerate() {
+                for (p, lambda) in exact::multipliers(planes, u, active).into_iter().flatten() {
+                    let r = index[p];
                     duals[r] = match self.rows.state.get(r) {
-                        Some(RowState::Active { dual_scale, .. }) => lambda[p] / dual_scale,
-                        _ => lambda[p],
+                        Some(RowState::Active { dual_scale, .. }) => lambda / dual_scale,
+                        _ => lambda,
                     };
                 }
                 Stated::Solved {
@@ -592,7 +599,7 @@ impl PolicySolver {
     /// `coef·u − slack·δ ≤ rhs`, δ ≥ 0, i.e. the cost ½‖u‖² + ½·(rho/slack²)·[coef·u − rhs]₊²
     /// over the other rows. A violated constant CLF row costs a constant. `None` when the other
     /// rows are infeasible.
-    fn clf_relaxed_exact(&self) -> Option<Vec<f64>> {
+    fn clf_relaxed_exact(&mut self) -> Option<Vec<f64>> {
         let rs = &self.rows;
         let clf = rs.clf_row?;
         let others_violated =
@@ -600,7 +607,8 @@ impl PolicySolver {
         if others_violated {
             return None;
         }
-        let (hard, _) = self.half_planes(true);
+        self.half_planes(true);
+        let (rs, hard) = (&self.rows, &self.planes);
         let u = match rs.state[clf] {
             RowState::Active { slack, .. } => {
                 let soft = exact::HalfPlane::unit(
@@ -608,13 +616,13 @@ impl PolicySolver {
                     rs.rhs[clf],
                 );
                 exact::min_relaxed(
-                    &hard,
+                    hard,
                     soft,
                     self.rho / (slack * slack),
                     exact::FEASIBILITY_MARGIN,
                 )?
             }
-            _ => match exact::min_norm(&hard, exact::FEASIBILITY_MARGIN) {
+            _ => match exact::min_norm(hard, exact::FEASIBILITY_MARGIN) {
                 exact::MinNorm::Solved { u, .. } => u,
                 exact::MinNorm::Infeasible { .. } => return None,
             },
