@@ -55,11 +55,16 @@ impl FastState {
     }
 
     /// One forward–backward substep: primal with the old duals, then duals at the new primal.
+    ///
+    /// The rows of agent i are visited in their layout's segments (pairs, obstacles,
+    /// connectivity, CLF, box), so no row's kind is decided inside the loop; the arithmetic and
+    /// its order are those of (20) term by term.
     pub fn substep(&mut self, rows: &LocalRows, xi: f64, eta: f64) {
         let n = self.layout.n;
         let m = self.layout.m();
         let (conn, clf) = (self.layout.connectivity(), self.layout.clf());
         let y = &self.y;
+        let zz = &mut self.z.zz;
         for i in 0..n {
             let yi = &y[i * m..(i + 1) * m];
             let psi_i = &rows.psi[i * m..(i + 1) * m];
@@ -67,12 +72,16 @@ impl FastState {
             let wi = self.w[i];
             self.w[i] = wi + eta * (-wi - force);
             let (mut sc, mut sl) = (0.0, 0.0);
+            let (h_i, w_i) = (&rows.h[i * n..(i + 1) * n], &rows.w[i * n..(i + 1) * n]);
             for j in (0..n).filter(|&j| j != i) {
-                let ij = i * n + j;
-                let dy = yi[self.layout.pair(i, j)] - y[j * m + self.layout.pair(j, i)];
-                self.z.zz[ij] += eta * (-xi * self.z.zz[ij] - rows.h[ij] * dy);
-                sc += rows.h[ij] * (yi[conn] - y[j * m + conn]);
-                sl += rows.w[ij] * (yi[clf] - y[j * m + clf]);
+                let yj = &y[j * m..(j + 1) * m];
+                // Row of pair (i, j) in agent i's layout, and of (j, i) in agent j's.
+                let (rij, rji) = (if j < i { j } else { j - 1 }, if i < j { i } else { i - 1 });
+                let dy = yi[rij] - yj[rji];
+                let z = &mut zz[i * n + j];
+                *z += eta * (-xi * *z - h_i[j] * dy);
+                sc += h_i[j] * (yi[conn] - yj[conn]);
+                sl += w_i[j] * (yi[clf] - yj[clf]);
             }
             self.z.zc[i] += eta * (-xi * self.z.zc[i] - sc);
             self.z.zl[i] += eta * (-xi * self.z.zl[i] - sl);
@@ -81,20 +90,27 @@ impl FastState {
             let tc = rows.theta_conn(i, &self.z.zc);
             let tl = rows.theta_clf(i, &self.z.zl);
             let wi = self.w[i];
-            for r in 0..m {
-                let ir = i * m + r;
-                let theta = if r < n - 1 {
-                    let j = if r < i { r } else { r + 1 };
-                    rows.h[i * n + j] * (self.z.zz[i * n + j] - self.z.zz[j * n + i])
-                } else if r == conn {
-                    tc
-                } else if r == clf {
-                    tl
-                } else {
-                    0.0
-                };
-                let g = rows.psi[ir].dot(wi) + rows.phi[ir] + theta;
-                self.y[ir] = (self.y[ir] + eta * g).max(0.0);
+            let base = i * m;
+            let (psi, phi, y) = (
+                &rows.psi[base..base + m],
+                &rows.phi[base..base + m],
+                &mut self.y[base..base + m],
+            );
+            let mut update = |r: usize, theta: f64| {
+                let g = psi[r].dot(wi) + phi[r] + theta;
+                y[r] = (y[r] + eta * g).max(0.0);
+            };
+            for r in 0..n - 1 {
+                let j = if r < i { r } else { r + 1 };
+                update(r, rows.h[i * n + j] * (zz[i * n + j] - zz[j * n + i]));
+            }
+            for r in n - 1..conn {
+                update(r, 0.0);
+            }
+            update(conn, tc);
+            update(clf, tl);
+            for r in clf + 1..m {
+                update(r, 0.0);
             }
         }
     }
