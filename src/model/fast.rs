@@ -48,9 +48,35 @@ impl FastState {
     }
 
     /// Advances `count` forward–backward substeps of size `eta` at the frozen rows.
+    ///
+    /// Fast variables below the smallest normal f64 (2.2e-308) are first set to zero. The
+    /// uncoupled decay z ← z + eta·(−xi·z) of the mismatch variable of a pair out of range
+    /// (h_ij = 0) would otherwise stick at a subnormal value, where its decrement rounds to zero,
+    /// and every later substep would compute with subnormals, several times slower on common
+    /// CPUs. The change is below 1e-307 in a variable whose limit is exactly 0.
     pub fn advance(&mut self, rows: &LocalRows, xi: f64, eta: f64, count: usize) {
+        self.flush_subnormals();
         for _ in 0..count {
             self.substep(rows, xi, eta);
+        }
+    }
+
+    /// Sets every fast variable of magnitude below f64::MIN_POSITIVE (a subnormal) to zero.
+    fn flush_subnormals(&mut self) {
+        let flush = |v: &mut f64| {
+            if v.abs() < f64::MIN_POSITIVE {
+                *v = 0.0;
+            }
+        };
+        let z = &mut self.z;
+        z.zz.iter_mut()
+            .chain(&mut z.zc)
+            .chain(&mut z.zl)
+            .chain(&mut self.y)
+            .for_each(flush);
+        for w in &mut self.w {
+            flush(&mut w.x);
+            flush(&mut w.y);
         }
     }
 
