@@ -75,6 +75,24 @@ fn stages(c: &mut Criterion) {
             BatchSize::SmallInput,
         )
     });
+    // The same substeps for LANES scenarios at once (here LANES copies of the state), per
+    // scenario: compare with fast_substeps.
+    let mut lanes = distcbf::model::lanes::FastLanes::new(rows.layout);
+    for l in 0..distcbf::model::lanes::LANES {
+        lanes.load(l, &rows, &fast, model.xi, eta);
+    }
+    g.throughput(Throughput::Elements(distcbf::model::lanes::LANES as u64));
+    g.bench_function("fast_substeps_lanes", |b| {
+        b.iter_batched(
+            || lanes.clone(),
+            |mut f| {
+                f.advance(substeps);
+                f
+            },
+            BatchSize::SmallInput,
+        )
+    });
+    g.throughput(Throughput::Elements(1));
     g.bench_function("local_qps", |b| {
         b.iter(|| {
             local

@@ -18,6 +18,7 @@ use crate::gpu::GpuContext;
 use crate::gpu::batch::{GpuBatch, StepData};
 use crate::metrics::{Recorder, max_abs_gap, step_time};
 use crate::model::fast::substep_plan;
+use crate::model::lanes::{FastLanes, LANES};
 use crate::model::rows::RowLayout;
 use crate::model::terms::Terms;
 use crate::model::{Model, positions};
@@ -33,7 +34,11 @@ use std::time::Instant;
 /// Where a batch runs.
 #[derive(Clone, Copy)]
 pub enum Backend<'a> {
-    /// The f64 CPU reference path, scenarios in parallel.
+    /// The f64 CPU reference path, one scenario at a time on each core.
+    Reference,
+    /// The f64 CPU path batch-major: scenarios of one size advance their fast substeps
+    /// together in [`LANES`] lanes ([`FastLanes`], equal to the reference bit for bit), chunks of
+    /// lanes in parallel on every core.
     Cpu,
     /// The GPU kernels on this context, scenarios in lockstep.
     Gpu(&'a GpuContext),
@@ -43,6 +48,7 @@ impl Backend<'_> {
     /// `cpu` or `gpu`, as files record it.
     pub fn name(&self) -> &'static str {
         match self {
+            Backend::Reference => "reference",
             Backend::Cpu => "cpu",
             Backend::Gpu(_) => "gpu",
         }
@@ -56,12 +62,110 @@ pub fn run_batch(
     opts: &RunOptions,
 ) -> Result<Vec<RunResult>> {
     match backend {
-        Backend::Cpu => scenarios
+        Backend::Reference => scenarios
             .par_iter()
             .map(|s| Simulation::new(s.clone(), opts.clone())?.run())
             .collect(),
+        Backend::Cpu => run_lanes(scenarios, opts),
         Backend::Gpu(ctx) => GpuRunner::new(ctx, scenarios, opts)?.run(),
     }
+}
+
+/// The batch-major CPU backend: scenarios that share a row layout, a substep count and a step
+/// count are put [`LANES`] to a chunk, chunks run in parallel, and every chunk advances in
+/// lockstep, its fast substeps in [`FastLanes`] and everything else in each scenario's own
+/// [`Simulation`] (stages 1–2 and 4–5, the one closed-loop tail). Results come back in order.
+fn run_lanes(scenarios: &[Scenario], opts: &RunOptions) -> Result<Vec<RunResult>> {
+    let done: Vec<Vec<(usize, RunResult)>> = lane_chunks(scenarios, opts)?
+        .into_par_iter()
+        .map(|mut chunk| {
+            let start = Instant::now();
+            let steps = chunk.steps();
+            for _ in 0..steps {
+                chunk.step()?;
+            }
+            let wall = start.elapsed().as_secs_f64();
+            Ok(chunk
+                .sims
+                .into_iter()
+                .map(|(i, sim)| (i, sim.finish(wall)))
+                .collect())
+        })
+        .collect::<Result<_>>()?;
+    let mut out: Vec<Option<RunResult>> = (0..scenarios.len()).map(|_| None).collect();
+    for (i, r) in done.into_iter().flatten() {
+        out[i] = Some(r);
+    }
+    Ok(out
+        .into_iter()
+        .map(|r| r.expect("every scenario ran"))
+        .collect())
+}
+
+/// Up to [`LANES`] simulations that advance in lockstep, their fast substeps in one
+/// [`FastLanes`] (a centralized scenario has a chunk of its own and no lanes).
+pub struct LaneChunk {
+    /// (index in the batch, simulation).
+    pub sims: Vec<(usize, Simulation)>,
+    lanes: Option<(FastLanes, usize)>,
+}
+
+impl LaneChunk {
+    /// Slow steps to the horizon (every simulation of a chunk has the same).
+    pub fn steps(&self) -> usize {
+        self.sims[0].1.progress().1
+    }
+
+    /// One slow step of every simulation of the chunk.
+    pub fn step(&mut self) -> Result<()> {
+        let Some((lanes, substeps)) = &mut self.lanes else {
+            return self.sims.iter_mut().try_for_each(|(_, sim)| sim.step());
+        };
+        let stages: Vec<_> = self.sims.iter_mut().map(|(_, s)| s.begin_step()).collect();
+        let t0 = Instant::now();
+        for (l, ((_, sim), stage)) in self.sims.iter_mut().zip(&stages).enumerate() {
+            let xi = sim.model().xi;
+            let (fast, _, eta) = sim.fast_mut().expect("lanes hold distributed runs");
+            let rows = stage.rows.as_ref().expect("a distributed step has rows");
+            lanes.load(l, rows, fast, xi, eta);
+        }
+        lanes.advance(*substeps);
+        let share = t0.elapsed().as_secs_f64() / self.sims.len() as f64;
+        for (l, (_, sim)) in self.sims.iter_mut().enumerate() {
+            lanes.store(l, sim.fast_mut().expect("lanes hold distributed runs").0);
+            sim.seconds.fast += share;
+        }
+        for ((_, sim), stage) in self.sims.iter_mut().zip(stages) {
+            sim.finish_step(stage)?;
+        }
+        Ok(())
+    }
+}
+
+/// The scenarios set up and grouped into [`LaneChunk`]s: distributed scenarios with the same
+/// row layout, substep count and step count share chunks, in order of first appearance.
+pub fn lane_chunks(scenarios: &[Scenario], opts: &RunOptions) -> Result<Vec<LaneChunk>> {
+    type Key = Option<(RowLayout, usize, usize)>;
+    let mut groups: Vec<(Key, Vec<LaneChunk>)> = Vec::new();
+    for (i, s) in scenarios.iter().enumerate() {
+        let mut sim = Simulation::new(s.clone(), opts.clone())?;
+        let steps = sim.progress().1;
+        let key = sim
+            .fast_mut()
+            .map(|(f, substeps, _)| (f.layout, substeps, steps));
+        let chunk = |sim| LaneChunk {
+            lanes: key.map(|(layout, substeps, _)| (FastLanes::new(layout), substeps)),
+            sims: vec![(i, sim)],
+        };
+        match groups.iter_mut().find(|(k, _)| key.is_some() && *k == key) {
+            Some((_, chunks)) => match chunks.last_mut() {
+                Some(c) if c.sims.len() < LANES => c.sims.push((i, sim)),
+                _ => chunks.push(chunk(sim)),
+            },
+            None => groups.push((key, vec![chunk(sim)])),
+        }
+    }
+    Ok(groups.into_iter().flat_map(|(_, c)| c).collect())
 }
 
 /// A part of the batch with its own GPU buffers: scenarios `first..first + count`.

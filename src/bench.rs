@@ -7,11 +7,12 @@
 //! `wall_seconds`, and phase by phase (terms kernels submitted apart from the fast kernels, no
 //! overlap) for `seconds`, which add up to `sequential_wall_seconds`.
 
-use crate::batch::GpuRunner;
+use crate::batch::{GpuRunner, lane_chunks};
 use crate::error::{Error, Result};
 use crate::gpu::GpuContext;
 use crate::gpu::batch::GpuBatch;
 use crate::model::fast::{FastState, substep_plan};
+use crate::model::lanes::{FastLanes, LANES};
 use crate::model::rows::LocalRows;
 use crate::model::terms::Terms;
 use crate::model::{Model, positions};
@@ -37,12 +38,14 @@ pub struct Phases {
     pub qp: f64,
     /// Device upload.
     pub upload: f64,
+    /// Everything else: the plant step, the metrics and recording.
+    pub other: f64,
 }
 
 /// One line of `bench.json`.
 #[derive(Debug, Clone, Serialize)]
 pub struct BenchResult {
-    /// `gpu` or `cpu`.
+    /// `reference`, `cpu` (batch-major) or `gpu`.
     pub backend: &'static str,
     /// The local-QP solver, `clarabel` or `exact`.
     pub qp: &'static str,
@@ -135,6 +138,95 @@ pub fn perturbed_copies(s: &Scenario, b: usize, steps: usize, seed: u64) -> Resu
     Ok(out)
 }
 
+/// The CPU backends `bench` times.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum BenchBackend {
+    /// The per-scenario reference path.
+    Reference,
+    /// The batch-major CPU path.
+    Cpu,
+    /// The GPU path.
+    Gpu,
+}
+
+/// Phase seconds summed over simulations (over worker threads), scaled to the wall time so
+/// that they add up to it.
+fn scaled_phases<'a>(sims: impl Iterator<Item = &'a Simulation>, wall: f64) -> Phases {
+    let mut sum = PhaseSeconds::default();
+    for s in sims {
+        sum.terms += s.seconds.terms;
+        sum.fast += s.seconds.fast;
+        sum.qp += s.seconds.qp;
+        sum.plant += s.seconds.plant;
+    }
+    let scale = wall / sum.total().max(1e-12);
+    Phases {
+        terms: sum.terms * scale,
+        fast: sum.fast * scale,
+        readback: 0.0,
+        qp: sum.qp * scale,
+        upload: 0.0,
+        other: sum.plant * scale,
+    }
+}
+
+/// The batch-major CPU path: the closed loop by [`LaneChunk`]s, and the fast phase alone in
+/// lanes of the start rows.
+fn lanes_result(scenarios: &[Scenario], steps: usize) -> Result<BenchResult> {
+    let mut chunks = lane_chunks(scenarios, &RunOptions::default())?;
+    let start = Instant::now();
+    chunks
+        .par_iter_mut()
+        .try_for_each(|c| (0..steps).try_for_each(|_| c.step()))?;
+    let wall = start.elapsed().as_secs_f64();
+    let phases = scaled_phases(
+        chunks.iter().flat_map(|c| c.sims.iter().map(|(_, s)| s)),
+        wall,
+    );
+
+    let s0 = &scenarios[0];
+    let model = Model::new(s0);
+    let (substeps, eta) = substep_plan(s0.sim.dt, s0.params.tau, s0.sim.eta);
+    let rows = start_rows(&model, scenarios);
+    let start = Instant::now();
+    rows.par_chunks(LANES).for_each(|chunk| {
+        let mut lanes = FastLanes::new(chunk[0].layout);
+        for (l, r) in chunk.iter().enumerate() {
+            lanes.load(l, r, &FastState::zeros(r.layout), model.xi, eta);
+        }
+        for _ in 0..steps {
+            lanes.advance(substeps);
+        }
+        std::hint::black_box(&lanes);
+    });
+    let fast_wall = start.elapsed().as_secs_f64();
+    Ok(BenchResult::new(
+        "cpu",
+        s0.sim.qp,
+        format!(
+            "cpu, {LANES} lanes ({} threads)",
+            rayon::current_num_threads()
+        ),
+        scenarios.len(),
+        model.n,
+        steps,
+        (wall, wall, fast_wall),
+        phases,
+    ))
+}
+
+/// Every scenario's local rows at its start.
+fn start_rows(model: &Model, scenarios: &[Scenario]) -> Vec<LocalRows> {
+    scenarios
+        .iter()
+        .map(|s| {
+            let x = positions(s);
+            LocalRows::build(model, &Terms::evaluate(model, &x), &x)
+        })
+        .collect()
+}
+
+/// The per-scenario reference path.
 fn cpu_result(scenarios: &[Scenario], steps: usize) -> Result<BenchResult> {
     let b = scenarios.len();
     let opts = RunOptions::default();
@@ -146,26 +238,13 @@ fn cpu_result(scenarios: &[Scenario], steps: usize) -> Result<BenchResult> {
     sims.par_iter_mut()
         .try_for_each(|sim| (0..steps).try_for_each(|_| sim.step()))?;
     let wall = start.elapsed().as_secs_f64();
-    let mut sum = PhaseSeconds::default();
-    for s in &sims {
-        sum.terms += s.seconds.terms;
-        sum.fast += s.seconds.fast;
-        sum.qp += s.seconds.qp;
-        sum.plant += s.seconds.plant;
-    }
-    let scale = wall / sum.total().max(1e-12);
+    let phases = scaled_phases(sims.iter(), wall);
 
     // The fast phase alone: every scenario's substeps at its start rows, in parallel.
     let s0 = &scenarios[0];
     let model = Model::new(s0);
     let (substeps, eta) = substep_plan(s0.sim.dt, s0.params.tau, s0.sim.eta);
-    let rows: Vec<LocalRows> = scenarios
-        .iter()
-        .map(|s| {
-            let x = positions(s);
-            LocalRows::build(&model, &Terms::evaluate(&model, &x), &x)
-        })
-        .collect();
+    let rows = start_rows(&model, scenarios);
     let start = Instant::now();
     rows.par_iter().for_each(|r| {
         let mut f = FastState::zeros(r.layout);
@@ -176,20 +255,14 @@ fn cpu_result(scenarios: &[Scenario], steps: usize) -> Result<BenchResult> {
     });
     let fast_wall = start.elapsed().as_secs_f64();
     Ok(BenchResult::new(
-        "cpu",
+        "reference",
         s0.sim.qp,
         format!("cpu ({} threads)", rayon::current_num_threads()),
         b,
         model.n,
         steps,
         (wall, wall, fast_wall),
-        Phases {
-            terms: sum.terms * scale,
-            fast: sum.fast * scale,
-            readback: 0.0,
-            qp: sum.qp * scale,
-            upload: 0.0,
-        },
+        phases,
     ))
 }
 
@@ -229,19 +302,27 @@ fn gpu_result(ctx: &GpuContext, scenarios: &[Scenario], steps: usize) -> Result<
             readback: s.readback,
             qp: s.qp,
             upload: s.upload,
+            other: s.plant,
         },
     ))
 }
 
-/// Benchmarks every batch size with every local-QP solver on the CPU path and, with a context,
-/// the GPU path.
+/// Benchmarks every batch size with every local-QP solver on every backend of `backends` (the
+/// GPU with `ctx`, which `Gpu` requires).
 pub fn bench(
     ctx: Option<&GpuContext>,
     scenario: &Scenario,
     batches: &[usize],
     steps: usize,
     solvers: &[QpSolver],
+    backends: &[BenchBackend],
 ) -> Result<Vec<BenchResult>> {
+    if backends.is_empty() {
+        return Err(Error::BadOption {
+            option: "--backend".into(),
+            why: "name at least one backend".into(),
+        });
+    }
     if solvers.is_empty() {
         return Err(Error::BadOption {
             option: "--qp".into(),
@@ -267,10 +348,19 @@ pub fn bench(
             for s in &mut scenarios {
                 s.sim.qp = qp;
             }
-            if let Some(ctx) = ctx {
-                out.push(gpu_result(ctx, &scenarios, steps)?);
+            for backend in backends {
+                out.push(match (backend, ctx) {
+                    (BenchBackend::Reference, _) => cpu_result(&scenarios, steps)?,
+                    (BenchBackend::Cpu, _) => lanes_result(&scenarios, steps)?,
+                    (BenchBackend::Gpu, Some(ctx)) => gpu_result(ctx, &scenarios, steps)?,
+                    (BenchBackend::Gpu, None) => {
+                        return Err(Error::BadOption {
+                            option: "--backend".into(),
+                            why: "gpu needs an adapter (drop it, or use --cpu-only)".into(),
+                        });
+                    }
+                });
             }
-            out.push(cpu_result(&scenarios, steps)?);
         }
     }
     Ok(out)
@@ -279,7 +369,7 @@ pub fn bench(
 /// The results as a table.
 pub fn table(results: &[BenchResult]) -> String {
     let mut s = format!(
-        "{:<8} {:<9} {:>6} {:>6} {:>9} {:>9} {:>14} {:>14} {:>8} {:>8} {:>8} {:>8} {:>8}\n",
+        "{:<9} {:<9} {:>6} {:>6} {:>9} {:>9} {:>14} {:>14} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8}\n",
         "backend",
         "qp",
         "B",
@@ -292,11 +382,12 @@ pub fn table(results: &[BenchResult]) -> String {
         "fast",
         "readback",
         "qp",
-        "upload"
+        "upload",
+        "other"
     );
     for r in results {
         s += &format!(
-            "{:<8} {:<9} {:>6} {:>6} {:>9.3} {:>9.3} {:>14.1} {:>14.1} {:>8.3} {:>8.3} {:>8.3} {:>8.3} {:>8.3}\n",
+            "{:<9} {:<9} {:>6} {:>6} {:>9.3} {:>9.3} {:>14.1} {:>14.1} {:>8.3} {:>8.3} {:>8.3} {:>8.3} {:>8.3} {:>8.3}\n",
             r.backend,
             r.qp,
             r.b,
@@ -309,7 +400,8 @@ pub fn table(results: &[BenchResult]) -> String {
             r.seconds.fast,
             r.seconds.readback,
             r.seconds.qp,
-            r.seconds.upload
+            r.seconds.upload,
+            r.seconds.other
         );
     }
     s

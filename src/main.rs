@@ -44,8 +44,10 @@ enum BackendArg {
     Auto,
     /// The GPU kernels (distributed controller); fails without an adapter.
     Gpu,
-    /// The f64 CPU reference path.
+    /// The f64 CPU path (a batch runs batch-major, scenarios of one size in SIMD lanes).
     Cpu,
+    /// The f64 CPU reference path, one scenario at a time per core.
+    Reference,
 }
 
 #[derive(Subcommand)]
@@ -202,9 +204,17 @@ enum Command {
         /// GPU adapter, by index or part of its name.
         #[arg(long)]
         adapter: Option<String>,
-        /// Only the CPU path.
+        /// Only the CPU backends (drops `gpu` from --backend).
         #[arg(long)]
         cpu_only: bool,
+        /// Backends, comma-separated: a row per (backend, solver, B).
+        #[arg(
+            long,
+            value_enum,
+            default_value = "reference,cpu,gpu",
+            value_delimiter = ','
+        )]
+        backend: Vec<distcbf::bench::BenchBackend>,
         /// Local-QP solvers, comma-separated: a row per (backend, solver, B).
         #[arg(long, value_enum, default_value = "clarabel", value_delimiter = ',')]
         qp: Vec<QpSolver>,
@@ -337,9 +347,10 @@ fn run(cmd: Command) -> Result<(), Error> {
             distcbf::mc::draw_start(&s, sampler(sampler_kind, perturb), seed, 0)?;
             let dir = out.unwrap_or_else(|| PathBuf::from("out").join(format!("{}-batch", s.name)));
             let ctx = gpu_for(backend, adapter.as_deref(), s.sim.controller)?;
-            let backend = match &ctx {
-                Some(ctx) => Backend::Gpu(ctx),
-                None => Backend::Cpu,
+            let backend = match (&ctx, backend) {
+                (Some(ctx), _) => Backend::Gpu(ctx),
+                (None, BackendArg::Reference) => Backend::Reference,
+                (None, _) => Backend::Cpu,
             };
             let opts = distcbf::mc::BatchOptions {
                 runs,
@@ -455,14 +466,19 @@ fn run(cmd: Command) -> Result<(), Error> {
             adapter,
             cpu_only,
             qp,
+            backend,
         } => {
             let s = Scenario::load(&scenario, &[])?;
-            let ctx = if cpu_only {
+            let backend: Vec<_> = backend
+                .into_iter()
+                .filter(|b| !(cpu_only && *b == distcbf::bench::BenchBackend::Gpu))
+                .collect();
+            let ctx = if cpu_only || !backend.contains(&distcbf::bench::BenchBackend::Gpu) {
                 None
             } else {
                 Some(GpuContext::new(adapter.as_deref())?)
             };
-            let results = distcbf::bench::bench(ctx.as_ref(), &s, &batch, steps, &qp)?;
+            let results = distcbf::bench::bench(ctx.as_ref(), &s, &batch, steps, &qp, &backend)?;
             print!("{}", distcbf::bench::table(&results));
             std::fs::create_dir_all(&out).map_err(|e| Error::Write {
                 path: out.clone(),
@@ -525,7 +541,7 @@ fn gpu_for(
     controller: ControllerKind,
 ) -> Result<Option<GpuContext>, Error> {
     match backend {
-        BackendArg::Cpu => Ok(None),
+        BackendArg::Cpu | BackendArg::Reference => Ok(None),
         BackendArg::Gpu => {
             if controller == ControllerKind::Centralized {
                 return Err(Error::BadOption {

@@ -135,6 +135,15 @@ enum Controller {
     },
 }
 
+/// A slow step between its stages: the terms at the frozen state and, for the distributed
+/// controller, the local rows.
+pub struct StepStage {
+    /// Terms at the frozen state.
+    pub terms: Terms,
+    /// Local rows (distributed controller).
+    pub rows: Option<LocalRows>,
+}
+
 /// A scenario being simulated on the CPU reference path.
 pub struct Simulation {
     scenario: Scenario,
@@ -244,12 +253,58 @@ impl Simulation {
 
     /// Advances one slow step (SPEC §5): terms → fast substeps → local QPs → plant step.
     pub fn step(&mut self) -> Result<()> {
+        let stage = self.begin_step();
+        let t0 = Instant::now();
+        if let (
+            Some(rows),
+            Controller::Distributed {
+                fast,
+                substeps,
+                eta,
+                ..
+            },
+        ) = (&stage.rows, &mut self.controller)
+        {
+            fast.advance(rows, self.model.xi, *eta, *substeps);
+        }
+        self.seconds.fast += t0.elapsed().as_secs_f64();
+        self.finish_step(stage)
+    }
+
+    /// Stages 1–2 of a slow step: the terms at the frozen state and, for the distributed
+    /// controller, the local rows. Stage 3 (the fast substeps) is the caller's: [`Self::step`]
+    /// runs them on this simulation's [`FastState`], a batched backend on its own lanes (see
+    /// [`Self::fast_mut`]); [`Self::finish_step`] then does the rest.
+    pub fn begin_step(&mut self) -> StepStage {
         let t0 = Instant::now();
         let terms = Terms::evaluate(&self.model, &self.x);
+        let rows = matches!(self.controller, Controller::Distributed { .. })
+            .then(|| LocalRows::build(&self.model, &terms, &self.x));
         self.seconds.terms += t0.elapsed().as_secs_f64();
-        let u = self.control(&terms)?;
+        StepStage { terms, rows }
+    }
+
+    /// The fast variables of a distributed run with its substep count and step eta, for a
+    /// backend that runs stage 3 itself; `None` for the centralized controller.
+    pub fn fast_mut(&mut self) -> Option<(&mut FastState, usize, f64)> {
+        match &mut self.controller {
+            Controller::Distributed {
+                fast,
+                substeps,
+                eta,
+                ..
+            } => Some((fast, *substeps, *eta)),
+            Controller::Centralized { .. } => None,
+        }
+    }
+
+    /// Stages 4–5 of a slow step begun with [`Self::begin_step`], its fast substeps done: the
+    /// divergence check, the QPs through the infeasibility policy, the outcome counts, the
+    /// strict stop, tracking error and gap, the sample, and the plant step.
+    pub fn finish_step(&mut self, stage: StepStage) -> Result<()> {
+        let u = self.control(&stage)?;
         let t1 = Instant::now();
-        self.sample(&terms, Some(&u));
+        self.sample(&stage.terms, Some(&u));
         let dt = self.scenario.sim.dt;
         for (x, ui) in self.x.iter_mut().zip(&u) {
             *x += dt * *ui;
@@ -259,25 +314,18 @@ impl Simulation {
         Ok(())
     }
 
-    /// The control at the current state (terms already evaluated).
-    fn control(&mut self, terms: &Terms) -> Result<Vec<DVec2>> {
+    /// The control at the current state (terms and rows evaluated, fast substeps done).
+    fn control(&mut self, stage: &StepStage) -> Result<Vec<DVec2>> {
         let strict = self.opts.strict;
-        let xi = self.model.xi;
+        let terms = &stage.terms;
         match &mut self.controller {
             Controller::Distributed {
                 fast,
                 local,
-                substeps,
-                eta,
                 central,
+                ..
             } => {
-                let t0 = Instant::now();
-                let rows = LocalRows::build(&self.model, terms, &self.x);
-                let t1 = Instant::now();
-                fast.advance(&rows, xi, *eta, *substeps);
-                let t2 = Instant::now();
-                self.seconds.terms += (t1 - t0).as_secs_f64();
-                self.seconds.fast += (t2 - t1).as_secs_f64();
+                let rows = stage.rows.as_ref().expect("a distributed step has rows");
                 if let Some((agent, variable, value)) = fast.divergence() {
                     return Err(Error::FastDiverged {
                         scenario: self.scenario.name.clone(),
@@ -287,11 +335,12 @@ impl Simulation {
                         value,
                     });
                 }
+                let t2 = Instant::now();
                 let mut u = Vec::with_capacity(self.model.n);
                 let mut tracking = 0.0f64;
                 let mut first_bad = None;
                 for (i, qp) in local.iter_mut().enumerate() {
-                    let sol = qp.solve(&rows, &fast.z)?;
+                    let sol = qp.solve(rows, &fast.z)?;
                     self.recorder.observer.count(sol.status);
                     if sol.status != QpStatus::Solved && first_bad.is_none() {
                         first_bad = Some((i, failure_rows(sol.status, &sol.failing)));
@@ -324,23 +373,32 @@ impl Simulation {
         }
     }
 
+    /// The number of slow steps to the horizon, and how many are done.
+    pub fn progress(&self) -> (usize, usize) {
+        (self.k, self.scenario.sim.steps())
+    }
+
+    /// Samples the final state and returns the run's result (`wall_seconds` as given).
+    pub fn finish(mut self, wall_seconds: f64) -> RunResult {
+        let terms = Terms::evaluate(&self.model, &self.x);
+        self.sample(&terms, None);
+        RunResult::new(
+            self.recorder,
+            self.scenario.sim.steps(),
+            self.scenario.sim.dt,
+            wall_seconds,
+            self.invalid_start,
+            self.x,
+        )
+    }
+
     /// Runs to the horizon and returns the metrics and series.
     pub fn run(mut self) -> Result<RunResult> {
         let start = Instant::now();
-        let steps = self.scenario.sim.steps();
-        while self.k < steps {
+        while self.k < self.scenario.sim.steps() {
             self.step()?;
         }
-        let terms = Terms::evaluate(&self.model, &self.x);
-        self.sample(&terms, None);
         let wall = start.elapsed().as_secs_f64();
-        Ok(RunResult::new(
-            self.recorder,
-            steps,
-            self.scenario.sim.dt,
-            wall,
-            self.invalid_start,
-            self.x,
-        ))
+        Ok(self.finish(wall))
     }
 }

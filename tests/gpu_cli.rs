@@ -193,8 +193,17 @@ fn adapters_check_and_bench_run() {
     let v: serde_json::Value =
         serde_json::from_slice(&std::fs::read(d.path().join("bench.json")).unwrap()).unwrap();
     let results = v["results"].as_array().unwrap();
-    assert_eq!(results.len(), 4, "gpu and cpu for B = 1 and 3");
+    assert_eq!(results.len(), 6, "reference, cpu and gpu for B = 1 and 3");
+    let backends: Vec<&str> = results
+        .iter()
+        .map(|r| r["backend"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        backends,
+        ["reference", "cpu", "gpu", "reference", "cpu", "gpu"]
+    );
     for r in results {
+        assert_eq!(r["qp"], "clarabel");
         for k in [
             "backend",
             "adapter",
@@ -207,11 +216,11 @@ fn adapters_check_and_bench_run() {
         ] {
             assert!(r.get(k).is_some(), "bench result lacks {k}");
         }
-        for k in ["terms", "fast", "readback", "qp", "upload"] {
+        for k in ["terms", "fast", "readback", "qp", "upload", "other"] {
             assert!(r["seconds"][k].as_f64().unwrap() >= 0.0);
         }
         let wall = r["sequential_wall_seconds"].as_f64().unwrap();
-        let sum: f64 = ["terms", "fast", "readback", "qp", "upload"]
+        let sum: f64 = ["terms", "fast", "readback", "qp", "upload", "other"]
             .iter()
             .map(|k| r["seconds"][k].as_f64().unwrap())
             .sum();

@@ -22,6 +22,14 @@ pub fn substep_plan(dt: f64, tau: f64, eta: f64) -> (usize, f64) {
     (n, span / n as f64)
 }
 
+/// The projection [v]⁺ of a dual onto y ≥ 0, written as a select so that it vectorises
+/// (`f64::max` must also handle NaN, which costs a compare and a blend per lane): a NaN, like any
+/// v ≤ 0, gives 0, and the divergence check sees the NaN in the primal it came from.
+#[inline(always)]
+pub(crate) fn dual_projection(v: f64) -> f64 {
+    if v > 0.0 { v } else { 0.0 }
+}
+
 /// All fast variables: w_i (the primal estimate of u_i), the mismatch variables z, and the duals
 /// y_i of every local row (row-major N×M, row order of [`RowLayout`]).
 #[derive(Debug, Clone, PartialEq)]
@@ -124,7 +132,7 @@ impl FastState {
             );
             let mut update = |r: usize, theta: f64| {
                 let g = psi[r].dot(wi) + phi[r] + theta;
-                y[r] = (y[r] + eta * g).max(0.0);
+                y[r] = dual_projection(y[r] + eta * g);
             };
             for r in 0..n - 1 {
                 let j = if r < i { r } else { r + 1 };

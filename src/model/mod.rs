@@ -8,6 +8,7 @@
 //! - [`fast`]: the fast mismatch/dual dynamics (20) with the forward–backward discretization.
 
 pub mod fast;
+pub mod lanes;
 pub mod rows;
 pub mod terms;
 
