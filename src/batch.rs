@@ -16,15 +16,12 @@
 use crate::error::{Error, Result};
 use crate::gpu::GpuContext;
 use crate::gpu::batch::{GpuBatch, StepData};
-use crate::metrics::{Recorder, max_abs_gap, step_time};
+use crate::metrics::step_time;
+use crate::model::Model;
 use crate::model::fast::substep_plan;
 use crate::model::lanes::{FastLanes, LANES};
 use crate::model::rows::RowLayout;
-use crate::model::terms::Terms;
-use crate::model::{Model, positions};
-use crate::qp::central::CentralQp;
-use crate::qp::local::{LocalQp, LocalSolution};
-use crate::qp::{QpStatus, failure_rows};
+use crate::qp::local::LocalSolution;
 use crate::scenario::{ControllerKind, Scenario};
 use crate::sim::{PhaseSeconds, RunOptions, RunResult, Simulation};
 use glam::DVec2;
@@ -177,20 +174,18 @@ struct Half {
 
 /// B distributed-controller scenarios of one size advanced in lockstep on the GPU.
 pub struct GpuRunner {
-    scenarios: Vec<Scenario>,
-    models: Vec<Model>,
+    /// Every scenario's own simulation: its local-QP solvers, recorder and the closed-loop
+    /// tail ([`Simulation::close_distributed`]); its fast variables stay unused (the GPU has
+    /// them).
+    sims: Vec<Simulation>,
     /// One batch, or two halves that take turns: while the CPU solves one half's QPs the GPU
     /// advances the other's next step.
     halves: Vec<Half>,
-    opts: RunOptions,
     n: usize,
+    /// Every scenario's positions, `b·N + i`, as uploaded.
     x: Vec<DVec2>,
-    local: Vec<LocalQp>,
-    central: Vec<CentralQp>,
-    recorders: Vec<Recorder>,
     /// Steps the GPU flagged as having a nearly repeated λ2, per scenario.
     repeated: Vec<usize>,
-    invalid: Vec<Vec<String>>,
     k: usize,
     steps: usize,
     dt: f64,
@@ -235,26 +230,19 @@ impl GpuRunner {
                 )));
             }
         }
-        if opts.record_every == 0 {
-            return Err(Error::BadOption {
-                option: "--record-every".into(),
-                why: "must be at least 1".into(),
-            });
-        }
-        let models: Vec<Model> = scenarios.iter().map(Model::new).collect();
-        let mut invalid = Vec::new();
-        let mut x = Vec::new();
-        for (s, m) in scenarios.iter().zip(&models) {
-            let p = positions(s);
-            let why = m.start_violations(&p);
-            if let Some(first) = why.first().filter(|_| !opts.allow_invalid_start) {
-                return Err(Error::InvalidStart {
-                    why: format!("scenario {}: {first}", s.name),
-                });
-            }
-            invalid.push(why);
-            x.extend(p);
-        }
+        let sims = scenarios
+            .iter()
+            .map(|s| {
+                Simulation::new(s.clone(), opts.clone()).map_err(|e| match e {
+                    Error::InvalidStart { why } => Error::InvalidStart {
+                        why: format!("scenario {}: {why}", s.name),
+                    },
+                    other => other,
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let models: Vec<Model> = sims.iter().map(|s| s.model().clone()).collect();
+        let x: Vec<DVec2> = sims.iter().flat_map(|s| s.positions().to_vec()).collect();
         let etas: Vec<f64> = scenarios.iter().map(|s| plan(s).1).collect();
         let b = scenarios.len();
         let cuts: Vec<(usize, usize)> = if b >= 2 {
@@ -278,46 +266,15 @@ impl GpuRunner {
                 count,
             });
         }
-        let n = models[0].n;
-        let layout = RowLayout {
-            n,
-            k: models[0].k(),
-        };
-        let local = scenarios
-            .iter()
-            .zip(&models)
-            .flat_map(|(s, m)| {
-                (0..n).map(move |i| LocalQp::new(layout, i, m.c, s.sim.rho(), s.sim.qp))
-            })
-            .collect();
-        let central = if opts.gap {
-            scenarios
-                .iter()
-                .zip(&models)
-                .map(|(s, m)| CentralQp::new(n, m.k(), m.c, s.sim.rho()))
-                .collect()
-        } else {
-            Vec::new()
-        };
-        let recorders = models
-            .iter()
-            .map(|m| Recorder::new(m, opts.record_every))
-            .collect();
         Ok(GpuRunner {
-            scenarios: scenarios.to_vec(),
-            n,
+            n: models[0].n,
             x,
-            local,
-            central,
-            recorders,
+            sims,
             repeated: vec![0; scenarios.len()],
-            invalid,
             k: 0,
             steps: first.sim.steps(),
             dt: first.sim.dt,
             halves,
-            models,
-            opts: opts.clone(),
             adapter: ctx.adapter.name.clone(),
             split: false,
             seconds: PhaseSeconds::default(),
@@ -351,7 +308,7 @@ impl GpuRunner {
                     "z (through the QP rows)"
                 };
                 return Err(Error::FastDiverged {
-                    scenario: self.scenarios[first + idx / self.n].name.clone(),
+                    scenario: self.sims[first + idx / self.n].scenario().name.clone(),
                     t: self.time(),
                     agent: idx % self.n,
                     variable: variable.into(),
@@ -412,54 +369,32 @@ impl GpuRunner {
         let t1 = Instant::now();
         let n = self.n;
         let mnb = self.halves[h].batch.m_nonbox();
-        let sols: Vec<Result<LocalSolution>> = self.local[first * n..(first + count) * n]
+        let sols: Vec<Result<Vec<LocalSolution>>> = self.sims[first..first + count]
             .par_iter_mut()
             .enumerate()
-            .map(|(idx, qp)| {
-                qp.solve_normalised(|r| (data.qp_row(mnb, n, idx / n, idx % n, r), 1.0))
+            .map(|(lb, sim)| {
+                sim.local_qps_mut()
+                    .iter_mut()
+                    .enumerate()
+                    .map(|(i, qp)| qp.solve_normalised(|r| (data.qp_row(mnb, n, lb, i, r), 1.0)))
+                    .collect()
             })
             .collect();
         self.seconds.qp += t1.elapsed().as_secs_f64();
 
         let t2 = Instant::now();
-        let t = self.time();
-        let mut sols = sols.into_iter();
-        for lb in 0..count {
+        for (lb, sols) in sols.into_iter().enumerate() {
             let b = first + lb;
             if data.spectrum[lb][2] > 0.5 {
                 self.repeated[b] += 1;
             }
-            let model = &self.models[b];
-            let mut u = Vec::with_capacity(n);
-            let mut tracking = 0.0f64;
-            for i in 0..n {
-                let sol = sols.next().expect("one solution per agent")?;
-                let rec = &mut self.recorders[b];
-                rec.observer.count(sol.status);
-                if self.opts.strict && sol.status != QpStatus::Solved {
-                    return Err(Error::Infeasible {
-                        scenario: self.scenarios[b].name.clone(),
-                        t,
-                        agent: format!("agent {i}"),
-                        rows: failure_rows(sol.status, &sol.failing),
-                    });
-                }
-                let w = data.w[lb * n + i];
-                tracking = tracking.max(DVec2::new(w[0] as f64, w[1] as f64).distance(sol.u));
-                u.push(sol.u);
-            }
-            let xb = &mut self.x[b * n..(b + 1) * n];
-            let rec = &mut self.recorders[b];
-            rec.observer.tracking(tracking);
-            if let Some(central) = self.central.get_mut(b) {
-                let terms = Terms::evaluate(model, xb);
-                let star = central.solve(model, &terms, xb)?;
-                rec.observer.gap(max_abs_gap(&u, &star.u));
-            }
-            rec.sample_positions(model, xb, self.k, t, Some(&u));
-            for (p, ui) in xb.iter_mut().zip(&u) {
-                *p += self.dt * *ui;
-            }
+            let w: Vec<DVec2> = data.w[lb * n..(lb + 1) * n]
+                .iter()
+                .map(|w| DVec2::new(w[0] as f64, w[1] as f64))
+                .collect();
+            let sim = &mut self.sims[b];
+            sim.close_distributed(sols?, &w, None)?;
+            self.x[b * n..(b + 1) * n].copy_from_slice(sim.positions());
         }
         self.seconds.plant += t2.elapsed().as_secs_f64();
         Ok(())
@@ -480,17 +415,12 @@ impl GpuRunner {
             self.step()?;
         }
         let wall = start.elapsed().as_secs_f64();
-        let t = self.time();
-        let n = self.n;
-        let mut out = Vec::with_capacity(self.scenarios.len());
-        for (b, (rec, invalid)) in self.recorders.into_iter().zip(self.invalid).enumerate() {
-            let mut rec = rec;
-            let xb = self.x[b * n..(b + 1) * n].to_vec();
-            rec.sample_positions(&self.models[b], &xb, self.k, t, None);
-            let mut r = RunResult::new(rec, self.steps, self.dt, wall, invalid, xb);
+        let mut out = Vec::with_capacity(self.sims.len());
+        for (sim, repeated) in self.sims.into_iter().zip(self.repeated) {
+            let mut r = sim.finish_from_positions(wall);
             r.backend = "gpu";
             r.adapter = Some(self.adapter.clone());
-            r.gpu_lambda2_repeated = Some(self.repeated[b]);
+            r.gpu_lambda2_repeated = Some(repeated);
             out.push(r);
         }
         Ok(out)

@@ -19,7 +19,7 @@ use crate::model::rows::{LocalRows, RowLayout};
 use crate::model::terms::Terms;
 use crate::model::{Model, positions};
 use crate::qp::central::CentralQp;
-use crate::qp::local::LocalQp;
+use crate::qp::local::{LocalQp, LocalSolution};
 use crate::qp::{QpStatus, failure_rows};
 use crate::scenario::{ControllerKind, Scenario};
 use glam::DVec2;
@@ -302,75 +302,117 @@ impl Simulation {
     /// divergence check, the QPs through the infeasibility policy, the outcome counts, the
     /// strict stop, tracking error and gap, the sample, and the plant step.
     pub fn finish_step(&mut self, stage: StepStage) -> Result<()> {
-        let u = self.control(&stage)?;
-        let t1 = Instant::now();
-        self.sample(&stage.terms, Some(&u));
-        let dt = self.scenario.sim.dt;
-        for (x, ui) in self.x.iter_mut().zip(&u) {
-            *x += dt * *ui;
-        }
-        self.k += 1;
-        self.seconds.plant += t1.elapsed().as_secs_f64();
-        Ok(())
-    }
-
-    /// The control at the current state (terms and rows evaluated, fast substeps done).
-    fn control(&mut self, stage: &StepStage) -> Result<Vec<DVec2>> {
+        let t0 = Instant::now();
         let strict = self.opts.strict;
-        let terms = &stage.terms;
         match &mut self.controller {
-            Controller::Distributed {
-                fast,
-                local,
-                central,
-                ..
-            } => {
+            Controller::Distributed { fast, local, .. } => {
                 let rows = stage.rows.as_ref().expect("a distributed step has rows");
                 if let Some((agent, variable, value)) = fast.divergence() {
                     return Err(Error::FastDiverged {
                         scenario: self.scenario.name.clone(),
-                        t: crate::metrics::step_time(self.k, self.scenario.sim.dt),
+                        t: self.time(),
                         agent,
                         variable,
                         value,
                     });
                 }
-                let t2 = Instant::now();
-                let mut u = Vec::with_capacity(self.model.n);
-                let mut tracking = 0.0f64;
-                let mut first_bad = None;
-                for (i, qp) in local.iter_mut().enumerate() {
-                    let sol = qp.solve(rows, &fast.z)?;
-                    self.recorder.observer.count(sol.status);
-                    if sol.status != QpStatus::Solved && first_bad.is_none() {
-                        first_bad = Some((i, failure_rows(sol.status, &sol.failing)));
-                    }
-                    tracking = tracking.max(fast.w[i].distance(sol.u));
-                    u.push(sol.u);
-                }
-                self.recorder.observer.tracking(tracking);
-                self.seconds.qp += t2.elapsed().as_secs_f64();
-                if let Some(central) = central {
-                    let star = central.solve(&self.model, terms, &self.x)?;
-                    self.recorder.observer.gap(max_abs_gap(&u, &star.u));
-                }
-                if strict && let Some((i, rows)) = first_bad {
-                    return Err(self.infeasible(format!("agent {i}"), rows));
-                }
-                Ok(u)
+                let sols = local
+                    .iter_mut()
+                    .map(|qp| qp.solve(rows, &fast.z))
+                    .collect::<Result<Vec<_>>>()?;
+                let w = fast.w.clone();
+                self.seconds.qp += t0.elapsed().as_secs_f64();
+                self.close_distributed(sols, &w, Some(&stage.terms))
             }
             Controller::Centralized { central } => {
-                let t0 = Instant::now();
-                let sol = central.solve(&self.model, terms, &self.x)?;
+                let sol = central.solve(&self.model, &stage.terms, &self.x)?;
                 self.seconds.qp += t0.elapsed().as_secs_f64();
                 self.recorder.observer.count(sol.status);
                 if strict && sol.status != QpStatus::Solved {
                     let rows = failure_rows(sol.status, &sol.failing);
                     return Err(self.infeasible("centralized".into(), rows));
                 }
-                Ok(sol.u)
+                self.plant_step(&sol.u, Some(&stage.terms));
+                Ok(())
             }
         }
+    }
+
+    /// The tail of a distributed slow step, the same on every backend, from each agent's local
+    /// solution and fast primal w_i: the outcome counts, the tracking error, the gap (with
+    /// `--gap`), the strict stop at the first QP not solved as stated, then the sample and the
+    /// plant step. `terms` are the step's terms where the backend has them in f64; without them
+    /// the sample evaluates what it needs from the positions.
+    pub fn close_distributed(
+        &mut self,
+        sols: Vec<LocalSolution>,
+        w: &[DVec2],
+        terms: Option<&Terms>,
+    ) -> Result<()> {
+        let mut u = Vec::with_capacity(self.model.n);
+        let mut tracking = 0.0f64;
+        let mut first_bad = None;
+        for (i, sol) in sols.into_iter().enumerate() {
+            self.recorder.observer.count(sol.status);
+            if sol.status != QpStatus::Solved && first_bad.is_none() {
+                first_bad = Some((i, failure_rows(sol.status, &sol.failing)));
+            }
+            tracking = tracking.max(w[i].distance(sol.u));
+            u.push(sol.u);
+        }
+        self.recorder.observer.tracking(tracking);
+        if let Controller::Distributed {
+            central: Some(central),
+            ..
+        } = &mut self.controller
+        {
+            let star = match terms {
+                Some(terms) => central.solve(&self.model, terms, &self.x)?,
+                None => {
+                    central.solve(&self.model, &Terms::evaluate(&self.model, &self.x), &self.x)?
+                }
+            };
+            self.recorder.observer.gap(max_abs_gap(&u, &star.u));
+        }
+        if self.opts.strict
+            && let Some((i, rows)) = first_bad
+        {
+            return Err(self.infeasible(format!("agent {i}"), rows));
+        }
+        self.plant_step(&u, terms);
+        Ok(())
+    }
+
+    /// Samples the current state with the control `u` applied from it, then x ← x + dt·u.
+    fn plant_step(&mut self, u: &[DVec2], terms: Option<&Terms>) {
+        let t1 = Instant::now();
+        match terms {
+            Some(terms) => self.sample(terms, Some(u)),
+            None => {
+                let t = self.time();
+                self.recorder
+                    .sample_positions(&self.model, &self.x, self.k, t, Some(u));
+            }
+        }
+        let dt = self.scenario.sim.dt;
+        for (x, ui) in self.x.iter_mut().zip(u) {
+            *x += dt * *ui;
+        }
+        self.k += 1;
+        self.seconds.plant += t1.elapsed().as_secs_f64();
+    }
+
+    /// Each agent's local-QP solver, for a backend that builds the QP rows itself.
+    pub fn local_qps_mut(&mut self) -> &mut [LocalQp] {
+        match &mut self.controller {
+            Controller::Distributed { local, .. } => local,
+            Controller::Centralized { .. } => &mut [],
+        }
+    }
+
+    /// The scenario being simulated.
+    pub fn scenario(&self) -> &Scenario {
+        &self.scenario
     }
 
     /// The number of slow steps to the horizon, and how many are done.
@@ -382,6 +424,19 @@ impl Simulation {
     pub fn finish(mut self, wall_seconds: f64) -> RunResult {
         let terms = Terms::evaluate(&self.model, &self.x);
         self.sample(&terms, None);
+        self.result(wall_seconds)
+    }
+
+    /// Like [`Self::finish`], the final state sampled from the positions alone (as
+    /// [`Self::close_distributed`] does without terms).
+    pub fn finish_from_positions(mut self, wall_seconds: f64) -> RunResult {
+        let t = self.time();
+        self.recorder
+            .sample_positions(&self.model, &self.x, self.k, t, None);
+        self.result(wall_seconds)
+    }
+
+    fn result(self, wall_seconds: f64) -> RunResult {
         RunResult::new(
             self.recorder,
             self.scenario.sim.steps(),
