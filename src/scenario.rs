@@ -89,8 +89,10 @@ pub struct SimSettings {
 #[serde(deny_unknown_fields)]
 pub struct Target {
     /// Σ, symmetric positive definite.
+    #[serde(deserialize_with = "exact_len::matrix")]
     pub sigma: [[f64; 2]; 2],
     /// x̄.
+    #[serde(deserialize_with = "exact_len::pair")]
     pub center: [f64; 2],
 }
 
@@ -99,6 +101,7 @@ pub struct Target {
 #[serde(deny_unknown_fields)]
 pub struct AgentSpec {
     /// Initial position x_i(0).
+    #[serde(deserialize_with = "exact_len::pair")]
     pub position: [f64; 2],
 }
 
@@ -107,6 +110,7 @@ pub struct AgentSpec {
 #[serde(deny_unknown_fields)]
 pub struct ObstacleSpec {
     /// Centre s_k.
+    #[serde(deserialize_with = "exact_len::pair")]
     pub center: [f64; 2],
     /// Radius r_k.
     pub radius: f64,
@@ -117,8 +121,10 @@ pub struct ObstacleSpec {
 #[serde(deny_unknown_fields)]
 pub struct SamplerBox {
     /// Lower-left corner.
+    #[serde(deserialize_with = "exact_len::pair")]
     pub box_min: [f64; 2],
     /// Upper-right corner.
+    #[serde(deserialize_with = "exact_len::pair")]
     pub box_max: [f64; 2],
 }
 
@@ -142,6 +148,33 @@ pub struct Scenario {
     /// Optional: the box of `batch --sampler box`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub sampler: Option<SamplerBox>,
+}
+
+/// Fixed-size arrays read with their length checked: serde's arrays take the first N elements
+/// of a longer TOML array and drop the rest without a word.
+mod exact_len {
+    use serde::de::{Deserialize, Deserializer, Error};
+
+    /// Exactly two numbers, e.g. a position.
+    pub fn pair<'de, D: Deserializer<'de>>(d: D) -> Result<[f64; 2], D::Error> {
+        let v = Vec::<f64>::deserialize(d)?;
+        <[f64; 2]>::try_from(v.as_slice())
+            .map_err(|_| D::Error::invalid_length(v.len(), &"an array of exactly 2 numbers"))
+    }
+
+    /// Exactly two rows of two numbers, e.g. Σ.
+    pub fn matrix<'de, D: Deserializer<'de>>(d: D) -> Result<[[f64; 2]; 2], D::Error> {
+        let rows = Vec::<Vec<f64>>::deserialize(d)?;
+        let expected = &"a 2×2 array: two rows of exactly 2 numbers";
+        if rows.len() != 2 {
+            return Err(D::Error::invalid_length(rows.len(), expected));
+        }
+        let row = |r: &Vec<f64>| {
+            <[f64; 2]>::try_from(r.as_slice())
+                .map_err(|_| D::Error::invalid_length(r.len(), expected))
+        };
+        Ok([row(&rows[0])?, row(&rows[1])?])
+    }
 }
 
 /// The longest scenario name: it becomes one component of an output path.
@@ -228,18 +261,30 @@ impl Scenario {
         let mut scenario: Scenario =
             toml::from_str(text).map_err(|e| syntax(describe_toml_error(&e, text)))?;
         if !overrides.is_empty() {
-            let mut table: toml::Table = toml::from_str(text).expect("parsed above");
-            for o in overrides {
-                apply_override(&mut table, o)?;
-            }
-            scenario = Scenario::deserialize(table).map_err(|e| Error::BadOption {
-                option: overrides
-                    .iter()
-                    .map(|o| format!("--set {o}"))
-                    .collect::<Vec<_>>()
-                    .join(" "),
-                why: e.message().trim().replace('\n', " "),
-            })?;
+            let with = |count: usize| -> Result<std::result::Result<Scenario, toml::de::Error>> {
+                let mut table: toml::Table = toml::from_str(text).expect("parsed above");
+                for o in &overrides[..count] {
+                    apply_override(&mut table, o)?;
+                }
+                Ok(Scenario::deserialize(table))
+            };
+            scenario = match with(overrides.len())? {
+                Ok(s) => s,
+                Err(last) => {
+                    // The file is valid alone: blame the first override that makes it invalid,
+                    // with its own message.
+                    let (bad, e) = (1..=overrides.len())
+                        .find_map(|k| match with(k) {
+                            Ok(Err(e)) => Some((k, e)),
+                            _ => None,
+                        })
+                        .unwrap_or((overrides.len(), last));
+                    return Err(Error::BadOption {
+                        option: format!("--set {}", overrides[bad - 1]),
+                        why: e.message().trim().replace('\n', " "),
+                    });
+                }
+            };
         }
         scenario.validate()?;
         Ok(scenario)
@@ -444,6 +489,81 @@ impl Scenario {
                 ));
             }
         }
+        self.validate_derived()
+    }
+
+    /// Quantities derived from several fields that must stay finite: values that pass the
+    /// field checks one by one can still overflow together, and would otherwise surface as
+    /// diverging fast variables at t = 0.
+    fn validate_derived(&self) -> Result<()> {
+        let p = &self.params;
+        let sigma = p.sigma();
+        let field = if p.weight_scale.is_some() {
+            "params.weight_scale"
+        } else {
+            "params.d_c"
+        };
+        if !(sigma.is_finite() && sigma > 0.0) {
+            return Err(Error::bad(
+                field,
+                format!(
+                    "the weight scale sigma = (d_c − eps_c)^4/ln 2 = {sigma} is not a positive finite number"
+                ),
+            ));
+        }
+        // The largest Laplacian weight, at distance 0: exp(R⁴/sigma) − 1.
+        let r = p.d_c - p.eps_c;
+        let exponent = r.powi(4) / sigma;
+        if exponent >= 700.0 {
+            return Err(Error::bad(
+                field,
+                format!(
+                    "the Laplacian weight exp((R² − d²)²/sigma) − 1 overflows: R⁴/sigma = {exponent:e} \
+                     with R = d_c − eps_c = {r} and sigma = {sigma:e} (it must stay below 700)"
+                ),
+            ));
+        }
+        // The mismatch variables decay by 1 − eta·xi per substep; past 2 the fast dynamics
+        // diverge for every start.
+        let (_, eta) = crate::model::fast::substep_plan(self.sim.dt, p.tau, self.sim.eta);
+        if eta * p.xi >= 2.0 {
+            return Err(Error::bad(
+                "params.xi",
+                format!(
+                    "eta·xi = {:e} (with the substep eta = {eta}) must be below 2, or the mismatch \
+                     variables diverge",
+                    eta * p.xi
+                ),
+            ));
+        }
+        // V and its gradient 2Σ(x − x̄) at every start must stay far below overflow: the fast
+        // dynamics multiply the CLF row's coefficients by each other (Ψᵀy with y driven by Ψw),
+        // so 1e100 keeps those products finite with room to spare.
+        const CLF_LIMIT: f64 = 1e100;
+        let t = &self.target;
+        for (i, a) in self.agents.iter().enumerate() {
+            let e = [a.position[0] - t.center[0], a.position[1] - t.center[1]];
+            let se = [
+                t.sigma[0][0] * e[0] + t.sigma[0][1] * e[1],
+                t.sigma[1][0] * e[0] + t.sigma[1][1] * e[1],
+            ];
+            let v = e[0] * se[0] + e[1] * se[1];
+            let values = [v, 2.0 * se[0], 2.0 * se[1]];
+            if let Some(big) = values
+                .into_iter()
+                .find(|x| x.is_nan() || x.abs() > CLF_LIMIT)
+            {
+                return Err(Error::bad(
+                    "target",
+                    format!(
+                        "at agent {i}'s start V = (x − x̄)ᵀΣ(x − x̄) − 1 + eps or its gradient \
+                         reaches {:e}, past {CLF_LIMIT:e}: target.center and target.sigma are \
+                         too large for positions of this size",
+                        big.abs()
+                    ),
+                ));
+            }
+        }
         Ok(())
     }
 }
@@ -463,6 +583,12 @@ fn apply_override(table: &mut toml::Table, spec: &str) -> Result<()> {
     let raw = raw.trim();
     let value = match toml::from_str::<toml::Table>(&format!("v = {raw}")) {
         Ok(mut t) => t.remove("v").expect("the table has key v"),
+        // A number TOML cannot hold is an error, not a bare word.
+        Err(_) if raw.parse::<f64>().is_ok_and(|v| v.is_infinite()) => {
+            return Err(bad(&format!(
+                "{raw} is out of the range of a 64-bit float (magnitude below 1.8e308)"
+            )));
+        }
         Err(_) => toml::Value::String(raw.to_string()),
     };
     if value.is_table() {

@@ -247,3 +247,76 @@ fn a_sampler_box_too_wide_to_draw_from_is_refused() {
         .unwrap();
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
 }
+
+/// Runs `run` with `args` in a fresh directory; returns (exit code, stderr, files left).
+fn refused_run(args: &[&str]) -> (Option<i32>, String, usize) {
+    let d = tempfile::tempdir().unwrap();
+    let o = bin()
+        .current_dir(d.path())
+        .args(["run", "--backend", "cpu", "--set", "sim.horizon=0.1"])
+        .args(args)
+        .output()
+        .unwrap();
+    let left = std::fs::read_dir(d.path()).unwrap().count();
+    (o.status.code(), stderr(&o), left)
+}
+
+/// Input is never silently changed: arrays longer (or shorter) than their field are refused at
+/// load naming the line or the option, and values that pass one by one but overflow together
+/// are refused naming the field, instead of a run that diverges at t = 0.
+#[test]
+fn wrong_lengths_and_derived_overflows_are_refused_naming_the_field() {
+    let d = tempfile::tempdir().unwrap();
+    let paper = distcbf::scenario::PAPER_TOML;
+    for (from, to, what) in [
+        (
+            "position = [-2.1, -0.75]",
+            "position = [-2.1, -0.75, 1]",
+            "position",
+        ),
+        (
+            "sigma = [[2.0, 0.0], [0.0, 0.25]]",
+            "sigma = [[2.0, 0.0, 0.0], [0.0, 0.25, 0.0], [0.0, 0.0, 1.0]]",
+            "sigma",
+        ),
+        ("center = [0.0, 0.0]", "center = [0.0, 0.0, 5.0]", "center"),
+        ("center = [0.0, 0.0]", "center = [0.0]", "center"),
+    ] {
+        assert!(paper.contains(from), "{from}");
+        let file = d.path().join("s.toml");
+        std::fs::write(&file, paper.replacen(from, to, 1)).unwrap();
+        let (code, e, left) = refused_run(&["--scenario", file.to_str().unwrap()]);
+        assert_eq!(code, Some(2), "{to}: {e}");
+        assert!(
+            e.contains("line") && e.contains(what) && e.contains("exactly 2"),
+            "{e}"
+        );
+        assert_eq!(left, 0);
+    }
+    for (set, field) in [
+        ("target.center=[0,0,1]", "--set target.center"),
+        ("params.d_c=1e100", "params.d_c"),
+        ("params.weight_scale=1e-300", "params.weight_scale"),
+        ("params.xi=1e300", "params.xi"),
+        ("target.center=[1e300,1e300]", "target"),
+        ("target.sigma=[[1e300,0],[0,1e300]]", "target"),
+        ("params.xi=1e309", "--set params.xi=1e309"),
+    ] {
+        let (code, e, left) = refused_run(&["--set", set]);
+        assert_eq!(code, Some(2), "{set}: {e}");
+        assert!(e.contains(field), "{set}: {e}");
+        assert!(
+            !e.contains("diverged") && !e.contains("invalid type: string"),
+            "{e}"
+        );
+        assert_eq!(e.trim_end().lines().count(), 1, "{e}");
+        assert_eq!(left, 0);
+    }
+    // A type error is blamed on the one bad --set, not on every --set given.
+    let (code, e, _) = refused_run(&["--set", "sim.dt=0.05", "--set", "params.xi=\"abc\""]);
+    assert_eq!(code, Some(2));
+    assert!(
+        e.contains("--set params.xi=\"abc\"") && !e.contains("sim.dt"),
+        "{e}"
+    );
+}
