@@ -71,6 +71,10 @@ pub enum Error {
         /// What was tried and how to get a software adapter.
         why: String,
     },
+    /// The GPU failed during a run (a lost device, a failed readback): a fault of the run,
+    /// not of its input.
+    #[error("GPU fault: {0}")]
+    GpuFault(String),
     /// The scenarios of one GPU batch do not fit together or exceed the GPU path's limits.
     #[error("GPU batch: {0}")]
     BadBatch(String),

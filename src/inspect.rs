@@ -29,6 +29,9 @@ struct MismatchFile {
     zl: Vec<f64>,
 }
 
+/// The largest coordinate a state file may hold.
+pub const POSITION_LIMIT: f64 = 1e100;
+
 /// Reads a state file `{"positions": [[x, y], ...]}` (at least 2 finite positions).
 pub fn read_state(path: &Path) -> Result<Vec<DVec2>> {
     let s: StateFile = read_json(path)?;
@@ -48,6 +51,17 @@ pub fn read_state(path: &Path) -> Result<Vec<DVec2>> {
         .position(|p| !p.iter().all(|v| v.is_finite()))
     {
         return Err(bad(format!("positions[{i}] is not finite")));
+    }
+    // Squared distances and V must stay finite numbers: 1e100 leaves their products room.
+    if let Some(i) = s
+        .positions
+        .iter()
+        .position(|p| p.iter().any(|v| v.abs() > POSITION_LIMIT))
+    {
+        return Err(bad(format!(
+            "positions[{i}] = {:?} is past ±{POSITION_LIMIT:e}; the terms of such a state overflow",
+            s.positions[i]
+        )));
     }
     Ok(s.positions.iter().map(|p| DVec2::from(*p)).collect())
 }
@@ -133,6 +147,16 @@ pub fn inspect(
         );
         let mut fast = FastState::zeros(rows.layout);
         fast.advance(&rows, model.xi, eta, steps);
+        // As in a run: diverging fast variables are an error, not a `null` in the output.
+        if let Some((agent, variable, value)) = fast.divergence() {
+            return Err(Error::FastDiverged {
+                scenario: scenario.name.clone(),
+                t: 0.0,
+                agent,
+                variable,
+                value,
+            });
+        }
         let u_local = local_solve(&fast.z)?;
         out["fast"] = json!({
             "w": vecs(&fast.w),

@@ -94,11 +94,11 @@ enum Command {
         /// The batch run to reproduce.
         #[arg(long, requires = "mc_seed")]
         mc_index: Option<u64>,
-        /// Sampler of the batch being reproduced.
-        #[arg(long, value_enum, default_value_t = SamplerArg::Perturb)]
+        /// Sampler of the batch being reproduced (with --mc-seed).
+        #[arg(long, value_enum, default_value_t = SamplerArg::Perturb, requires = "mc_seed")]
         sampler: SamplerArg,
-        /// Perturbation radius of the batch being reproduced.
-        #[arg(long, default_value_t = 0.05)]
+        /// Perturbation radius of the batch being reproduced (with --mc-seed).
+        #[arg(long, default_value_t = 0.05, requires = "mc_seed")]
         perturb: f64,
         /// Instants whose agents and edges trajectories.png shows (the final time is added).
         #[arg(long, value_delimiter = ',', default_value = "0,50,75,250")]
@@ -259,7 +259,7 @@ fn run(cmd: Command) -> Result<(), Error> {
             perturb,
             snapshots,
         } => {
-            let mut s = Scenario::load(&scenario, &set)?;
+            let mut s = load_scenario(&scenario, &set)?;
             if let (Some(seed), Some(index)) = (mc_seed, mc_index) {
                 let draw =
                     distcbf::mc::draw_start(&s, sampler(sampler_kind, perturb), seed, index)?;
@@ -270,6 +270,14 @@ fn run(cmd: Command) -> Result<(), Error> {
             }
             if let Some(q) = qp {
                 s.sim.qp = q;
+            }
+            if gap && s.sim.controller == ControllerKind::Centralized {
+                return Err(Error::BadOption {
+                    option: "--gap".into(),
+                    why: "it measures the distributed controller against the centralized one; \
+                          the centralized controller has no gap"
+                        .into(),
+                });
             }
             let opts = RunOptions {
                 record_every,
@@ -307,7 +315,7 @@ fn run(cmd: Command) -> Result<(), Error> {
             z,
             fast_steps,
         } => {
-            let s = Scenario::load(&scenario, &set)?;
+            let s = load_scenario(&scenario, &set)?;
             let x = read_state(&state)?;
             let z = match z {
                 Some(p) => read_mismatch(&p, x.len())?,
@@ -335,7 +343,7 @@ fn run(cmd: Command) -> Result<(), Error> {
             shard,
             chunk,
         } => {
-            let mut s = Scenario::load(&scenario, &set)?;
+            let mut s = load_scenario(&scenario, &set)?;
             if let Some(c) = controller {
                 s.sim.controller = c;
             }
@@ -417,9 +425,15 @@ fn run(cmd: Command) -> Result<(), Error> {
             qps,
             cpu_only,
         } => {
-            let mut s = Scenario::load(&scenario, &set)?;
+            let mut s = load_scenario(&scenario, &set)?;
             if let Some(q) = qp {
                 s.sim.qp = q;
+            }
+            if steps == 0 && !cpu_only {
+                return Err(Error::BadOption {
+                    option: "--steps".into(),
+                    why: "must be at least 1 (the fast variables and the closed loop are compared after S steps)".into(),
+                });
             }
             if cpu_only && qps == 0 {
                 return Err(Error::BadOption {
@@ -468,7 +482,7 @@ fn run(cmd: Command) -> Result<(), Error> {
             qp,
             backend,
         } => {
-            let s = Scenario::load(&scenario, &[])?;
+            let s = load_scenario(&scenario, &[])?;
             let backend: Vec<_> = backend
                 .into_iter()
                 .filter(|b| !(cpu_only && *b == distcbf::bench::BenchBackend::Gpu))
@@ -491,6 +505,15 @@ fn run(cmd: Command) -> Result<(), Error> {
             Ok(())
         }
     }
+}
+
+/// Loads a scenario; `paper` is always the built-in one, and a file of that name in the
+/// working directory gets a note saying how to use it instead (`./paper`).
+fn load_scenario(name: &str, set: &[String]) -> Result<Scenario, Error> {
+    if name == "paper" && std::path::Path::new("paper").is_file() {
+        eprintln!("note: --scenario paper is the built-in scenario; write ./paper for the file");
+    }
+    Scenario::load(name, set)
 }
 
 /// Progress of a batch: a bar on a terminal, a line per saved chunk otherwise.
@@ -521,12 +544,12 @@ fn progress_reporter() -> impl FnMut(usize, usize) {
             None => {
                 let secs = start.elapsed().as_secs_f64();
                 let rate = (done - base) as f64 / secs.max(1e-9);
-                let eta = if rate > 0.0 {
-                    (total - done) as f64 / rate
+                let eta = if rate > 0.0 && rate.is_finite() {
+                    format!("{:.0} s", (total - done) as f64 / rate)
                 } else {
-                    f64::NAN
+                    "unknown".to_string()
                 };
-                eprintln!("batch: {done}/{total} runs, {rate:.2} runs/s, ETA {eta:.0} s");
+                eprintln!("batch: {done}/{total} runs, {rate:.2} runs/s, ETA {eta}");
             }
         }
     }

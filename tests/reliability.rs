@@ -320,3 +320,55 @@ fn wrong_lengths_and_derived_overflows_are_refused_naming_the_field() {
         "{e}"
     );
 }
+
+/// Messages point at the right thing: options that would be silently ignored are refused, a
+/// check of zero steps is refused, `inspect` reports diverging fast variables as `run` does
+/// (exit 1, no `null` in the output), and state positions whose terms overflow are refused.
+#[test]
+fn ignored_options_and_degenerate_requests_are_refused() {
+    let d = tempfile::tempdir().unwrap();
+    let run = |args: &[&str]| bin().current_dir(d.path()).args(args).output().unwrap();
+    for (args, what) in [
+        (
+            &["run", "--gap", "--controller", "centralized"][..],
+            "--gap",
+        ),
+        (&["run", "--perturb", "0.1"][..], "--mc-seed"),
+        (&["run", "--sampler", "box"][..], "--mc-seed"),
+        (&["check", "--steps", "0"][..], "--steps"),
+    ] {
+        let o = run(args);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {}", stderr(&o));
+        assert!(stderr(&o).contains(what), "{args:?}: {}", stderr(&o));
+    }
+    let state = d.path().join("state.json");
+    std::fs::write(
+        &state,
+        r#"{"positions": [[-2.1, -0.75], [-2.1, 0.75], [-2.0, 0.0], [-1.9, -0.5], [-1.9, 0.5]]}"#,
+    )
+    .unwrap();
+    // eta·xi = 1.9 passes validation (< 2) but the CLF and connectivity couplings make the
+    // fast dynamics diverge within 2000 substeps.
+    let o = run(&[
+        "inspect",
+        "--set",
+        "sim.eta=0.95",
+        "--set",
+        "params.xi=2.0",
+        "--state",
+        state.to_str().unwrap(),
+        "--fast-steps",
+        "2000",
+    ]);
+    assert!(
+        o.stdout.is_empty(),
+        "{}",
+        String::from_utf8_lossy(&o.stdout)
+    );
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(stderr(&o).contains("diverged"), "{}", stderr(&o));
+    std::fs::write(&state, r#"{"positions": [[1e300, 0.0], [0.0, 1e300]]}"#).unwrap();
+    let o = run(&["inspect", "--state", state.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("positions[0]"), "{}", stderr(&o));
+}

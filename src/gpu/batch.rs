@@ -110,10 +110,9 @@ pub struct StepTiming {
     pub readback: f64,
 }
 
+/// A fault of the device during the work (exit 1), as opposed to [`Error::NoAdapter`] before it.
 fn gpu_error(what: &str, e: impl std::fmt::Display) -> Error {
-    Error::NoAdapter {
-        why: format!("{what}: {e}"),
-    }
+    Error::GpuFault(format!("{what}: {e}"))
 }
 
 /// Maps the first `bytes` of `buffer` (MAP_READ), waiting for the device, and copies them out.
