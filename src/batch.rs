@@ -58,65 +58,92 @@ pub fn run_batch(
     scenarios: &[Scenario],
     opts: &RunOptions,
 ) -> Result<Vec<RunResult>> {
-    match backend {
+    run_batch_each(backend, scenarios, opts)?
+        .into_iter()
+        .collect()
+}
+
+/// Runs every scenario to its horizon; a scenario that fails (an invalid start, diverging fast
+/// variables, a strict stop) gives its own error and the others go on. The outer error is one
+/// of the whole batch (a GPU that cannot take it).
+pub fn run_batch_each(
+    backend: Backend<'_>,
+    scenarios: &[Scenario],
+    opts: &RunOptions,
+) -> Result<Vec<Result<RunResult>>> {
+    Ok(match backend {
         Backend::Reference => scenarios
             .par_iter()
             .map(|s| Simulation::new(s.clone(), opts.clone())?.run())
             .collect(),
         Backend::Cpu => run_lanes(scenarios, opts),
-        Backend::Gpu(ctx) => GpuRunner::new(ctx, scenarios, opts)?.run(),
-    }
+        Backend::Gpu(ctx) => GpuRunner::new(ctx, scenarios, opts)?.run()?,
+    })
 }
 
 /// The batch-major CPU backend: scenarios that share a row layout, a substep count and a step
 /// count are put [`LANES`] to a chunk, chunks run in parallel, and every chunk advances in
 /// lockstep, its fast substeps in [`FastLanes`] and everything else in each scenario's own
 /// [`Simulation`] (stages 1–2 and 4–5, the one closed-loop tail). Results come back in order.
-fn run_lanes(scenarios: &[Scenario], opts: &RunOptions) -> Result<Vec<RunResult>> {
-    let done: Vec<Vec<(usize, RunResult)>> = lane_chunks(scenarios, opts)?
+fn run_lanes(scenarios: &[Scenario], opts: &RunOptions) -> Vec<Result<RunResult>> {
+    let (chunks, mut failed) = lane_chunks(scenarios, opts);
+    // Per chunk: (index, result) of the runs that finished and (index, error) of the others.
+    type Done = (Vec<(usize, RunResult)>, Vec<(usize, Error)>);
+    let done: Vec<Done> = chunks
         .into_par_iter()
         .map(|mut chunk| {
             let start = Instant::now();
-            let steps = chunk.steps();
-            for _ in 0..steps {
-                chunk.step()?;
+            for _ in 0..chunk.steps() {
+                chunk.step();
             }
             let wall = start.elapsed().as_secs_f64();
-            Ok(chunk
+            let results = chunk
                 .sims
                 .into_iter()
                 .map(|(i, sim)| (i, sim.finish(wall)))
-                .collect())
+                .collect();
+            (results, chunk.failed)
         })
-        .collect::<Result<_>>()?;
-    let mut out: Vec<Option<RunResult>> = (0..scenarios.len()).map(|_| None).collect();
-    for (i, r) in done.into_iter().flatten() {
-        out[i] = Some(r);
+        .collect();
+    let mut out: Vec<Option<Result<RunResult>>> = (0..scenarios.len()).map(|_| None).collect();
+    for (results, errors) in done {
+        for (i, r) in results {
+            out[i] = Some(Ok(r));
+        }
+        failed.extend(errors);
     }
-    Ok(out
-        .into_iter()
-        .map(|r| r.expect("every scenario ran"))
-        .collect())
+    for (i, e) in failed {
+        out[i] = Some(Err(e));
+    }
+    out.into_iter()
+        .map(|r| r.expect("every scenario ran or failed"))
+        .collect()
 }
 
 /// Up to [`LANES`] simulations that advance in lockstep, their fast substeps in one
 /// [`FastLanes`] (a centralized scenario has a chunk of its own and no lanes).
 pub struct LaneChunk {
-    /// (index in the batch, simulation).
+    /// (index in the batch, simulation) of the simulations still running.
     pub sims: Vec<(usize, Simulation)>,
+    /// (index in the batch, error) of the simulations that failed, taken out of the chunk.
+    pub failed: Vec<(usize, Error)>,
     lanes: Option<(FastLanes, usize)>,
 }
 
 impl LaneChunk {
-    /// Slow steps to the horizon (every simulation of a chunk has the same).
+    /// Slow steps to the horizon (every simulation of a chunk has the same; 0 once all failed).
     pub fn steps(&self) -> usize {
-        self.sims[0].1.progress().1
+        self.sims.first().map_or(0, |(_, s)| s.progress().1)
     }
 
-    /// One slow step of every simulation of the chunk.
-    pub fn step(&mut self) -> Result<()> {
+    /// One slow step of every simulation still running; one that fails is taken out of the
+    /// chunk with its error, and the others go on.
+    pub fn step(&mut self) {
         let Some((lanes, substeps)) = &mut self.lanes else {
-            return self.sims.iter_mut().try_for_each(|(_, sim)| sim.step());
+            let results: Vec<Result<()>> =
+                self.sims.iter_mut().map(|(_, sim)| sim.step()).collect();
+            self.drop_failed(results);
+            return;
         };
         let stages: Vec<_> = self.sims.iter_mut().map(|(_, s)| s.begin_step()).collect();
         let t0 = Instant::now();
@@ -132,20 +159,46 @@ impl LaneChunk {
             lanes.store(l, sim.fast_mut().expect("lanes hold distributed runs").0);
             sim.seconds.fast += share;
         }
-        for ((_, sim), stage) in self.sims.iter_mut().zip(stages) {
-            sim.finish_step(stage)?;
+        let results: Vec<Result<()>> = self
+            .sims
+            .iter_mut()
+            .zip(stages)
+            .map(|((_, sim), stage)| sim.finish_step(stage))
+            .collect();
+        self.drop_failed(results);
+    }
+
+    /// Moves the simulations whose step failed from `sims` to `failed`.
+    fn drop_failed(&mut self, results: Vec<Result<()>>) {
+        let mut kept = Vec::with_capacity(self.sims.len());
+        for (entry, r) in std::mem::take(&mut self.sims).into_iter().zip(results) {
+            match r {
+                Ok(()) => kept.push(entry),
+                Err(e) => self.failed.push((entry.0, e)),
+            }
         }
-        Ok(())
+        self.sims = kept;
     }
 }
 
 /// The scenarios set up and grouped into [`LaneChunk`]s: distributed scenarios with the same
-/// row layout, substep count and step count share chunks, in order of first appearance.
-pub fn lane_chunks(scenarios: &[Scenario], opts: &RunOptions) -> Result<Vec<LaneChunk>> {
+/// row layout, substep count and step count share chunks, in order of first appearance. The
+/// scenarios that cannot start come back apart, with their errors.
+pub fn lane_chunks(
+    scenarios: &[Scenario],
+    opts: &RunOptions,
+) -> (Vec<LaneChunk>, Vec<(usize, Error)>) {
     type Key = Option<(RowLayout, usize, usize)>;
     let mut groups: Vec<(Key, Vec<LaneChunk>)> = Vec::new();
+    let mut failed = Vec::new();
     for (i, s) in scenarios.iter().enumerate() {
-        let mut sim = Simulation::new(s.clone(), opts.clone())?;
+        let mut sim = match Simulation::new(s.clone(), opts.clone()) {
+            Ok(sim) => sim,
+            Err(e) => {
+                failed.push((i, e));
+                continue;
+            }
+        };
         let steps = sim.progress().1;
         let key = sim
             .fast_mut()
@@ -153,6 +206,7 @@ pub fn lane_chunks(scenarios: &[Scenario], opts: &RunOptions) -> Result<Vec<Lane
         let chunk = |sim| LaneChunk {
             lanes: key.map(|(layout, substeps, _)| (FastLanes::new(layout), substeps)),
             sims: vec![(i, sim)],
+            failed: Vec::new(),
         };
         match groups.iter_mut().find(|(k, _)| key.is_some() && *k == key) {
             Some((_, chunks)) => match chunks.last_mut() {
@@ -162,7 +216,7 @@ pub fn lane_chunks(scenarios: &[Scenario], opts: &RunOptions) -> Result<Vec<Lane
             None => groups.push((key, vec![chunk(sim)])),
         }
     }
-    Ok(groups.into_iter().flat_map(|(_, c)| c).collect())
+    (groups.into_iter().flat_map(|(_, c)| c).collect(), failed)
 }
 
 /// A part of the batch with its own GPU buffers: scenarios `first..first + count`.
@@ -186,6 +240,8 @@ pub struct GpuRunner {
     x: Vec<DVec2>,
     /// Steps the GPU flagged as having a nearly repeated λ2, per scenario.
     repeated: Vec<usize>,
+    /// The error of each scenario masked out of the batch (diverged, or a strict stop).
+    failed: Vec<Option<Error>>,
     k: usize,
     steps: usize,
     dt: f64,
@@ -271,6 +327,7 @@ impl GpuRunner {
             x,
             sims,
             repeated: vec![0; scenarios.len()],
+            failed: (0..scenarios.len()).map(|_| None).collect(),
             k: 0,
             steps: first.sim.steps(),
             dt: first.sim.dt,
@@ -291,10 +348,17 @@ impl GpuRunner {
         step_time(self.k, self.dt)
     }
 
-    fn check_divergence(&self, first: usize, data: &StepData) -> Result<()> {
+    /// Masks out every scenario of the half starting at `first` whose fast variables diverged
+    /// (w, or z through the QP rows, non-finite or past 1e12): it keeps its error and its
+    /// positions, and the others go on.
+    fn mask_diverged(&mut self, first: usize, data: &StepData) {
         let bad = |v: f32| !v.is_finite() || v.abs() > 1e12;
         let mnb = self.halves[0].batch.m_nonbox();
         for (idx, w) in data.w.iter().enumerate() {
+            let b = first + idx / self.n;
+            if self.failed[b].is_some() {
+                continue;
+            }
             let q = &data.qp[idx * mnb..(idx + 1) * mnb];
             let worst = w
                 .iter()
@@ -307,8 +371,8 @@ impl GpuRunner {
                 } else {
                     "z (through the QP rows)"
                 };
-                return Err(Error::FastDiverged {
-                    scenario: self.sims[first + idx / self.n].scenario().name.clone(),
+                self.failed[b] = Some(Error::FastDiverged {
+                    scenario: self.sims[b].scenario().name.clone(),
                     t: self.time(),
                     agent: idx % self.n,
                     variable: variable.into(),
@@ -316,7 +380,6 @@ impl GpuRunner {
                 });
             }
         }
-        Ok(())
     }
 
     /// One slow step of every scenario.
@@ -365,19 +428,24 @@ impl GpuRunner {
     /// The QPs, plant step and metrics of half `h` from its step data.
     fn apply(&mut self, h: usize, data: &StepData) -> Result<()> {
         let (first, count) = (self.halves[h].first, self.halves[h].count);
-        self.check_divergence(first, data)?;
+        self.mask_diverged(first, data);
         let t1 = Instant::now();
         let n = self.n;
         let mnb = self.halves[h].batch.m_nonbox();
-        let sols: Vec<Result<Vec<LocalSolution>>> = self.sims[first..first + count]
+        let sols: Vec<Option<Result<Vec<LocalSolution>>>> = self.sims[first..first + count]
             .par_iter_mut()
+            .zip(&self.failed[first..first + count])
             .enumerate()
-            .map(|(lb, sim)| {
-                sim.local_qps_mut()
-                    .iter_mut()
-                    .enumerate()
-                    .map(|(i, qp)| qp.solve_normalised(|r| (data.qp_row(mnb, n, lb, i, r), 1.0)))
-                    .collect()
+            .map(|(lb, (sim, failed))| {
+                failed.is_none().then(|| {
+                    sim.local_qps_mut()
+                        .iter_mut()
+                        .enumerate()
+                        .map(|(i, qp)| {
+                            qp.solve_normalised(|r| (data.qp_row(mnb, n, lb, i, r), 1.0))
+                        })
+                        .collect()
+                })
             })
             .collect();
         self.seconds.qp += t1.elapsed().as_secs_f64();
@@ -385,6 +453,8 @@ impl GpuRunner {
         let t2 = Instant::now();
         for (lb, sols) in sols.into_iter().enumerate() {
             let b = first + lb;
+            // A masked scenario stays where it failed.
+            let Some(sols) = sols else { continue };
             if data.spectrum[lb][2] > 0.5 {
                 self.repeated[b] += 1;
             }
@@ -393,8 +463,10 @@ impl GpuRunner {
                 .map(|w| DVec2::new(w[0] as f64, w[1] as f64))
                 .collect();
             let sim = &mut self.sims[b];
-            sim.close_distributed(sols?, &w, None)?;
-            self.x[b * n..(b + 1) * n].copy_from_slice(sim.positions());
+            match sols.and_then(|sols| sim.close_distributed(sols, &w, None)) {
+                Ok(()) => self.x[b * n..(b + 1) * n].copy_from_slice(sim.positions()),
+                Err(e) => self.failed[b] = Some(e),
+            }
         }
         self.seconds.plant += t2.elapsed().as_secs_f64();
         Ok(())
@@ -409,20 +481,32 @@ impl GpuRunner {
     }
 
     /// Runs to the horizon and returns every scenario's result.
-    pub fn run(mut self) -> Result<Vec<RunResult>> {
+    /// Runs to the horizon and returns every scenario's result, or the error that masked it
+    /// out of the batch.
+    pub fn run(mut self) -> Result<Vec<Result<RunResult>>> {
         let start = Instant::now();
         while self.k < self.steps {
             self.step()?;
         }
         let wall = start.elapsed().as_secs_f64();
         let mut out = Vec::with_capacity(self.sims.len());
-        for (sim, repeated) in self.sims.into_iter().zip(self.repeated) {
-            let mut r = sim.finish_from_positions(wall);
-            r.backend = "gpu";
-            r.adapter = Some(self.adapter.clone());
-            r.gpu_lambda2_repeated = Some(repeated);
-            out.push(r);
+        for ((sim, repeated), failed) in self.sims.into_iter().zip(self.repeated).zip(self.failed) {
+            out.push(match failed {
+                Some(e) => Err(e),
+                None => {
+                    let mut r = sim.finish_from_positions(wall);
+                    r.backend = "gpu";
+                    r.adapter = Some(self.adapter.clone());
+                    r.gpu_lambda2_repeated = Some(repeated);
+                    Ok(r)
+                }
+            });
         }
         Ok(out)
+    }
+
+    /// The error of every scenario masked out so far (None while it runs).
+    pub fn failures(&self) -> &[Option<Error>] {
+        &self.failed
     }
 }

@@ -173,12 +173,18 @@ fn scaled_phases<'a>(sims: impl Iterator<Item = &'a Simulation>, wall: f64) -> P
 /// The batch-major CPU path: the closed loop by [`LaneChunk`]s, and the fast phase alone in
 /// lanes of the start rows.
 fn lanes_result(scenarios: &[Scenario], steps: usize) -> Result<BenchResult> {
-    let mut chunks = lane_chunks(scenarios, &RunOptions::default())?;
+    let (mut chunks, failed) = lane_chunks(scenarios, &RunOptions::default());
+    if let Some((_, e)) = failed.into_iter().next() {
+        return Err(e);
+    }
     let start = Instant::now();
     chunks
         .par_iter_mut()
-        .try_for_each(|c| (0..steps).try_for_each(|_| c.step()))?;
+        .for_each(|c| (0..steps).for_each(|_| c.step()));
     let wall = start.elapsed().as_secs_f64();
+    if let Some((_, e)) = chunks.iter_mut().find_map(|c| c.failed.pop()) {
+        return Err(e);
+    }
     let phases = scaled_phases(
         chunks.iter().flat_map(|c| c.sims.iter().map(|(_, s)| s)),
         wall,

@@ -10,7 +10,7 @@
 //! batch killed at any moment leaves complete rows only, and re-running it with the same
 //! directory finishes the missing runs.
 
-use crate::batch::{Backend, run_batch};
+use crate::batch::{Backend, run_batch_each};
 use crate::error::{Error, Result};
 use crate::metrics::Metrics;
 use crate::model::{Model, positions};
@@ -256,7 +256,17 @@ pub fn header(n: usize) -> Vec<String> {
         h.push(format!("y{i}"));
     }
     h.extend(METRIC_COLUMNS.iter().map(|s| s.to_string()));
+    h.extend(["status".to_string(), "error".to_string()]);
     h
+}
+
+/// How a run ended, as the `status` column of `runs.csv` names it.
+pub fn run_status(result: &Result<RunResult>) -> &'static str {
+    match result {
+        Ok(_) => "ok",
+        Err(Error::FastDiverged { .. }) => "diverged",
+        Err(_) => "failed",
+    }
 }
 
 fn opt(v: Option<f64>) -> String {
@@ -291,7 +301,29 @@ pub fn row(index: usize, seed: u64, draw: &Draw, m: &Metrics) -> Vec<String> {
         m.connected.to_string(),
         m.reached.to_string(),
         m.steps.to_string(),
+        "ok".to_string(),
+        String::new(),
     ]);
+    r
+}
+
+/// The row of a run that ended in an error: its start, no metrics, the status and the message.
+pub fn failed_row(index: usize, seed: u64, draw: &Draw, error: &Result<RunResult>) -> Vec<String> {
+    let mut r = vec![
+        index.to_string(),
+        seed.to_string(),
+        draw.redraws.to_string(),
+    ];
+    for p in &draw.positions {
+        r.push(format!("{}", p.x));
+        r.push(format!("{}", p.y));
+    }
+    r.extend(METRIC_COLUMNS.iter().map(|_| String::new()));
+    let why = match error {
+        Err(e) => e.to_string(),
+        Ok(_) => String::new(),
+    };
+    r.extend([run_status(error).to_string(), why]);
     r
 }
 
@@ -400,6 +432,12 @@ impl Rows {
             &dir.join("runs.csv"),
             &csv_bytes(&header, &mut self.runs.values()),
         )
+    }
+
+    /// Takes in one run that ended in an error: a row with its status, no timing or path.
+    pub fn add_failed(&mut self, index: usize, seed: u64, draw: &Draw, error: &Result<RunResult>) {
+        self.runs
+            .insert(index, failed_row(index, seed, draw, error));
     }
 
     /// Takes in one finished run.
@@ -533,6 +571,14 @@ pub struct Summary {
     pub relaxed_rate: Option<f64>,
     /// Fraction of runs with a safety-relaxed QP.
     pub safety_relaxed_rate: Option<f64>,
+    /// Runs that ended in an error (status `diverged` or `failed`), and their fractions.
+    pub diverged: usize,
+    /// Runs whose status is `failed`.
+    pub failed: usize,
+    /// diverged / runs.
+    pub diverged_rate: Option<f64>,
+    /// failed / runs.
+    pub failed_rate: Option<f64>,
     /// Reach time over the runs that reached.
     pub reach_time: Quantiles,
     /// Closest pair distance over runs.
@@ -547,12 +593,17 @@ impl Summary {
     /// The summary of a directory's rows.
     pub fn of(rows: &Rows) -> Summary {
         let n = rows.runs.len();
-        // A column missing from a foreign runs.csv counts as false / 0 in every row.
-        let flag = |name: &str| {
-            let mut v: Vec<bool> = rows.column(name).iter().map(|s| *s == "true").collect();
-            v.resize(n, false);
+        // A column missing from a foreign runs.csv counts as false / 0 in every row; a run that
+        // ended in an error has no flags (neither true nor false: it is counted by its status).
+        let flag = |name: &str, value: &str| {
+            let mut v: Vec<bool> = rows.column(name).iter().map(|s| *s == value).collect();
+            v.resize(n, value == "false");
             v
         };
+        let mut status: Vec<&str> = rows.column("status");
+        status.resize(n, "ok");
+        let diverged = status.iter().filter(|s| **s == "diverged").count();
+        let failed = status.iter().filter(|s| **s == "failed").count();
         let count = |name: &str| {
             let mut v: Vec<usize> = rows
                 .column(name)
@@ -562,7 +613,16 @@ impl Summary {
             v.resize(n, 0);
             v
         };
-        let (safe, conn, reached) = (flag("safe"), flag("connected"), flag("reached"));
+        let (safe, conn, reached) = (
+            flag("safe", "true"),
+            flag("connected", "true"),
+            flag("reached", "true"),
+        );
+        let (unsafe_, disconnected, not_reached) = (
+            flag("safe", "false"),
+            flag("connected", "false"),
+            flag("reached", "false"),
+        );
         let clf = count("clf_relaxed");
         let saf = count("safety_relaxed");
         let successes = (0..n).filter(|&i| safe[i] && conn[i] && reached[i]).count();
@@ -572,9 +632,13 @@ impl Summary {
             successes,
             success_rate: rate(successes),
             success_wilson95: wilson95(successes, n),
-            unsafe_rate: rate(safe.iter().filter(|s| !**s).count()),
-            disconnected_rate: rate(conn.iter().filter(|s| !**s).count()),
-            not_reached_rate: rate(reached.iter().filter(|s| !**s).count()),
+            unsafe_rate: rate(unsafe_.iter().filter(|s| **s).count()),
+            disconnected_rate: rate(disconnected.iter().filter(|s| **s).count()),
+            not_reached_rate: rate(not_reached.iter().filter(|s| **s).count()),
+            diverged,
+            failed,
+            diverged_rate: rate(diverged),
+            failed_rate: rate(failed),
             relaxed_rate: rate((0..n).filter(|&i| clf[i] + saf[i] > 0).count()),
             safety_relaxed_rate: rate(saf.iter().filter(|s| **s > 0).count()),
             reach_time: Quantiles::of(&rows.column("reach_time")),
@@ -620,6 +684,13 @@ impl Summary {
                 num(q.p05),
                 num(q.p95),
                 q.count
+            );
+        }
+        if self.diverged + self.failed > 0 {
+            s += &format!(
+                "runs that ended in an error: {} diverged, {} failed (see the status and error \
+                 columns of runs.csv)\n",
+                self.diverged, self.failed
             );
         }
         s += &format!("redraws {}\n", self.redraws);
@@ -729,9 +800,14 @@ pub fn run_mc(
                 s
             })
             .collect();
-        let results = run_batch(backend, &scenarios, &run_opts)?;
+        // A run that fails (diverging fast variables, a strict stop, a GPU scenario masked out)
+        // becomes a row with its status; the others go on.
+        let results = run_batch_each(backend, &scenarios, &run_opts)?;
         for ((i, d), r) in chunk.iter().zip(&draws).zip(&results) {
-            rows.add(*i, opts.seed, d, r);
+            match r {
+                Ok(run) => rows.add(*i, opts.seed, d, run),
+                Err(_) => rows.add_failed(*i, opts.seed, d, r),
+            }
         }
         rows.write(dir)?;
         done += chunk.len();

@@ -279,3 +279,39 @@ fn a_batch_on_the_gpu_matches_the_cpu_batch() {
         );
     }
 }
+
+/// On the GPU a scenario whose fast variables diverge is masked out of its lockstep batch: it
+/// gets status `diverged`, the others go on, and the statuses equal the CPU batch's.
+#[test]
+fn a_diverging_scenario_is_masked_out_of_the_gpu_batch() {
+    if !have_gpu() {
+        return;
+    }
+    let d = tempfile::tempdir().unwrap();
+    let mut status = Vec::new();
+    for b in ["gpu", "cpu"] {
+        let dir = d.path().join(b);
+        let o = bin()
+            .args(["batch", "--backend", b, "--runs", "8", "--chunk", "4"])
+            .args(["--set", "sim.horizon=5", "--set", "sim.eta=0.8", "--out"])
+            .arg(&dir)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let runs = std::fs::read_to_string(dir.join("runs.csv")).unwrap();
+        let mut rdr = csv::Reader::from_reader(runs.as_bytes());
+        let col = rdr
+            .headers()
+            .unwrap()
+            .iter()
+            .position(|h| h == "status")
+            .unwrap();
+        status.push(
+            rdr.records()
+                .map(|r| r.unwrap()[col].to_string())
+                .collect::<Vec<_>>(),
+        );
+    }
+    assert!(status[0].iter().any(|s| s == "diverged") && status[0].iter().any(|s| s == "ok"));
+    assert_eq!(status[0], status[1]);
+}

@@ -372,3 +372,68 @@ fn ignored_options_and_degenerate_requests_are_refused() {
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     assert!(stderr(&o).contains("positions[0]"), "{}", stderr(&o));
 }
+
+/// A batch always finishes: runs whose fast variables diverge become rows with status
+/// `diverged` and their error, the others complete, the summary counts them, the batch exits 0
+/// (and a resume finds nothing left to do); the batch-major and the reference backends agree
+/// on every row.
+#[test]
+fn a_batch_with_diverging_runs_finishes_and_records_them() {
+    let d = tempfile::tempdir().unwrap();
+    let args = ["--runs", "8", "--set", "sim.eta=0.8", "--chunk", "2"];
+    let go = |dir: &Path, backend: &str| {
+        bin()
+            .args([
+                "batch",
+                "--backend",
+                backend,
+                "--set",
+                "sim.horizon=5",
+                "--out",
+            ])
+            .arg(dir)
+            .args(args)
+            .output()
+            .unwrap()
+    };
+    let (lanes, reference) = (d.path().join("lanes"), d.path().join("reference"));
+    for (dir, backend) in [(&lanes, "cpu"), (&reference, "reference")] {
+        let o = go(dir, backend);
+        assert!(o.status.success(), "{}", stderr(&o));
+        assert!(String::from_utf8_lossy(&o.stdout).contains("diverged"));
+    }
+    let runs = std::fs::read_to_string(lanes.join("runs.csv")).unwrap();
+    assert_eq!(
+        runs,
+        std::fs::read_to_string(reference.join("runs.csv")).unwrap()
+    );
+    let mut rdr = csv::Reader::from_reader(runs.as_bytes());
+    let header = rdr.headers().unwrap().clone();
+    let col = |name: &str| header.iter().position(|h| h == name).unwrap();
+    let (status, error, reached) = (col("status"), col("error"), col("reached"));
+    let rows: Vec<csv::StringRecord> = rdr.records().map(|r| r.unwrap()).collect();
+    assert_eq!(rows.len(), 8);
+    let diverged: Vec<_> = rows.iter().filter(|r| &r[status] == "diverged").collect();
+    let ok = rows.iter().filter(|r| &r[status] == "ok").count();
+    assert!(!diverged.is_empty() && ok > 0, "{runs}");
+    assert_eq!(diverged.len() + ok, 8);
+    for r in &diverged {
+        assert!(r[error].contains("diverged at t ="), "{:?}", r);
+        assert_eq!(&r[reached], "");
+    }
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(lanes.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["diverged"], diverged.len());
+    assert_eq!(summary["runs"], 8);
+    assert_eq!(
+        summary["unsafe_rate"], 0.0,
+        "a diverged run counted as unsafe"
+    );
+    // Resuming finds every run recorded and changes nothing.
+    let o = go(&lanes, "cpu");
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(
+        std::fs::read_to_string(lanes.join("runs.csv")).unwrap(),
+        runs
+    );
+}
