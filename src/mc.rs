@@ -37,6 +37,56 @@ pub enum Sampler {
     Box,
 }
 
+/// Why a drawn start was rejected.
+#[derive(Debug, Clone, Copy)]
+enum StartFault {
+    Pair,
+    Obstacle,
+    Connectivity,
+}
+
+/// Rejected draws by reason.
+#[derive(Debug, Default)]
+struct StartFaults {
+    pair: usize,
+    obstacle: usize,
+    connectivity: usize,
+}
+
+impl StartFaults {
+    fn count(&mut self, f: StartFault) {
+        match f {
+            StartFault::Pair => self.pair += 1,
+            StartFault::Obstacle => self.obstacle += 1,
+            StartFault::Connectivity => self.connectivity += 1,
+        }
+    }
+
+    fn describe(&self) -> String {
+        format!(
+            "{} with a pair closer than d0, {} with an agent inside an obstacle, {} with λ2 < chi",
+            self.pair, self.obstacle, self.connectivity
+        )
+    }
+}
+
+/// The first start condition a draw breaks among the cheap ones (pairs, obstacles), if any.
+fn cheap_start_fault(model: &Model, x: &[DVec2]) -> Option<StartFault> {
+    for i in 0..x.len() {
+        if x[i + 1..].iter().any(|p| x[i].distance(*p) < model.d0) {
+            return Some(StartFault::Pair);
+        }
+    }
+    x.iter()
+        .any(|p| {
+            model
+                .obstacles
+                .iter()
+                .any(|o| p.distance(o.center) < o.radius)
+        })
+        .then_some(StartFault::Obstacle)
+}
+
 /// Redraws allowed for one run before the sampler is declared unable to produce a valid start.
 pub const MAX_REDRAWS: usize = 100_000;
 
@@ -70,6 +120,11 @@ pub fn draw_start(scenario: &Scenario, sampler: Sampler, seed: u64, index: u64) 
         }
         Sampler::Perturb { .. } => None,
     };
+    // Spectral checks allowed: about 1e9·N⁻³ of them (a second or two of eigen-decompositions
+    // on one core), at least 10; for the paper's N = 5 the redraw limit binds first.
+    let spectral_budget = (1e9 / (model.n as f64).powi(3)).max(10.0) as usize;
+    let mut spectral_checks = 0;
+    let mut faults = StartFaults::default();
     for redraws in 0..MAX_REDRAWS {
         let x: Vec<DVec2> = base
             .iter()
@@ -86,16 +141,41 @@ pub fn draw_start(scenario: &Scenario, sampler: Sampler, seed: u64, index: u64) 
                 (Sampler::Box, None) => unreachable!("checked above"),
             })
             .collect();
-        if model.start_violations(&x).is_empty() {
-            return Ok(Draw {
-                positions: x,
-                redraws,
+        // The cheap conditions first: the spectrum costs O(N³), and a draw that fails them is
+        // not worth it.
+        let fault = if let Some(f) = cheap_start_fault(&model, &x) {
+            f
+        } else if spectral_checks >= spectral_budget {
+            return Err(Error::BadOption {
+                option: "--sampler".into(),
+                why: format!(
+                    "no valid start for run {index}: {spectral_checks} draws kept every pair \
+                     apart and off the obstacles but none had λ2 ≥ chi = {} (of {} draws: {}); \
+                     with N = {} each λ2 costs O(N³), so the search stops here",
+                    model.chi,
+                    redraws + 1,
+                    faults.describe(),
+                    model.n
+                ),
             });
-        }
+        } else {
+            spectral_checks += 1;
+            if model.start_violations(&x).is_empty() {
+                return Ok(Draw {
+                    positions: x,
+                    redraws,
+                });
+            }
+            StartFault::Connectivity
+        };
+        faults.count(fault);
     }
     Err(Error::BadOption {
         option: "--sampler".into(),
-        why: format!("no valid start for run {index} in {MAX_REDRAWS} draws"),
+        why: format!(
+            "no valid start for run {index} in {MAX_REDRAWS} draws ({})",
+            faults.describe()
+        ),
     })
 }
 

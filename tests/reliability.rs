@@ -437,3 +437,48 @@ fn a_batch_with_diverging_runs_finishes_and_records_them() {
         runs
     );
 }
+
+/// No hang: a start that cannot be drawn (200 agents 1.0 apart, λ2 = 0 < chi whatever the
+/// perturbation) is refused quickly, with the reason, instead of 100,000 O(N³) spectra; nothing
+/// is written.
+#[test]
+fn an_undrawable_start_fails_quickly_with_the_reason() {
+    let d = tempfile::tempdir().unwrap();
+    let paper = distcbf::scenario::PAPER_TOML;
+    let head = paper.split("[[agents]]").next().unwrap();
+    let agents: String = (0..200)
+        .map(|i| format!("[[agents]]\nposition = [{}.0, 5.0]\n", i))
+        .collect();
+    let file = d.path().join("line.toml");
+    std::fs::write(&file, format!("{head}{agents}")).unwrap();
+    let start = std::time::Instant::now();
+    let o = bin()
+        .args([
+            "batch",
+            "--backend",
+            "cpu",
+            "--runs",
+            "2",
+            "--perturb",
+            "0.01",
+            "--scenario",
+        ])
+        .arg(&file)
+        .arg("--out")
+        .arg(d.path().join("b"))
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    let e = stderr(&o);
+    assert!(
+        e.contains("no valid start") && e.contains("λ2 < chi"),
+        "{e}"
+    );
+    assert!(!d.path().join("b").exists());
+    // Not a timed test of speed: a bound that 100,000 spectra of N = 200 could never meet.
+    assert!(
+        start.elapsed().as_secs() < 120,
+        "took {:?}",
+        start.elapsed()
+    );
+}
