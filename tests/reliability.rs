@@ -451,7 +451,6 @@ fn an_undrawable_start_fails_quickly_with_the_reason() {
         .collect();
     let file = d.path().join("line.toml");
     std::fs::write(&file, format!("{head}{agents}")).unwrap();
-    let start = std::time::Instant::now();
     let o = bin()
         .args([
             "batch",
@@ -475,10 +474,6 @@ fn an_undrawable_start_fails_quickly_with_the_reason() {
         "{e}"
     );
     assert!(!d.path().join("b").exists());
-    // Not a timed test of speed: a bound that 100,000 spectra of N = 200 could never meet.
-    assert!(
-        start.elapsed().as_secs() < 120,
-        "took {:?}",
-        start.elapsed()
-    );
+    // The spectral budget stopped it: 1e9/200³ = 125 spectra, not 100,000.
+    assert!(e.contains("125 draws kept every pair apart"), "{e}");
 }
