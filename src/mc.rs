@@ -418,6 +418,8 @@ pub struct Rows {
     pub timing: BTreeMap<usize, Vec<String>>,
     /// `index, agent, t, x, y` rows (`paths.csv`), grouped by run.
     pub paths: BTreeMap<usize, Vec<Vec<String>>>,
+    /// The line of `runs.csv` each run was read from (for messages about the file).
+    lines: BTreeMap<usize, usize>,
 }
 
 /// A CSV file as its header and rows of strings.
@@ -466,8 +468,15 @@ impl Rows {
         let p = dir.join("runs.csv");
         if let Some((h, rows)) = read_csv(&p)? {
             out.header = h;
-            for r in rows {
-                out.runs.insert(index_of(&p, &r)?, r);
+            for (k, r) in rows.into_iter().enumerate() {
+                let i = index_of(&p, &r)?;
+                out.lines.insert(i, k + 2);
+                if out.runs.insert(i, r).is_some() {
+                    return Err(Error::BadInput {
+                        path: p.clone(),
+                        why: format!("line {}: run {i} appears a second time", k + 2),
+                    });
+                }
             }
         }
         let p = dir.join("timing.csv");
@@ -483,6 +492,58 @@ impl Rows {
             }
         }
         Ok(out)
+    }
+
+    /// Refuses to resume from rows this batch could not have written: another header, a row of
+    /// another length, an index past the batch's runs or outside its shard, another seed. The
+    /// error names the line of `runs.csv` (rows are kept sorted by index, one per line).
+    fn check_resumable(&self, path: &Path, expected: &[String], spec: &BatchSpec) -> Result<()> {
+        let bad = |why: String| {
+            Err(Error::BadInput {
+                path: path.to_path_buf(),
+                why,
+            })
+        };
+        if self.header != expected {
+            let k = (0..expected.len().max(self.header.len()))
+                .find(|&k| self.header.get(k) != expected.get(k))
+                .unwrap_or(0);
+            return bad(format!(
+                "line 1: the header differs from this batch's at column {}: `{}` where `{}` is \
+                 expected",
+                k + 1,
+                self.header.get(k).map_or("(none)", String::as_str),
+                expected.get(k).map_or("(none)", String::as_str)
+            ));
+        }
+        for (&i, r) in &self.runs {
+            let line = self.lines.get(&i).copied().unwrap_or(0);
+            if r.len() != expected.len() {
+                return bad(format!(
+                    "line {line}: run {i} has {} fields, the header {}",
+                    r.len(),
+                    expected.len()
+                ));
+            }
+            if i >= spec.runs {
+                return bad(format!(
+                    "line {line}: run {i} is past the batch's {} runs",
+                    spec.runs
+                ));
+            }
+            if !spec.owns(i) {
+                return bad(format!(
+                    "line {line}: run {i} is not in this directory's shard"
+                ));
+            }
+            if r[1] != spec.seed.to_string() {
+                return bad(format!(
+                    "line {line}: run {i} has seed {}, the batch {}",
+                    r[1], spec.seed
+                ));
+            }
+        }
+        Ok(())
     }
 
     /// Writes `runs.csv`, `timing.csv` and `paths.csv`, each atomically, rows sorted by index.
@@ -854,6 +915,7 @@ pub fn run_mc(
     if rows.header.is_empty() {
         rows.header = header(n);
     }
+    rows.check_resumable(&dir.join("runs.csv"), &header(n), &spec)?;
     let owned: Vec<usize> = (0..opts.runs).filter(|&i| spec.owns(i)).collect();
     let todo: Vec<usize> = owned
         .iter()

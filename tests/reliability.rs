@@ -477,3 +477,35 @@ fn an_undrawable_start_fails_quickly_with_the_reason() {
     // The spectral budget stopped it: 1e9/200³ = 125 spectra, not 100,000.
     assert!(e.contains("125 draws kept every pair apart"), "{e}");
 }
+
+/// A runs.csv edited by hand is not trusted on resume: an index past --runs, a duplicated
+/// index and a renamed column are refused with the line of the file, and the directory is left
+/// as it was.
+#[test]
+fn a_hand_edited_runs_csv_is_refused_on_resume_with_its_line() {
+    let d = tempfile::tempdir().unwrap();
+    let dir = d.path().join("b");
+    let o = batch(&dir, &["--runs", "3"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let original = std::fs::read_to_string(dir.join("runs.csv")).unwrap();
+    let lines: Vec<&str> = original.lines().collect();
+    let past = format!(
+        "{}\n{}\n",
+        original.trim_end(),
+        lines[1].replacen("0,", "7,", 1)
+    );
+    let duplicated = format!("{}\n{}\n", original.trim_end(), lines[2]);
+    let renamed = original.replacen("reach_time", "reach", 1);
+    for (text, want) in [
+        (past, "line 5: run 7 is past the batch's 3 runs"),
+        (duplicated, "line 5: run 1 appears a second time"),
+        (renamed, "line 1: the header differs"),
+    ] {
+        std::fs::write(dir.join("runs.csv"), &text).unwrap();
+        let before = snapshot(&dir);
+        let o = batch(&dir, &["--runs", "3"]);
+        assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+        assert!(stderr(&o).contains(want), "{want}: {}", stderr(&o));
+        assert_eq!(snapshot(&dir), before);
+    }
+}
