@@ -152,11 +152,13 @@ fn fast_dynamics_converge_to_the_joint_qp_and_local_qps_recover_it() {
 
 #[test]
 fn an_unstable_fast_step_is_reported_as_divergence() {
-    // eta·σ_max ≫ 2: the forward–backward iteration blows up within the first slow steps.
+    // eta·σ_max ≫ 2: the forward–backward iteration blows up within the first slow steps
+    // (eta = 3 is actually 25/9 ≈ 2.78, and eta·xi ≈ 1.39 passes the validation's bound of 2:
+    // the coupling through the rows, not the mismatch decay, makes it diverge).
     let s = Scenario::from_toml_str(
         distcbf::scenario::PAPER_TOML,
         "paper",
-        &["sim.eta=5.0".into()],
+        &["sim.eta=3.0".into()],
     )
     .unwrap();
     let err = Simulation::new(s, RunOptions::default())
