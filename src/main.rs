@@ -154,6 +154,9 @@ enum Command {
         /// Output directory.
         #[arg(long)]
         out: PathBuf,
+        /// Merge even when runs of the batch are missing (the summary says which).
+        #[arg(long)]
+        allow_partial: bool,
     },
     /// List every GPU adapter (index, backend, device type, name, driver, f64 support).
     Adapters,
@@ -386,8 +389,12 @@ fn run(cmd: Command) -> Result<(), Error> {
             println!("wrote {}", dir.display());
             Ok(())
         }
-        Command::Merge { dirs, out } => {
-            let rows = distcbf::mc::merge(&dirs, &out)?;
+        Command::Merge {
+            dirs,
+            out,
+            allow_partial,
+        } => {
+            let rows = distcbf::mc::merge(&dirs, &out, allow_partial)?;
             print!("{}", distcbf::mc::Summary::of(&rows).table());
             println!("wrote {}", out.display());
             Ok(())

@@ -280,22 +280,39 @@ pub fn shard_from(arg: Option<&str>) -> Result<Option<(usize, usize)>> {
             std::env::var("SLURM_ARRAY_TASK_COUNT"),
         ) {
             (Ok(id), Ok(count)) => {
-                let min: usize = std::env::var("SLURM_ARRAY_TASK_MIN")
-                    .ok()
-                    .and_then(|m| m.parse().ok())
-                    .unwrap_or(0);
+                // A variable Slurm did not set has its default; one it set must be a number.
+                let number = |name: &str, default: usize| -> Result<usize> {
+                    match std::env::var(name) {
+                        Ok(v) => v
+                            .trim()
+                            .parse()
+                            .map_err(|_| bad(format!("{name} `{v}` is not a number"))),
+                        Err(_) => Ok(default),
+                    }
+                };
+                let min = number("SLURM_ARRAY_TASK_MIN", 0)?;
+                let step = number("SLURM_ARRAY_TASK_STEP", 1)?;
                 let id: usize = id
+                    .trim()
                     .parse()
                     .map_err(|_| bad(format!("SLURM_ARRAY_TASK_ID `{id}` is not a number")))?;
-                let count: usize = count.parse().map_err(|_| {
+                let count: usize = count.trim().parse().map_err(|_| {
                     bad(format!("SLURM_ARRAY_TASK_COUNT `{count}` is not a number"))
                 })?;
-                Some((
-                    id.checked_sub(min).ok_or_else(|| {
-                        bad("SLURM_ARRAY_TASK_ID below SLURM_ARRAY_TASK_MIN".into())
-                    })?,
-                    count,
-                ))
+                // `--array=MIN-MAX:STEP` numbers its COUNT tasks MIN, MIN + STEP, …: task K is
+                // (ID − MIN)/STEP.
+                let offset = id.checked_sub(min).ok_or_else(|| {
+                    bad(format!(
+                        "SLURM_ARRAY_TASK_ID {id} is below SLURM_ARRAY_TASK_MIN {min}"
+                    ))
+                })?;
+                if step == 0 || offset % step != 0 {
+                    return Err(bad(format!(
+                        "SLURM_ARRAY_TASK_ID {id} is not MIN + K·STEP with MIN {min}, STEP {step} \
+                         (an array with a list of ids is not supported: use --shard K/N)"
+                    )));
+                }
+                Some((offset / step, count))
             }
             _ => None,
         },
@@ -420,6 +437,8 @@ pub struct Rows {
     pub paths: BTreeMap<usize, Vec<Vec<String>>>,
     /// The line of `runs.csv` each run was read from (for messages about the file).
     lines: BTreeMap<usize, usize>,
+    /// Runs of the batch that a partial merge did not have (empty otherwise).
+    pub missing: Vec<usize>,
 }
 
 /// A CSV file as its header and rows of strings.
@@ -728,6 +747,12 @@ pub struct Summary {
     pub min_obstacle_clearance: Quantiles,
     /// Rejected draws over all runs.
     pub redraws: usize,
+    /// Whether every run of the batch is in (false after `merge --allow-partial` with runs
+    /// missing).
+    pub complete: bool,
+    /// The runs a partial merge did not have.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub missing_runs: Vec<usize>,
 }
 
 impl Summary {
@@ -786,6 +811,8 @@ impl Summary {
             min_pair_distance: Quantiles::of(&rows.column("min_pair_distance")),
             min_obstacle_clearance: Quantiles::of(&rows.column("min_obstacle_clearance")),
             redraws: count("redraws").iter().sum(),
+            complete: rows.missing.is_empty(),
+            missing_runs: rows.missing.clone(),
         }
     }
 
@@ -835,6 +862,13 @@ impl Summary {
             );
         }
         s += &format!("redraws {}\n", self.redraws);
+        if !self.complete {
+            s += &format!(
+                "INCOMPLETE: {} runs of the batch are missing ({})\n",
+                self.missing_runs.len(),
+                describe_indices(&self.missing_runs)
+            );
+        }
         s
     }
 }
@@ -1006,6 +1040,27 @@ pub fn write_summary(dir: &Path, rows: &Rows) -> Result<Summary> {
     Ok(summary)
 }
 
+/// Run indices as text: ranges joined (`0-3, 7, 9-11`).
+fn describe_indices(indices: &[usize]) -> String {
+    let mut parts: Vec<String> = Vec::new();
+    let mut k = 0;
+    while k < indices.len() {
+        let start = indices[k];
+        let mut end = start;
+        while k + 1 < indices.len() && indices[k + 1] == end + 1 {
+            k += 1;
+            end = indices[k];
+        }
+        parts.push(if start == end {
+            start.to_string()
+        } else {
+            format!("{start}-{end}")
+        });
+        k += 1;
+    }
+    parts.join(", ")
+}
+
 /// Refuses a merge into one of its inputs, or into a directory that holds another batch (or the
 /// same batch's shard) — merging there would overwrite its rows.
 fn refuse_merge_target(dirs: &[PathBuf], out: &Path, spec: &BatchSpec) -> Result<()> {
@@ -1038,7 +1093,7 @@ fn refuse_merge_target(dirs: &[PathBuf], out: &Path, spec: &BatchSpec) -> Result
 
 /// Merges shard directories into `out`: they must hold the same batch (scenario, seed, sampler,
 /// runs) and disjoint runs.
-pub fn merge(dirs: &[PathBuf], out: &Path) -> Result<Rows> {
+pub fn merge(dirs: &[PathBuf], out: &Path, allow_partial: bool) -> Result<Rows> {
     let first = dirs.first().ok_or_else(|| Error::BadOption {
         option: "merge".into(),
         why: "give at least one directory".into(),
@@ -1085,6 +1140,29 @@ pub fn merge(dirs: &[PathBuf], out: &Path) -> Result<Rows> {
         merged.timing.extend(rows.timing);
         merged.paths.extend(rows.paths);
     }
+    let missing: Vec<usize> = (0..spec0.runs)
+        .filter(|i| !merged.runs.contains_key(i))
+        .collect();
+    if !missing.is_empty() {
+        let list = describe_indices(&missing);
+        if !allow_partial {
+            return Err(Error::BadOption {
+                option: "merge".into(),
+                why: format!(
+                    "the directories hold {} of the batch's {} runs; missing: {list} \
+                     (--allow-partial merges them anyway, marking the summary incomplete)",
+                    merged.runs.len(),
+                    spec0.runs
+                ),
+            });
+        }
+        eprintln!(
+            "warning: merging {} of {} runs; missing: {list}",
+            merged.runs.len(),
+            spec0.runs
+        );
+    }
+    merged.missing = missing;
     std::fs::create_dir_all(out).map_err(|e| Error::Write {
         path: out.to_path_buf(),
         why: e.to_string(),

@@ -509,3 +509,100 @@ fn a_hand_edited_runs_csv_is_refused_on_resume_with_its_line() {
         assert_eq!(snapshot(&dir), before);
     }
 }
+
+/// Merge and Slurm tell the truth: a merge missing runs is refused naming them (nothing
+/// written), or with --allow-partial marks the summary incomplete; a stepped Slurm array maps
+/// its ids to shards (`--array=0-6:2`: id 4 is shard 2 of 4), and a garbage
+/// SLURM_ARRAY_TASK_MIN or an id off the step is refused.
+#[test]
+fn partial_merges_and_slurm_arrays_are_reported_truthfully() {
+    let d = tempfile::tempdir().unwrap();
+    let shards: Vec<_> = (0..3).map(|k| d.path().join(format!("s{k}"))).collect();
+    for (k, s) in shards.iter().enumerate().take(2) {
+        let o = batch(s, &["--runs", "8", "--shard", &format!("{k}/3")]);
+        assert!(o.status.success(), "{}", stderr(&o));
+    }
+    let merge = |out: &Path, extra: &[&str]| {
+        bin()
+            .arg("merge")
+            .args(&shards[..2])
+            .arg("--out")
+            .arg(out)
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let out = d.path().join("all");
+    let o = merge(&out, &[]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("6 of the batch's 8 runs; missing: 2, 5"),
+        "{}",
+        stderr(&o)
+    );
+    assert!(!out.exists(), "a refused merge wrote {}", out.display());
+    let o = merge(&out, &["--allow-partial"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("INCOMPLETE"));
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["complete"], false);
+    assert_eq!(summary["missing_runs"], serde_json::json!([2, 5]));
+
+    let slurm = |vars: &[(&str, &str)], dir: &Path| {
+        let mut c = bin();
+        c.args([
+            "batch",
+            "--backend",
+            "cpu",
+            "--runs",
+            "8",
+            "--set",
+            "sim.horizon=1",
+            "--out",
+        ])
+        .arg(dir);
+        for (k, v) in vars {
+            c.env(k, v);
+        }
+        c.output().unwrap()
+    };
+    let stepped = d.path().join("stepped");
+    let o = slurm(
+        &[
+            ("SLURM_ARRAY_TASK_ID", "4"),
+            ("SLURM_ARRAY_TASK_MIN", "0"),
+            ("SLURM_ARRAY_TASK_STEP", "2"),
+            ("SLURM_ARRAY_TASK_COUNT", "4"),
+        ],
+        &stepped,
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let spec = std::fs::read_to_string(stepped.join("batch.json")).unwrap();
+    let spec: serde_json::Value = serde_json::from_str(&spec).unwrap();
+    assert_eq!(spec["shard"], serde_json::json!([2, 4]));
+    for (vars, what) in [
+        (
+            &[
+                ("SLURM_ARRAY_TASK_ID", "3"),
+                ("SLURM_ARRAY_TASK_MIN", "x1"),
+                ("SLURM_ARRAY_TASK_COUNT", "4"),
+            ][..],
+            "SLURM_ARRAY_TASK_MIN `x1` is not a number",
+        ),
+        (
+            &[
+                ("SLURM_ARRAY_TASK_ID", "3"),
+                ("SLURM_ARRAY_TASK_STEP", "2"),
+                ("SLURM_ARRAY_TASK_COUNT", "4"),
+            ][..],
+            "is not MIN + K·STEP",
+        ),
+    ] {
+        let dir = d.path().join("bad-slurm");
+        let o = slurm(vars, &dir);
+        assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+        assert!(stderr(&o).contains(what), "{}", stderr(&o));
+        assert!(!dir.exists());
+    }
+}
