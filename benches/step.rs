@@ -1,5 +1,7 @@
 //! One slow step of the paper scenario on the CPU reference path, stage by stage (terms, rows,
-//! fast substeps, local QPs) and whole, and one local QP solve.
+//! fast substeps, local QPs) and whole, one local QP solve with each solver, and one whole slow
+//! step of every backend for a batch of eight (reference, batch-major CPU, GPU where an adapter
+//! is found) with each solver.
 //!
 //! `DISTCBF_BENCH_QUICK=1` shortens the measurement so the benches also run as a smoke test.
 
@@ -139,9 +141,57 @@ fn paper_state_clone(s: &Scenario, x: &[glam::DVec2]) -> Simulation {
     sim
 }
 
+/// One whole slow step of eight paper scenarios (the t = 100 state, perturbed) on each backend
+/// with each local-QP solver, per scenario-step.
+fn backends(c: &mut Criterion) {
+    use distcbf::batch::{GpuRunner, lane_chunks};
+    use distcbf::qp::QpSolver;
+    let (s, sim) = paper_state();
+    let x = sim.positions().to_vec();
+    const B: usize = 8;
+    let mut g = c.benchmark_group("slow_step_b8");
+    g.throughput(Throughput::Elements(B as u64));
+    let gpu = distcbf::gpu::GpuContext::new(None)
+        .map_err(|e| eprintln!("no GPU row: {e}"))
+        .ok();
+    for solver in [QpSolver::Clarabel, QpSolver::Exact] {
+        // A long horizon, so that the runners never reach it while criterion iterates.
+        let batch: Vec<Scenario> = (0..B)
+            .map(|k| {
+                let mut c = s.clone();
+                c.sim.qp = solver;
+                c.sim.horizon = 1e6;
+                for (a, p) in c.agents.iter_mut().zip(&x) {
+                    a.position = [p.x + 1e-3 * k as f64, p.y];
+                }
+                c
+            })
+            .collect();
+        let mut sims: Vec<Simulation> = batch
+            .iter()
+            .map(|c| Simulation::new(c.clone(), RunOptions::default()).unwrap())
+            .collect();
+        g.bench_function(format!("reference_{}", solver.name()), |b| {
+            b.iter(|| sims.iter_mut().for_each(|s| s.step().unwrap()))
+        });
+        let (mut chunks, failed) = lane_chunks(&batch, &RunOptions::default());
+        assert!(failed.is_empty() && chunks.len() == 1);
+        g.bench_function(format!("cpu_{}", solver.name()), |b| {
+            b.iter(|| chunks[0].step())
+        });
+        if let Some(ctx) = &gpu {
+            let mut runner = GpuRunner::new(ctx, &batch, &RunOptions::default()).unwrap();
+            g.bench_function(format!("gpu_{}", solver.name()), |b| {
+                b.iter(|| runner.advance(1).unwrap())
+            });
+        }
+    }
+    g.finish();
+}
+
 criterion_group! {
     name = benches;
     config = config();
-    targets = stages
+    targets = stages, backends
 }
 criterion_main!(benches);
