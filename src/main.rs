@@ -296,6 +296,9 @@ fn run(cmd: Command) -> Result<(), Error> {
             for w in sim_start_warnings(&sim) {
                 eprintln!("warning: {w}");
             }
+            // Every input is checked: take the directory (its lock, and a staging directory that
+            // is swapped in whole at the end, or removed if the run fails).
+            let staged = output::StagedDir::new(&dir)?;
             let result = match &ctx {
                 Some(ctx) => run_batch(Backend::Gpu(ctx), std::slice::from_ref(&s), &opts)?
                     .pop()
@@ -305,9 +308,10 @@ fn run(cmd: Command) -> Result<(), Error> {
             let model = distcbf::model::Model::new(&s);
             let fig1 = distcbf::figures::trajectories(&model, &result.trajectory, &snapshots)?;
             let fig2 = distcbf::figures::connectivity(&result.graph, s.params.chi)?;
-            output::write_run(&dir, &s, &opts, &result)?;
-            fig1.write(&dir, "trajectories")?;
-            fig2.write(&dir, "connectivity")?;
+            output::write_run(staged.path(), &s, &opts, &result)?;
+            fig1.write(staged.path(), "trajectories")?;
+            fig2.write(staged.path(), "connectivity")?;
+            staged.commit()?;
             print_summary(&s, &result, &dir);
             Ok(())
         }

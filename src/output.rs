@@ -6,7 +6,7 @@ use crate::scenario::Scenario;
 use crate::sim::{RunOptions, RunResult};
 use serde_json::json;
 use std::io::Write;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 /// Reads a JSON file into `T`; a missing file or malformed JSON is one error naming the file.
 pub(crate) fn read_json<T: for<'de> serde::Deserialize<'de>>(path: &Path) -> Result<T> {
@@ -177,4 +177,160 @@ pub fn write_run(
     let metrics = metrics_json(scenario, opts, result);
     let text = serde_json::to_string_pretty(&metrics).expect("json serializes") + "\n";
     write_atomic(&dir.join("metrics.json"), text.as_bytes())
+}
+
+/// Every file a run writes into its directory: a directory holding anything else is not
+/// replaced by [`StagedDir::commit`].
+pub const RUN_FILES: [&str; 9] = [
+    "metrics.json",
+    "trajectory.csv",
+    "graph.csv",
+    "edges.csv",
+    "scenario.toml",
+    "trajectories.png",
+    "trajectories.svg",
+    "connectivity.png",
+    "connectivity.svg",
+];
+
+/// A run's output directory being written: the files go into a fresh staging directory beside
+/// it, and [`StagedDir::commit`] swaps it in whole, so a failed or killed run leaves the previous
+/// contents of the directory exactly as they were. An OS lock on a file beside the directory
+/// (released when the process ends, however it ends) keeps a second run from writing to the
+/// same place at once.
+///
+/// How the swap works: the old directory is renamed to `.distcbf-old-NAME`, the staging
+/// directory to NAME, and the old one removed. A run killed between the two renames leaves the
+/// old contents under `.distcbf-old-NAME`; the next run into NAME puts them back before it
+/// starts, and removes any staging directory (`.distcbf-tmp-NAME-*`) a killed run left.
+#[derive(Debug)]
+pub struct StagedDir {
+    target: PathBuf,
+    staging: Option<PathBuf>,
+    _lock: std::fs::File,
+}
+
+impl StagedDir {
+    /// Takes the lock of `target`, tidies what a killed run left, checks that `target` holds
+    /// nothing but a run's files, and creates the staging directory.
+    pub fn new(target: &Path) -> Result<StagedDir> {
+        let write_err = |path: &Path, e: std::io::Error| Error::Write {
+            path: path.to_path_buf(),
+            why: e.to_string(),
+        };
+        let name = target
+            .file_name()
+            .and_then(|n| n.to_str())
+            .filter(|n| *n != "." && *n != "..")
+            .ok_or_else(|| Error::BadOption {
+                option: "--out".into(),
+                why: format!("{} does not end in a directory name", target.display()),
+            })?
+            .to_string();
+        let parent = target
+            .parent()
+            .filter(|p| !p.as_os_str().is_empty())
+            .unwrap_or(Path::new("."))
+            .to_path_buf();
+        std::fs::create_dir_all(&parent).map_err(|e| write_err(&parent, e))?;
+        let lock_path = parent.join(format!(".distcbf-lock-{name}"));
+        let lock = std::fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(&lock_path)
+            .map_err(|e| write_err(&lock_path, e))?;
+        match lock.try_lock() {
+            Ok(()) => {}
+            Err(std::fs::TryLockError::WouldBlock) => {
+                return Err(Error::BadOption {
+                    option: "--out".into(),
+                    why: format!(
+                        "another distcbf run is writing {} (it holds {})",
+                        target.display(),
+                        lock_path.display()
+                    ),
+                });
+            }
+            Err(std::fs::TryLockError::Error(e)) => return Err(write_err(&lock_path, e)),
+        }
+        let old = parent.join(format!(".distcbf-old-{name}"));
+        if old.is_dir() && !target.exists() {
+            std::fs::rename(&old, target).map_err(|e| write_err(&old, e))?;
+        }
+        let stale = format!(".distcbf-tmp-{name}-");
+        if let Ok(entries) = std::fs::read_dir(&parent) {
+            for e in entries.flatten() {
+                if e.file_name().to_string_lossy().starts_with(&stale) {
+                    let _ = std::fs::remove_dir_all(e.path());
+                }
+            }
+        }
+        if target.exists() {
+            let entries = std::fs::read_dir(target).map_err(|e| write_err(target, e))?;
+            let foreign: Vec<String> = entries
+                .flatten()
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .filter(|n| !RUN_FILES.contains(&n.as_str()) && !n.starts_with(TEMP_PREFIX))
+                .collect();
+            if let Some(f) = foreign.first() {
+                return Err(Error::BadOption {
+                    option: "--out".into(),
+                    why: format!(
+                        "{} holds files a run does not write ({f}{}); a run replaces its \
+                         directory whole, so give it a new or empty one",
+                        target.display(),
+                        if foreign.len() > 1 { ", …" } else { "" }
+                    ),
+                });
+            }
+        }
+        let staging = tempfile::Builder::new()
+            .prefix(&stale)
+            .tempdir_in(&parent)
+            .map_err(|e| write_err(&parent, e))?
+            .keep();
+        Ok(StagedDir {
+            target: target.to_path_buf(),
+            staging: Some(staging),
+            _lock: lock,
+        })
+    }
+
+    /// Where to write the run's files.
+    pub fn path(&self) -> &Path {
+        self.staging.as_deref().expect("not committed yet")
+    }
+
+    /// Puts the staging directory in the target's place, replacing what was there.
+    pub fn commit(mut self) -> Result<()> {
+        let staging = self.staging.take().expect("not committed yet");
+        let write_err = |path: &Path, e: std::io::Error| Error::Write {
+            path: path.to_path_buf(),
+            why: e.to_string(),
+        };
+        let name = self
+            .target
+            .file_name()
+            .expect("checked in new")
+            .to_string_lossy();
+        let parent = staging.parent().expect("beside the target").to_path_buf();
+        let old = parent.join(format!(".distcbf-old-{name}"));
+        if self.target.exists() {
+            let _ = std::fs::remove_dir_all(&old);
+            std::fs::rename(&self.target, &old).map_err(|e| write_err(&self.target, e))?;
+        }
+        std::fs::rename(&staging, &self.target).map_err(|e| write_err(&self.target, e))?;
+        let _ = std::fs::remove_dir_all(&old);
+        Ok(())
+    }
+}
+
+impl Drop for StagedDir {
+    /// A run that did not commit leaves nothing: its staging directory goes.
+    fn drop(&mut self) {
+        if let Some(s) = self.staging.take() {
+            let _ = std::fs::remove_dir_all(s);
+        }
+    }
 }

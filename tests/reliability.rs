@@ -606,3 +606,86 @@ fn partial_merges_and_slurm_arrays_are_reported_truthfully() {
         assert!(!dir.exists());
     }
 }
+
+/// A run's directory is replaced whole or not at all: a failed run leaves an earlier result
+/// exactly as it was, a successful one replaces it, a directory holding other files is refused,
+/// a second run into a directory being written is refused (an OS lock), and what a killed run
+/// left beside the directory is tidied by the next run.
+#[test]
+fn a_run_directory_is_replaced_whole_or_left_as_it_was() {
+    let d = tempfile::tempdir().unwrap();
+    let out = d.path().join("r");
+    let run = |extra: &[&str]| {
+        bin()
+            .args(["run", "--backend", "cpu", "--out"])
+            .arg(&out)
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let short = ["--set", "sim.horizon=2"];
+    let o = run(&short);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let first = snapshot(&out);
+    assert!(first.iter().any(|(n, _)| n == "metrics.json"));
+    // A strict stop (gamma3 = 0.1 meets CLF-infeasible local QPs by t = 100) fails the run.
+    let o = run(&[
+        "--set",
+        "params.gamma3=0.1",
+        "--set",
+        "sim.horizon=100",
+        "--strict",
+    ]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert_eq!(
+        snapshot(&out),
+        first,
+        "a failed run changed the earlier result"
+    );
+    let beside: Vec<String> = std::fs::read_dir(d.path())
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with(".distcbf-tmp") || n.starts_with(".distcbf-old"))
+        .collect();
+    assert!(beside.is_empty(), "left beside the directory: {beside:?}");
+    // A successful run replaces the directory whole.
+    let o = run(&["--set", "sim.horizon=3"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let second = snapshot(&out);
+    assert_eq!(second.len(), first.len());
+    assert_ne!(second, first);
+    // What a killed run leaves is tidied: a staging directory goes, an old directory whose
+    // swap was cut short comes back.
+    let stale = d.path().join(".distcbf-tmp-r-killed");
+    std::fs::create_dir_all(&stale).unwrap();
+    std::fs::write(stale.join("metrics.json"), "partial").unwrap();
+    std::fs::rename(&out, d.path().join(".distcbf-old-r")).unwrap();
+    let o = run(&short);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(!stale.exists() && !d.path().join(".distcbf-old-r").exists());
+    assert_eq!(snapshot(&out).len(), first.len());
+    // Another file in the directory: refused, nothing touched.
+    std::fs::write(out.join("notes.txt"), "mine").unwrap();
+    let before = snapshot(&out);
+    let o = run(&short);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("notes.txt"), "{}", stderr(&o));
+    assert_eq!(snapshot(&out), before);
+    std::fs::remove_file(out.join("notes.txt")).unwrap();
+    // A run holding the lock: a second one is refused.
+    let lock = std::fs::OpenOptions::new()
+        .write(true)
+        .open(d.path().join(".distcbf-lock-r"))
+        .unwrap();
+    lock.try_lock().unwrap();
+    let o = run(&short);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("another distcbf run is writing"),
+        "{}",
+        stderr(&o)
+    );
+    drop(lock);
+    assert!(run(&short).status.success());
+}
