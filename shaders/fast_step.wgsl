@@ -1,5 +1,5 @@
 // Kernel `fast_step`: all forward-backward substeps of the fast dynamics (20) of one slow step,
-// one workgroup per scenario and one invocation per agent (SPEC §5):
+// one workgroup per scenario and one invocation per agent (docs/maths.md §5):
 //   primal, with the duals of the previous substep:
 //     w_i  += eta (-w_i - Psi_i^T y_i)
 //     Z_ij += eta (-xi Z_ij - h_ij (Y_ij - Y_ji))

@@ -1,4 +1,4 @@
-// Kernel `rows`: agent i's local rows Psi_i (one vec2 per row) and phi_i (SPEC §5), one invocation
+// Kernel `rows`: agent i's local rows Psi_i (one vec2 per row) and phi_i (docs/maths.md §5), one invocation
 // per (scenario, agent). Row order: pairs j != i, obstacles, connectivity, CLF, box (+x, +y, -x, -y).
 //
 // Bindings (group 0):

@@ -1,4 +1,4 @@
-//! The metrics of one run (SPEC §7), accumulated on the fly from every sampled state, and the
+//! The metrics of one run (docs/maths.md §7), accumulated on the fly from every sampled state, and the
 //! time series written next to them.
 
 use crate::model::Model;
@@ -10,7 +10,7 @@ use glam::DVec2;
 use serde::Serialize;
 
 /// Slack allowed on the safety flags: `safe` holds when the closest pair is at least d0 − 1e-6
-/// and every clearance at least −1e-6 (SPEC §7).
+/// and every clearance at least −1e-6 (docs/maths.md §7).
 pub const SAFETY_TOLERANCE: f64 = 1e-6;
 
 /// The time of step k, k·dt rounded to 1e-9 so that reports read `51.55`, not
@@ -27,7 +27,7 @@ pub fn max_abs_gap(a: &[DVec2], b: &[DVec2]) -> f64 {
         .fold(0.0, f64::max)
 }
 
-/// The metrics of SPEC §7, under exactly those names, plus counts and flags.
+/// The metrics of docs/maths.md §7, under exactly those names, plus counts and flags.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Metrics {
     /// Min over time and pairs of ‖x_i − x_j‖.

@@ -1,4 +1,4 @@
-//! Scenario files (SPEC §9): the TOML format, `--set` overrides, and validation at load.
+//! Scenario files (docs/maths.md §9): the TOML format, `--set` overrides, and validation at load.
 //!
 //! A scenario is parsed into [`Scenario`] with unknown fields rejected, then [`Scenario::validate`]
 //! checks every value once and names the first bad field. Nothing downstream re-validates.
@@ -8,7 +8,7 @@ use crate::qp::QpSolver;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
-/// The paper's Section VI scenario with SPEC §2 defaults, as shipped in `scenarios/paper.toml`.
+/// The paper's Section VI scenario with docs/maths.md §2 defaults, as shipped in `scenarios/paper.toml`.
 pub const PAPER_TOML: &str = include_str!("../scenarios/paper.toml");
 
 /// Which controller closes the loop.
@@ -31,7 +31,7 @@ impl ControllerKind {
     }
 }
 
-/// Model parameters (SPEC §2). All are required except `weight_scale`.
+/// Model parameters (docs/maths.md §2). All are required except `weight_scale`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Params {
@@ -76,7 +76,7 @@ pub struct SimSettings {
     pub eta: f64,
     /// Controller that closes the loop.
     pub controller: ControllerKind,
-    /// Weight rho of the CLF slack in the infeasibility policy (SPEC §6); default 1000.
+    /// Weight rho of the CLF slack in the infeasibility policy (docs/maths.md §6); default 1000.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub clf_slack_weight: Option<f64>,
     /// Solver of the local QPs (19); default Clarabel, the reference.
@@ -208,11 +208,11 @@ fn validate_name(name: &str) -> Result<()> {
     Err(Error::bad("name", why))
 }
 
-/// Default rho of SPEC §6.
+/// Default rho of docs/maths.md §6.
 pub const DEFAULT_CLF_SLACK_WEIGHT: f64 = 1000.0;
 
 impl Params {
-    /// sigma of SPEC §3, resolved from `weight_scale` or its default.
+    /// sigma of docs/maths.md §3, resolved from `weight_scale` or its default.
     pub fn sigma(&self) -> f64 {
         self.weight_scale
             .unwrap_or_else(|| (self.d_c - self.eps_c).powi(4) / std::f64::consts::LN_2)
@@ -220,7 +220,7 @@ impl Params {
 }
 
 impl SimSettings {
-    /// rho of SPEC §6, resolved.
+    /// rho of docs/maths.md §6, resolved.
     pub fn rho(&self) -> f64 {
         self.clf_slack_weight.unwrap_or(DEFAULT_CLF_SLACK_WEIGHT)
     }

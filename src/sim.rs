@@ -6,7 +6,7 @@
 //! 2. **Rows**: Ψ_i, φ_i and the couplings of Θ_i ([`LocalRows`]).
 //! 3. **Fast substeps**: dt/(tau·eta) forward–backward substeps of (20), carrying w, z, y over
 //!    from the previous step ([`FastState`]).
-//! 4. **Local QPs**: every agent solves (19) with the current z through the policy of SPEC §6.
+//! 4. **Local QPs**: every agent solves (19) with the current z through the policy of docs/maths.md §6.
 //! 5. **Plant step**: x_i ← x_i + dt·ū_i.
 //!
 //! The centralized controller replaces 2–4 by one solve of (16).
@@ -76,7 +76,7 @@ impl PhaseSeconds {
 /// Everything a run produced.
 #[derive(Debug, Clone)]
 pub struct RunResult {
-    /// The metrics of SPEC §7.
+    /// The metrics of docs/maths.md §7.
     pub metrics: Metrics,
     /// Recorded agent states.
     pub trajectory: Vec<TrajectorySample>,
@@ -251,7 +251,7 @@ impl Simulation {
         );
     }
 
-    /// Advances one slow step (SPEC §5): terms → fast substeps → local QPs → plant step.
+    /// Advances one slow step (docs/maths.md §5): terms → fast substeps → local QPs → plant step.
     pub fn step(&mut self) -> Result<()> {
         let stage = self.begin_step();
         let t0 = Instant::now();

@@ -1,4 +1,4 @@
-//! Contract: the local rows decompose the centralized constraints (SPEC §5). For any u and any
+//! Contract: the local rows decompose the centralized constraints (docs/maths.md §5). For any u and any
 //! mismatch variables z, summing agent i's and j's pair rows gives h_ij times the inter-agent row
 //! of (16), summing the connectivity and CLF rows over agents gives those rows of (16), and the
 //! obstacle rows are (16)'s own: every z term cancels.

@@ -1,4 +1,4 @@
-//! Contract: at a frozen state the fast dynamics (20), discretized forward–backward as in SPEC §5,
+//! Contract: at a frozen state the fast dynamics (20), discretized forward–backward as in docs/maths.md §5,
 //! converge to the optimum of problem (18) solved directly as one joint QP over (u, z) with
 //! Clarabel, and the local QPs (19) at the converged z return that optimum's u.
 //!

@@ -1,4 +1,4 @@
-//! Contract: every analytic gradient of SPEC §3 (∂a_ij/∂x_i, ∂λ2/∂x_i, ∇(h_i V_i)) equals its
+//! Contract: every analytic gradient of docs/maths.md §3 (∂a_ij/∂x_i, ∂λ2/∂x_i, ∇(h_i V_i)) equals its
 //! central finite difference on random valid states.
 //!
 //! Tolerance: a central difference with step 1e-6 has truncation error ~1e-12·|f'''| and

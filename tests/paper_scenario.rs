@@ -1,11 +1,11 @@
-//! Contract: the paper's Section VI scenario with the defaults of SPEC §2 behaves as the paper
-//! and SPEC §8 describe, with both controllers: safe, connected, reaching Ω within the horizon,
+//! Contract: the paper's Section VI scenario with the defaults of docs/maths.md §2 behaves as the paper
+//! and docs/maths.md §8 describe, with both controllers: safe, connected, reaching Ω within the horizon,
 //! the inter-agent barrier active (closest pair held at d0), safety never relaxed, CLF-relaxed
 //! QPs rare; the centralized controller drives the weighted λ2 down to chi; reach times and edge
-//! events near SPEC §8's independent figures. With gamma3 = 0.1 the distributed controller meets
+//! events near docs/maths.md §8's independent figures. With gamma3 = 0.1 the distributed controller meets
 //! CLF-infeasible local QPs, relaxes them and stays safe.
 //!
-//! Tolerances: SPEC §8's figures come from an independent implementation ("to be close to, not
+//! Tolerances: docs/maths.md §8's figures come from an independent implementation ("to be close to, not
 //! to tune against"), so reach times are checked to 5% and event times to 2%; "held at d0"
 //! means within 1e-3 above d0 (the barrier admits no more than the 1e-6 of the safety flag
 //! below it); "λ2 reaches chi" means within 1e-3 of it.

@@ -1,7 +1,7 @@
 //! Contract: every QP solved with Clarabel (and every local QP solved by the exact solver) meets
 //! its KKT conditions (feasibility, stationarity,
 //! complementarity) to 1e-6, local QPs agree with an exact active-set solution of the same
-//! two-variable problem, and an infeasible QP goes through the policy of SPEC §6 (CLF slack,
+//! two-variable problem, and an infeasible QP goes through the policy of docs/maths.md §6 (CLF slack,
 //! then all slacks) without a panic or a NaN.
 //!
 //! Tolerance: Clarabel runs with gap and feasibility tolerances 1e-10 on rows normalised to

@@ -1,5 +1,5 @@
 //! The fast mismatch/dual dynamics (20) at a frozen state, in fast time s = t/tau, and their
-//! forward–backward Euler discretization (SPEC §5):
+//! forward–backward Euler discretization (docs/maths.md §5):
 //!
 //! - primal: `w_i += eta·(−w_i − Ψ_iᵀ y_i)`, `Z[i][j] += eta·(−xi·Z[i][j] − h_ij (Y[i][j] − Y[j][i]))`,
 //!   `zc_i += eta·(−xi·zc_i − Σ_j h_ij (yc_i − yc_j))`, `zl_i += eta·(−xi·zl_i − Σ_j W_ij (yl_i − yl_j))`,
@@ -9,7 +9,7 @@
 use super::rows::{LocalRows, Mismatch, RowLayout};
 use glam::DVec2;
 
-/// A fast variable past this magnitude is reported as divergence (SPEC §5).
+/// A fast variable past this magnitude is reported as divergence (docs/maths.md §5).
 pub const DIVERGENCE_BOUND: f64 = 1e12;
 
 /// The number of Euler substeps per slow step, n = ceil(dt/(tau·eta)), and the step actually

@@ -1,7 +1,7 @@
 //! The mathematics of the paper, written once in f64: this is the reference every backend is
 //! checked against.
 //!
-//! - [`terms`]: quantities evaluated at a frozen state (SPEC §3): truncation h_ij, Laplacian
+//! - [`terms`]: quantities evaluated at a frozen state (docs/maths.md §3): truncation h_ij, Laplacian
 //!   weights a_ij and their gradients, λ2 with its Fiedler vector and ∂λ2/∂x_i, the CLF terms.
 //! - [`rows`]: the constraints built from them: the centralized QP (16) and each agent's local
 //!   rows g_i = Ψ_i u_i + Θ_i z + φ_i of (19).

@@ -1,5 +1,5 @@
 //! Constraint rows built from [`Terms`]: the centralized QP (16) and the local rows of (19),
-//! g_i(u_i; z, x) = Ψ_i u_i + Θ_i z + φ_i ≤ 0 (SPEC §5).
+//! g_i(u_i; z, x) = Ψ_i u_i + Θ_i z + φ_i ≤ 0 (docs/maths.md §5).
 //!
 //! Local row order for agent i (M = (N−1) + K + 1 + 1 + 4 rows):
 //! pairs j ≠ i in increasing j, obstacles k, connectivity, CLF, box rows +u_x, +u_y, −u_x, −u_y.
@@ -209,7 +209,7 @@ pub struct LocalRows {
 }
 
 impl LocalRows {
-    /// Builds Ψ_i and φ_i of every agent (SPEC §5 table).
+    /// Builds Ψ_i and φ_i of every agent (docs/maths.md §5 table).
     pub fn build(model: &Model, terms: &Terms, positions: &[DVec2]) -> LocalRows {
         let n = terms.n;
         let layout = RowLayout { n, k: model.k() };
@@ -363,7 +363,7 @@ impl CentralRow {
     }
 }
 
-/// The non-box rows of the centralized QP (16) at one state (SPEC §4): pairs within d_c,
+/// The non-box rows of the centralized QP (16) at one state (docs/maths.md §4): pairs within d_c,
 /// every agent–obstacle pair, connectivity, CLF.
 pub fn central_rows(model: &Model, terms: &Terms, positions: &[DVec2]) -> Vec<CentralRow> {
     let n = terms.n;

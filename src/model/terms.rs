@@ -1,4 +1,4 @@
-//! Terms evaluated at a frozen state x (SPEC §3), in f64.
+//! Terms evaluated at a frozen state x (docs/maths.md §3), in f64.
 //!
 //! Matrices over agent pairs are stored row-major in `Vec`s of length N², entry (i, j) at
 //! `i * n + j`; the diagonal is zero.
@@ -156,7 +156,7 @@ pub fn clf(model: &Model, x: DVec2) -> (f64, f64, f64, DVec2) {
     }
 }
 
-/// Every term of SPEC §3 at one frozen state.
+/// Every term of docs/maths.md §3 at one frozen state.
 #[derive(Debug, Clone)]
 pub struct Terms {
     /// Number of agents.

@@ -1,5 +1,5 @@
 //! Quadratic programs solved with Clarabel: the local QPs (19), the centralized QP (16), the
-//! joint QP (18) used as a test oracle, and the infeasibility policy of SPEC §6.
+//! joint QP (18) used as a test oracle, and the infeasibility policy of docs/maths.md §6.
 //!
 //! How a QP is solved here:
 //! 1. The caller fills a [`RowSet`]: every non-box row normalised to a unit coefficient vector
@@ -294,7 +294,7 @@ enum Stated {
     Failed,
 }
 
-/// Solves the QPs of one [`RowSet`] shape through the policy of SPEC §6.
+/// Solves the QPs of one [`RowSet`] shape through the policy of docs/maths.md §6.
 pub(crate) struct PolicySolver {
     pub rows: RowSet,
     cached: Option<StructuredQp>,
