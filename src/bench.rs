@@ -347,6 +347,15 @@ pub fn bench(
             why: "must be at least 1".into(),
         });
     }
+    let agents = scenario.agents.len() as u64;
+    for &b in batches {
+        crate::resources::ensure_fits(
+            "--batch",
+            "scenarios",
+            b,
+            agents * crate::resources::SCENARIO_BYTES_PER_AGENT,
+        )?;
+    }
     let mut out = Vec::new();
     for &b in batches {
         for &qp in solvers {

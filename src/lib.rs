@@ -24,6 +24,7 @@ pub mod metrics;
 pub mod model;
 pub mod output;
 pub mod qp;
+pub mod resources;
 pub mod sample;
 pub mod scenario;
 pub mod sim;

@@ -913,6 +913,25 @@ pub fn run_mc(
         backend: backend.name().into(),
         qp: scenario.sim.qp.name().into(),
     };
+    // The directory's runs, their rows held until the batch ends, and a chunk of simulations
+    // at a time: refused up front when the machine cannot hold them.
+    let owned_count = match spec.shard {
+        Some((k, m)) => opts.runs.saturating_sub(k).div_ceil(m),
+        None => opts.runs,
+    };
+    let steps = scenario.sim.steps();
+    crate::resources::ensure_fits(
+        "--runs",
+        "runs",
+        owned_count,
+        crate::resources::batch_run_bytes(scenario.agents.len(), steps),
+    )?;
+    crate::resources::ensure_fits(
+        "--chunk",
+        "scenarios in one chunk",
+        opts.chunk.min(owned_count),
+        scenario.agents.len() as u64 * crate::resources::SCENARIO_BYTES_PER_AGENT,
+    )?;
     std::fs::create_dir_all(dir).map_err(|e| Error::Write {
         path: dir.to_path_buf(),
         why: e.to_string(),

@@ -689,3 +689,69 @@ fn a_run_directory_is_replaced_whole_or_left_as_it_was() {
     drop(lock);
     assert!(run(&short).status.success());
 }
+
+/// Results do not depend on the thread count: the same batch with one and with two rayon
+/// threads writes the same runs.csv, byte for byte, on the batch-major and the reference
+/// backends.
+#[test]
+fn runs_do_not_depend_on_the_thread_count() {
+    let d = tempfile::tempdir().unwrap();
+    for backend in ["cpu", "reference"] {
+        let mut files = Vec::new();
+        for threads in ["1", "2"] {
+            let dir = d.path().join(format!("{backend}-{threads}"));
+            let o = bin()
+                .env("RAYON_NUM_THREADS", threads)
+                .args(["batch", "--backend", backend, "--runs", "12", "--seed", "3"])
+                .args(["--set", "sim.horizon=2", "--out"])
+                .arg(&dir)
+                .output()
+                .unwrap();
+            assert!(o.status.success(), "{}", stderr(&o));
+            files.push(std::fs::read(dir.join("runs.csv")).unwrap());
+        }
+        assert_eq!(
+            files[0], files[1],
+            "{backend}: runs.csv differs between 1 and 2 threads"
+        );
+    }
+}
+
+/// Sizes no machine here can hold are refused up front with the estimate (exit 2, nothing
+/// written), not aborted on allocation.
+#[test]
+fn sizes_the_machine_cannot_hold_are_refused_with_the_estimate() {
+    let d = tempfile::tempdir().unwrap();
+    for (args, option) in [
+        (
+            &["bench", "--batch", "100000000", "--cpu-only", "--out", "b"][..],
+            "--batch",
+        ),
+        (
+            &[
+                "batch",
+                "--runs",
+                "1000000000000",
+                "--backend",
+                "cpu",
+                "--out",
+                "m",
+            ][..],
+            "--runs",
+        ),
+        (
+            &["check", "--cpu-only", "--qps", "100000000000"][..],
+            "--qps",
+        ),
+    ] {
+        let o = bin().current_dir(d.path()).args(args).output().unwrap();
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {}", stderr(&o));
+        let e = stderr(&o);
+        assert!(
+            e.contains(option) && e.contains("GB") && e.contains("available"),
+            "{e}"
+        );
+    }
+    let left: Vec<_> = std::fs::read_dir(d.path()).unwrap().flatten().collect();
+    assert!(left.is_empty(), "{left:?}");
+}

@@ -243,6 +243,12 @@ pub fn check(
 ) -> Result<CheckReport> {
     let model = Model::new(scenario);
     let n = model.n;
+    crate::resources::ensure_fits(
+        "--states",
+        "states",
+        n_states,
+        n as u64 * crate::resources::SCENARIO_BYTES_PER_AGENT,
+    )?;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let mut states: Vec<(String, Vec<DVec2>)> = Vec::new();
     for s in 0..n_states {

@@ -93,6 +93,8 @@ struct Pair {
 pub fn compare_solvers(scenario: &Scenario, count: usize, seed: u64) -> Result<QpReport> {
     let model = Model::new(scenario);
     let n = model.n;
+    // Each QP is kept with both answers and its rows until the report: about 2 kB.
+    crate::resources::ensure_fits("--qps", "local QPs", count, 2_000)?;
     let layout = RowLayout { n, k: model.k() };
     let rho = scenario.sim.rho();
     let (_, eta) = substep_plan(scenario.sim.dt, scenario.params.tau, scenario.sim.eta);
