@@ -509,8 +509,11 @@ fn run(cmd: Command) -> Result<(), Error> {
                 path: out.clone(),
                 why: e.to_string(),
             })?;
-            let json = serde_json::to_string_pretty(&serde_json::json!({ "results": results }))
-                .expect("json serializes");
+            let json = serde_json::to_string_pretty(&serde_json::json!({
+                "provenance": output::provenance(),
+                "results": results,
+            }))
+            .expect("json serializes");
             output::write_atomic(&out.join("bench.json"), (json + "\n").as_bytes())?;
             println!("wrote {}", out.join("bench.json").display());
             Ok(())

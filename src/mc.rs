@@ -208,6 +208,16 @@ pub struct BatchSpec {
     pub backend: String,
     /// The local-QP solver, `clarabel` or `exact`.
     pub qp: String,
+    /// The layout version of the directory's files ([`crate::output::SCHEMA_VERSION`]; 0 when
+    /// written before the field existed).
+    #[serde(default)]
+    pub schema: u32,
+    /// The distcbf version that wrote it (recorded, not compared).
+    #[serde(default)]
+    pub distcbf: String,
+    /// Git commit of the build that wrote it, if known (recorded, not compared).
+    #[serde(default)]
+    pub commit: Option<String>,
 }
 
 impl BatchSpec {
@@ -221,6 +231,22 @@ impl BatchSpec {
     fn batch_difference(&self, other: &BatchSpec) -> Option<String> {
         let differ =
             |field: &str, a: String, b: String| (a != b).then(|| format!("{field} ({a} vs {b})"));
+        if self.schema != other.schema {
+            let who = |s: &BatchSpec| {
+                if s.distcbf.is_empty() {
+                    "an earlier distcbf".to_string()
+                } else {
+                    format!("distcbf {}", s.distcbf)
+                }
+            };
+            return Some(format!(
+                "file schema ({} by {} vs {} by {}; the files' layout changed)",
+                self.schema,
+                who(self),
+                other.schema,
+                who(other)
+            ));
+        }
         if self.scenario_toml != other.scenario_toml {
             return Some(format!(
                 "scenario ({} vs {}, or its values)",
@@ -753,6 +779,8 @@ pub struct Summary {
     /// The runs a partial merge did not have.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub missing_runs: Vec<usize>,
+    /// Schema, version, commit and CPU features of the build that wrote it.
+    pub provenance: serde_json::Value,
 }
 
 impl Summary {
@@ -813,6 +841,7 @@ impl Summary {
             redraws: count("redraws").iter().sum(),
             complete: rows.missing.is_empty(),
             missing_runs: rows.missing.clone(),
+            provenance: crate::output::provenance(),
         }
     }
 
@@ -912,6 +941,9 @@ pub fn run_mc(
         shard: opts.shard,
         backend: backend.name().into(),
         qp: scenario.sim.qp.name().into(),
+        schema: crate::output::SCHEMA_VERSION,
+        distcbf: env!("CARGO_PKG_VERSION").into(),
+        commit: option_env!("DISTCBF_GIT_COMMIT").map(String::from),
     };
     // The directory's runs, their rows held until the batch ends, and a chunk of simulations
     // at a time: refused up front when the machine cannot hold them.

@@ -85,6 +85,7 @@ pub fn metrics_json(
     obj.insert("scenario".into(), json!(scenario.name));
     obj.insert("controller".into(), json!(scenario.sim.controller.name()));
     obj.insert("backend".into(), json!(result.backend));
+    obj.insert("qp".into(), json!(scenario.sim.qp.name()));
     obj.insert("adapter".into(), json!(result.adapter));
     obj.insert(
         "lambda2_repeated_gpu".into(),
@@ -118,6 +119,7 @@ pub fn metrics_json(
                 .collect::<Vec<_>>()
         ),
     );
+    obj.insert("provenance".into(), provenance());
     v
 }
 
@@ -333,4 +335,44 @@ impl Drop for StagedDir {
             let _ = std::fs::remove_dir_all(s);
         }
     }
+}
+
+/// The version of the layout of distcbf's output files (metrics.json, batch.json, runs.csv,
+/// summary.json, bench.json). Resuming or merging a batch written under another one is refused.
+/// 2: runs.csv gained `status` and `error`, batch.json `backend`, `qp` and this field.
+pub const SCHEMA_VERSION: u32 = 2;
+
+/// Where a result comes from: the schema, the crate version, the git commit when built from a
+/// checkout, and the CPU features the build and this machine offer (the batch-major lanes use
+/// the widest of AVX-512F and AVX2 found at run time).
+pub fn provenance() -> serde_json::Value {
+    let mut detected: Vec<&str> = Vec::new();
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") {
+            detected.push("avx2");
+        }
+        if std::arch::is_x86_feature_detected!("fma") {
+            detected.push("fma");
+        }
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            detected.push("avx512f");
+        }
+    }
+    let built: Vec<&str> = [
+        ("sse2", cfg!(target_feature = "sse2")),
+        ("avx2", cfg!(target_feature = "avx2")),
+        ("fma", cfg!(target_feature = "fma")),
+        ("avx512f", cfg!(target_feature = "avx512f")),
+    ]
+    .into_iter()
+    .filter_map(|(name, on)| on.then_some(name))
+    .collect();
+    json!({
+        "schema": SCHEMA_VERSION,
+        "distcbf": env!("CARGO_PKG_VERSION"),
+        "commit": option_env!("DISTCBF_GIT_COMMIT"),
+        "cpu_features_built": built,
+        "cpu_features_detected": detected,
+    })
 }

@@ -755,3 +755,53 @@ fn sizes_the_machine_cannot_hold_are_refused_with_the_estimate() {
     let left: Vec<_> = std::fs::read_dir(d.path()).unwrap().flatten().collect();
     assert!(left.is_empty(), "{left:?}");
 }
+
+/// Provenance: metrics.json, batch.json and summary.json say which schema, distcbf version and
+/// build wrote them, with the solver and backend; a batch directory of another schema is
+/// refused on resume and merge, naming both versions.
+#[test]
+fn files_carry_provenance_and_other_schemas_are_refused() {
+    let d = tempfile::tempdir().unwrap();
+    let out = d.path().join("r");
+    let o = bin()
+        .args(["run", "--backend", "cpu", "--set", "sim.horizon=1", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let m: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("metrics.json")).unwrap()).unwrap();
+    assert_eq!(m["provenance"]["schema"], distcbf::output::SCHEMA_VERSION);
+    assert_eq!(m["provenance"]["distcbf"], env!("CARGO_PKG_VERSION"));
+    assert!(m["provenance"]["cpu_features_built"].is_array());
+    assert_eq!(
+        (m["backend"].as_str(), m["qp"].as_str()),
+        (Some("cpu"), Some("clarabel"))
+    );
+
+    let dir = d.path().join("b");
+    let o = batch(&dir, &["--runs", "2"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(
+        summary["provenance"]["schema"],
+        distcbf::output::SCHEMA_VERSION
+    );
+    // A directory written before the schema field existed.
+    let spec_path = dir.join("batch.json");
+    let mut spec: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&spec_path).unwrap()).unwrap();
+    assert_eq!(spec["schema"], distcbf::output::SCHEMA_VERSION);
+    spec.as_object_mut().unwrap().remove("schema");
+    spec.as_object_mut().unwrap().remove("distcbf");
+    std::fs::write(&spec_path, serde_json::to_string_pretty(&spec).unwrap()).unwrap();
+    let o = batch(&dir, &["--runs", "2"]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    let want = format!(
+        "file schema (0 by an earlier distcbf vs {} by distcbf {}",
+        distcbf::output::SCHEMA_VERSION,
+        env!("CARGO_PKG_VERSION")
+    );
+    assert!(stderr(&o).contains(&want), "{}", stderr(&o));
+}
