@@ -36,8 +36,18 @@ var<workgroup> sh_zc: array<f32, 16>;
 var<workgroup> sh_zl: array<f32, 16>;
 
 @compute @workgroup_size(16)
-fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {
-    let b = wid.x;
+fn main(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(local_invocation_id) lid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+) {
+    // One workgroup per scenario; a dispatch past the adapter's per-dimension limit is folded
+    // into rows of nwg.x groups, and the groups past the batch of the last row return at once
+    // (the whole workgroup together, before any barrier).
+    let b = wid.x + wid.y * nwg.x;
+    if (b >= globals.batch) {
+        return;
+    }
     let i = lid.x;
     let n = globals.n;
     let m = globals.m;

@@ -33,12 +33,13 @@ fn normalise(psi: vec2<f32>, kappa: f32) -> vec4<f32> {
 }
 
 @compute @workgroup_size(64)
-fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
+fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let n = globals.n;
     let k = globals.k;
     let m = globals.m;
     let mnb = m - 4u;
-    let idx = gid.x;
+    // A dispatch past the adapter's per-dimension limit is folded into rows of nwg.x groups.
+    let idx = gid.x + gid.y * nwg.x * 64u;
     if (idx >= globals.batch * n) {
         return;
     }

@@ -18,9 +18,10 @@
 @group(0) @binding(4) var<storage, read_write> agents: array<Agent>;
 
 @compute @workgroup_size(64)
-fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
+fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let n = globals.n;
-    let idx = gid.x;
+    // A dispatch past the adapter's per-dimension limit is folded into rows of nwg.x groups.
+    let idx = gid.x + gid.y * nwg.x * 64u;
     if (idx >= globals.batch * n) {
         return;
     }

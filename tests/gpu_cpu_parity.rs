@@ -167,3 +167,40 @@ fn one_gpu_batch_holds_different_scenarios_of_one_size() {
     assert!(gpu_runs[0].final_positions[0].distance(gpu_runs[1].final_positions[0]) > 1e-3);
     assert!(gpu_runs[0].final_positions[2].distance(gpu_runs[2].final_positions[2]) > 1e-6);
 }
+
+/// Dispatches past the adapter's workgroups-per-dimension limit are folded into rows: with the
+/// limit lowered to 1 and to 4, every kernel's dispatch of 70 scenarios (350 agents: 6 groups of
+/// 64 for the per-agent kernels, 2 for lambda2, 70 for fast_step) is split, some rows past the
+/// batch, and every buffer the kernels write equals the unsplit batch's, bit for bit.
+#[test]
+fn folded_dispatches_give_the_same_buffers() {
+    let Some(ctx) = gpu() else { return };
+    let s = Scenario::paper();
+    let model = distcbf::model::Model::new(&s);
+    const B: usize = 70;
+    let models = vec![model.clone(); B];
+    let x0 = distcbf::model::positions(&s);
+    let x: Vec<glam::DVec2> = (0..B)
+        .flat_map(|k| {
+            x0.iter()
+                .map(move |p| *p + glam::DVec2::new(2e-4 * k as f64, 0.0))
+        })
+        .collect();
+    let eta = vec![0.1; B];
+    let run = |limit: Option<u32>| {
+        let mut batch =
+            distcbf::gpu::batch::GpuBatch::new(&ctx.device, &ctx.queue, &models, 30, &eta).unwrap();
+        if let Some(l) = limit {
+            batch.limit_groups_per_dimension(l);
+        }
+        batch.reset_fast();
+        batch.evaluate(&x, 30).unwrap()
+    };
+    let whole = run(None);
+    for limit in [1, 4] {
+        assert!(
+            whole == run(Some(limit)),
+            "buffers differ with {limit} groups per dimension"
+        );
+    }
+}

@@ -94,6 +94,8 @@ pub struct GpuBatch {
     substeps: usize,
     /// Submit the terms kernels apart from the fast ones, to time them separately.
     pub split_timing: bool,
+    /// Workgroups per dispatch dimension, from the device's limits.
+    max_groups_x: u32,
     pending: Option<std::sync::mpsc::Receiver<std::result::Result<(), wgpu::BufferAsyncError>>>,
 }
 
@@ -287,6 +289,7 @@ impl GpuBatch {
             ),
         ];
         Ok(GpuBatch {
+            max_groups_x: device.limits().max_compute_workgroups_per_dimension.max(1),
             device: device.clone(),
             queue: queue.clone(),
             b,
@@ -357,10 +360,20 @@ impl GpuBatch {
                 "fast_step" => self.b as u32,
                 _ => per_agent.div_ceil(kernel.spec.workgroup_size),
             };
+            // Past the adapter's limit per dimension, the groups are folded into rows; every
+            // kernel numbers its group as x + y·(groups per row) and skips those past the batch.
+            let x = groups.min(self.max_groups_x);
+            let y = groups.div_ceil(x.max(1));
             pass.set_pipeline(&kernel.pipeline);
             pass.set_bind_group(0, group, &[]);
-            pass.dispatch_workgroups(groups, 1, 1);
+            pass.dispatch_workgroups(x, y, 1);
         }
+    }
+
+    /// Lowers the workgroups per dispatch dimension below the device's limit, so that tests can
+    /// fold a small batch's dispatches as a large one's are folded.
+    pub fn limit_groups_per_dimension(&mut self, groups: u32) {
+        self.max_groups_x = groups.clamp(1, self.max_groups_x);
     }
 
     /// One slow step at positions `x` (`b·N + i`): every kernel, one submission, one readback.
