@@ -457,24 +457,14 @@ fn run(cmd: Command) -> Result<(), Error> {
                 let ctx = GpuContext::new(adapter.as_deref())?;
                 let report = distcbf::check::check(&ctx, &s, states, steps, seed)?;
                 print!("{}", report.table());
-                failed.extend(
-                    report
-                        .rows
-                        .iter()
-                        .filter(|r| !r.pass)
-                        .map(|r| r.quantity.clone()),
-                );
+                let bad = distcbf::check::failed_quantities(&report.rows);
+                failed.extend(bad.into_iter().map(String::from));
             }
             if qps > 0 {
                 let report = distcbf::check::qp::compare_solvers(&s, qps, seed)?;
                 print!("{}", report.table());
-                failed.extend(
-                    report
-                        .rows
-                        .iter()
-                        .filter(|r| !r.pass)
-                        .map(|r| format!("QP {}", r.quantity)),
-                );
+                let bad = distcbf::check::failed_quantities(&report.rows);
+                failed.extend(bad.into_iter().map(|q| format!("QP {q}")));
             }
             if failed.is_empty() {
                 println!("all quantities within tolerance");

@@ -383,21 +383,16 @@ pub fn header(n: usize) -> Vec<String> {
     h
 }
 
-/// How a run ended, as the `status` column of `runs.csv` names it.
-pub fn run_status(result: &Result<RunResult>) -> &'static str {
-    match result {
-        Ok(_) => "ok",
-        Err(Error::FastDiverged { .. }) => "diverged",
-        Err(_) => "failed",
+/// The `status` column of a run that ended in `error`: `diverged` or `failed`.
+pub fn failure_status(error: &Error) -> &'static str {
+    match error {
+        Error::FastDiverged { .. } => "diverged",
+        _ => "failed",
     }
 }
 
-fn opt(v: Option<f64>) -> String {
-    v.map_or(String::new(), |x| format!("{x}"))
-}
-
-/// One row of `runs.csv`.
-pub fn row(index: usize, seed: u64, draw: &Draw, m: &Metrics) -> Vec<String> {
+/// The cells every row of `runs.csv` opens with: index, seed, redraws and the start.
+fn start_cells(index: usize, seed: u64, draw: &Draw) -> Vec<String> {
     let mut r = vec![
         index.to_string(),
         seed.to_string(),
@@ -407,6 +402,16 @@ pub fn row(index: usize, seed: u64, draw: &Draw, m: &Metrics) -> Vec<String> {
         r.push(format!("{}", p.x));
         r.push(format!("{}", p.y));
     }
+    r
+}
+
+fn opt(v: Option<f64>) -> String {
+    v.map_or(String::new(), |x| format!("{x}"))
+}
+
+/// One row of `runs.csv`.
+pub fn row(index: usize, seed: u64, draw: &Draw, m: &Metrics) -> Vec<String> {
+    let mut r = start_cells(index, seed, draw);
     r.extend([
         format!("{}", m.min_pair_distance),
         opt(m.min_obstacle_clearance),
@@ -431,22 +436,10 @@ pub fn row(index: usize, seed: u64, draw: &Draw, m: &Metrics) -> Vec<String> {
 }
 
 /// The row of a run that ended in an error: its start, no metrics, the status and the message.
-pub fn failed_row(index: usize, seed: u64, draw: &Draw, error: &Result<RunResult>) -> Vec<String> {
-    let mut r = vec![
-        index.to_string(),
-        seed.to_string(),
-        draw.redraws.to_string(),
-    ];
-    for p in &draw.positions {
-        r.push(format!("{}", p.x));
-        r.push(format!("{}", p.y));
-    }
+pub fn failed_row(index: usize, seed: u64, draw: &Draw, error: &Error) -> Vec<String> {
+    let mut r = start_cells(index, seed, draw);
     r.extend(METRIC_COLUMNS.iter().map(|_| String::new()));
-    let why = match error {
-        Err(e) => e.to_string(),
-        Ok(_) => String::new(),
-    };
-    r.extend([run_status(error).to_string(), why]);
+    r.extend([failure_status(error).to_string(), error.to_string()]);
     r
 }
 
@@ -621,7 +614,7 @@ impl Rows {
     }
 
     /// Takes in one run that ended in an error: a row with its status, no timing or path.
-    pub fn add_failed(&mut self, index: usize, seed: u64, draw: &Draw, error: &Result<RunResult>) {
+    pub fn add_failed(&mut self, index: usize, seed: u64, draw: &Draw, error: &Error) {
         self.runs
             .insert(index, failed_row(index, seed, draw, error));
     }
@@ -1033,7 +1026,7 @@ pub fn run_mc(
         for ((i, d), r) in chunk.iter().zip(&draws).zip(&results) {
             match r {
                 Ok(run) => rows.add(*i, opts.seed, d, run),
-                Err(_) => rows.add_failed(*i, opts.seed, d, r),
+                Err(e) => rows.add_failed(*i, opts.seed, d, e),
             }
         }
         rows.write(dir)?;

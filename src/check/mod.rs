@@ -188,10 +188,18 @@ pub struct CheckReport {
     pub rows: Vec<CheckRow>,
 }
 
+/// The quantities of `rows` past their tolerance.
+pub fn failed_quantities(rows: &[CheckRow]) -> Vec<&str> {
+    rows.iter()
+        .filter(|r| !r.pass)
+        .map(|r| r.quantity.as_str())
+        .collect()
+}
+
 impl CheckReport {
     /// Whether every quantity is within tolerance.
     pub fn pass(&self) -> bool {
-        self.rows.iter().all(|r| r.pass)
+        failed_quantities(&self.rows).is_empty()
     }
 
     /// The table as text.

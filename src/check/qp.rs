@@ -59,7 +59,7 @@ pub struct QpReport {
 impl QpReport {
     /// Whether every quantity is within tolerance.
     pub fn pass(&self) -> bool {
-        self.rows.iter().all(|r| r.pass)
+        super::failed_quantities(&self.rows).is_empty()
     }
 
     /// The table as text.

@@ -30,6 +30,15 @@ pub(crate) fn dual_projection(v: f64) -> f64 {
     if v > 0.0 { v } else { 0.0 }
 }
 
+/// Sets `v` to zero when it is subnormal (magnitude below f64::MIN_POSITIVE): the rule of
+/// [`FastState::advance`], shared by every backend of the fast substeps.
+#[inline]
+pub(crate) fn flush_subnormal(v: &mut f64) {
+    if v.abs() < f64::MIN_POSITIVE {
+        *v = 0.0;
+    }
+}
+
 /// All fast variables: w_i (the primal estimate of u_i), the mismatch variables z, and the duals
 /// y_i of every local row (row-major N×M, row order of [`RowLayout`]).
 #[derive(Debug, Clone, PartialEq)]
@@ -71,11 +80,7 @@ impl FastState {
 
     /// Sets every fast variable of magnitude below f64::MIN_POSITIVE (a subnormal) to zero.
     fn flush_subnormals(&mut self) {
-        let flush = |v: &mut f64| {
-            if v.abs() < f64::MIN_POSITIVE {
-                *v = 0.0;
-            }
-        };
+        let flush = flush_subnormal;
         let z = &mut self.z;
         z.zz.iter_mut()
             .chain(&mut z.zc)

@@ -7,7 +7,7 @@
 //! unless asked). Row indices are resolved once, when the layout is known, never inside a
 //! substep.
 
-use super::fast::{FastState, dual_projection};
+use super::fast::{FastState, dual_projection, flush_subnormal};
 use super::rows::{LocalRows, RowLayout};
 
 /// Scenarios advanced together: 8 f64 lanes fill one AVX-512 register, two AVX2 registers or
@@ -138,9 +138,7 @@ impl FastLanes {
             .chain(&mut self.w_y)
             .flatten()
         {
-            if v.abs() < f64::MIN_POSITIVE {
-                *v = 0.0;
-            }
+            flush_subnormal(v);
         }
         #[cfg(target_arch = "x86_64")]
         {
