@@ -149,19 +149,8 @@ fn merge_refuses_its_inputs_and_other_batches_as_output() {
 fn unsafe_scenario_names_are_refused_and_nothing_is_written() {
     let d = tempfile::tempdir().unwrap();
     for name in ["../../escaped", "/tmp/abs", "", ".hidden", "a b", "x\u{0}y"] {
-        let o = bin()
-            .current_dir(d.path())
-            .args([
-                "run",
-                "--backend",
-                "cpu",
-                "--set",
-                "sim.horizon=0.1",
-                "--set",
-            ])
-            .arg(format!("name=\"{}\"", name.replace('\u{0}', "\\u0000")))
-            .output()
-            .unwrap();
+        let set = format!("name=\"{}\"", name.replace('\u{0}', "\\u0000"));
+        let o = short_run_in(d.path(), &["--set", &set]);
         assert_eq!(o.status.code(), Some(2), "{name:?}: {}", stderr(&o));
         let e = stderr(&o);
         assert!(e.contains("name"), "{name:?}: {e}");
@@ -172,19 +161,7 @@ fn unsafe_scenario_names_are_refused_and_nothing_is_written() {
     assert!(left.is_empty(), "files written: {left:?}");
     assert!(!d.path().join("../../escaped-distributed").exists());
     // A safe name runs into out/<name>-<controller>/.
-    let o = bin()
-        .current_dir(d.path())
-        .args([
-            "run",
-            "--backend",
-            "cpu",
-            "--set",
-            "sim.horizon=0.1",
-            "--set",
-            "name=paper-v2.1",
-        ])
-        .output()
-        .unwrap();
+    let o = short_run_in(d.path(), &["--set", "name=paper-v2.1"]);
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(
         d.path()
@@ -248,15 +225,20 @@ fn a_sampler_box_too_wide_to_draw_from_is_refused() {
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
 }
 
-/// Runs `run` with `args` in a fresh directory; returns (exit code, stderr, files left).
-fn refused_run(args: &[&str]) -> (Option<i32>, String, usize) {
-    let d = tempfile::tempdir().unwrap();
-    let o = bin()
-        .current_dir(d.path())
+/// A `run` of two steps on the CPU in `dir` with `args`.
+fn short_run_in(dir: &Path, args: &[&str]) -> Output {
+    bin()
+        .current_dir(dir)
         .args(["run", "--backend", "cpu", "--set", "sim.horizon=0.1"])
         .args(args)
         .output()
-        .unwrap();
+        .unwrap()
+}
+
+/// Runs `run` with `args` in a fresh directory; returns (exit code, stderr, files left).
+fn refused_run(args: &[&str]) -> (Option<i32>, String, usize) {
+    let d = tempfile::tempdir().unwrap();
+    let o = short_run_in(d.path(), args);
     let left = std::fs::read_dir(d.path()).unwrap().count();
     (o.status.code(), stderr(&o), left)
 }
