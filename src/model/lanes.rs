@@ -2,12 +2,12 @@
 //! structure-of-arrays with the scenario index innermost, so that every operation of a substep
 //! runs across the lanes as one loop the compiler vectorises.
 //!
-//! Each lane does exactly the arithmetic of [`FastState::substep`], in the same order, so a lane
+//! Each lane does exactly the arithmetic of [`FastState::advance`], in the same order, so a lane
 //! equals the reference bit for bit (Rust never contracts a·b + c into a fused multiply-add
 //! unless asked). Row indices are resolved once, when the layout is known, never inside a
 //! substep.
 
-use super::fast::{FastState, dual_projection, flush_subnormal};
+use super::fast::{FastState, dual_projection, flush_subnormal, sum_start, widest};
 use super::rows::{LocalRows, RowLayout};
 
 /// Scenarios advanced together: 8 f64 lanes fill one AVX-512 register, two AVX2 registers or
@@ -15,12 +15,6 @@ use super::rows::{LocalRows, RowLayout};
 pub const LANES: usize = 8;
 
 type Lane = [f64; LANES];
-
-/// The identity that `Iterator::sum` of f64 starts from, so that lane sums round exactly as the
-/// reference's `.sum()` does (the sign of a zero sum included).
-fn sum_start() -> f64 {
-    std::iter::empty::<f64>().sum()
-}
 
 /// Fast variables and frozen rows of up to [`LANES`] scenarios with the same [`RowLayout`].
 #[derive(Debug, Clone)]
@@ -140,43 +134,18 @@ impl FastLanes {
         {
             flush_subnormal(v);
         }
-        #[cfg(target_arch = "x86_64")]
-        {
-            if std::arch::is_x86_feature_detected!("avx512f") {
-                // SAFETY: the CPU has just been found to support AVX-512F.
-                return unsafe { self.advance_avx512(count) };
-            }
-            if std::arch::is_x86_feature_detected!("avx2") {
-                // SAFETY: the CPU has just been found to support AVX2.
-                return unsafe { self.advance_avx2(count) };
-            }
-        }
-        for _ in 0..count {
-            self.substep();
-        }
+        widest(
+            #[inline(always)]
+            || {
+                for _ in 0..count {
+                    self.substep();
+                }
+            },
+        );
     }
 
-    /// [`Self::advance`]'s substeps compiled for AVX-512 (8 lanes a register). The same
-    /// additions and multiplications in the same order, so the same bits as the portable build.
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f")]
-    unsafe fn advance_avx512(&mut self, count: usize) {
-        for _ in 0..count {
-            self.substep();
-        }
-    }
-
-    /// [`Self::advance`]'s substeps compiled for AVX2 (4 lanes a register).
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    unsafe fn advance_avx2(&mut self, count: usize) {
-        for _ in 0..count {
-            self.substep();
-        }
-    }
-
-    /// One forward–backward substep of every lane: [`FastState::substep`] lane by lane.
-    /// Inlined into each of [`Self::advance`]'s instruction-set variants.
+    /// One forward–backward substep of every lane: [`FastState::advance`]'s arithmetic lane by
+    /// lane. Inlined into each of [`widest`]'s instruction-set variants.
     #[inline(always)]
     pub fn substep(&mut self) {
         let n = self.layout.n;
@@ -304,9 +273,7 @@ mod tests {
         }
         lanes.advance(250);
         for (l, (rows, fast, eta)) in reference.iter_mut().enumerate() {
-            for _ in 0..250 {
-                fast.substep(rows, model.xi, *eta);
-            }
+            fast.advance(rows, model.xi, *eta, 250);
             let mut got = FastState::zeros(layout);
             lanes.store(l, &mut got);
             assert_eq!(got, *fast, "lane {l}");
