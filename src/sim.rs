@@ -21,7 +21,7 @@ use crate::model::terms::Terms;
 use crate::model::{Model, positions};
 use crate::qp::central::CentralQp;
 use crate::qp::local::{LocalQp, LocalSolution};
-use crate::qp::{QpStatus, failure_rows};
+use crate::qp::{QpSolver, QpStatus, failure_rows};
 use crate::scenario::{ControllerKind, EstimatorPlan, Lambda2Source, RunPlan, Scenario};
 use glam::DVec2;
 use std::time::Instant;
@@ -331,9 +331,9 @@ impl Simulation {
                         value,
                     });
                 }
-                let sols = local
-                    .iter_mut()
-                    .map(|qp| qp.solve(rows, &fast.z))
+                let spread = self.scenario.sim.qp == QpSolver::Clarabel;
+                let sols = solve_spread(local, spread, &|qp| qp.solve(rows, &fast.z))
+                    .into_iter()
                     .collect::<Result<Vec<_>>>()?;
                 let w = fast.w.clone();
                 self.seconds.qp += t0.elapsed().as_secs_f64();
@@ -462,8 +462,13 @@ impl Simulation {
         )
     }
 
-    /// Runs to the horizon and returns the metrics and series.
+    /// Runs to the horizon and returns the metrics and series. Called outside rayon's pool, the
+    /// run moves onto one of its threads, so that its agents' QPs can be spread over the others
+    /// ([`solve_spread`]).
     pub fn run(mut self) -> Result<RunResult> {
+        if rayon::current_thread_index().is_none() {
+            return rayon::scope(|_| self.run());
+        }
         let start = Instant::now();
         while self.k < self.plan.steps {
             self.step()?;
@@ -471,4 +476,28 @@ impl Simulation {
         let wall = start.elapsed().as_secs_f64();
         Ok(self.finish(wall))
     }
+}
+
+/// Every agent's local QP solved with `solve`, in agent order. The QPs are independent (each
+/// agent solves its own), so with `spread`, on a thread of rayon's pool, they are cut into
+/// halves, this thread keeping the larger one and offering the other to an idle thread: a
+/// thread that has to be woken starts late, and if none takes the offer this thread solves it
+/// itself. Otherwise they are solved here in turn: outside the pool a hand-off costs more than
+/// a QP, and so it does for the exact solver's QPs (well under a microsecond against Clarabel's
+/// tens), the caller's choice.
+fn solve_spread<T: Send>(
+    local: &mut [LocalQp],
+    spread: bool,
+    solve: &(dyn Fn(&mut LocalQp) -> T + Sync),
+) -> Vec<T> {
+    if !spread || local.len() < 2 || rayon::current_thread_index().is_none() {
+        return local.iter_mut().map(solve).collect();
+    }
+    let (mine, offered) = local.split_at_mut(local.len().div_ceil(2));
+    let (mut done, rest) = rayon::join(
+        || solve_spread(mine, true, solve),
+        || solve_spread(offered, true, solve),
+    );
+    done.extend(rest);
+    done
 }
