@@ -5,10 +5,12 @@
 //! 1. The caller fills a [`RowSet`]: every non-box row normalised to a unit coefficient vector
 //!    (scaling a row by a positive number leaves its feasible set unchanged), or marked
 //!    `Satisfied` (a row without u that holds, e.g. a pair row with h_ij = 0) or `Violated`.
-//! 2. [`PolicySolver`] keeps one Clarabel solver per problem, built on the first solve with a
-//!    fixed sparsity pattern and presolve off, then reused through `update_A`/`update_b`. A
-//!    `Satisfied` row is replaced by the redundant row `u_0 ≤ 2c` (implied by the box), so that no
-//!    `0 ≤ 0` row reaches the solver and the pattern never changes.
+//! 2. [`PolicySolver`] keeps Clarabel solvers built with a fixed sparsity pattern and presolve
+//!    off, reused through `update_A`/`update_b`. Where every non-box row has one column pattern
+//!    (the local QPs), rows that are not active are left out, and there is one solver per count
+//!    of rows kept (the pattern depends on nothing else). Otherwise (the centralized QP) every row
+//!    stays, a `Satisfied` one replaced by the redundant row `u_0 ≤ 2c` (implied by the box), so
+//!    that no `0 ≤ 0` row reaches the solver and the one pattern never changes.
 //! 3. If the QP is infeasible, the CLF row gets a slack δ ≥ 0 with cost ½·rho·δ²; if that is
 //!    still infeasible, every non-box row gets a slack, safety slacks weighted
 //!    [`SAFETY_SLACK_FACTOR`]·rho. Relaxed problems are rare and built fresh.
@@ -297,7 +299,7 @@ enum Stated {
 /// Solves the QPs of one [`RowSet`] shape through the policy of docs/maths.md §6.
 pub(crate) struct PolicySolver {
     pub rows: RowSet,
-    cached: Option<StructuredQp>,
+    cached: Vec<Option<StructuredQp>>,
     rho: f64,
     /// The exact solver's half-planes and their row indices, reused from solve to solve.
     planes: Vec<exact::HalfPlane>,
@@ -308,7 +310,7 @@ impl PolicySolver {
     pub fn new(rows: RowSet, rho: f64) -> Self {
         PolicySolver {
             rows,
-            cached: None,
+            cached: Vec::new(),
             rho,
             planes: Vec::new(),
             index: Vec::new(),
@@ -332,12 +334,20 @@ impl PolicySolver {
         }
     }
 
-    /// The current values of the stated problem (placeholders for satisfied rows), box included.
-    fn stated_values(&self) -> (Vec<Vec<f64>>, Vec<f64>) {
+    /// The rows the stated problem's solver takes, and their values (placeholders for rows that
+    /// are not active), box excluded. Where every non-box row has one column pattern (a local
+    /// QP), the rows that are not active are left out: their feasible set is the whole plane,
+    /// so the problem is the same, with fewer rows for the solver to carry. Otherwise every row
+    /// is kept, a placeholder standing for each one not active.
+    fn stated_rows(&self) -> (Vec<usize>, Vec<Vec<f64>>, Vec<f64>) {
         let rs = &self.rows;
-        let mut vals = Vec::with_capacity(rs.m() + 2 * rs.n_vars);
-        let mut b = Vec::with_capacity(rs.m() + 2 * rs.n_vars);
-        for r in 0..rs.m() {
+        let one_pattern = rs.cols.windows(2).all(|w| w[0] == w[1]);
+        let kept: Vec<usize> = (0..rs.m())
+            .filter(|&r| !one_pattern || matches!(rs.state[r], RowState::Active { .. }))
+            .collect();
+        let mut vals = Vec::with_capacity(kept.len() + 2 * rs.n_vars);
+        let mut b = Vec::with_capacity(kept.len() + 2 * rs.n_vars);
+        for &r in &kept {
             match rs.state[r] {
                 RowState::Active { .. } => {
                     vals.push(rs.coef[r].clone());
@@ -350,13 +360,20 @@ impl PolicySolver {
                 }
             }
         }
-        (vals, b)
+        (kept, vals, b)
     }
 
+    /// The stated problem with Clarabel: the status, the solution and the duals of every row
+    /// (non-box rows, zero for a row left out, then the box rows).
     fn solve_stated(&mut self) -> Result<(SolverStatus, Vec<f64>, Vec<f64>)> {
-        let (mut vals, mut b) = self.stated_values();
-        let n = self.rows.n_vars;
-        if let Some(qp) = self.cached.as_mut() {
+        let (kept, mut vals, mut b) = self.stated_rows();
+        let (n, m) = (self.rows.n_vars, self.rows.m());
+        // One solver per count of rows kept: the pattern of a problem depends on nothing else.
+        let slot = kept.len();
+        if self.cached.len() <= slot {
+            self.cached.resize_with(slot + 1, || None);
+        }
+        if let Some(qp) = self.cached[slot].as_mut() {
             for (r, row_vals) in vals.iter().enumerate() {
                 for (e, v) in row_vals.iter().enumerate() {
                     qp.nzval[qp.nz[r][e]] = *v;
@@ -370,7 +387,8 @@ impl PolicySolver {
                 .update_b(&qp.b)
                 .map_err(|e| Error::QpSetup(e.to_string()))?;
         } else {
-            let mut cols = self.rows.cols.clone();
+            let mut cols: Vec<Vec<usize>> =
+                kept.iter().map(|&r| self.rows.cols[r].clone()).collect();
             Self::push_box(n, self.rows.bound, &mut cols, &mut vals, &mut b);
             let p = CscMatrix::new(n, n, (0..=n).collect(), (0..n).collect(), vec![1.0; n]);
             let (a, nz) = csc_from_rows(n, &cols, &vals);
@@ -379,17 +397,22 @@ impl PolicySolver {
             let solver = DefaultSolver::new(&p, &q, &a, &b, &cones, settings())
                 .map_err(|e| Error::QpSetup(e.to_string()))?;
             let nzval = a.nzval.clone();
-            self.cached = Some(StructuredQp {
+            self.cached[slot] = Some(StructuredQp {
                 solver,
                 nz,
                 nzval,
                 b,
             });
         }
-        let qp = self.cached.as_mut().expect("built above");
+        let qp = self.cached[slot].as_mut().expect("built above");
         qp.solver.solve();
         let sol = &qp.solver.solution;
-        Ok((sol.status, sol.x.clone(), sol.z.clone()))
+        let mut z = vec![0.0; m + 2 * n];
+        for (p, &r) in kept.iter().enumerate() {
+            z[r] = sol.z[p];
+        }
+        z[m..].copy_from_slice(&sol.z[kept.len()..]);
+        Ok((sol.status, sol.x.clone(), z))
     }
 
     /// Solves the relaxed problem: slacks on the CLF row only (`all = false`) or on every
