@@ -501,3 +501,30 @@ fn solve_spread<T: Send>(
     done.extend(rest);
     done
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A run on rayon's pool, its agents' QPs spread over the threads, ends where the same run
+    /// stepped on a thread outside the pool (QPs in turn) does, bit for bit: spreading changes
+    /// who solves a QP, never its answer.
+    #[test]
+    fn spread_qps_give_the_sequential_run_bit_for_bit() {
+        let s = Scenario::load("paper", &["sim.horizon=20".into()]).unwrap();
+        let spread = Simulation::new(s.clone(), RunOptions::default())
+            .unwrap()
+            .run()
+            .unwrap();
+        assert!(
+            rayon::current_thread_index().is_none(),
+            "a test thread is not rayon's"
+        );
+        let mut turn = Simulation::new(s, RunOptions::default()).unwrap();
+        while turn.progress().0 < turn.progress().1 {
+            turn.step().unwrap();
+        }
+        assert_eq!(spread.final_positions, turn.positions());
+        assert_eq!(spread.metrics.steps, 400);
+    }
+}
