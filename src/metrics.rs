@@ -2,8 +2,9 @@
 //! time series written next to them.
 
 use crate::model::Model;
+use crate::model::sparse_spectrum::SparseSpectrum;
 use crate::model::terms::{
-    Spectrum, Terms, binary_adjacency, binary_lambda2, clf, laplacian_spectrum, weight_matrix,
+    Spectrum, Terms, binary_adjacency, binary_lambda2_with, clf, spectrum_with, weight_matrix,
 };
 use crate::qp::QpStatus;
 use crate::scenario::EstimatorPlan;
@@ -130,6 +131,8 @@ pub struct Observer {
     repeated: usize,
     estimate: Option<EstimateStats>,
     pending_estimate: Option<(f64, f64)>,
+    /// The binary λ2's sparse solver, warm from the last sample.
+    binary_spectrum: SparseSpectrum,
 }
 
 /// What an estimated run's λ2 estimates did (docs/maths.md §10).
@@ -163,6 +166,7 @@ impl Observer {
             repeated: 0,
             estimate: None,
             pending_estimate: None,
+            binary_spectrum: SparseSpectrum::default(),
         }
     }
 
@@ -211,7 +215,7 @@ impl Observer {
         if positions.iter().any(|x| !model.in_target(*x)) {
             self.last_outside = Some(k);
         }
-        let l2b = binary_lambda2(model, positions);
+        let l2b = binary_lambda2_with(model, positions, &mut self.binary_spectrum);
         let l2w = spectrum.lambda2;
         self.min_l2_bin = self.min_l2_bin.min(l2b);
         self.min_l2_w = self.min_l2_w.min(l2w);
@@ -381,7 +385,13 @@ impl Recorder {
         t: f64,
         u: Option<&[DVec2]>,
     ) {
-        let spectrum = laplacian_spectrum(&weight_matrix(model, x), x.len());
+        let a = weight_matrix(model, x);
+        let spectrum = spectrum_with(
+            model.eigensolver,
+            &a,
+            x.len(),
+            &mut SparseSpectrum::default(),
+        );
         let v: Vec<f64> = x.iter().map(|p| clf(model, *p).0).collect();
         self.sample(model, x, &spectrum, &v, k, t, u);
     }

@@ -85,6 +85,29 @@ pub struct SimSettings {
     /// Where each agent's λ2 and ∂λ2/∂x_i come from (docs/maths.md §10); default exact.
     #[serde(default, skip_serializing_if = "Lambda2Source::is_exact")]
     pub lambda2: Lambda2Source,
+    /// How the exact λ2 and its Fiedler vector are computed; default by N.
+    #[serde(default, skip_serializing_if = "Eigensolver::is_auto")]
+    pub eigensolver: Eigensolver,
+}
+
+/// How the exact λ2, its Fiedler vector and ∂λ2/∂x are computed (docs/maths.md §3).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Eigensolver {
+    /// Dense up to `model::terms::DENSE_UP_TO` agents, sparse above.
+    #[default]
+    Auto,
+    /// The full eigen-decomposition, O(N³).
+    Dense,
+    /// LOBPCG over neighbour lists, warm-started from the previous step (from
+    /// `model::sparse_spectrum::SPARSE_FROM` = 11 agents; fewer are dense).
+    Sparse,
+}
+
+impl Eigensolver {
+    fn is_auto(&self) -> bool {
+        *self == Eigensolver::Auto
+    }
 }
 
 /// Where the distributed controller's λ2 and ∂λ2/∂x_i come from.

@@ -17,6 +17,7 @@ use crate::metrics::{EdgeEvent, GraphSample, Metrics, Recorder, max_abs_gap};
 use crate::model::estimator::Estimator;
 use crate::model::fast::FastState;
 use crate::model::rows::{LocalRows, RowLayout};
+use crate::model::sparse_spectrum::SparseSpectrum;
 use crate::model::terms::Terms;
 use crate::model::{Model, positions};
 use crate::qp::central::CentralQp;
@@ -156,6 +157,8 @@ pub struct Simulation {
     controller: Controller,
     recorder: Recorder,
     invalid_start: Vec<String>,
+    /// The sparse λ2 solver, warm from the last step (used past `DENSE_UP_TO` agents).
+    spectrum: SparseSpectrum,
     /// Time per phase so far.
     pub seconds: PhaseSeconds,
 }
@@ -217,6 +220,7 @@ impl Simulation {
             controller,
             recorder,
             invalid_start,
+            spectrum: SparseSpectrum::default(),
             seconds: PhaseSeconds::default(),
         })
     }
@@ -279,7 +283,7 @@ impl Simulation {
     /// [`Self::fast_mut`]); [`Self::finish_step`] then does the rest.
     pub fn begin_step(&mut self) -> StepStage {
         let t0 = Instant::now();
-        let terms = Terms::evaluate(&self.model, &self.x);
+        let terms = Terms::evaluate_with(&self.model, &self.x, &mut self.spectrum);
         let rows = match &mut self.controller {
             Controller::Distributed { estimator, .. } => {
                 let mut rows = LocalRows::build(&self.model, &terms, &self.x);
@@ -437,7 +441,7 @@ impl Simulation {
 
     /// Samples the final state and returns the run's result (`wall_seconds` as given).
     pub fn finish(mut self, wall_seconds: f64) -> RunResult {
-        let terms = Terms::evaluate(&self.model, &self.x);
+        let terms = Terms::evaluate_with(&self.model, &self.x, &mut self.spectrum);
         self.sample(&terms, None);
         self.result(wall_seconds)
     }
@@ -526,5 +530,39 @@ mod tests {
         }
         assert_eq!(spread.final_positions, turn.positions());
         assert_eq!(spread.metrics.steps, 400);
+    }
+
+    /// A 30-agent swarm run with λ2 from the warm-started sparse solver follows the run with the
+    /// dense decomposition: the same edge events and relaxed-QP counts, positions within 1e-6
+    /// after 400 steps (the two Fiedler vectors differ by about 1e-12, and the closed loop
+    /// amplifies that by far less than 1e6 over this horizon), λ2 minima within 1e-9.
+    #[test]
+    fn sparse_eigensolver_follows_the_dense_run() {
+        use crate::generate::{Shape, generate};
+        use crate::scenario::Eigensolver;
+        let run = |solver| {
+            let mut s = generate(Shape::Random, 30, 2, 4).unwrap();
+            s.sim.horizon = 20.0;
+            s.sim.qp = QpSolver::Exact;
+            s.sim.eigensolver = solver;
+            Simulation::new(s, RunOptions::default())
+                .unwrap()
+                .run()
+                .unwrap()
+        };
+        let (dense, sparse) = (run(Eigensolver::Dense), run(Eigensolver::Sparse));
+        assert_eq!(dense.metrics.edge_events, sparse.metrics.edge_events);
+        assert_eq!(dense.metrics.clf_relaxed, sparse.metrics.clf_relaxed);
+        assert_eq!(dense.metrics.safety_relaxed, sparse.metrics.safety_relaxed);
+        let dx = dense
+            .final_positions
+            .iter()
+            .zip(&sparse.final_positions)
+            .fold(0.0f64, |m, (a, b)| m.max(a.distance(*b)));
+        assert!(dx < 1e-6, "positions {dx:e} apart");
+        let dl = (dense.metrics.min_lambda2_weighted - sparse.metrics.min_lambda2_weighted).abs();
+        assert!(dl < 1e-9, "weighted λ2 minima {dl:e} apart");
+        let db = (dense.metrics.min_lambda2_binary - sparse.metrics.min_lambda2_binary).abs();
+        assert!(db < 1e-9, "binary λ2 minima {db:e} apart");
     }
 }

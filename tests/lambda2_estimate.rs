@@ -50,8 +50,8 @@ fn errors(x: &[DVec2], fast_time: f64) -> (f64, f64, f64) {
         el = el.max((e.lambda2(&plan, i) - l2).abs() / l2);
         eg = eg.max((e.grad(i, &terms.grad_a) - terms.grad_lambda2[i]).length() / gmax);
     }
-    let v = &terms.spectrum.values;
-    (el, eg, v[2] - v[1])
+    let l3 = terms.spectrum.lambda3.expect("at least three agents");
+    (el, eg, l3 - l2)
 }
 
 #[test]

@@ -378,7 +378,7 @@ pub fn check(
     t.compare("lambda2", 1e-5, 0.0, l2);
     // The GPU's flag against the CPU spectrum judged with the GPU's tolerance.
     let cpu_flag = |tm: &Terms| {
-        let lmax = tm.spectrum.values.last().copied().unwrap_or(0.0).max(1.0);
+        let lmax = tm.spectrum.lambda_max.max(1.0);
         if tm.spectrum.gap <= GPU_REPEAT_TOL * lmax {
             1.0
         } else {

@@ -11,9 +11,10 @@ pub mod estimator;
 pub mod fast;
 pub mod lanes;
 pub mod rows;
+pub mod sparse_spectrum;
 pub mod terms;
 
-use crate::scenario::Scenario;
+use crate::scenario::{Eigensolver, Scenario};
 use glam::{DMat2, DVec2};
 
 /// A circular obstacle.
@@ -54,6 +55,8 @@ pub struct Model {
     pub target_center: DVec2,
     /// Obstacles.
     pub obstacles: Vec<Obstacle>,
+    /// How the exact λ2 is computed.
+    pub eigensolver: Eigensolver,
 }
 
 impl Model {
@@ -83,6 +86,7 @@ impl Model {
                     radius: o.radius,
                 })
                 .collect(),
+            eigensolver: s.sim.eigensolver,
         }
     }
 
@@ -123,8 +127,13 @@ impl Model {
                 }
             }
         }
-        let spectrum =
-            terms::laplacian_spectrum(&terms::weight_matrix(self, positions), positions.len());
+        let a = terms::weight_matrix(self, positions);
+        let spectrum = terms::spectrum_with(
+            self.eigensolver,
+            &a,
+            positions.len(),
+            &mut Default::default(),
+        );
         if spectrum.lambda2 - self.chi < 0.0 {
             out.push(format!(
                 "λ2 = {:.6} of the weighted graph is below chi = {} (h_c < 0)",

@@ -4,6 +4,8 @@
 //! `i * n + j`; the diagonal is zero.
 
 use super::Model;
+use super::sparse_spectrum::{SparseLaplacian, SparseSpectrum, sign_fiedler};
+use crate::scenario::Eigensolver;
 use glam::DVec2;
 use nalgebra::{DMatrix, SymmetricEigen};
 
@@ -48,13 +50,22 @@ pub fn weight_matrix(model: &Model, positions: &[DVec2]) -> Vec<f64> {
     a
 }
 
-/// The spectrum of the Laplacian L = diag(A·1) − A of a weighted graph.
+/// Above this many agents λ2 comes from the sparse solver ([`super::sparse_spectrum`]); up to
+/// it, from the dense decomposition, which is exact and no slower there. Measured on generated
+/// random swarms (2-core machine), dense against a warm sparse solve: 1.1 against 2.7 ms at
+/// N = 100, 6.7 against 8.1 ms at 200, 89 against 12 ms at 500, 850 against 39 ms at 1,000.
+pub const DENSE_UP_TO: usize = 200;
+
+/// The spectrum of the Laplacian L = diag(A·1) − A of a weighted graph, as far as the
+/// controller and the metrics use it.
 #[derive(Debug, Clone)]
 pub struct Spectrum {
-    /// Eigenvalues in ascending order.
-    pub values: Vec<f64>,
     /// λ2, the second-smallest eigenvalue.
     pub lambda2: f64,
+    /// λ3, the next (none for two agents).
+    pub lambda3: Option<f64>,
+    /// The largest eigenvalue (to a part in 1e4 from the sparse solver: it scales the flag).
+    pub lambda_max: f64,
     /// A unit eigenvector of λ2, signed so that its largest-magnitude entry is positive.
     pub fiedler: Vec<f64>,
     /// Distance from λ2 to the nearest other eigenvalue (λ1 or λ3).
@@ -63,8 +74,33 @@ pub struct Spectrum {
     pub repeated: bool,
 }
 
-/// Eigen-decomposition of the Laplacian of the symmetric weight matrix `a` (N×N, row-major).
+/// The spectrum of the Laplacian of the symmetric weight matrix `a` (N×N, row-major): dense up
+/// to [`DENSE_UP_TO`] agents, sparse from a cold start above.
 pub fn laplacian_spectrum(a: &[f64], n: usize) -> Spectrum {
+    spectrum_with(Eigensolver::Auto, a, n, &mut SparseSpectrum::default())
+}
+
+/// The spectrum by `solver`, the sparse one starting from `warm`'s last vectors.
+pub fn spectrum_with(
+    solver: Eigensolver,
+    a: &[f64],
+    n: usize,
+    warm: &mut SparseSpectrum,
+) -> Spectrum {
+    let sparse = match solver {
+        Eigensolver::Auto => n > DENSE_UP_TO,
+        Eigensolver::Dense => false,
+        Eigensolver::Sparse => true,
+    };
+    if sparse {
+        warm.solve(&SparseLaplacian::from_dense(a, n))
+    } else {
+        dense_spectrum(a, n)
+    }
+}
+
+/// The spectrum from the full eigen-decomposition of the Laplacian (O(N³)).
+pub fn dense_spectrum(a: &[f64], n: usize) -> Spectrum {
     let mut lap = DMatrix::<f64>::zeros(n, n);
     for i in 0..n {
         let mut deg = 0.0;
@@ -82,21 +118,16 @@ pub fn laplacian_spectrum(a: &[f64], n: usize) -> Spectrum {
     let values: Vec<f64> = order.iter().map(|&k| eig.eigenvalues[k]).collect();
     let lambda2 = values[1];
     let mut fiedler: Vec<f64> = eig.eigenvectors.column(order[1]).iter().copied().collect();
-    let big = fiedler
-        .iter()
-        .copied()
-        .fold(0.0f64, |m, v| if v.abs() > m.abs() + 1e-12 { v } else { m });
-    if big < 0.0 {
-        fiedler.iter_mut().for_each(|v| *v = -*v);
-    }
+    sign_fiedler(&mut fiedler);
     let mut gap = lambda2 - values[0];
     if n > 2 {
         gap = gap.min(values[2] - lambda2);
     }
     let scale = values[n - 1].max(1.0);
     Spectrum {
-        values,
         lambda2,
+        lambda3: values.get(2).copied(),
+        lambda_max: values[n - 1],
         fiedler,
         gap,
         repeated: gap <= LAMBDA2_REPEAT_TOL * scale,
@@ -106,13 +137,18 @@ pub fn laplacian_spectrum(a: &[f64], n: usize) -> Spectrum {
 /// λ2 of the binary graph with an edge where ‖x_i − x_j‖ < d_c. It is set to exactly 0 when the
 /// graph is disconnected (checked by search), so that `> 0` means connected without round-off.
 pub fn binary_lambda2(model: &Model, positions: &[DVec2]) -> f64 {
+    binary_lambda2_with(model, positions, &mut SparseSpectrum::default())
+}
+
+/// [`binary_lambda2`] with the sparse solver `warm` (past [`DENSE_UP_TO`] agents).
+pub fn binary_lambda2_with(model: &Model, positions: &[DVec2], warm: &mut SparseSpectrum) -> f64 {
     let n = positions.len();
     let adj = binary_adjacency(model, positions);
     let a: Vec<f64> = adj.iter().map(|&e| if e { 1.0 } else { 0.0 }).collect();
     if !is_connected(&adj, n) {
         return 0.0;
     }
-    laplacian_spectrum(&a, n).lambda2
+    spectrum_with(model.eigensolver, &a, n, warm).lambda2
 }
 
 /// The binary adjacency (row-major N×N): `‖x_i − x_j‖ < d_c`, false on the diagonal.
@@ -190,6 +226,13 @@ pub struct Terms {
 impl Terms {
     /// Evaluates every term at `positions`.
     pub fn evaluate(model: &Model, positions: &[DVec2]) -> Terms {
+        Terms::evaluate_with(model, positions, &mut SparseSpectrum::default())
+    }
+
+    /// [`Terms::evaluate`] with the sparse spectrum solver `warm` (used past [`DENSE_UP_TO`]
+    /// agents), which starts from the vectors of its last solve: a simulation keeps one, so each
+    /// step's λ2 starts from the previous step's Fiedler vector.
+    pub fn evaluate_with(model: &Model, positions: &[DVec2], warm: &mut SparseSpectrum) -> Terms {
         let n = positions.len();
         let mut diff = vec![DVec2::ZERO; n * n];
         let mut dist = vec![0.0; n * n];
@@ -211,7 +254,7 @@ impl Terms {
                 grad_a[ij] = g * d;
             }
         }
-        let spectrum = laplacian_spectrum(&a, n);
+        let spectrum = spectrum_with(model.eigensolver, &a, n, warm);
         let fv = &spectrum.fiedler;
         let grad_lambda2 = (0..n)
             .map(|i| {
@@ -276,9 +319,8 @@ mod tests {
         // Unit-weight path on 3 nodes: eigenvalues 0, 1, 3; Fiedler vector (1, 0, −1)/√2.
         let a = [0.0, 1.0, 0.0, 1.0, 0.0, 1.0, 0.0, 1.0, 0.0];
         let s = laplacian_spectrum(&a, 3);
-        assert!((s.values[0]).abs() < 1e-12);
         assert!((s.lambda2 - 1.0).abs() < 1e-12);
-        assert!((s.values[2] - 3.0).abs() < 1e-12);
+        assert!((s.lambda_max - 3.0).abs() < 1e-12);
         let r = std::f64::consts::FRAC_1_SQRT_2;
         assert!((s.fiedler[0].abs() - r).abs() < 1e-12 && s.fiedler[1].abs() < 1e-12);
         assert!((s.fiedler[0] + s.fiedler[2]).abs() < 1e-12);

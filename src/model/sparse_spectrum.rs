@@ -1,0 +1,349 @@
+//! λ2, its Fiedler vector and the eigenvalues beside it of a sparse weighted Laplacian, by
+//! LOBPCG (`linfa-linalg`) in the orthogonal complement of the constant vector, warm-started
+//! from the vectors of the previous solve (docs/maths.md §3).
+//!
+//! L = diag(A·1) − A is held as neighbour lists, so one product L·X costs O(edges). The two
+//! smallest eigenpairs of L on 1⊥ are λ2 and λ3 (a block of two, so that a repeated λ2 = λ3 —
+//! a ring, a square grid — converges as a pair rather than stalling); λ_max, which only scales
+//! the near-repeated tolerance, comes from a short solve for the largest eigenvalue. A solve
+//! that does not reach its tolerance falls back on the dense decomposition, so the answer is
+//! always the accurate one; [`SparseSpectrum::fallbacks`] counts them.
+
+use super::terms::{LAMBDA2_REPEAT_TOL, Spectrum, dense_spectrum};
+use linfa_linalg::Order;
+use linfa_linalg::lobpcg::lobpcg;
+use ndarray::{Array2, ArrayView2};
+use rand::{RngExt, SeedableRng};
+
+/// Residual ‖L·v − λ·v‖ below which λ2 and λ3 are taken as converged. The error of a Rayleigh
+/// quotient is about ‖r‖²/gap and that of its vector ‖r‖/gap, so 1e-10 puts λ2 within 1e-15 of
+/// the exact value past any gap above 1e-5, and the Fiedler vector within 1e-10/gap.
+const RESIDUAL_TOL: f32 = 1e-10;
+
+/// Residual for λ_max, relative to the Gershgorin bound 2·max degree: λ_max only scales the
+/// near-repeated tolerance, where a part in 1e4 changes nothing.
+const TOP_TOL: f64 = 1e-4;
+
+/// LOBPCG iterations allowed for λ2 and λ3 (warm starts need a handful) and for λ_max.
+const MAX_ITER: usize = 2000;
+const TOP_ITER: usize = 200;
+
+/// Fewer agents than this are solved dense: LOBPCG searches three blocks of two vectors in the
+/// N − 1 dimensions of 1⊥ and needs several times that many (below, its Gram matrices turn
+/// singular and a block may return λ1 = 0).
+pub const SPARSE_FROM: usize = 11;
+
+/// A weighted Laplacian as neighbour lists: for agent i, its neighbours j and a_ij > 0.
+#[derive(Debug, Clone)]
+pub struct SparseLaplacian {
+    n: usize,
+    /// Agent i's neighbours are `cols[start[i]..start[i + 1]]`, weights alike.
+    start: Vec<usize>,
+    cols: Vec<usize>,
+    weights: Vec<f64>,
+    degree: Vec<f64>,
+}
+
+impl SparseLaplacian {
+    /// The Laplacian of the symmetric weight matrix `a` (N×N, row-major; zeros are no edge).
+    pub fn from_dense(a: &[f64], n: usize) -> SparseLaplacian {
+        let mut start = Vec::with_capacity(n + 1);
+        let (mut cols, mut weights) = (Vec::new(), Vec::new());
+        let mut degree = vec![0.0; n];
+        start.push(0);
+        for i in 0..n {
+            for j in (0..n).filter(|&j| j != i && a[i * n + j] != 0.0) {
+                cols.push(j);
+                weights.push(a[i * n + j]);
+                degree[i] += a[i * n + j];
+            }
+            start.push(cols.len());
+        }
+        SparseLaplacian {
+            n,
+            start,
+            cols,
+            weights,
+            degree,
+        }
+    }
+
+    /// Agents.
+    pub fn n(&self) -> usize {
+        self.n
+    }
+
+    /// Edges counted once per direction.
+    pub fn entries(&self) -> usize {
+        self.cols.len()
+    }
+
+    /// L·X for the columns of X.
+    fn apply(&self, x: ArrayView2<f64>) -> Array2<f64> {
+        let mut out = Array2::zeros(x.raw_dim());
+        for i in 0..self.n {
+            let (lo, hi) = (self.start[i], self.start[i + 1]);
+            for k in 0..x.ncols() {
+                let mut s = self.degree[i] * x[(i, k)];
+                for (&j, &w) in self.cols[lo..hi].iter().zip(&self.weights[lo..hi]) {
+                    s -= w * x[(j, k)];
+                }
+                out[(i, k)] = s;
+            }
+        }
+        out
+    }
+
+    /// The dense weight matrix, for the fallback.
+    fn dense(&self) -> Vec<f64> {
+        let n = self.n;
+        let mut a = vec![0.0; n * n];
+        for i in 0..n {
+            for p in self.start[i]..self.start[i + 1] {
+                a[i * n + self.cols[p]] = self.weights[p];
+            }
+        }
+        a
+    }
+}
+
+/// A sparse eigensolver with the vectors of its last solve, the warm start of the next.
+#[derive(Debug, Clone, Default)]
+pub struct SparseSpectrum {
+    /// The last (v2, v3), N×2.
+    low: Option<Array2<f64>>,
+    /// The last top eigenvector, N×1.
+    top: Option<Array2<f64>>,
+    /// Solves that fell back on the dense decomposition.
+    pub fallbacks: usize,
+}
+
+impl SparseSpectrum {
+    /// The spectrum of `lap`: λ2 and its Fiedler vector (signed so that its largest-magnitude
+    /// entry is positive, as the dense path signs it), the gap to λ1 = 0 or λ3, the flag, λ_max.
+    pub fn solve(&mut self, lap: &SparseLaplacian) -> Spectrum {
+        let n = lap.n;
+        if n < SPARSE_FROM {
+            return dense_spectrum(&lap.dense(), n);
+        }
+        let start = |warm: &Option<Array2<f64>>, k: usize, seed: u64| match warm {
+            Some(v) if v.dim() == (n, k) => v.clone(),
+            _ => {
+                let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+                Array2::from_shape_fn((n, k), |_| rng.random_range(-1.0..1.0))
+            }
+        };
+        let ones = Array2::from_elem((n, 1), 1.0 / (n as f64).sqrt());
+        let op = |x: ArrayView2<f64>| lap.apply(x);
+        // Jacobi preconditioning (the residual divided by each agent's degree; an isolated agent,
+        // of degree 0, left as it is): a quarter fewer iterations on generated swarms.
+        let jacobi = |mut r: ndarray::ArrayViewMut2<f64>| {
+            for (mut row, &d) in r.rows_mut().into_iter().zip(&lap.degree) {
+                if d > 0.0 {
+                    row.iter_mut().for_each(|v| *v /= d);
+                }
+            }
+        };
+        let low = lobpcg(
+            op,
+            start(&self.low, 2, 2),
+            jacobi,
+            Some(ones.view()),
+            RESIDUAL_TOL,
+            MAX_ITER,
+            Order::Smallest,
+        );
+        let Ok(low) = low else {
+            self.fallbacks += 1;
+            self.low = None;
+            return dense_spectrum(&lap.dense(), n);
+        };
+        let bound = 2.0 * lap.degree.iter().fold(0.0f64, |m, d| m.max(*d));
+        let top = lobpcg(
+            op,
+            start(&self.top, 1, 3),
+            |_| {},
+            None,
+            (TOP_TOL * bound.max(1.0)) as f32,
+            TOP_ITER,
+            Order::Largest,
+        );
+        // A top solve short of its tolerance still gives a Rayleigh quotient within λ_max (and
+        // the bound above it): good enough for a scale.
+        let lambda_max = match top {
+            Ok(t) => {
+                let value = t.eigvals[0];
+                self.top = Some(t.eigvecs);
+                value
+            }
+            Err((_, Some(t))) => t.eigvals[0],
+            Err((_, None)) => bound,
+        };
+        let (l2, l3) = (low.eigvals[0], low.eigvals[1]);
+        let mut fiedler: Vec<f64> = low.eigvecs.column(0).to_vec();
+        if !is_fiedler_pair(lap, l2, &fiedler) {
+            self.fallbacks += 1;
+            self.low = None;
+            return dense_spectrum(&lap.dense(), n);
+        }
+        sign_fiedler(&mut fiedler);
+        self.low = Some(low.eigvecs);
+        let gap = l2.min(l3 - l2);
+        Spectrum {
+            lambda2: l2,
+            lambda3: Some(l3),
+            lambda_max: lambda_max.max(l3),
+            fiedler,
+            gap,
+            repeated: gap <= LAMBDA2_REPEAT_TOL * lambda_max.max(1.0),
+        }
+    }
+}
+
+/// Whether (λ, v) is an eigenpair of `lap` on 1⊥ as the solve promised: v of unit length,
+/// orthogonal to the constant vector and with ‖L·v − λ·v‖ within 10 times the solve's residual
+/// tolerance (a check of O(edges) that catches a solve gone astray instead of trusting it).
+fn is_fiedler_pair(lap: &SparseLaplacian, lambda: f64, v: &[f64]) -> bool {
+    let n = lap.n;
+    let x = ndarray::ArrayView2::from_shape((n, 1), v).expect("n values");
+    let lv = lap.apply(x);
+    let residual = v
+        .iter()
+        .zip(lv.iter())
+        .map(|(a, b)| (b - lambda * a).powi(2))
+        .sum::<f64>()
+        .sqrt();
+    let norm = v.iter().map(|a| a * a).sum::<f64>().sqrt();
+    let along_one = v.iter().sum::<f64>().abs() / (n as f64).sqrt();
+    lambda.is_finite()
+        && (norm - 1.0).abs() < 1e-9
+        && along_one < 1e-9
+        && residual < 10.0 * f64::from(RESIDUAL_TOL)
+}
+
+/// Signs a unit eigenvector so that its largest-magnitude entry is positive (ties within 1e-12
+/// go to the first), the one convention of both paths.
+pub(crate) fn sign_fiedler(v: &mut [f64]) {
+    let big = v
+        .iter()
+        .copied()
+        .fold(0.0f64, |m, x| if x.abs() > m.abs() + 1e-12 { x } else { m });
+    if big < 0.0 {
+        v.iter_mut().for_each(|x| *x = -*x);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::generate::{Shape, generate};
+    use crate::model::Model;
+    use crate::model::terms::weight_matrix;
+    use glam::DVec2;
+
+    /// ∂λ2/∂x_i = Σ_j ∂a_ij/∂x_i (v_i − v_j)² for the Fiedler vector v.
+    fn grad(model: &Model, x: &[DVec2], v: &[f64]) -> Vec<DVec2> {
+        let n = x.len();
+        (0..n)
+            .map(|i| {
+                (0..n)
+                    .filter(|&j| j != i)
+                    .map(|j| {
+                        let d = x[i] - x[j];
+                        crate::model::terms::weight(model, d.length_squared()).1
+                            * d
+                            * (v[i] - v[j]).powi(2)
+                    })
+                    .sum()
+            })
+            .collect()
+    }
+
+    /// The sparse solver against the dense decomposition on generated random trees (connected,
+    /// λ2 simple in general) from 5 to 200 agents: λ2 within 1e-9, and where the gap exceeds
+    /// 1e-6 the Fiedler vector within 1e-10/gap·10 (its error is about ‖r‖/gap, ‖r‖ ≤ 1e-10,
+    /// with a factor 10 of margin) and ∂λ2/∂x alike; warm-started solves at a moved state agree
+    /// the same way; the flag agrees.
+    #[test]
+    fn sparse_agrees_with_dense_on_random_graphs() {
+        let mut simple = 0;
+        for (n, seed) in [
+            (5, 1),
+            (12, 2),
+            (40, 3),
+            (65, 4),
+            (120, 5),
+            (200, 6),
+            (200, 7),
+        ] {
+            let s = generate(Shape::Random, n, 0, seed).unwrap();
+            let model = Model::new(&s);
+            let mut x: Vec<DVec2> = crate::model::positions(&s);
+            let mut solver = SparseSpectrum::default();
+            for step in 0..3 {
+                let a = weight_matrix(&model, &x);
+                let dense = dense_spectrum(&a, n);
+                let sparse = solver.solve(&SparseLaplacian::from_dense(&a, n));
+                let what = format!("N = {n}, seed {seed}, step {step}");
+                assert!(
+                    (sparse.lambda2 - dense.lambda2).abs() < 1e-9,
+                    "{what}: λ2 {} vs {}",
+                    sparse.lambda2,
+                    dense.lambda2
+                );
+                assert_eq!(sparse.repeated, dense.repeated, "{what}: flag");
+                let dl3 = (sparse.lambda3.unwrap() - dense.lambda3.unwrap()).abs();
+                assert!(dl3 < 1e-9, "{what}: λ3 off by {dl3:e}");
+                assert!((sparse.lambda_max - dense.lambda_max).abs() < 1e-3 * dense.lambda_max);
+                if dense.gap > 1e-6 {
+                    simple += 1;
+                    let tol = 10.0 * 1e-10 / dense.gap;
+                    let dv = sparse
+                        .fiedler
+                        .iter()
+                        .zip(&dense.fiedler)
+                        .fold(0.0f64, |m, (p, q)| m.max((p - q).abs()));
+                    assert!(dv < tol.max(1e-12), "{what}: Fiedler off by {dv:e}");
+                    let (gs, gd) = (
+                        grad(&model, &x, &sparse.fiedler),
+                        grad(&model, &x, &dense.fiedler),
+                    );
+                    let dg = gs
+                        .iter()
+                        .zip(&gd)
+                        .fold(0.0f64, |m, (p, q)| m.max(p.distance(*q)));
+                    let scale = gd.iter().fold(1.0f64, |m, g| m.max(g.length()));
+                    assert!(
+                        dg < 4.0 * tol.max(1e-12) * scale,
+                        "{what}: ∂λ2/∂x off by {dg:e}"
+                    );
+                }
+                // Move every agent a little: the next solve starts from these vectors.
+                for (i, p) in x.iter_mut().enumerate() {
+                    *p += 0.002 * DVec2::new((i as f64).sin(), (i as f64 * 0.7).cos());
+                }
+            }
+            assert_eq!(solver.fallbacks, 0, "N = {n}: the sparse solves converged");
+        }
+        assert!(
+            simple >= 15,
+            "most of these graphs have a simple λ2 ({simple} of 21)"
+        );
+    }
+
+    /// A ring and a square grid have a repeated λ2: only λ2 is defined there, and it agrees,
+    /// with the flag set by both paths.
+    #[test]
+    fn repeated_lambda2_agrees_and_is_flagged() {
+        for (shape, n) in [(Shape::Ring, 80), (Shape::Grid, 100)] {
+            let s = generate(shape, n, 0, 1).unwrap();
+            let model = Model::new(&s);
+            let x: Vec<DVec2> = crate::model::positions(&s);
+            let a = weight_matrix(&model, &x);
+            let dense = dense_spectrum(&a, n);
+            let sparse = SparseSpectrum::default().solve(&SparseLaplacian::from_dense(&a, n));
+            assert!((sparse.lambda2 - dense.lambda2).abs() < 1e-9, "{shape:?}");
+            assert!(dense.repeated && sparse.repeated, "{shape:?}: flagged");
+        }
+    }
+}
