@@ -14,8 +14,8 @@
 //! solves the other half's QPs.
 
 use crate::error::{Error, Result};
-use crate::gpu::GpuContext;
 use crate::gpu::batch::{GpuBatch, StepData};
+use crate::gpu::{GpuContext, GpuLayout};
 use crate::metrics::step_time;
 use crate::model::Model;
 use crate::model::lanes::{FastLanes, LANES};
@@ -314,6 +314,9 @@ impl GpuRunner {
             })
             .collect::<Result<Vec<_>>>()?;
         let models: Vec<Model> = sims.iter().map(|s| s.model().clone()).collect();
+        let layout = opts
+            .gpu_layout
+            .unwrap_or_else(|| GpuLayout::chosen(models[0].n));
         let x: Vec<DVec2> = sims.iter().flat_map(|s| s.positions().to_vec()).collect();
         let etas: Vec<f64> = scenarios.iter().map(|s| s.plan().eta).collect();
         let b = scenarios.len();
@@ -330,6 +333,7 @@ impl GpuRunner {
                 &models[first..first + count],
                 plan0.substeps,
                 &etas[first..first + count],
+                layout,
             )?;
             batch.reset_fast();
             halves.push(Half {

@@ -10,6 +10,7 @@
 use crate::batch::{GpuRunner, lane_chunks};
 use crate::error::{Error, Result};
 use crate::gpu::GpuContext;
+use crate::gpu::GpuLayout;
 use crate::gpu::batch::GpuBatch;
 use crate::model::fast::FastState;
 use crate::model::lanes::{FastLanes, LANES};
@@ -49,6 +50,8 @@ pub struct BenchResult {
     pub backend: &'static str,
     /// The local-QP solver, `clarabel` or `exact`.
     pub qp: &'static str,
+    /// The GPU path's layout of the fast substeps (`scenario` or `agent`); none on the CPU.
+    pub layout: Option<&'static str>,
     /// Adapter name (GPU) or `cpu (T threads)`.
     pub adapter: String,
     /// Batch size.
@@ -89,6 +92,7 @@ impl BenchResult {
         BenchResult {
             backend,
             qp: qp.name(),
+            layout: None,
             adapter,
             b,
             n,
@@ -271,13 +275,22 @@ fn cpu_result(scenarios: &[Scenario], steps: usize) -> Result<BenchResult> {
     ))
 }
 
-fn gpu_result(ctx: &GpuContext, scenarios: &[Scenario], steps: usize) -> Result<BenchResult> {
+fn gpu_result(
+    ctx: &GpuContext,
+    scenarios: &[Scenario],
+    steps: usize,
+    layout: GpuLayout,
+) -> Result<BenchResult> {
     let b = scenarios.len();
-    let mut runner = GpuRunner::new(ctx, scenarios, &RunOptions::default())?;
+    let opts = RunOptions {
+        gpu_layout: Some(layout),
+        ..RunOptions::default()
+    };
+    let mut runner = GpuRunner::new(ctx, scenarios, &opts)?;
     let start = Instant::now();
     runner.advance(steps)?;
     let wall = start.elapsed().as_secs_f64();
-    let mut split = GpuRunner::new(ctx, scenarios, &RunOptions::default())?;
+    let mut split = GpuRunner::new(ctx, scenarios, &opts)?;
     split.split_timing(true);
     let start = Instant::now();
     split.advance(steps)?;
@@ -288,13 +301,20 @@ fn gpu_result(ctx: &GpuContext, scenarios: &[Scenario], steps: usize) -> Result<
     let plan = s0.plan();
     let (substeps, eta) = (plan.substeps, plan.eta);
     let models: Vec<Model> = scenarios.iter().map(Model::new).collect();
-    let batch = GpuBatch::new(&ctx.device, &ctx.queue, &models, substeps, &vec![eta; b])?;
+    let batch = GpuBatch::new(
+        &ctx.device,
+        &ctx.queue,
+        &models,
+        substeps,
+        &vec![eta; b],
+        layout,
+    )?;
     let x: Vec<DVec2> = scenarios.iter().flat_map(positions).collect();
     batch.step(&x)?;
     let start = Instant::now();
     batch.run_fast_only(steps)?;
     let fast_wall = start.elapsed().as_secs_f64();
-    Ok(BenchResult::new(
+    let mut result = BenchResult::new(
         "gpu",
         s0.sim.qp,
         ctx.adapter.name.clone(),
@@ -310,11 +330,14 @@ fn gpu_result(ctx: &GpuContext, scenarios: &[Scenario], steps: usize) -> Result<
             upload: s.upload,
             other: s.plant,
         },
-    ))
+    );
+    result.layout = Some(layout.name());
+    Ok(result)
 }
 
 /// Benchmarks every batch size with every local-QP solver on every backend of `backends` (the
-/// GPU with `ctx`, which `Gpu` requires).
+/// GPU with `ctx`, which `Gpu` requires, in every layout of `layouts`, or the one chosen by N
+/// when that is empty).
 pub fn bench(
     ctx: Option<&GpuContext>,
     scenario: &Scenario,
@@ -322,7 +345,14 @@ pub fn bench(
     steps: usize,
     solvers: &[QpSolver],
     backends: &[BenchBackend],
+    layouts: &[GpuLayout],
 ) -> Result<Vec<BenchResult>> {
+    let chosen = [GpuLayout::chosen(scenario.agents.len())];
+    let layouts = if layouts.is_empty() {
+        &chosen[..]
+    } else {
+        layouts
+    };
     if backends.is_empty() {
         return Err(Error::BadOption {
             option: "--backend".into(),
@@ -364,17 +394,21 @@ pub fn bench(
                 s.sim.qp = qp;
             }
             for backend in backends {
-                out.push(match (backend, ctx) {
-                    (BenchBackend::Reference, _) => cpu_result(&scenarios, steps)?,
-                    (BenchBackend::Cpu, _) => lanes_result(&scenarios, steps)?,
-                    (BenchBackend::Gpu, Some(ctx)) => gpu_result(ctx, &scenarios, steps)?,
+                match (backend, ctx) {
+                    (BenchBackend::Reference, _) => out.push(cpu_result(&scenarios, steps)?),
+                    (BenchBackend::Cpu, _) => out.push(lanes_result(&scenarios, steps)?),
+                    (BenchBackend::Gpu, Some(ctx)) => {
+                        for &layout in layouts {
+                            out.push(gpu_result(ctx, &scenarios, steps, layout)?);
+                        }
+                    }
                     (BenchBackend::Gpu, None) => {
                         return Err(Error::BadOption {
                             option: "--backend".into(),
                             why: "gpu needs an adapter (drop it, or use --cpu-only)".into(),
                         });
                     }
-                });
+                }
             }
         }
     }
@@ -384,9 +418,10 @@ pub fn bench(
 /// The results as a table.
 pub fn table(results: &[BenchResult]) -> String {
     let mut s = format!(
-        "{:<9} {:<9} {:>6} {:>6} {:>9} {:>9} {:>14} {:>14} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8}\n",
+        "{:<9} {:<9} {:<8} {:>6} {:>6} {:>9} {:>9} {:>14} {:>14} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8}\n",
         "backend",
         "qp",
+        "layout",
         "B",
         "steps",
         "wall s",
@@ -402,9 +437,10 @@ pub fn table(results: &[BenchResult]) -> String {
     );
     for r in results {
         s += &format!(
-            "{:<9} {:<9} {:>6} {:>6} {:>9.3} {:>9.3} {:>14.1} {:>14.1} {:>8.3} {:>8.3} {:>8.3} {:>8.3} {:>8.3} {:>8.3}\n",
+            "{:<9} {:<9} {:<8} {:>6} {:>6} {:>9.3} {:>9.3} {:>14.1} {:>14.1} {:>8.3} {:>8.3} {:>8.3} {:>8.3} {:>8.3} {:>8.3}\n",
             r.backend,
             r.qp,
+            r.layout.unwrap_or("-"),
             r.b,
             r.steps,
             r.wall_seconds,

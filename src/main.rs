@@ -2,7 +2,7 @@
 
 use clap::{Parser, Subcommand, ValueEnum};
 use distcbf::batch::{Backend, run_batch};
-use distcbf::gpu::{GpuContext, list_adapters};
+use distcbf::gpu::{GpuContext, GpuLayout, list_adapters};
 use distcbf::inspect::{inspect, read_mismatch, read_state};
 use distcbf::model::rows::Mismatch;
 use distcbf::qp::QpSolver;
@@ -62,6 +62,9 @@ struct BatchArgs {
     /// GPU adapter, by index or part of its name.
     #[arg(long)]
     adapter: Option<String>,
+    /// The GPU path's layout of the fast substeps (default by N: `scenario` up to 16 agents).
+    #[arg(long, value_enum)]
+    gpu_layout: Option<GpuLayout>,
     /// Solver of the local QPs; overrides the scenario's `sim.qp` (default clarabel).
     #[arg(long, value_enum)]
     qp: Option<QpSolver>,
@@ -153,6 +156,9 @@ enum Command {
         /// GPU adapter, by index or part of its name (see `distcbf adapters`).
         #[arg(long)]
         adapter: Option<String>,
+        /// The GPU path's layout of the fast substeps (default by N: `scenario` up to 16 agents).
+        #[arg(long, value_enum)]
+        gpu_layout: Option<GpuLayout>,
         /// Start from run INDEX of a batch with this seed (with --mc-index and the batch's
         /// sampler options).
         #[arg(long, requires = "mc_index")]
@@ -292,6 +298,10 @@ enum Command {
         /// Local-QP solvers, comma-separated: a row per (backend, solver, B).
         #[arg(long, value_enum, default_value = "clarabel", value_delimiter = ',')]
         qp: Vec<QpSolver>,
+        /// GPU layouts of the fast substeps, comma-separated: a GPU row per layout (default the
+        /// one chosen by N).
+        #[arg(long, value_enum, value_delimiter = ',')]
+        gpu_layout: Vec<GpuLayout>,
     },
     /// Evaluate one frozen state and print every term as JSON.
     Inspect {
@@ -327,6 +337,7 @@ fn run(cmd: Command) -> Result<(), Error> {
             allow_invalid_start,
             backend,
             adapter,
+            gpu_layout,
             mc_seed,
             mc_index,
             sampler: sampler_kind,
@@ -358,6 +369,7 @@ fn run(cmd: Command) -> Result<(), Error> {
                 record_every,
                 gap,
                 strict,
+                gpu_layout,
                 allow_invalid_start,
             };
             let dir = out.unwrap_or_else(|| {
@@ -429,7 +441,10 @@ fn run(cmd: Command) -> Result<(), Error> {
                 backend_of(&ctx, batch.backend),
                 &s,
                 &opts,
-                &RunOptions::default(),
+                &RunOptions {
+                    gpu_layout: batch.gpu_layout,
+                    ..RunOptions::default()
+                },
                 &dir,
                 &mut report,
             )?;
@@ -474,6 +489,7 @@ fn run(cmd: Command) -> Result<(), Error> {
                 batch: opts,
                 run: RunOptions {
                     gap,
+                    gpu_layout: batch.gpu_layout,
                     ..RunOptions::default()
                 },
             };
@@ -632,6 +648,7 @@ fn run(cmd: Command) -> Result<(), Error> {
             cpu_only,
             qp,
             backend,
+            gpu_layout,
         } => {
             let s = load_scenario(&scenario, &[])?;
             let backend: Vec<_> = backend
@@ -643,7 +660,8 @@ fn run(cmd: Command) -> Result<(), Error> {
             } else {
                 Some(GpuContext::new(adapter.as_deref())?)
             };
-            let results = distcbf::bench::bench(ctx.as_ref(), &s, &batch, steps, &qp, &backend)?;
+            let results =
+                distcbf::bench::bench(ctx.as_ref(), &s, &batch, steps, &qp, &backend, &gpu_layout)?;
             print!("{}", distcbf::bench::table(&results));
             std::fs::create_dir_all(&out).map_err(|e| Error::Write {
                 path: out.clone(),

@@ -38,6 +38,8 @@ pub struct RunOptions {
     pub strict: bool,
     /// Run even if the start breaks a safety constraint or has h_c < 0.
     pub allow_invalid_start: bool,
+    /// The GPU path's layout of the fast substeps; `None` chooses by N.
+    pub gpu_layout: Option<crate::gpu::GpuLayout>,
 }
 
 impl Default for RunOptions {
@@ -47,6 +49,7 @@ impl Default for RunOptions {
             gap: false,
             strict: false,
             allow_invalid_start: false,
+            gpu_layout: None,
         }
     }
 }

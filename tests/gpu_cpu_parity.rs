@@ -11,6 +11,7 @@
 use distcbf::batch::{Backend, run_batch};
 use distcbf::check::check;
 use distcbf::gpu::GpuContext;
+use distcbf::gpu::GpuLayout;
 use distcbf::scenario::PAPER_TOML;
 use distcbf::{RunOptions, Scenario};
 
@@ -31,7 +32,11 @@ fn assert_check_passes(ctx: &GpuContext, s: &Scenario, states: usize, steps: usi
     let report = check(ctx, s, states, steps, seed).unwrap();
     eprintln!("{}", report.table());
     assert!(report.pass(), "parity failed:\n{}", report.table());
-    assert_eq!(report.rows.len(), 18, "every quantity is compared");
+    assert_eq!(
+        report.rows.len(),
+        21,
+        "every quantity is compared (the fast ones in both layouts)"
+    );
     let flags = report
         .rows
         .iter()
@@ -187,21 +192,76 @@ fn folded_dispatches_give_the_same_buffers() {
         })
         .collect();
     let eta = vec![0.1; B];
-    let run = |limit: Option<u32>| {
+    let run = |limit: Option<u32>, layout| {
         let mut batch =
-            distcbf::gpu::batch::GpuBatch::new(&ctx.device, &ctx.queue, &models, 30, &eta).unwrap();
+            distcbf::gpu::batch::GpuBatch::new(&ctx.device, &ctx.queue, &models, 30, &eta, layout)
+                .unwrap();
         if let Some(l) = limit {
             batch.limit_groups_per_dimension(l);
         }
         batch.reset_fast();
         batch.evaluate(&x, 30).unwrap()
     };
-    let whole = run(None);
-    for limit in [1, 4] {
-        assert!(
-            whole == run(Some(limit)),
-            "buffers differ with {limit} groups per dimension"
-        );
+    for layout in [GpuLayout::Agent, GpuLayout::Scenario] {
+        let whole = run(None, layout);
+        for limit in [1, 4] {
+            assert!(
+                whole == run(Some(limit), layout),
+                "{layout:?}: buffers differ with {limit} groups per dimension"
+            );
+        }
+    }
+}
+
+/// The two layouts of the fast substeps do one arithmetic in one order per agent: after 30
+/// substeps from 70 nearby paper states their fast variables agree to 1e-6 (f32 rounding of the
+/// same operations, where a compiler may fuse a multiply-add in one kernel and not the other;
+/// the variables are of order 1e-2 to 1).
+#[test]
+fn scenario_and_agent_layouts_agree() {
+    let Some(ctx) = gpu() else { return };
+    let s = Scenario::paper();
+    let model = distcbf::model::Model::new(&s);
+    const B: usize = 70;
+    let models = vec![model.clone(); B];
+    let x0 = distcbf::model::positions(&s);
+    let x: Vec<glam::DVec2> = (0..B)
+        .flat_map(|k| {
+            x0.iter()
+                .map(move |p| *p + glam::DVec2::new(3e-3 * k as f64, -1e-3 * k as f64))
+        })
+        .collect();
+    let run = |layout| {
+        let batch = distcbf::gpu::batch::GpuBatch::new(
+            &ctx.device,
+            &ctx.queue,
+            &models,
+            30,
+            &vec![0.1; B],
+            layout,
+        )
+        .unwrap();
+        batch.reset_fast();
+        batch.evaluate(&x, 30).unwrap()
+    };
+    let (a, s) = (run(GpuLayout::Agent), run(GpuLayout::Scenario));
+    let worst = |p: &[f32], q: &[f32]| {
+        p.iter()
+            .zip(q)
+            .fold(0.0f32, |m, (u, v)| m.max((u - v).abs()))
+    };
+    let (wa, ws): (Vec<f32>, Vec<f32>) = (
+        a.w.iter().flatten().copied().collect(),
+        s.w.iter().flatten().copied().collect(),
+    );
+    let largest = a.y.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+    assert!(largest > 1e-3, "the duals moved ({largest:e})");
+    for (what, d) in [
+        ("w", worst(&wa, &ws)),
+        ("z", worst(&a.z, &s.z)),
+        ("y", worst(&a.y, &s.y)),
+    ] {
+        assert!(d < 1e-6, "{what}: the layouts differ by {d:e}");
     }
 }
 
@@ -224,7 +284,14 @@ fn batches_past_the_storage_binding_limit_are_refused() {
     let model = distcbf::model::Model::new(&Scenario::paper());
     let build = |b: usize| {
         let models = vec![model.clone(); b];
-        distcbf::gpu::batch::GpuBatch::new(&ctx.device, &ctx.queue, &models, 30, &vec![0.1; b])
+        distcbf::gpu::batch::GpuBatch::new(
+            &ctx.device,
+            &ctx.queue,
+            &models,
+            30,
+            &vec![0.1; b],
+            GpuLayout::chosen(5),
+        )
     };
     let err = build(60)
         .err()

@@ -34,9 +34,9 @@ pub mod qp;
 
 use crate::batch::GpuRunner;
 use crate::error::{Error, Result};
-use crate::gpu::GpuContext;
-use crate::gpu::batch::GpuBatch;
+use crate::gpu::batch::{FullData, GpuBatch};
 use crate::gpu::layout::GPU_REPEAT_TOL;
+use crate::gpu::{GpuContext, GpuLayout};
 use crate::model::fast::FastState;
 use crate::model::rows::{LocalRows, QpRow, RowKind, decide};
 use crate::model::terms::Terms;
@@ -293,10 +293,23 @@ pub fn check(
     let plan = scenario.plan();
     let eta = plan.eta;
     let models = vec![model.clone(); b];
-    let batch = GpuBatch::new(&ctx.device, &ctx.queue, &models, steps, &vec![eta; b])?;
-    batch.reset_fast();
     let x_all: Vec<DVec2> = states.iter().flat_map(|s| s.1.iter().copied()).collect();
-    let gpu = batch.evaluate(&x_all, steps)?;
+    // Every kernel of the agent layout, and the fast substeps of the scenario layout too.
+    let evaluate = |layout| -> Result<(GpuBatch, FullData)> {
+        let batch = GpuBatch::new(
+            &ctx.device,
+            &ctx.queue,
+            &models,
+            steps,
+            &vec![eta; b],
+            layout,
+        )?;
+        batch.reset_fast();
+        let data = batch.evaluate(&x_all, steps)?;
+        Ok((batch, data))
+    };
+    let (batch, gpu) = evaluate(GpuLayout::Agent)?;
+    let (_, gpu_scenario) = evaluate(GpuLayout::Scenario)?;
     let m = batch.m;
     let mnb = batch.m_nonbox();
     let rho = plan.rho;
@@ -354,6 +367,7 @@ pub fn check(
         std::slice::from_ref(&model),
         steps,
         &[eta],
+        GpuLayout::Agent,
     )?;
     ring_batch.reset_fast();
     let ring_gpu = ring_batch.evaluate(&ring, steps)?;
@@ -479,48 +493,54 @@ pub fn check(
     t.compare("rows Psi, connectivity", 1e-4, 1e-3, psi_conn);
     t.compare("rows phi", 1e-4, 1e-4, phi);
     let zlen = n * n + 2 * n;
-    let mut fw = Vec::new();
-    let mut fz = Vec::new();
-    let mut fy = Vec::new();
-    for (s, (_, _, fast)) in cpu.iter().enumerate() {
-        for i in 0..n {
-            fw.push((
-                gpu.w[s * n + i][0] as f64,
-                fast.w[i].x,
-                format!("{}, w_{i}.x", name(s)),
-            ));
-            fw.push((
-                gpu.w[s * n + i][1] as f64,
-                fast.w[i].y,
-                format!("{}, w_{i}.y", name(s)),
-            ));
-            for r in 0..m {
-                fy.push((
-                    gpu.y[(s * n + i) * m + r] as f64,
-                    fast.y[i * m + r],
-                    format!("{}, y_{i}[{r}]", name(s)),
+    for (layout, gpu) in [
+        (GpuLayout::Agent, &gpu),
+        (GpuLayout::Scenario, &gpu_scenario),
+    ] {
+        let mut fw = Vec::new();
+        let mut fz = Vec::new();
+        let mut fy = Vec::new();
+        for (s, (_, _, fast)) in cpu.iter().enumerate() {
+            for i in 0..n {
+                fw.push((
+                    gpu.w[s * n + i][0] as f64,
+                    fast.w[i].x,
+                    format!("{}, w_{i}.x", name(s)),
+                ));
+                fw.push((
+                    gpu.w[s * n + i][1] as f64,
+                    fast.w[i].y,
+                    format!("{}, w_{i}.y", name(s)),
+                ));
+                for r in 0..m {
+                    fy.push((
+                        gpu.y[(s * n + i) * m + r] as f64,
+                        fast.y[i * m + r],
+                        format!("{}, y_{i}[{r}]", name(s)),
+                    ));
+                }
+            }
+            let cz: Vec<f64> = fast
+                .z
+                .zz
+                .iter()
+                .chain(&fast.z.zc)
+                .chain(&fast.z.zl)
+                .copied()
+                .collect();
+            for (e, c) in cz.iter().enumerate() {
+                fz.push((
+                    gpu.z[s * zlen + e] as f64,
+                    *c,
+                    format!("{}, z[{e}]", name(s)),
                 ));
             }
         }
-        let cz: Vec<f64> = fast
-            .z
-            .zz
-            .iter()
-            .chain(&fast.z.zc)
-            .chain(&fast.z.zl)
-            .copied()
-            .collect();
-        for (e, c) in cz.iter().enumerate() {
-            fz.push((
-                gpu.z[s * zlen + e] as f64,
-                *c,
-                format!("{}, z[{e}]", name(s)),
-            ));
-        }
+        let l = layout.name();
+        t.compare(&format!("fast w ({steps} substeps, {l})"), 1e-3, 1e-3, fw);
+        t.compare(&format!("fast z ({steps} substeps, {l})"), 1e-3, 1e-3, fz);
+        t.compare(&format!("fast y ({steps} substeps, {l})"), 1e-3, 1e-3, fy);
     }
-    t.compare(&format!("fast w ({steps} substeps)"), 1e-3, 1e-3, fw);
-    t.compare(&format!("fast z ({steps} substeps)"), 1e-3, 1e-3, fz);
-    t.compare(&format!("fast y ({steps} substeps)"), 1e-3, 1e-3, fy);
 
     let mut qd = Vec::new();
     let mut qu = Vec::new();

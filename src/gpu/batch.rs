@@ -5,11 +5,13 @@
 //! 1. `weights` (B·N invocations): h_ij, a_ij, ∂a_ij/∂x_i, CLF terms;
 //! 2. `lambda2` (B): spectrum, Fiedler vector, ∂λ2/∂x_i;
 //! 3. `rows` (B·N): Ψ_i, φ_i;
-//! 4. `fast_step` (B workgroups of N): all dt/(tau·eta) substeps of (20);
+//! 4. all dt/(tau·eta) substeps of (20): `fast_scenario` (B invocations, [`GpuLayout::Scenario`])
+//!    or `fast_step` (B workgroups of N, [`GpuLayout::Agent`]);
 //! 5. `qp_rows` (B·N): the normalised non-box rows at the new z;
 //!
 //! then one copy of the QP rows, w and the spectrum into a staging buffer, mapped and read.
 
+use super::GpuLayout;
 use super::kernels::{self, Kernel};
 use super::layout::{Agent, Globals, MAX_M, MAX_N, Params};
 use crate::error::{Error, Result};
@@ -244,6 +246,7 @@ impl GpuBatch {
         models: &[Model],
         substeps: usize,
         eta: &[f64],
+        layout: GpuLayout,
     ) -> Result<GpuBatch> {
         let b = models.len();
         let first = models
@@ -349,7 +352,10 @@ impl GpuBatch {
                 ],
             ),
             bind(
-                kernels::FAST_STEP,
+                match layout {
+                    GpuLayout::Scenario => kernels::FAST_SCENARIO,
+                    GpuLayout::Agent => kernels::FAST_STEP,
+                },
                 &[
                     &globals,
                     &params_buf,
@@ -443,7 +449,7 @@ impl GpuBatch {
         let per_agent = (self.b * self.n) as u32;
         for (kernel, group) in &self.kernels[which] {
             let groups = match kernel.spec.name {
-                "lambda2" => (self.b as u32).div_ceil(kernel.spec.workgroup_size),
+                "lambda2" | "fast_scenario" => (self.b as u32).div_ceil(kernel.spec.workgroup_size),
                 "fast_step" => self.b as u32,
                 _ => per_agent.div_ceil(kernel.spec.workgroup_size),
             };

@@ -72,6 +72,15 @@ pub const FAST_STEP: KernelSpec = KernelSpec {
     workgroup_size: 16,
 };
 
+/// `fast_scenario.wgsl`: the substeps of `fast_step`, one invocation per scenario (the same
+/// bindings).
+pub const FAST_SCENARIO: KernelSpec = KernelSpec {
+    name: "fast_scenario",
+    source: kernel_source!("fast_scenario.wgsl"),
+    bindings: FAST_STEP.bindings,
+    workgroup_size: 64,
+};
+
 /// `qp_rows.wgsl`: the normalised local-QP rows at the current z, per (scenario, agent).
 pub const QP_ROWS: KernelSpec = KernelSpec {
     name: "qp_rows",
@@ -81,7 +90,7 @@ pub const QP_ROWS: KernelSpec = KernelSpec {
 };
 
 /// Every kernel.
-pub const ALL: [KernelSpec; 5] = [WEIGHTS, LAMBDA2, ROWS, FAST_STEP, QP_ROWS];
+pub const ALL: [KernelSpec; 6] = [WEIGHTS, LAMBDA2, ROWS, FAST_STEP, FAST_SCENARIO, QP_ROWS];
 
 /// A compiled kernel.
 pub struct Kernel {

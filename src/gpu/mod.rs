@@ -15,6 +15,42 @@ pub const SOFTWARE_ADAPTER_HINT: &str =
     "install Mesa's software Vulkan driver: apt-get install mesa-vulkan-drivers libvulkan1";
 
 /// One adapter as `distcbf adapters` lists it.
+/// How the fast substeps are laid out on the device (`--gpu-layout`).
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum GpuLayout {
+    /// One invocation per scenario, all its agents and substeps, no barriers
+    /// (`fast_scenario.wgsl`): a SIMD group runs as many scenarios as it has lanes.
+    Scenario,
+    /// One workgroup per scenario, one invocation per agent, two barriers a substep
+    /// (`fast_step.wgsl`).
+    Agent,
+}
+
+impl GpuLayout {
+    /// The layout for scenarios of `n` agents when none is asked for.
+    pub fn chosen(n: usize) -> GpuLayout {
+        if n <= SCENARIO_LAYOUT_UP_TO {
+            GpuLayout::Scenario
+        } else {
+            GpuLayout::Agent
+        }
+    }
+
+    /// The lowercase name used on the command line and in files.
+    pub fn name(self) -> &'static str {
+        match self {
+            GpuLayout::Scenario => "scenario",
+            GpuLayout::Agent => "agent",
+        }
+    }
+}
+
+/// Up to this many agents [`GpuLayout::chosen`] takes the scenario layout.
+pub const SCENARIO_LAYOUT_UP_TO: usize = 16;
+
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct AdapterSummary {
     /// Position in the enumeration (what `--adapter INDEX` takes).
