@@ -37,10 +37,13 @@ var<private> zc: array<f32, 16>;
 var<private> zl: array<f32, 16>;
 var<private> w: array<vec2<f32>, 16>;
 
-@compute @workgroup_size(64)
+// Invocations per workgroup, set when the pipeline is built (`gpu::kernels`).
+override WORKGROUP: u32 = 64u;
+
+@compute @workgroup_size(WORKGROUP)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     // A dispatch past the adapter's per-dimension limit is folded into rows of nwg.x groups.
-    let b = gid.x + gid.y * nwg.x * 64u;
+    let b = gid.x + gid.y * nwg.x * WORKGROUP;
     if (b >= globals.batch) {
         return;
     }

@@ -312,24 +312,26 @@ proptest! {
     #[test]
     fn extreme_option_values_never_panic(
         command in 0usize..6,
-        option in 0usize..10,
+        option in 0usize..11,
         value in 0..EXTREMES.len(),
     ) {
         let d = tempfile::tempdir().unwrap();
         let v = EXTREMES[value].trim_matches('"');
         let (name, options): (&str, &[&str]) = match command {
             0 => ("run", &["--record-every", "--mc-seed", "--mc-index", "--perturb", "--qp",
-                           "--backend", "--controller", "--set", "--scenario", "--out"]),
+                           "--backend", "--controller", "--set", "--scenario", "--out",
+                           "--gpu-layout"]),
             1 => ("batch", &["--runs", "--seed", "--perturb", "--chunk", "--shard", "--qp",
-                             "--backend", "--sampler", "--set", "--out"]),
+                             "--backend", "--sampler", "--set", "--out", "--gpu-layout"]),
             2 => ("inspect", &["--state", "--z", "--fast-steps", "--set", "--scenario",
-                               "--state", "--z", "--fast-steps", "--set", "--scenario"]),
+                               "--state", "--z", "--fast-steps", "--set", "--scenario", "--z"]),
             3 => ("merge", &["--out", "--allow-partial", "--out", "--out", "--out",
-                             "--out", "--out", "--out", "--out", "--out"]),
+                             "--out", "--out", "--out", "--out", "--out", "--out"]),
             4 => ("sweep", &["--grid", "--grid", "--grid", "--runs", "--controller", "--set",
-                             "--shard", "--chunk", "--qp", "--out"]),
+                             "--shard", "--chunk", "--qp", "--out", "--gpu-layout"]),
             _ => ("generate", &["--agents", "--obstacles", "--seed", "--out", "--agents",
-                                "--obstacles", "--seed", "--out", "--agents", "--obstacles"]),
+                                "--obstacles", "--seed", "--out", "--agents", "--obstacles",
+                                "--seed"]),
         };
         let opt = options[option];
         let arg = match (opt, option) {

@@ -177,7 +177,8 @@ fn adapters_check_and_bench_run() {
         "lambda2",
         "dlambda2/dx_i",
         "rows Psi",
-        "fast y (30 substeps)",
+        "fast y (30 substeps, agent)",
+        "fast y (30 substeps, scenario)",
         "local controls",
         "positions (30 plant steps)",
     ] {
@@ -204,6 +205,13 @@ fn adapters_check_and_bench_run() {
     );
     for r in results {
         assert_eq!(r["qp"], "clarabel");
+        // The GPU rows name their layout, the one chosen for five agents; the CPU rows none.
+        let layout = if r["backend"] == "gpu" {
+            serde_json::json!("scenario")
+        } else {
+            serde_json::Value::Null
+        };
+        assert_eq!(r["layout"], layout);
         for k in [
             "backend",
             "adapter",

@@ -173,6 +173,19 @@ fn one_gpu_batch_holds_different_scenarios_of_one_size() {
     assert!(gpu_runs[0].final_positions[2].distance(gpu_runs[2].final_positions[2]) > 1e-6);
 }
 
+/// `b` paper models and their starts, scenario k's agents all moved by k·`step`.
+fn shifted_paper_batch(
+    b: usize,
+    step: glam::DVec2,
+) -> (Vec<distcbf::model::Model>, Vec<glam::DVec2>) {
+    let s = Scenario::paper();
+    let x0 = distcbf::model::positions(&s);
+    let x = (0..b)
+        .flat_map(|k| x0.iter().map(move |p| *p + k as f64 * step))
+        .collect();
+    (vec![distcbf::model::Model::new(&s); b], x)
+}
+
 /// Dispatches past the adapter's workgroups-per-dimension limit are folded into rows: with the
 /// limit lowered to 1 and to 4, every kernel's dispatch of 70 scenarios (350 agents: 6 groups of
 /// 64 for the per-agent kernels, 2 for lambda2, 70 for fast_step) is split, some rows past the
@@ -180,17 +193,8 @@ fn one_gpu_batch_holds_different_scenarios_of_one_size() {
 #[test]
 fn folded_dispatches_give_the_same_buffers() {
     let Some(ctx) = gpu() else { return };
-    let s = Scenario::paper();
-    let model = distcbf::model::Model::new(&s);
     const B: usize = 70;
-    let models = vec![model.clone(); B];
-    let x0 = distcbf::model::positions(&s);
-    let x: Vec<glam::DVec2> = (0..B)
-        .flat_map(|k| {
-            x0.iter()
-                .map(move |p| *p + glam::DVec2::new(2e-4 * k as f64, 0.0))
-        })
-        .collect();
+    let (models, x) = shifted_paper_batch(B, glam::DVec2::new(2e-4, 0.0));
     let eta = vec![0.1; B];
     let run = |limit: Option<u32>, layout| {
         let mut batch =
@@ -220,17 +224,8 @@ fn folded_dispatches_give_the_same_buffers() {
 #[test]
 fn scenario_and_agent_layouts_agree() {
     let Some(ctx) = gpu() else { return };
-    let s = Scenario::paper();
-    let model = distcbf::model::Model::new(&s);
     const B: usize = 70;
-    let models = vec![model.clone(); B];
-    let x0 = distcbf::model::positions(&s);
-    let x: Vec<glam::DVec2> = (0..B)
-        .flat_map(|k| {
-            x0.iter()
-                .map(move |p| *p + glam::DVec2::new(3e-3 * k as f64, -1e-3 * k as f64))
-        })
-        .collect();
+    let (models, x) = shifted_paper_batch(B, glam::DVec2::new(3e-3, -1e-3));
     let run = |layout| {
         let batch = distcbf::gpu::batch::GpuBatch::new(
             &ctx.device,

@@ -449,9 +449,9 @@ impl GpuBatch {
         let per_agent = (self.b * self.n) as u32;
         for (kernel, group) in &self.kernels[which] {
             let groups = match kernel.spec.name {
-                "lambda2" | "fast_scenario" => (self.b as u32).div_ceil(kernel.spec.workgroup_size),
+                "lambda2" | "fast_scenario" => (self.b as u32).div_ceil(kernel.workgroup_size),
                 "fast_step" => self.b as u32,
-                _ => per_agent.div_ceil(kernel.spec.workgroup_size),
+                _ => per_agent.div_ceil(kernel.workgroup_size),
             };
             // Past the adapter's limit per dimension, the groups are folded into rows; every
             // kernel numbers its group as x + y·(groups per row) and skips those past the batch.

@@ -24,8 +24,11 @@ pub struct KernelSpec {
     pub source: &'static str,
     /// Bindings 0.. of group 0.
     pub bindings: &'static [Binding],
-    /// Invocations per workgroup along x.
+    /// Invocations per workgroup along x (for an `overridable` kernel, the most it asks for).
     pub workgroup_size: u32,
+    /// Whether the size is the kernel's `WORKGROUP` override, set when the pipeline is built:
+    /// `workgroup_size`, lowered to the device's limits where they are smaller.
+    pub overridable: bool,
 }
 
 macro_rules! kernel_source {
@@ -44,6 +47,7 @@ pub const WEIGHTS: KernelSpec = KernelSpec {
     source: kernel_source!("weights.wgsl"),
     bindings: &[Uniform, Read, Read, ReadWrite, ReadWrite],
     workgroup_size: 64,
+    overridable: false,
 };
 
 /// `lambda2.wgsl`: spectrum, Fiedler vector and ∂λ2/∂x_i, per scenario.
@@ -52,6 +56,7 @@ pub const LAMBDA2: KernelSpec = KernelSpec {
     source: kernel_source!("lambda2.wgsl"),
     bindings: &[Uniform, Read, ReadWrite, ReadWrite],
     workgroup_size: 64,
+    overridable: false,
 };
 
 /// `rows.wgsl`: Ψ_i and φ_i, per (scenario, agent).
@@ -60,6 +65,7 @@ pub const ROWS: KernelSpec = KernelSpec {
     source: kernel_source!("rows.wgsl"),
     bindings: &[Uniform, Read, Read, Read, Read, Read, Read, ReadWrite],
     workgroup_size: 64,
+    overridable: false,
 };
 
 /// `fast_step.wgsl`: every fast substep of one slow step, one workgroup per scenario.
@@ -70,6 +76,7 @@ pub const FAST_STEP: KernelSpec = KernelSpec {
         Uniform, Read, Read, Read, Read, ReadWrite, ReadWrite, ReadWrite,
     ],
     workgroup_size: 16,
+    overridable: false,
 };
 
 /// `fast_scenario.wgsl`: the substeps of `fast_step`, one invocation per scenario (the same
@@ -79,6 +86,7 @@ pub const FAST_SCENARIO: KernelSpec = KernelSpec {
     source: kernel_source!("fast_scenario.wgsl"),
     bindings: FAST_STEP.bindings,
     workgroup_size: 64,
+    overridable: true,
 };
 
 /// `qp_rows.wgsl`: the normalised local-QP rows at the current z, per (scenario, agent).
@@ -87,6 +95,7 @@ pub const QP_ROWS: KernelSpec = KernelSpec {
     source: kernel_source!("qp_rows.wgsl"),
     bindings: &[Uniform, Read, Read, Read, Read, Read, Read, ReadWrite],
     workgroup_size: 64,
+    overridable: false,
 };
 
 /// Every kernel.
@@ -100,6 +109,20 @@ pub struct Kernel {
     pub layout: wgpu::BindGroupLayout,
     /// Its pipeline.
     pub pipeline: wgpu::ComputePipeline,
+    /// Invocations per workgroup along x, as built.
+    pub workgroup_size: u32,
+}
+
+/// The workgroup size of `spec` on a device with `limits`.
+pub fn workgroup_size(spec: &KernelSpec, limits: &wgpu::Limits) -> u32 {
+    if spec.overridable {
+        spec.workgroup_size
+            .min(limits.max_compute_invocations_per_workgroup)
+            .min(limits.max_compute_workgroup_size_x)
+            .max(1)
+    } else {
+        spec.workgroup_size
+    }
 }
 
 impl Kernel {
@@ -128,6 +151,12 @@ impl Kernel {
             label: Some(spec.name),
             entries: &entries,
         });
+        let size = workgroup_size(&spec, &device.limits());
+        let constants: Vec<(&str, f64)> = if spec.overridable {
+            vec![("WORKGROUP", f64::from(size))]
+        } else {
+            Vec::new()
+        };
         let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
             label: Some(spec.name),
             source: wgpu::ShaderSource::Wgsl(spec.source.into()),
@@ -142,13 +171,17 @@ impl Kernel {
             layout: Some(&pipeline_layout),
             module: &module,
             entry_point: Some("main"),
-            compilation_options: Default::default(),
+            compilation_options: wgpu::PipelineCompilationOptions {
+                constants: &constants,
+                ..Default::default()
+            },
             cache: None,
         });
         Kernel {
             spec,
             layout,
             pipeline,
+            workgroup_size: size,
         }
     }
 
@@ -209,10 +242,16 @@ mod tests {
             }
             let n = spec.source.matches("@binding(").count();
             assert_eq!(n, spec.bindings.len(), "{}: binding count", spec.name);
-            assert!(
-                spec.source
-                    .contains(&format!("@workgroup_size({})", spec.workgroup_size))
-            );
+            if spec.overridable {
+                assert!(spec.source.contains("@workgroup_size(WORKGROUP)"));
+                let decl = format!("override WORKGROUP: u32 = {}u;", spec.workgroup_size);
+                assert!(spec.source.contains(&decl), "{}: `{decl}`", spec.name);
+            } else {
+                assert!(
+                    spec.source
+                        .contains(&format!("@workgroup_size({})", spec.workgroup_size))
+                );
+            }
         }
     }
 }
