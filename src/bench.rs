@@ -457,3 +457,151 @@ pub fn table(results: &[BenchResult]) -> String {
     }
     s
 }
+
+/// One size of `bench --scaling`: time per slow step of a generated grid of N agents.
+#[derive(Debug, Clone, Serialize)]
+pub struct ScalingRow {
+    /// Agents.
+    #[serde(rename = "N")]
+    pub n: usize,
+    /// Slow steps timed.
+    pub steps: usize,
+    /// Wall seconds per slow step.
+    pub seconds_per_step: f64,
+    /// Seconds per slow step by phase (`fast` the substeps, `qp` the local QPs, `other` the
+    /// plant step and the metrics).
+    pub seconds: Phases,
+}
+
+/// The slow-step cost of the distributed controller against N: a grid of each size of `sizes`
+/// (`generate grid`, no obstacles, the exact local-QP solver) run `steps` slow steps on the
+/// reference path, and the exponent x of time ∝ N^x fitted by least squares on the logarithms
+/// (none with fewer than two sizes).
+pub fn scaling(sizes: &[usize], steps: usize) -> Result<(Vec<ScalingRow>, Option<f64>)> {
+    let bad = |why: String| Error::BadOption {
+        option: "--scaling".into(),
+        why,
+    };
+    if sizes.is_empty() {
+        return Err(bad("name at least one size".into()));
+    }
+    if let Some(n) = sizes
+        .iter()
+        .find(|n| !(2..=crate::generate::MAX_AGENTS).contains(*n))
+    {
+        return Err(bad(format!(
+            "sizes must be from 2 to {} agents, got {n}",
+            crate::generate::MAX_AGENTS
+        )));
+    }
+    if steps == 0 {
+        return Err(Error::BadOption {
+            option: "--steps".into(),
+            why: "must be at least 1".into(),
+        });
+    }
+    let mut rows = Vec::new();
+    for &n in sizes {
+        let mut s = crate::generate::generate(crate::generate::Shape::Grid, n, 0, 1)?;
+        s.sim.qp = QpSolver::Exact;
+        let mut sim = Simulation::new(s, RunOptions::default())?;
+        let start = Instant::now();
+        for _ in 0..steps {
+            sim.step()?;
+        }
+        let per = |v: f64| v / steps as f64;
+        let wall = start.elapsed().as_secs_f64();
+        let p = sim.seconds;
+        rows.push(ScalingRow {
+            n,
+            steps,
+            seconds_per_step: per(wall),
+            seconds: Phases {
+                terms: per(p.terms),
+                fast: per(p.fast),
+                readback: 0.0,
+                qp: per(p.qp),
+                upload: 0.0,
+                other: per(wall - p.terms - p.fast - p.qp),
+            },
+        });
+    }
+    Ok((rows.clone(), exponent(&rows)))
+}
+
+/// The least-squares slope of ln(seconds per step) against ln N.
+fn exponent(rows: &[ScalingRow]) -> Option<f64> {
+    let pts: Vec<(f64, f64)> = rows
+        .iter()
+        .map(|r| ((r.n as f64).ln(), r.seconds_per_step.ln()))
+        .collect();
+    let k = pts.len() as f64;
+    let (mx, my) = pts
+        .iter()
+        .fold((0.0, 0.0), |(a, b), (x, y)| (a + x / k, b + y / k));
+    let sxx: f64 = pts.iter().map(|(x, _)| (x - mx).powi(2)).sum();
+    let sxy: f64 = pts.iter().map(|(x, y)| (x - mx) * (y - my)).sum();
+    (sxx > 0.0).then(|| sxy / sxx)
+}
+
+/// The scaling rows as a table, with the fitted exponent.
+pub fn scaling_table(rows: &[ScalingRow], exponent: Option<f64>) -> String {
+    let mut s = format!(
+        "{:>6} {:>6} {:>12} {:>10} {:>10} {:>10} {:>10}\n",
+        "N", "steps", "s/step", "terms", "fast", "qp", "other"
+    );
+    for r in rows {
+        s += &format!(
+            "{:>6} {:>6} {:>12.4e} {:>10.3e} {:>10.3e} {:>10.3e} {:>10.3e}\n",
+            r.n,
+            r.steps,
+            r.seconds_per_step,
+            r.seconds.terms,
+            r.seconds.fast,
+            r.seconds.qp,
+            r.seconds.other
+        );
+    }
+    match exponent {
+        Some(x) => {
+            s += &format!(
+                "time per step ∝ N^{x:.2} (least squares over {} sizes)\n",
+                rows.len()
+            )
+        }
+        None => s += "time per step against N: name at least two sizes for an exponent\n",
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The fitted exponent of exact powers is the power, and one size gives none.
+    #[test]
+    fn the_exponent_of_exact_powers_is_the_power() {
+        let row = |n: usize, t: f64| ScalingRow {
+            n,
+            steps: 1,
+            seconds_per_step: t,
+            seconds: Phases {
+                terms: 0.0,
+                fast: t,
+                readback: 0.0,
+                qp: 0.0,
+                upload: 0.0,
+                other: 0.0,
+            },
+        };
+        for power in [1.0, 1.2, 2.0, 3.0] {
+            let rows: Vec<ScalingRow> = [100, 200, 500, 1000]
+                .iter()
+                .map(|&n| row(n, 1e-6 * (n as f64).powf(power)))
+                .collect();
+            let x = exponent(&rows).unwrap();
+            assert!((x - power).abs() < 1e-12, "{power}: {x}");
+        }
+        assert_eq!(exponent(&[row(100, 1.0)]), None);
+    }
+}

@@ -302,6 +302,11 @@ enum Command {
         /// one chosen by N).
         #[arg(long, value_enum, value_delimiter = ',')]
         gpu_layout: Vec<GpuLayout>,
+        /// Instead of the batch table: time per slow step of generated grids of these sizes
+        /// (comma-separated agent counts; reference path, exact QPs, --steps each) and the
+        /// exponent of time ∝ N^x.
+        #[arg(long, value_delimiter = ',')]
+        scaling: Option<Vec<usize>>,
     },
     /// Evaluate one frozen state and print every term as JSON.
     Inspect {
@@ -649,7 +654,18 @@ fn run(cmd: Command) -> Result<(), Error> {
             qp,
             backend,
             gpu_layout,
+            scaling,
         } => {
+            if let Some(sizes) = scaling {
+                let (rows, exponent) = distcbf::bench::scaling(&sizes, steps)?;
+                print!("{}", distcbf::bench::scaling_table(&rows, exponent));
+                let json = serde_json::json!({
+                    "provenance": output::provenance(),
+                    "scaling": rows,
+                    "exponent": exponent,
+                });
+                return write_bench(&out, &json);
+            }
             let s = load_scenario(&scenario, &[])?;
             let backend: Vec<_> = backend
                 .into_iter()
@@ -663,20 +679,25 @@ fn run(cmd: Command) -> Result<(), Error> {
             let results =
                 distcbf::bench::bench(ctx.as_ref(), &s, &batch, steps, &qp, &backend, &gpu_layout)?;
             print!("{}", distcbf::bench::table(&results));
-            std::fs::create_dir_all(&out).map_err(|e| Error::Write {
-                path: out.clone(),
-                why: e.to_string(),
-            })?;
-            let json = serde_json::to_string_pretty(&serde_json::json!({
+            let json = serde_json::json!({
                 "provenance": output::provenance(),
                 "results": results,
-            }))
-            .expect("json serializes");
-            output::write_atomic(&out.join("bench.json"), (json + "\n").as_bytes())?;
-            println!("wrote {}", out.join("bench.json").display());
-            Ok(())
+            });
+            write_bench(&out, &json)
         }
     }
+}
+
+/// Writes `json` as `out/bench.json` (atomically) and says so.
+fn write_bench(out: &std::path::Path, json: &serde_json::Value) -> Result<(), Error> {
+    std::fs::create_dir_all(out).map_err(|e| Error::Write {
+        path: out.to_path_buf(),
+        why: e.to_string(),
+    })?;
+    let text = serde_json::to_string_pretty(json).expect("json serializes");
+    output::write_atomic(&out.join("bench.json"), (text + "\n").as_bytes())?;
+    println!("wrote {}", out.join("bench.json").display());
+    Ok(())
 }
 
 /// Loads a scenario; `paper` is always the built-in one, and a file of that name in the

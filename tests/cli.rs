@@ -320,3 +320,42 @@ fn inspect_prints_every_quantity() {
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("Z must be 5×5"));
 }
+
+/// `bench --scaling` times generated grids of each size and fits the exponent of time against
+/// N: every size gets a row with positive times and the fit is a finite number (its arithmetic
+/// is checked on exact powers in `bench::tests`; no timing is asserted). A size outside
+/// 2..=3000 is refused with exit 2, naming the option, and nothing is written.
+#[test]
+fn bench_scaling_fits_the_exponent_and_refuses_bad_sizes() {
+    let d = tmp();
+    let o = bin()
+        .args(["bench", "--scaling", "10,20,40", "--steps", "2", "--out"])
+        .arg(d.path())
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("time per step ∝ N^"));
+    let v: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(d.path().join("bench.json")).unwrap()).unwrap();
+    let rows = v["scaling"].as_array().unwrap();
+    let sizes: Vec<u64> = rows.iter().map(|r| r["N"].as_u64().unwrap()).collect();
+    assert_eq!(sizes, [10, 20, 40]);
+    for r in rows {
+        assert!(r["seconds_per_step"].as_f64().unwrap() > 0.0);
+        assert!(r["seconds"]["fast"].as_f64().unwrap() > 0.0);
+    }
+    assert!(v["exponent"].as_f64().unwrap().is_finite());
+
+    let bad = tmp();
+    let out = bad.path().join("out");
+    let o = bin()
+        .args(["bench", "--scaling", "10,1", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(err.lines().count(), 1, "{err}");
+    assert!(err.contains("--scaling"), "{err}");
+    assert!(!out.exists());
+}
