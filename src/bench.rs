@@ -526,7 +526,8 @@ pub fn scaling(sizes: &[usize], steps: usize) -> Result<(Vec<ScalingRow>, Option
             },
         });
     }
-    Ok((rows.clone(), exponent(&rows)))
+    let x = exponent(&rows);
+    Ok((rows, x))
 }
 
 /// The least-squares slope of ln(seconds per step) against ln N.

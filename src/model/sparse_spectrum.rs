@@ -68,16 +68,6 @@ impl SparseLaplacian {
         }
     }
 
-    /// Agents.
-    pub fn n(&self) -> usize {
-        self.n
-    }
-
-    /// Edges counted once per direction.
-    pub fn entries(&self) -> usize {
-        self.cols.len()
-    }
-
     /// L·X for the columns of X.
     fn apply(&self, x: ArrayView2<f64>) -> Array2<f64> {
         let mut out = Array2::zeros(x.raw_dim());
