@@ -125,8 +125,8 @@ pub fn inspect(
         "lambda2_repeated": terms.spectrum.repeated,
         "fiedler": terms.spectrum.fiedler,
         "grad_lambda2": vecs(&terms.grad_lambda2),
-        "h": square(&terms.h, n),
-        "a": square(&terms.a, n),
+        "h": square(&terms.h_matrix(), n),
+        "a": square(&terms.a_matrix(), n),
         "V": terms.v,
         "hV": terms.hv,
         "grad_hV": vecs(&terms.grad_hv),
@@ -168,7 +168,7 @@ pub fn inspect(
         if scenario.sim.lambda2 == crate::scenario::Lambda2Source::Estimated {
             let ep = scenario.estimator();
             let mut e = crate::model::estimator::Estimator::new(&ep);
-            e.advance(&terms.a, &ep, eta, steps);
+            e.advance(&terms, &ep, eta, steps);
             if e.diverged() {
                 return Err(Error::FastDiverged {
                     scenario: scenario.name.clone(),
@@ -178,7 +178,7 @@ pub fn inspect(
                     value: f64::NAN,
                 });
             }
-            let grads: Vec<DVec2> = (0..n).map(|i| e.grad(i, &terms.grad_a)).collect();
+            let grads: Vec<DVec2> = (0..n).map(|i| e.grad(i, &terms)).collect();
             out["lambda2_estimate"] = json!((0..n).map(|i| e.lambda2(&ep, i)).collect::<Vec<_>>());
             out["grad_lambda2_estimate"] = vecs(&grads);
         }

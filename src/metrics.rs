@@ -3,9 +3,7 @@
 
 use crate::model::Model;
 use crate::model::sparse_spectrum::SparseSpectrum;
-use crate::model::terms::{
-    Spectrum, Terms, binary_adjacency, binary_lambda2_with, clf, spectrum_with, weight_matrix,
-};
+use crate::model::terms::{Terms, binary_lambda2_with};
 use crate::qp::QpStatus;
 use crate::scenario::EstimatorPlan;
 use glam::DVec2;
@@ -120,7 +118,8 @@ pub struct Observer {
     min_l2_w: f64,
     last_outside: Option<usize>,
     samples: usize,
-    prev_adj: Option<Vec<bool>>,
+    /// The binary edges of the last sample, (i, j) with i < j in increasing order.
+    prev_edges: Option<Vec<(usize, usize)>>,
     /// Every change of the binary graph so far.
     pub events: Vec<EdgeEvent>,
     clf_relaxed: usize,
@@ -156,7 +155,7 @@ impl Observer {
             min_l2_w: f64::INFINITY,
             last_outside: None,
             samples: 0,
-            prev_adj: None,
+            prev_edges: None,
             events: Vec::new(),
             clf_relaxed: 0,
             safety_relaxed: 0,
@@ -192,21 +191,30 @@ impl Observer {
         self.pending_estimate = Some((lo, hi));
     }
 
-    /// Takes in the state of sample `k` (time `t`), with the spectrum of its weighted Laplacian,
-    /// and returns its graph sample.
+    /// Takes in the state of sample `k` (time `t`) with its terms, and returns its graph sample.
+    /// Everything about pairs comes from the pairs closer than d_c that the terms hold (the
+    /// binary graph's edges): the closest pair is one of them unless there are none, when it is
+    /// searched among all pairs.
     pub fn observe(
         &mut self,
         model: &Model,
         positions: &[DVec2],
-        spectrum: &Spectrum,
+        terms: &Terms,
         k: usize,
         t: f64,
     ) -> GraphSample {
         let n = positions.len();
-        for (i, x) in positions.iter().enumerate() {
-            for y in &positions[i + 1..] {
-                self.min_pair = self.min_pair.min(x.distance(*y));
+        if terms.pairs.is_empty() {
+            for (i, x) in positions.iter().enumerate() {
+                for y in &positions[i + 1..] {
+                    self.min_pair = self.min_pair.min(x.distance(*y));
+                }
             }
+        }
+        for p in &terms.pairs {
+            self.min_pair = self.min_pair.min(p.dist);
+        }
+        for x in positions {
             for o in &model.obstacles {
                 let c = x.distance(o.center) - o.radius;
                 self.min_clearance = Some(self.min_clearance.map_or(c, |m| m.min(c)));
@@ -215,39 +223,46 @@ impl Observer {
         if positions.iter().any(|x| !model.in_target(*x)) {
             self.last_outside = Some(k);
         }
-        let l2b = binary_lambda2_with(model, positions, &mut self.binary_spectrum);
+        let l2b = binary_lambda2_with(model, n, &terms.pairs, &mut self.binary_spectrum);
+        let spectrum = &terms.spectrum;
         let l2w = spectrum.lambda2;
         self.min_l2_bin = self.min_l2_bin.min(l2b);
         self.min_l2_w = self.min_l2_w.min(l2w);
         if spectrum.repeated {
             self.repeated += 1;
         }
-        let adj = binary_adjacency(model, positions);
-        if let Some(prev) = &self.prev_adj {
-            for i in 0..n {
-                for j in i + 1..n {
-                    let (was, is) = (prev[i * n + j], adj[i * n + j]);
-                    if was != is {
-                        self.events.push(EdgeEvent {
-                            t,
-                            i,
-                            j,
-                            event: if is { "added" } else { "removed" },
-                        });
+        let edges: Vec<(usize, usize)> = terms.pairs.iter().map(|p| (p.i, p.j)).collect();
+        if let Some(prev) = &self.prev_edges {
+            // Both lists are in increasing (i, j): one merge finds every change, in that order.
+            let (mut a, mut b) = (prev.iter().peekable(), edges.iter().peekable());
+            loop {
+                let (e, event) = match (a.peek(), b.peek()) {
+                    (None, None) => break,
+                    (Some(&&p), Some(&&q)) if p == q => {
+                        a.next();
+                        b.next();
+                        continue;
                     }
-                }
+                    (Some(&&p), Some(&&q)) if p < q => (*a.next().expect("peeked"), "removed"),
+                    (Some(_), None) => (*a.next().expect("peeked"), "removed"),
+                    _ => (*b.next().expect("peeked"), "added"),
+                };
+                self.events.push(EdgeEvent {
+                    t,
+                    i: e.0,
+                    j: e.1,
+                    event,
+                });
             }
         }
-        let edges = (0..n)
-            .map(|i| (i + 1..n).filter(|&j| adj[i * n + j]).count())
-            .sum();
-        self.prev_adj = Some(adj);
+        let count = edges.len();
+        self.prev_edges = Some(edges);
         self.samples = k + 1;
         GraphSample {
             t,
             lambda2_binary: l2b,
             lambda2_weighted: l2w,
-            edges,
+            edges: count,
             lambda2_estimate: self.pending_estimate.take(),
         }
     }
@@ -348,20 +363,18 @@ impl Recorder {
         }
     }
 
-    /// Takes in sample `k` at time `t` with its weighted spectrum and V_i, and the control `u`
-    /// applied from it (None at the final state, which is always recorded).
-    #[allow(clippy::too_many_arguments)]
+    /// Takes in sample `k` at time `t` with its terms, and the control `u` applied from it (None
+    /// at the final state, which is always recorded).
     pub fn sample(
         &mut self,
         model: &Model,
         x: &[DVec2],
-        spectrum: &Spectrum,
-        v: &[f64],
+        terms: &Terms,
         k: usize,
         t: f64,
         u: Option<&[DVec2]>,
     ) {
-        let g = self.observer.observe(model, x, spectrum, k, t);
+        let g = self.observer.observe(model, x, terms, k, t);
         if k.is_multiple_of(self.record_every) || u.is_none() {
             self.graph.push(g);
             for (i, p) in x.iter().enumerate() {
@@ -370,13 +383,13 @@ impl Recorder {
                     agent: i,
                     x: *p,
                     u: u.map(|u| u[i]),
-                    v: v[i],
+                    v: terms.v[i],
                 });
             }
         }
     }
 
-    /// [`Recorder::sample`] computing the spectrum and V_i from the positions (in f64).
+    /// [`Recorder::sample`] evaluating the terms from the positions (in f64).
     pub fn sample_positions(
         &mut self,
         model: &Model,
@@ -385,14 +398,7 @@ impl Recorder {
         t: f64,
         u: Option<&[DVec2]>,
     ) {
-        let a = weight_matrix(model, x);
-        let spectrum = spectrum_with(
-            model.eigensolver,
-            &a,
-            x.len(),
-            &mut SparseSpectrum::default(),
-        );
-        let v: Vec<f64> = x.iter().map(|p| clf(model, *p).0).collect();
-        self.sample(model, x, &spectrum, &v, k, t, u);
+        let terms = Terms::evaluate(model, x);
+        self.sample(model, x, &terms, k, t, u);
     }
 }

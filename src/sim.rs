@@ -200,9 +200,8 @@ impl Simulation {
             // time there before t = 0 (docs/maths.md §10).
             let ep = scenario.estimator();
             let mut e = Estimator::new(&ep);
-            let a = crate::model::terms::weight_matrix(&model, &x);
             let count = (ep.warmup / plan.eta).ceil() as usize;
-            e.advance(&a, &ep, plan.eta, count);
+            e.advance(&Terms::evaluate(&model, &x), &ep, plan.eta, count);
             Box::new((e, ep))
         });
         let controller = match scenario.sim.controller {
@@ -264,15 +263,8 @@ impl Simulation {
     /// with the control `u` applied from it (none at the final state).
     fn sample(&mut self, terms: &Terms, u: Option<&[DVec2]>) {
         let t = self.time();
-        self.recorder.sample(
-            &self.model,
-            &self.x,
-            &terms.spectrum,
-            &terms.v,
-            self.k,
-            t,
-            u,
-        );
+        self.recorder
+            .sample(&self.model, &self.x, terms, self.k, t, u);
     }
 
     /// Advances one slow step (docs/maths.md §5): terms → fast substeps → local QPs → plant step.
@@ -303,13 +295,13 @@ impl Simulation {
                     // Each agent's connectivity row from its own estimate at the start of the
                     // step; then the estimator runs this step's substeps at its weights.
                     let est: Vec<(f64, DVec2)> = (0..self.model.n)
-                        .map(|i| (e.lambda2(ep, i), e.grad(i, &terms.grad_a)))
+                        .map(|i| (e.lambda2(ep, i), e.grad(i, &terms)))
                         .collect();
                     for (i, (l2, g)) in est.iter().enumerate() {
                         rows.set_connectivity(&self.model, i, *l2, *g);
                     }
                     self.recorder.observer.estimates(&terms, &est, ep);
-                    e.advance(&terms.a, ep, self.plan.eta, self.plan.substeps);
+                    e.advance(&terms, ep, self.plan.eta, self.plan.substeps);
                 }
                 Some(rows)
             }

@@ -35,10 +35,11 @@ fn local_rows_sum_to_the_central_constraints_for_any_z() {
         let central = central_rows(&m, &terms, &x);
         let value =
             |kind: CentralKind| central.iter().find(|c| c.kind == kind).map(|c| c.value(&u));
+        let h_matrix = terms.h_matrix();
         for i in 0..n {
             for j in i + 1..n {
                 let sum = g[i][l.pair(i, j)] + g[j][l.pair(j, i)];
-                let h = terms.h[i * n + j];
+                let h = h_matrix[i * n + j];
                 match value(CentralKind::Pair(i, j)) {
                     Some(v) => assert_close(
                         sum,
@@ -48,7 +49,7 @@ fn local_rows_sum_to_the_central_constraints_for_any_z() {
                         &format!("case {case} pair ({i},{j})"),
                     ),
                     None => {
-                        assert!(terms.dist[i * n + j] >= m.d_c);
+                        assert!(x[i].distance(x[j]) >= m.d_c);
                         assert_eq!((g[i][l.pair(i, j)], g[j][l.pair(j, i)]), (0.0, 0.0));
                     }
                 }

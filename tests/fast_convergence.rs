@@ -41,7 +41,7 @@ fn states() -> Vec<(String, Model, Vec<DVec2>)> {
         }
         let x = loop {
             let x = random_valid_state(&mut r, &model, 5);
-            let h = Terms::evaluate(&model, &x).h;
+            let h = Terms::evaluate(&model, &x).h_matrix();
             if h.iter().all(|&h| h == 0.0 || h >= 0.05) {
                 break x;
             }

@@ -31,13 +31,14 @@ fn laplacian_weight_gradient_matches_finite_differences() {
     for _ in 0..40 {
         let x = random_valid_state(&mut r, &model, 5);
         let terms = Terms::evaluate(&model, &x);
+        let (grad_a, a) = (terms.grad_a_matrix(), terms.a_matrix());
         for i in 0..5 {
             for j in (0..5).filter(|&j| j != i) {
                 let fd = central_difference(|xi| weight(&model, xi.distance_squared(x[j])).0, x[i]);
-                let g = terms.grad_a[i * 5 + j];
+                let g = grad_a[i * 5 + j];
                 assert_close(g.x, fd.x, 1e-7, 1e-6, &format!("da[{i}][{j}]/dx"));
                 assert_close(g.y, fd.y, 1e-7, 1e-6, &format!("da[{i}][{j}]/dy"));
-                if terms.a[i * 5 + j] > 0.0 {
+                if a[i * 5 + j] > 0.0 {
                     checked += 1;
                 }
             }
@@ -75,9 +76,9 @@ fn lambda2_gradient_matches_finite_differences() {
                 assert_close(g.y, fd.y, 1e-7, 1e-6, &format!("n={n} dλ2/dx_{i}.y"));
                 assert!(
                     g.length() > 0.0
-                        || terms.grad_a[i * n..(i + 1) * n]
-                            .iter()
-                            .all(|v| *v == DVec2::ZERO)
+                        || terms
+                            .around(i)
+                            .all(|(_, p)| p.grad_a_from(i) == DVec2::ZERO)
                 );
             }
             checked += 1;

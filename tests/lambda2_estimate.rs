@@ -38,7 +38,7 @@ fn errors(x: &[DVec2], fast_time: f64) -> (f64, f64, f64) {
     let plan = s.estimator();
     let eta = s.plan().eta;
     let mut e = Estimator::new(&plan);
-    e.advance(&terms.a, &plan, eta, (fast_time / eta) as usize);
+    e.advance(&terms, &plan, eta, (fast_time / eta) as usize);
     let l2 = terms.lambda2();
     let gmax = terms
         .grad_lambda2
@@ -48,7 +48,7 @@ fn errors(x: &[DVec2], fast_time: f64) -> (f64, f64, f64) {
     let (mut el, mut eg) = (0.0f64, 0.0f64);
     for i in 0..x.len() {
         el = el.max((e.lambda2(&plan, i) - l2).abs() / l2);
-        eg = eg.max((e.grad(i, &terms.grad_a) - terms.grad_lambda2[i]).length() / gmax);
+        eg = eg.max((e.grad(i, &terms) - terms.grad_lambda2[i]).length() / gmax);
     }
     let l3 = terms.spectrum.lambda3.expect("at least three agents");
     (el, eg, l3 - l2)

@@ -333,14 +333,15 @@ pub fn check(
         })
         .collect();
     let name = |s: usize| &states[s].0;
-    let pairs = |f: &dyn Fn(&Terms, usize) -> f64, g: &dyn Fn(&[f32; 4]) -> f64| {
+    let pairs = |f: &dyn Fn(&Terms) -> Vec<f64>, g: &dyn Fn(&[f32; 4]) -> f64| {
         let mut v = Vec::new();
         for (s, (terms, _, _)) in cpu.iter().enumerate() {
+            let cpu_values = f(terms);
             for i in 0..n {
                 for j in (0..n).filter(|&j| j != i) {
                     v.push((
                         g(&gpu.pairs[(s * n + i) * n + j]),
-                        f(terms, i * n + j),
+                        cpu_values[i * n + j],
                         format!("{}, pair ({i},{j})", name(s)),
                     ));
                 }
@@ -352,17 +353,18 @@ pub fn check(
         "h_ij",
         1e-6,
         1e-4,
-        pairs(&|tm, ij| tm.h[ij], &|p| p[0] as f64),
+        pairs(&Terms::h_matrix, &|p| p[0] as f64),
     );
     t.compare(
         "a_ij",
         1e-6,
         1e-4,
-        pairs(&|tm, ij| tm.a[ij], &|p| p[1] as f64),
+        pairs(&Terms::a_matrix, &|p| p[1] as f64),
     );
     t.compare("da_ij/dx_i", 1e-5, 1e-4, {
-        let mut v = pairs(&|tm, ij| tm.grad_a[ij].x, &|p| p[2] as f64);
-        v.extend(pairs(&|tm, ij| tm.grad_a[ij].y, &|p| p[3] as f64));
+        let grad = |tm: &Terms, c: usize| tm.grad_a_matrix().iter().map(|g| g[c]).collect();
+        let mut v = pairs(&|tm| grad(tm, 0), &|p| p[2] as f64);
+        v.extend(pairs(&|tm| grad(tm, 1), &|p| p[3] as f64));
         v
     });
     // A regular polygon has a repeated λ2 (its Laplacian is circulant): evaluated on its own,
@@ -654,11 +656,11 @@ pub fn check(
             let (l2, g) = est_gpu.step.estimates[s * n + i];
             let place = format!("{}, agent {i}", name(s));
             est_out.push((l2, e.lambda2(&est_plan, i), place.clone()));
-            let cg = e.grad(i, &terms.grad_a);
+            let cg = e.grad(i, terms);
             est_out.push((g.x, cg.x, place.clone()));
             est_out.push((g.y, cg.y, place));
         }
-        e.advance(&terms.a, &est_plan, eta, steps);
+        e.advance(terms, &est_plan, eta, steps);
         let got = GpuBatch::decode_estimator(&est_gpu.est[3 * s * n..3 * (s + 1) * n]);
         for (i, (v, g)) in e.state().iter().zip(got).enumerate() {
             for (k, (g, c)) in g.iter().zip(v).enumerate() {

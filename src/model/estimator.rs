@@ -19,6 +19,7 @@
 //! forward Euler stable for the gains (the consensus wants to be much faster than the power
 //! iteration, and so stiffer than the fast step allows).
 
+use super::terms::Terms;
 use crate::scenario::EstimatorPlan;
 use glam::DVec2;
 
@@ -53,20 +54,23 @@ impl Estimator {
         }
     }
 
-    /// `count` fast substeps of size `eta` at the weights `a` (row-major N×N), each as
-    /// `plan.sub` Euler steps of eta/sub.
-    pub fn advance(&mut self, a: &[f64], plan: &EstimatorPlan, eta: f64, count: usize) {
+    /// `count` fast substeps of size `eta` at the weights a_ij of `terms`, each as `plan.sub`
+    /// Euler steps of eta/sub.
+    pub fn advance(&mut self, terms: &Terms, plan: &EstimatorPlan, eta: f64, count: usize) {
         let eta = eta / plan.sub as f64;
         let count = count * plan.sub;
         let n = self.y.len();
-        // Σ_j a_ij (v_i − v_j) of the five vectors (y, m1, q1, m2, q2), in one pass over a.
+        // Σ_j a_ij (v_i − v_j) of the five vectors (y, m1, q1, m2, q2), in one pass over each
+        // agent's partners (in increasing j, from +0: the pairs apart weigh 0 and change no sum).
+        let nb = &terms.partners;
+        let a: Vec<f64> = nb.pair.iter().map(|&p| terms.pairs[p].a).collect();
         let mut l = vec![[0.0f64; 5]; n];
         for _ in 0..count {
             let v = [&self.y, &self.m1, &self.q1, &self.m2, &self.q2];
             for (i, li) in l.iter_mut().enumerate() {
-                let row = &a[i * n..(i + 1) * n];
                 let mut acc = [0.0f64; 5];
-                for (j, aij) in row.iter().enumerate() {
+                for s in nb.slots(i) {
+                    let (j, aij) = (nb.partner[s], a[s]);
                     for (k, vk) in v.iter().enumerate() {
                         acc[k] += aij * (vk[i] - vk[j]);
                     }
@@ -93,11 +97,12 @@ impl Estimator {
     }
 
     /// Agent i's ∂λ̂2/∂x_i = Σ_j ∂a_ij/∂x_i (y_i − y_j)² / (N·max(m2_i, M2_FLOOR)), from the
-    /// weight gradients `grad_a` (row-major N×N, ∂a_ij/∂x_i).
-    pub fn grad(&self, i: usize, grad_a: &[DVec2]) -> DVec2 {
+    /// weight gradients of `terms`.
+    pub fn grad(&self, i: usize, terms: &Terms) -> DVec2 {
         let n = self.y.len();
-        let sum: DVec2 = (0..n)
-            .map(|j| grad_a[i * n + j] * (self.y[i] - self.y[j]).powi(2))
+        let sum: DVec2 = terms
+            .around(i)
+            .map(|(j, p)| p.grad_a_from(i) * (self.y[i] - self.y[j]).powi(2))
             .sum();
         sum / (n as f64 * self.m2[i].max(M2_FLOOR))
     }

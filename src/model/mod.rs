@@ -10,6 +10,7 @@
 pub mod estimator;
 pub mod fast;
 pub mod lanes;
+pub mod neighbours;
 pub mod rows;
 pub mod sparse_spectrum;
 pub mod terms;
@@ -105,16 +106,12 @@ impl Model {
     /// inside an obstacle, or h_c = λ2 − chi < 0. Empty for a valid start.
     pub fn start_violations(&self, positions: &[DVec2]) -> Vec<String> {
         let mut out = Vec::new();
-        for i in 0..positions.len() {
-            for j in i + 1..positions.len() {
-                let d = positions[i].distance(positions[j]);
-                if d < self.d0 {
-                    out.push(format!(
-                        "agents {i} and {j} are {d:.6} apart, closer than d0 = {}",
-                        self.d0
-                    ));
-                }
-            }
+        for (i, j) in neighbours::pairs_within(positions, self.d0) {
+            let d = positions[i].distance(positions[j]);
+            out.push(format!(
+                "agents {i} and {j} are {d:.6} apart, closer than d0 = {}",
+                self.d0
+            ));
         }
         for (i, x) in positions.iter().enumerate() {
             for (k, o) in self.obstacles.iter().enumerate() {
@@ -127,17 +124,11 @@ impl Model {
                 }
             }
         }
-        let a = terms::weight_matrix(self, positions);
-        let spectrum = terms::spectrum_with(
-            self.eigensolver,
-            &a,
-            positions.len(),
-            &mut Default::default(),
-        );
-        if spectrum.lambda2 - self.chi < 0.0 {
+        let lambda2 = terms::Terms::evaluate(self, positions).lambda2();
+        if lambda2 - self.chi < 0.0 {
             out.push(format!(
-                "λ2 = {:.6} of the weighted graph is below chi = {} (h_c < 0)",
-                spectrum.lambda2, self.chi
+                "λ2 = {lambda2:.6} of the weighted graph is below chi = {} (h_c < 0)",
+                self.chi
             ));
         }
         out

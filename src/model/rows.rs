@@ -189,6 +189,71 @@ pub fn normalise(psi: DVec2, kappa: f64) -> QpRow {
     }
 }
 
+/// Agent i's pair row with partner j (docs/maths.md §5 table) from h_ij and D_ij: (Ψ, φ, the
+/// constant ½·gamma1·(‖D_ij‖² − d0²) without the factor h_ij).
+pub fn pair_row(model: &Model, h: f64, d: DVec2) -> (DVec2, f64, f64) {
+    let pair_const = 0.5 * model.gamma[0] * (d.length_squared() - model.d0 * model.d0);
+    (-h * 2.0 * d, -h * pair_const, pair_const)
+}
+
+/// Agent i's rows other than its pair rows, in layout order: obstacles, connectivity (from the
+/// exact λ2 and ∂λ2/∂x_i), CLF and the four box rows, as (Ψ, φ); K + 6 of them.
+pub fn agent_rows<'a>(
+    model: &'a Model,
+    terms: &Terms,
+    x: DVec2,
+    i: usize,
+) -> impl Iterator<Item = (DVec2, f64)> + 'a {
+    let [_, g2, g3, _] = model.gamma;
+    let obstacles = model.obstacles.iter().map(move |o| {
+        let e = x - o.center;
+        (-2.0 * e, -g2 * (e.length_squared() - o.radius * o.radius))
+    });
+    let boxed = (0..4).map(|b| {
+        let sign = if b < 2 { 1.0 } else { -1.0 };
+        let axis = if b % 2 == 0 { DVec2::X } else { DVec2::Y };
+        (sign * axis, -model.c)
+    });
+    obstacles
+        .chain([
+            connectivity_row(model, terms.n, terms.lambda2(), terms.grad_lambda2[i]),
+            (terms.grad_hv[i], g3 * terms.hv[i]),
+        ])
+        .chain(boxed)
+}
+
+/// The connectivity row of an agent of N from λ2 and ∂λ2/∂x_i as it knows them (exact, or its
+/// own estimate): Ψ = −∂λ2/∂x_i, φ = −(gamma4/N)(λ2 − chi).
+pub fn connectivity_row(model: &Model, n: usize, lambda2: f64, grad: DVec2) -> (DVec2, f64) {
+    (-grad, -(model.gamma[3] / n as f64) * (lambda2 - model.chi))
+}
+
+/// A pair row in the solver's normalised form, divided by h_ij·2‖D_ij‖ without forming
+/// h_ij·D_ij so that a tiny h_ij loses no precision: `dz` = Z[i][j] − Z[j][i], and `theta` its
+/// z term h_ij·dz for the general form at D = 0. A row with h_ij = 0 is `Constant { value: 0 }`.
+pub fn pair_qp_row(
+    h: f64,
+    d: DVec2,
+    pair_const: f64,
+    dz: f64,
+    psi: DVec2,
+    phi_theta: f64,
+) -> QpRow {
+    let len = d.length();
+    if h == 0.0 {
+        return QpRow::Constant { value: 0.0 };
+    }
+    if len > 0.0 {
+        // g = h·(−2Dᵀu − ½γ1(‖D‖² − d0²) + Z_ij − Z_ji) = h·2‖D‖·(dir·u − rhs).
+        return QpRow::Active {
+            dir: -d / len,
+            rhs: (pair_const - dz) / (2.0 * len),
+            scale: h * 2.0 * len,
+        };
+    }
+    normalise(psi, phi_theta)
+}
+
 /// The local rows of every agent at one state: Ψ_i and φ_i, and the couplings h_ij, W_ij of Θ_i.
 #[derive(Debug, Clone)]
 pub struct LocalRows {
@@ -214,56 +279,43 @@ impl LocalRows {
         let n = terms.n;
         let layout = RowLayout { n, k: model.k() };
         let m = layout.m();
-        let [g1, g2, g3, _] = model.gamma;
         let mut psi = vec![DVec2::ZERO; n * m];
         let mut phi = vec![0.0; n * m];
         let mut pair_const = vec![0.0; n * n];
+        let h = terms.h_matrix();
+        let mut diff = vec![DVec2::ZERO; n * n];
         for i in 0..n {
             let row = |r: usize| i * m + r;
             for j in (0..n).filter(|&j| j != i) {
                 let ij = i * n + j;
-                let hij = terms.h[ij];
-                let d = terms.diff[ij];
-                pair_const[ij] = 0.5 * g1 * (d.length_squared() - model.d0 * model.d0);
-                psi[row(layout.pair(i, j))] = -hij * 2.0 * d;
-                phi[row(layout.pair(i, j))] = -hij * pair_const[ij];
+                let d = positions[i] - positions[j];
+                diff[ij] = d;
+                let r = row(layout.pair(i, j));
+                (psi[r], phi[r], pair_const[ij]) = pair_row(model, h[ij], d);
             }
-            for (k, o) in model.obstacles.iter().enumerate() {
-                let e = positions[i] - o.center;
-                psi[row(layout.obstacle(k))] = -2.0 * e;
-                phi[row(layout.obstacle(k))] = -g2 * (e.length_squared() - o.radius * o.radius);
-            }
-            psi[row(layout.clf())] = terms.grad_hv[i];
-            phi[row(layout.clf())] = g3 * terms.hv[i];
-            for b in 0..4 {
-                let sign = if b < 2 { 1.0 } else { -1.0 };
-                let axis = if b % 2 == 0 { DVec2::X } else { DVec2::Y };
-                psi[row(layout.boxed(b))] = sign * axis;
-                phi[row(layout.boxed(b))] = -model.c;
+            for (r, own) in agent_rows(model, terms, positions[i], i).enumerate() {
+                (
+                    psi[row(layout.obstacle(0) + r)],
+                    phi[row(layout.obstacle(0) + r)],
+                ) = own;
             }
         }
-        let mut rows = LocalRows {
+        LocalRows {
             layout,
             psi,
             phi,
-            h: terms.h.clone(),
-            w: terms.w.clone(),
-            diff: terms.diff.clone(),
+            h,
+            w: terms.w_matrix(),
+            diff,
             pair_const,
-        };
-        for i in 0..n {
-            rows.set_connectivity(model, i, terms.lambda2(), terms.grad_lambda2[i]);
         }
-        rows
     }
 
     /// Agent i's connectivity row from λ2 and ∂λ2/∂x_i as agent i knows them (exact, or its
     /// own estimate): Ψ = −∂λ2/∂x_i, φ = −(gamma4/N)(λ2 − chi).
     pub fn set_connectivity(&mut self, model: &Model, i: usize, lambda2: f64, grad: DVec2) {
         let r = i * self.layout.m() + self.layout.connectivity();
-        let n = self.layout.n as f64;
-        self.psi[r] = -grad;
-        self.phi[r] = -(model.gamma[3] / n) * (lambda2 - model.chi);
+        (self.psi[r], self.phi[r]) = connectivity_row(model, self.layout.n, lambda2, grad);
     }
 
     /// Rows per agent.
@@ -310,20 +362,16 @@ impl LocalRows {
         let m = self.m();
         if let RowKind::Pair(j) = self.layout.kind(i, r) {
             let ij = i * n + j;
-            let hij = self.h[ij];
-            let d = self.diff[ij];
-            let len = d.length();
-            if hij == 0.0 {
-                return QpRow::Constant { value: 0.0 };
-            }
-            if len > 0.0 {
-                // g = h·(−2Dᵀu − ½γ1(‖D‖² − d0²) + Z_ij − Z_ji) = h·2‖D‖·(dir·u − rhs).
-                return QpRow::Active {
-                    dir: -d / len,
-                    rhs: (self.pair_const[ij] - (z.zz[ij] - z.zz[j * n + i])) / (2.0 * len),
-                    scale: hij * 2.0 * len,
-                };
-            }
+            let dz = z.zz[ij] - z.zz[j * n + i];
+            let (psi, phi) = (self.psi[i * m + r], self.phi[i * m + r]);
+            return pair_qp_row(
+                self.h[ij],
+                self.diff[ij],
+                self.pair_const[ij],
+                dz,
+                psi,
+                phi + self.theta_z(i, r, z),
+            );
         }
         normalise(
             self.psi[i * m + r],
@@ -380,17 +428,13 @@ pub fn central_rows(model: &Model, terms: &Terms, positions: &[DVec2]) -> Vec<Ce
     let n = terms.n;
     let [g1, g2, g3, g4] = model.gamma;
     let mut rows = Vec::new();
-    for i in 0..n {
-        for j in i + 1..n {
-            if terms.dist[i * n + j] < model.d_c {
-                let d = terms.diff[i * n + j];
-                rows.push(CentralRow {
-                    kind: CentralKind::Pair(i, j),
-                    coeffs: vec![(i, -2.0 * d), (j, 2.0 * d)],
-                    rhs: g1 * (d.length_squared() - model.d0 * model.d0),
-                });
-            }
-        }
+    for p in &terms.pairs {
+        let d = p.diff;
+        rows.push(CentralRow {
+            kind: CentralKind::Pair(p.i, p.j),
+            coeffs: vec![(p.i, -2.0 * d), (p.j, 2.0 * d)],
+            rhs: g1 * (d.length_squared() - model.d0 * model.d0),
+        });
     }
     for (i, x) in positions.iter().enumerate() {
         for (k, o) in model.obstacles.iter().enumerate() {

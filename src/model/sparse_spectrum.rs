@@ -9,6 +9,7 @@
 //! that does not reach its tolerance falls back on the dense decomposition, so the answer is
 //! always the accurate one; [`SparseSpectrum::fallbacks`] counts them.
 
+use super::neighbours::Partners;
 use super::terms::{LAMBDA2_REPEAT_TOL, Spectrum, dense_spectrum};
 use linfa_linalg::Order;
 use linfa_linalg::lobpcg::lobpcg;
@@ -47,25 +48,54 @@ pub struct SparseLaplacian {
 impl SparseLaplacian {
     /// The Laplacian of the symmetric weight matrix `a` (N×N, row-major; zeros are no edge).
     pub fn from_dense(a: &[f64], n: usize) -> SparseLaplacian {
-        let mut start = Vec::with_capacity(n + 1);
-        let (mut cols, mut weights) = (Vec::new(), Vec::new());
-        let mut degree = vec![0.0; n];
-        start.push(0);
-        for i in 0..n {
-            for j in (0..n).filter(|&j| j != i && a[i * n + j] != 0.0) {
-                cols.push(j);
-                weights.push(a[i * n + j]);
-                degree[i] += a[i * n + j];
-            }
-            start.push(cols.len());
-        }
+        let upper = (0..n).flat_map(|i| (i + 1..n).map(move |j| (i, j, a[i * n + j])));
+        SparseLaplacian::from_pairs(n, upper)
+    }
+
+    /// The Laplacian of `n` agents with the weights (i, j, a_ij), i < j, in increasing (i, j);
+    /// pairs of weight 0 are no edge. Each agent's neighbours are in increasing order, and its
+    /// degree is summed in that order.
+    pub fn from_pairs(
+        n: usize,
+        pairs: impl Iterator<Item = (usize, usize, f64)>,
+    ) -> SparseLaplacian {
+        let edges: Vec<(usize, usize, f64)> = pairs.filter(|e| e.2 != 0.0).collect();
+        let partners = Partners::new(n, edges.iter().map(|e| (e.0, e.1)));
+        let weights: Vec<f64> = partners.pair.iter().map(|&p| edges[p].2).collect();
+        let degree = (0..n)
+            .map(|i| partners.slots(i).fold(0.0, |d, s| d + weights[s]))
+            .collect();
         SparseLaplacian {
             n,
-            start,
-            cols,
+            start: partners.start,
+            cols: partners.partner,
             weights,
             degree,
         }
+    }
+
+    /// Number of agents.
+    pub fn n(&self) -> usize {
+        self.n
+    }
+
+    /// Whether the graph is connected (no agent, or one, is).
+    pub fn is_connected(&self) -> bool {
+        if self.n == 0 {
+            return true;
+        }
+        let mut seen = vec![false; self.n];
+        let mut stack = vec![0];
+        seen[0] = true;
+        while let Some(i) = stack.pop() {
+            for &j in &self.cols[self.start[i]..self.start[i + 1]] {
+                if !seen[j] {
+                    seen[j] = true;
+                    stack.push(j);
+                }
+            }
+        }
+        seen.iter().all(|&s| s)
     }
 
     /// L·X for the columns of X.
@@ -84,8 +114,8 @@ impl SparseLaplacian {
         out
     }
 
-    /// The dense weight matrix, for the fallback.
-    fn dense(&self) -> Vec<f64> {
+    /// The dense weight matrix (the dense decomposition's input).
+    pub fn dense(&self) -> Vec<f64> {
         let n = self.n;
         let mut a = vec![0.0; n * n];
         for i in 0..n {

@@ -1,9 +1,11 @@
 //! Terms evaluated at a frozen state x (docs/maths.md §3), in f64.
 //!
-//! Matrices over agent pairs are stored row-major in `Vec`s of length N², entry (i, j) at
-//! `i * n + j`; the diagonal is zero.
+//! Pair terms are held for the pairs closer than d_c only ([`Pair`], found by the cell grid of
+//! [`super::neighbours`]): every one of them is zero from d_c on. Where a dense N×N matrix is
+//! wanted (the small-N layouts, the checks), [`dense`] gives it row-major, (i, j) at `i * n + j`.
 
 use super::Model;
+use super::neighbours::{Partners, pairs_within};
 use super::sparse_spectrum::{SparseLaplacian, SparseSpectrum, sign_fiedler};
 use crate::scenario::Eigensolver;
 use glam::DVec2;
@@ -36,18 +38,83 @@ pub fn weight(model: &Model, d2: f64) -> (f64, f64) {
     (e.exp_m1(), -4.0 / model.sigma * s * e.exp())
 }
 
-/// The N×N matrix of Laplacian weights a_ij at `positions`.
-pub fn weight_matrix(model: &Model, positions: &[DVec2]) -> Vec<f64> {
-    let n = positions.len();
-    let mut a = vec![0.0; n * n];
-    for i in 0..n {
-        for j in i + 1..n {
-            let w = weight(model, positions[i].distance_squared(positions[j])).0;
-            a[i * n + j] = w;
-            a[j * n + i] = w;
+/// One pair of agents closer than d_c, i < j, with its terms at a frozen state. The terms of
+/// the pair seen from j follow: D_ji = −D_ij, ∂a_ji/∂x_j = −∂a_ij/∂x_i; only W is kept for both
+/// sides, its two products rounding apart.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Pair {
+    /// The lower agent.
+    pub i: usize,
+    /// The higher agent.
+    pub j: usize,
+    /// D_ij = x_i − x_j.
+    pub diff: DVec2,
+    /// ‖x_i − x_j‖ (< d_c).
+    pub dist: f64,
+    /// Truncation h_ij (0 where exp(−1/(d_c − d)) underflows).
+    pub h: f64,
+    /// Laplacian weight a_ij (0 beyond R).
+    pub a: f64,
+    /// ∂a_ij/∂x_i.
+    pub grad_a: DVec2,
+    /// W_ij = h_ij·h_i·h_j and W_ji = h_ij·h_j·h_i.
+    pub w: [f64; 2],
+}
+
+impl Pair {
+    /// ∂a/∂x_k of the pair seen from its agent k (i or j).
+    pub fn grad_a_from(&self, k: usize) -> DVec2 {
+        if k == self.i {
+            self.grad_a
+        } else {
+            -self.grad_a
         }
     }
-    a
+
+    /// W of the pair seen from its agent k (i or j).
+    pub fn w_from(&self, k: usize) -> f64 {
+        self.w[usize::from(k != self.i)]
+    }
+}
+
+/// The pairs closer than d_c at `positions` with their truncation and weight terms (W left at
+/// 0: it needs the CLF terms), in increasing (i, j): the one evaluation of every pair term.
+pub fn pair_terms(model: &Model, positions: &[DVec2]) -> Vec<Pair> {
+    pairs_within(positions, model.d_c)
+        .into_iter()
+        .map(|(i, j)| {
+            let d = positions[i] - positions[j];
+            let dist = d.length();
+            let (a, g) = weight(model, d.length_squared());
+            Pair {
+                i,
+                j,
+                diff: d,
+                dist,
+                h: truncation(model.d_c, dist),
+                a,
+                grad_a: g * d,
+                w: [0.0; 2],
+            }
+        })
+        .collect()
+}
+
+/// The N×N row-major matrix of a pair quantity, `f(pair, from_i)` at (i, j) and
+/// `f(pair, false)` at (j, i), zero elsewhere: the dense form of the small-N layouts and the
+/// checks.
+pub fn dense<T: Copy + Default>(n: usize, pairs: &[Pair], f: impl Fn(&Pair, bool) -> T) -> Vec<T> {
+    let mut out = vec![T::default(); n * n];
+    for p in pairs {
+        out[p.i * n + p.j] = f(p, true);
+        out[p.j * n + p.i] = f(p, false);
+    }
+    out
+}
+
+/// The N×N matrix of Laplacian weights a_ij at `positions`.
+pub fn weight_matrix(model: &Model, positions: &[DVec2]) -> Vec<f64> {
+    dense(positions.len(), &pair_terms(model, positions), |p, _| p.a)
 }
 
 /// Above this many agents λ2 comes from the sparse solver ([`super::sparse_spectrum`]); up to
@@ -74,28 +141,32 @@ pub struct Spectrum {
     pub repeated: bool,
 }
 
-/// The spectrum of the Laplacian of the symmetric weight matrix `a` (N×N, row-major): dense up
-/// to [`DENSE_UP_TO`] agents, sparse from a cold start above.
+/// The spectrum of the Laplacian L = diag(A·1) − A of the symmetric weight matrix `a` (N×N,
+/// row-major): dense up to [`DENSE_UP_TO`] agents, sparse from a cold start above.
 pub fn laplacian_spectrum(a: &[f64], n: usize) -> Spectrum {
-    spectrum_with(Eigensolver::Auto, a, n, &mut SparseSpectrum::default())
+    spectrum_with(
+        Eigensolver::Auto,
+        &SparseLaplacian::from_dense(a, n),
+        &mut SparseSpectrum::default(),
+    )
 }
 
-/// The spectrum by `solver`, the sparse one starting from `warm`'s last vectors.
+/// The spectrum of `lap` by `solver`, the sparse one starting from `warm`'s last vectors.
 pub fn spectrum_with(
     solver: Eigensolver,
-    a: &[f64],
-    n: usize,
+    lap: &SparseLaplacian,
     warm: &mut SparseSpectrum,
 ) -> Spectrum {
+    let n = lap.n();
     let sparse = match solver {
         Eigensolver::Auto => n > DENSE_UP_TO,
         Eigensolver::Dense => false,
         Eigensolver::Sparse => true,
     };
     if sparse {
-        warm.solve(&SparseLaplacian::from_dense(a, n))
+        warm.solve(lap)
     } else {
-        dense_spectrum(a, n)
+        dense_spectrum(&lap.dense(), n)
     }
 }
 
@@ -134,48 +205,20 @@ pub fn dense_spectrum(a: &[f64], n: usize) -> Spectrum {
     }
 }
 
-/// λ2 of the binary graph with an edge where ‖x_i − x_j‖ < d_c. It is set to exactly 0 when the
-/// graph is disconnected (checked by search), so that `> 0` means connected without round-off.
-pub fn binary_lambda2(model: &Model, positions: &[DVec2]) -> f64 {
-    binary_lambda2_with(model, positions, &mut SparseSpectrum::default())
-}
-
-/// [`binary_lambda2`] with the sparse solver `warm` (past [`DENSE_UP_TO`] agents).
-pub fn binary_lambda2_with(model: &Model, positions: &[DVec2], warm: &mut SparseSpectrum) -> f64 {
-    let n = positions.len();
-    let adj = binary_adjacency(model, positions);
-    let a: Vec<f64> = adj.iter().map(|&e| if e { 1.0 } else { 0.0 }).collect();
-    if !is_connected(&adj, n) {
+/// λ2 of the binary graph of `pairs` (its edges: every pair closer than d_c), with the sparse
+/// solver `warm` past [`DENSE_UP_TO`] agents. It is set to exactly 0 when the graph is
+/// disconnected (checked by search), so that `> 0` means connected without round-off.
+pub fn binary_lambda2_with(
+    model: &Model,
+    n: usize,
+    pairs: &[Pair],
+    warm: &mut SparseSpectrum,
+) -> f64 {
+    let lap = SparseLaplacian::from_pairs(n, pairs.iter().map(|p| (p.i, p.j, 1.0)));
+    if !lap.is_connected() {
         return 0.0;
     }
-    spectrum_with(model.eigensolver, &a, n, warm).lambda2
-}
-
-/// The binary adjacency (row-major N×N): `‖x_i − x_j‖ < d_c`, false on the diagonal.
-pub fn binary_adjacency(model: &Model, positions: &[DVec2]) -> Vec<bool> {
-    let n = positions.len();
-    let mut adj = vec![false; n * n];
-    for i in 0..n {
-        for j in 0..n {
-            adj[i * n + j] = i != j && positions[i].distance(positions[j]) < model.d_c;
-        }
-    }
-    adj
-}
-
-fn is_connected(adj: &[bool], n: usize) -> bool {
-    let mut seen = vec![false; n];
-    let mut stack = vec![0];
-    seen[0] = true;
-    while let Some(i) = stack.pop() {
-        for j in 0..n {
-            if adj[i * n + j] && !seen[j] {
-                seen[j] = true;
-                stack.push(j);
-            }
-        }
-    }
-    seen.iter().all(|&s| s)
+    spectrum_with(model.eigensolver, &lap, warm).lambda2
 }
 
 /// The CLF terms of one agent at x: (V_i, h_i, hV_i, ∇(hV_i)) with V_i = eᵀΣe − 1 + eps,
@@ -192,21 +235,16 @@ pub fn clf(model: &Model, x: DVec2) -> (f64, f64, f64, DVec2) {
     }
 }
 
-/// Every term of docs/maths.md §3 at one frozen state.
+/// Every term of docs/maths.md §3 at one frozen state, the pair terms for the pairs closer than
+/// d_c only (every other pair's are zero).
 #[derive(Debug, Clone)]
 pub struct Terms {
     /// Number of agents.
     pub n: usize,
-    /// D_ij = x_i − x_j.
-    pub diff: Vec<DVec2>,
-    /// ‖x_i − x_j‖.
-    pub dist: Vec<f64>,
-    /// Truncation h_ij.
-    pub h: Vec<f64>,
-    /// Laplacian weights a_ij.
-    pub a: Vec<f64>,
-    /// ∂a_ij/∂x_i.
-    pub grad_a: Vec<DVec2>,
+    /// The pairs closer than d_c, in increasing (i, j), with their terms.
+    pub pairs: Vec<Pair>,
+    /// Every agent's partners among `pairs`.
+    pub partners: Partners,
     /// Spectrum of the weighted Laplacian.
     pub spectrum: Spectrum,
     /// ∂λ2/∂x_i = Σ_j (∂a_ij/∂x_i)(v_i − v_j)².
@@ -219,8 +257,6 @@ pub struct Terms {
     pub hv: Vec<f64>,
     /// ∇(h_i V_i).
     pub grad_hv: Vec<DVec2>,
-    /// W_ij = h_ij·h_i·h_j, the coupling of the CLF mismatch variables.
-    pub w: Vec<f64>,
 }
 
 impl Terms {
@@ -234,33 +270,21 @@ impl Terms {
     /// step's λ2 starts from the previous step's Fiedler vector.
     pub fn evaluate_with(model: &Model, positions: &[DVec2], warm: &mut SparseSpectrum) -> Terms {
         let n = positions.len();
-        let mut diff = vec![DVec2::ZERO; n * n];
-        let mut dist = vec![0.0; n * n];
-        let mut h = vec![0.0; n * n];
-        let mut a = vec![0.0; n * n];
-        let mut grad_a = vec![DVec2::ZERO; n * n];
-        for i in 0..n {
-            for j in 0..n {
-                if i == j {
-                    continue;
-                }
-                let d = positions[i] - positions[j];
-                let ij = i * n + j;
-                diff[ij] = d;
-                dist[ij] = d.length();
-                h[ij] = truncation(model.d_c, dist[ij]);
-                let (aw, g) = weight(model, d.length_squared());
-                a[ij] = aw;
-                grad_a[ij] = g * d;
-            }
-        }
-        let spectrum = spectrum_with(model.eigensolver, &a, n, warm);
+        let mut pairs = pair_terms(model, positions);
+        let partners = Partners::new(n, pairs.iter().map(|p| (p.i, p.j)));
+        let lap = SparseLaplacian::from_pairs(n, pairs.iter().map(|p| (p.i, p.j, p.a)));
+        let spectrum = spectrum_with(model.eigensolver, &lap, warm);
         let fv = &spectrum.fiedler;
+        // Summed over the partners in increasing j from +0, as over every j ≠ i: the terms of
+        // the other pairs are ±0 and change no sum.
         let grad_lambda2 = (0..n)
             .map(|i| {
-                (0..n)
-                    .filter(|&j| j != i)
-                    .map(|j| grad_a[i * n + j] * (fv[i] - fv[j]).powi(2))
+                partners
+                    .slots(i)
+                    .map(|s| {
+                        let (p, j) = (&pairs[partners.pair[s]], partners.partner[s]);
+                        p.grad_a_from(i) * (fv[i] - fv[j]).powi(2)
+                    })
                     .sum()
             })
             .collect();
@@ -271,32 +295,57 @@ impl Terms {
         for i in 0..n {
             (v[i], h_clf[i], hv[i], grad_hv[i]) = clf(model, positions[i]);
         }
-        let mut w = vec![0.0; n * n];
-        for i in 0..n {
-            for j in 0..n {
-                w[i * n + j] = h[i * n + j] * h_clf[i] * h_clf[j];
-            }
+        for p in &mut pairs {
+            p.w = [p.h * h_clf[p.i] * h_clf[p.j], p.h * h_clf[p.j] * h_clf[p.i]];
         }
         Terms {
             n,
-            diff,
-            dist,
-            h,
-            a,
-            grad_a,
+            pairs,
+            partners,
             spectrum,
             grad_lambda2,
             v,
             h_clf,
             hv,
             grad_hv,
-            w,
         }
     }
 
     /// λ2 of the weighted Laplacian.
     pub fn lambda2(&self) -> f64 {
         self.spectrum.lambda2
+    }
+
+    /// Agent i's partners in increasing order, with their pairs.
+    pub fn around(&self, i: usize) -> impl Iterator<Item = (usize, &Pair)> + '_ {
+        let nb = &self.partners;
+        nb.slots(i)
+            .map(|s| (nb.partner[s], &self.pairs[nb.pair[s]]))
+    }
+
+    /// The N×N matrix of a pair quantity ([`dense`]).
+    pub fn dense<T: Copy + Default>(&self, f: impl Fn(&Pair, bool) -> T) -> Vec<T> {
+        dense(self.n, &self.pairs, f)
+    }
+
+    /// h_ij as an N×N matrix.
+    pub fn h_matrix(&self) -> Vec<f64> {
+        self.dense(|p, _| p.h)
+    }
+
+    /// a_ij as an N×N matrix.
+    pub fn a_matrix(&self) -> Vec<f64> {
+        self.dense(|p, _| p.a)
+    }
+
+    /// W_ij as an N×N matrix.
+    pub fn w_matrix(&self) -> Vec<f64> {
+        self.dense(|p, from_i| p.w_from(if from_i { p.i } else { p.j }))
+    }
+
+    /// ∂a_ij/∂x_i as an N×N matrix.
+    pub fn grad_a_matrix(&self) -> Vec<DVec2> {
+        self.dense(|p, from_i| p.grad_a_from(if from_i { p.i } else { p.j }))
     }
 }
 

@@ -19,25 +19,63 @@ pub struct LocalSolution {
 }
 
 /// One agent's local QP solver, built once and reused across steps.
+///
+/// Its non-box rows are `pairs` pair rows, then the K obstacle rows, connectivity and CLF, in
+/// the order of [`RowLayout`]. The dense layout has a pair row for every other agent (slot s
+/// for partner s, or s + 1 from the agent on); the neighbour-sparse model one for each partner
+/// closer than d_c, in increasing order, with room kept for the most it has had (the rest held,
+/// and so left out of the solve).
 pub struct LocalQp {
     agent: usize,
-    layout: RowLayout,
+    /// Pair rows.
+    pairs: usize,
+    /// Obstacles K.
+    k: usize,
     policy: PolicySolver,
     solver: QpSolver,
 }
 
 impl LocalQp {
-    /// The solver of agent `agent`, with actuator bound `c` and CLF slack weight `rho`, solving
-    /// with `solver`.
+    /// The solver of agent `agent` of the dense layout, with actuator bound `c` and CLF slack
+    /// weight `rho`, solving with `solver`.
     pub fn new(layout: RowLayout, agent: usize, c: f64, rho: f64, solver: QpSolver) -> LocalQp {
-        let m = layout.m_nonbox();
-        let rows = RowSet::new(2, c, vec![vec![0, 1]; m], Some(layout.clf()));
+        LocalQp::with_pairs(layout.n - 1, layout.k, agent, c, rho, solver)
+    }
+
+    /// The solver of agent `agent` with room for `pairs` pair rows and `k` obstacles.
+    pub fn with_pairs(
+        pairs: usize,
+        k: usize,
+        agent: usize,
+        c: f64,
+        rho: f64,
+        solver: QpSolver,
+    ) -> LocalQp {
         LocalQp {
             agent,
-            layout,
-            policy: PolicySolver::new(rows, rho),
+            pairs,
+            k,
+            policy: PolicySolver::new(Self::row_set(pairs, k, c), rho),
             solver,
         }
+    }
+
+    fn row_set(pairs: usize, k: usize, c: f64) -> RowSet {
+        RowSet::new(2, c, vec![vec![0, 1]; pairs + k + 2], Some(pairs + k + 1))
+    }
+
+    /// Room for at least `pairs` pair rows. The solvers built so far stay: a stated problem's
+    /// solver depends only on how many rows are active.
+    pub fn reserve_pairs(&mut self, pairs: usize) {
+        if pairs > self.pairs {
+            self.pairs = pairs;
+            self.policy.rows = Self::row_set(pairs, self.k, self.policy.rows.bound);
+        }
+    }
+
+    /// Non-box rows.
+    pub fn m_nonbox(&self) -> usize {
+        self.pairs + self.k + 2
     }
 
     /// Solves (19) for mismatch variables `z` at the rows of the current state.
@@ -54,8 +92,8 @@ impl LocalQp {
         held: impl Fn(usize) -> bool,
     ) -> Result<LocalSolution> {
         let i = self.agent;
-        let n = self.layout.n;
-        let layout = self.layout;
+        let layout = rows.layout;
+        let n = layout.n;
         self.solve_normalised(|r| {
             // Pair rows' natural units are the CBF row without the factor h_ij.
             let natural = match layout.kind(i, r) {
@@ -79,9 +117,19 @@ impl LocalQp {
         row: impl Fn(usize) -> (QpRow, f64),
     ) -> Result<LocalSolution> {
         let i = self.agent;
+        self.solve_rows(row, |s| if s < i { s } else { s + 1 })
+    }
+
+    /// [`Self::solve_normalised`] for rows whose pair row s is that of the partner `partner(s)`.
+    pub fn solve_rows(
+        &mut self,
+        row: impl Fn(usize) -> (QpRow, f64),
+        partner: impl Fn(usize) -> usize,
+    ) -> Result<LocalSolution> {
+        let m = self.m_nonbox();
         let set = &mut self.policy.rows;
         let c = set.bound;
-        for r in 0..self.layout.m_nonbox() {
+        for r in 0..m {
             let (q, natural) = row(r);
             match decide(q, c) {
                 QpRow::Active { dir, rhs, scale } => {
@@ -103,10 +151,17 @@ impl LocalQp {
         }
         let out = self.policy.solve(self.solver)?;
         // Outcome rows are the non-box rows, then the box rows +x, +y, −x, −y: the layout order.
+        let (pairs, k) = (self.pairs, self.k);
         let failing = out
             .failing
             .iter()
-            .map(|&r| self.layout.kind(i, r))
+            .map(|&r| match r {
+                r if r < pairs => RowKind::Pair(partner(r)),
+                r if r < pairs + k => RowKind::Obstacle(r - pairs),
+                r if r == pairs + k => RowKind::Connectivity,
+                r if r == pairs + k + 1 => RowKind::Clf,
+                r => RowKind::Box(r - m),
+            })
             .collect();
         Ok(LocalSolution {
             u: DVec2::new(out.x[0], out.x[1]),
