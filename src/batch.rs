@@ -211,7 +211,7 @@ pub fn lane_chunks(
     let mut groups: Vec<(Key, Vec<LaneChunk>)> = Vec::new();
     let mut failed = Vec::new();
     for (i, s) in scenarios.iter().enumerate() {
-        let mut sim = match Simulation::new(s.clone(), opts.clone()) {
+        let mut sim = match Simulation::with_dense_layout(s.clone(), opts.clone()) {
             Ok(sim) => sim,
             Err(e) => {
                 failed.push((i, e));
@@ -326,7 +326,7 @@ impl GpuRunner {
         let sims = scenarios
             .iter()
             .map(|s| {
-                Simulation::new(s.clone(), opts.clone()).map_err(|e| match e {
+                Simulation::with_dense_layout(s.clone(), opts.clone()).map_err(|e| match e {
                     Error::InvalidStart { why } => Error::InvalidStart {
                         why: format!("scenario {}: {why}", s.name),
                     },

@@ -17,6 +17,7 @@ use crate::metrics::{EdgeEvent, GraphSample, Metrics, Recorder, max_abs_gap};
 use crate::model::estimator::Estimator;
 use crate::model::fast::FastState;
 use crate::model::rows::{LocalRows, RowLayout};
+use crate::model::sparse_fast::SparseFast;
 use crate::model::sparse_spectrum::SparseSpectrum;
 use crate::model::terms::Terms;
 use crate::model::{Model, positions};
@@ -133,10 +134,19 @@ impl RunResult {
     }
 }
 
+/// The fast variables of a distributed run, in the model that runs them.
+enum Fast {
+    /// The neighbour-sparse model: every run of the reference path.
+    Sparse(Box<SparseFast>),
+    /// The dense layout, for a backend that runs the substeps on its own copy of it (the
+    /// batch-major lanes, the GPU): [`Simulation::with_dense_layout`].
+    Dense(FastState),
+}
+
 /// The per-step controller state.
 enum Controller {
     Distributed {
-        fast: FastState,
+        fast: Fast,
         local: Vec<LocalQp>,
         /// With `sim.lambda2 = "estimated"`: the agents' λ2 estimator and its plan.
         estimator: Option<Box<(Estimator, EstimatorPlan)>>,
@@ -175,8 +185,21 @@ pub struct Simulation {
 }
 
 impl Simulation {
-    /// Sets up a run of a validated scenario; fails on an invalid start unless allowed.
+    /// Sets up a run of a validated scenario; fails on an invalid start unless allowed. A
+    /// distributed run takes the neighbour-sparse model ([`SparseFast`]).
     pub fn new(scenario: Scenario, opts: RunOptions) -> Result<Simulation> {
+        Simulation::build(scenario, opts, false)
+    }
+
+    /// [`Simulation::new`] with the dense layout of the rows and fast variables ([`LocalRows`],
+    /// [`FastState`]: a row, a mismatch variable and a dual for every other agent), which the
+    /// batched backends run on their own copies of, and which the tests hold the
+    /// neighbour-sparse model to.
+    pub fn with_dense_layout(scenario: Scenario, opts: RunOptions) -> Result<Simulation> {
+        Simulation::build(scenario, opts, true)
+    }
+
+    fn build(scenario: Scenario, opts: RunOptions, dense: bool) -> Result<Simulation> {
         let model = Model::new(&scenario);
         let x = positions(&scenario);
         let invalid_start = model.start_violations(&x);
@@ -207,9 +230,20 @@ impl Simulation {
         let controller = match scenario.sim.controller {
             ControllerKind::Distributed => Controller::Distributed {
                 estimator,
-                fast: FastState::zeros(layout),
+                fast: if dense {
+                    Fast::Dense(FastState::zeros(layout))
+                } else {
+                    Fast::Sparse(Box::new(SparseFast::zeros(model.n, model.k())))
+                },
                 local: (0..model.n)
-                    .map(|i| LocalQp::new(layout, i, model.c, rho, scenario.sim.qp))
+                    .map(|i| {
+                        let qp = scenario.sim.qp;
+                        if dense {
+                            LocalQp::new(layout, i, model.c, rho, qp)
+                        } else {
+                            LocalQp::with_pairs(0, model.k(), i, model.c, rho, qp)
+                        }
+                    })
                     .collect(),
                 central: opts
                     .gap
@@ -271,39 +305,68 @@ impl Simulation {
     pub fn step(&mut self) -> Result<()> {
         let stage = self.begin_step();
         let t0 = Instant::now();
-        if let (Some(rows), Controller::Distributed { fast, .. }) =
-            (&stage.rows, &mut self.controller)
-        {
-            fast.advance(rows, self.model.xi, self.plan.eta, self.plan.substeps);
+        let (xi, eta, count) = (self.model.xi, self.plan.eta, self.plan.substeps);
+        match (&stage.rows, &mut self.controller) {
+            (
+                Some(rows),
+                Controller::Distributed {
+                    fast: Fast::Dense(f),
+                    ..
+                },
+            ) => f.advance(rows, xi, eta, count),
+            (
+                _,
+                Controller::Distributed {
+                    fast: Fast::Sparse(f),
+                    ..
+                },
+            ) => f.advance(xi, eta, count),
+            _ => {}
         }
         self.seconds.fast += t0.elapsed().as_secs_f64();
         self.finish_step(stage)
     }
 
     /// Stages 1–2 of a slow step: the terms at the frozen state and, for the distributed
-    /// controller, the local rows. Stage 3 (the fast substeps) is the caller's: [`Self::step`]
+    /// controller, the local rows (in the stage for the dense layout, in the model's own state
+    /// for the neighbour-sparse one). Stage 3 (the fast substeps) is the caller's: [`Self::step`]
     /// runs them on this simulation's [`FastState`], a batched backend on its own lanes (see
     /// [`Self::fast_mut`]); [`Self::finish_step`] then does the rest.
     pub fn begin_step(&mut self) -> StepStage {
         let t0 = Instant::now();
         let terms = Terms::evaluate_with(&self.model, &self.x, &mut self.spectrum);
         let rows = match &mut self.controller {
-            Controller::Distributed { estimator, .. } => {
-                let mut rows = LocalRows::build(&self.model, &terms, &self.x);
-                if let Some(boxed) = estimator {
+            Controller::Distributed {
+                estimator, fast, ..
+            } => {
+                // Each agent's connectivity row from its own estimate at the start of the step;
+                // then the estimator runs this step's substeps at its weights.
+                let est = estimator.as_mut().map(|boxed| {
                     let (e, ep) = &mut **boxed;
-                    // Each agent's connectivity row from its own estimate at the start of the
-                    // step; then the estimator runs this step's substeps at its weights.
                     let est: Vec<(f64, DVec2)> = (0..self.model.n)
                         .map(|i| (e.lambda2(ep, i), e.grad(i, &terms)))
                         .collect();
-                    for (i, (l2, g)) in est.iter().enumerate() {
-                        rows.set_connectivity(&self.model, i, *l2, *g);
-                    }
                     self.recorder.observer.estimates(&terms, &est, ep);
                     e.advance(&terms, ep, self.plan.eta, self.plan.substeps);
+                    est
+                });
+                let estimates = est.iter().flat_map(|e| e.iter().enumerate());
+                match fast {
+                    Fast::Dense(_) => {
+                        let mut rows = LocalRows::build(&self.model, &terms, &self.x);
+                        for (i, (l2, g)) in estimates {
+                            rows.set_connectivity(&self.model, i, *l2, *g);
+                        }
+                        Some(rows)
+                    }
+                    Fast::Sparse(f) => {
+                        f.load(&self.model, &terms, &self.x);
+                        for (i, (l2, g)) in estimates {
+                            f.set_connectivity(&self.model, i, *l2, *g);
+                        }
+                        None
+                    }
                 }
-                Some(rows)
             }
             Controller::Centralized { .. } => None,
         };
@@ -311,12 +374,28 @@ impl Simulation {
         StepStage { terms, rows }
     }
 
-    /// The fast variables of a distributed run with its substep count and step eta, for a
-    /// backend that runs stage 3 itself; `None` for the centralized controller.
+    /// The fast variables of a distributed run of the dense layout with its substep count and
+    /// step eta, for a backend that runs stage 3 itself; `None` for the centralized controller
+    /// and the neighbour-sparse model.
     pub fn fast_mut(&mut self) -> Option<(&mut FastState, usize, f64)> {
         match &mut self.controller {
-            Controller::Distributed { fast, .. } => Some((fast, self.plan.substeps, self.plan.eta)),
-            Controller::Centralized { .. } => None,
+            Controller::Distributed {
+                fast: Fast::Dense(fast),
+                ..
+            } => Some((fast, self.plan.substeps, self.plan.eta)),
+            _ => None,
+        }
+    }
+
+    /// Pairs the neighbour-sparse model remembers (in range, or away with a nonzero variable);
+    /// `None` for the dense layout and the centralized controller.
+    pub fn remembered_pairs(&self) -> Option<usize> {
+        match &self.controller {
+            Controller::Distributed {
+                fast: Fast::Sparse(f),
+                ..
+            } => Some(f.remembered()),
+            _ => None,
         }
     }
 
@@ -328,8 +407,11 @@ impl Simulation {
         let strict = self.opts.strict;
         match &mut self.controller {
             Controller::Distributed { fast, local, .. } => {
-                let rows = stage.rows.as_ref().expect("a distributed step has rows");
-                if let Some((agent, variable, value)) = fast.divergence() {
+                let diverged = match fast {
+                    Fast::Dense(f) => f.divergence(),
+                    Fast::Sparse(f) => f.divergence(),
+                };
+                if let Some((agent, variable, value)) = diverged {
                     return Err(Error::FastDiverged {
                         scenario: self.scenario.name.clone(),
                         t: self.time(),
@@ -339,10 +421,18 @@ impl Simulation {
                     });
                 }
                 let spread = self.scenario.sim.qp == QpSolver::Clarabel;
-                let sols = solve_spread(local, spread, &|qp| qp.solve(rows, &fast.z))
-                    .into_iter()
-                    .collect::<Result<Vec<_>>>()?;
-                let w = fast.w.clone();
+                let (sols, w) = match fast {
+                    Fast::Dense(f) => {
+                        let rows = stage.rows.as_ref().expect("a dense step has rows");
+                        let sols = solve_spread(local, spread, &|qp| qp.solve(rows, &f.z));
+                        (sols, f.w.clone())
+                    }
+                    Fast::Sparse(f) => {
+                        let sols = solve_spread(local, spread, &|qp| f.solve(qp.agent(), qp));
+                        (sols, f.w.clone())
+                    }
+                };
+                let sols = sols.into_iter().collect::<Result<Vec<_>>>()?;
                 self.seconds.qp += t0.elapsed().as_secs_f64();
                 self.close_distributed(sols, &w, Some(&stage.terms), None)
             }

@@ -12,6 +12,7 @@ pub mod fast;
 pub mod lanes;
 pub mod neighbours;
 pub mod rows;
+pub mod sparse_fast;
 pub mod sparse_spectrum;
 pub mod terms;
 

@@ -73,6 +73,11 @@ impl LocalQp {
         }
     }
 
+    /// The agent whose QP this is.
+    pub fn agent(&self) -> usize {
+        self.agent
+    }
+
     /// Non-box rows.
     pub fn m_nonbox(&self) -> usize {
         self.pairs + self.k + 2

@@ -1,0 +1,423 @@
+//! The neighbour-sparse model of the distributed controller (docs/maths.md §5, "Neighbour-sparse
+//! model"): each agent's local rows, mismatch variables Z[i][j] and their duals exist only for
+//! the partners j closer than d_c, so that a slow step costs O(N · degree) rather than O(N²).
+//!
+//! It is the dense model of [`super::rows`] and [`super::fast`] with the rows of the pairs
+//! beyond d_c left out, and it gives the dense model's numbers bit for bit
+//! (`tests/neighbour_sparse.rs`). That holds because such a pair row is zero — h_ij = 0 makes
+//! Ψ, φ and the z term vanish — so in the dense model it adds only ±0 to every sum (which
+//! changes no sum), its dual stays where it was, and its mismatch variables only decay:
+//! Z ← Z + eta·(−xi·Z) each substep. A pair that leaves range is therefore remembered, its duals
+//! and mismatch variables as they were, until it comes back; then the decay of the slow steps
+//! it was away is replayed, substep by substep and with the subnormal flush of each step, so
+//! that it returns with exactly the dense model's values. A remembered pair whose variables are
+//! all exactly zero is forgotten: it equals a pair never seen. Memory is thus bounded by the
+//! pairs ever closer than d_c (and, of those, the ones with a nonzero variable).
+
+use super::Model;
+use super::fast::{DIVERGENCE_BOUND, FastState, dual_projection, flush_subnormal};
+use super::neighbours::Partners;
+use super::rows::{
+    Mismatch, QpRow, RowLayout, agent_rows, connectivity_row, normalise, pair_qp_row, pair_row,
+};
+use super::terms::Terms;
+use crate::error::Result;
+use crate::qp::local::{LocalQp, LocalSolution};
+use glam::DVec2;
+
+/// A pair's fast variables while it is remembered: (Z[i][j], Z[j][i]), (y of agent i's row of the
+/// pair, y of agent j's), and the slow step of the last substeps it took part in.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Remembered {
+    i: usize,
+    j: usize,
+    z: [f64; 2],
+    y: [f64; 2],
+    last: usize,
+}
+
+impl Remembered {
+    fn is_zero(&self) -> bool {
+        self.z == [0.0; 2] && self.y == [0.0; 2]
+    }
+}
+
+/// The fast variables and frozen rows of the neighbour-sparse model: per agent w_i, zc_i, zl_i
+/// and the rows that are not pair rows (K obstacles, connectivity, CLF, four box rows, with
+/// their duals); per partner slot of the step's [`Partners`] the pair row, its dual and
+/// Z[i][j]; and the pairs remembered from earlier steps.
+#[derive(Debug, Clone)]
+pub struct SparseFast {
+    n: usize,
+    /// The dense layout, for names of variables that match the dense model's.
+    layout: RowLayout,
+    /// Rows per agent besides its pair rows: K + 6.
+    own: usize,
+    /// w_i.
+    pub w: Vec<DVec2>,
+    zc: Vec<f64>,
+    zl: Vec<f64>,
+    /// Ψ, φ and the dual of agent i's own row r at `i · own + r`.
+    psi_own: Vec<DVec2>,
+    phi_own: Vec<f64>,
+    y_own: Vec<f64>,
+    /// The step's partners, and per slot: h_ij, W_ij, Z[i][j], the dual of the pair row, its Ψ
+    /// and φ, D_ij and ½·gamma1·(‖D_ij‖² − d0²).
+    nb: Partners,
+    h: Vec<f64>,
+    wgt: Vec<f64>,
+    z: Vec<f64>,
+    y: Vec<f64>,
+    psi: Vec<DVec2>,
+    phi: Vec<f64>,
+    diff: Vec<DVec2>,
+    pair_const: Vec<f64>,
+    /// Every remembered pair in increasing (i, j), and for each pair of the step its place
+    /// there and its lower agent's slot.
+    memory: Vec<Remembered>,
+    current: Vec<(usize, usize)>,
+    /// Slow steps advanced so far.
+    steps: usize,
+}
+
+impl SparseFast {
+    /// Every variable zero (the start of a run) for N agents and K obstacles.
+    pub fn zeros(n: usize, k: usize) -> SparseFast {
+        let own = k + 6;
+        SparseFast {
+            n,
+            layout: RowLayout { n, k },
+            own,
+            w: vec![DVec2::ZERO; n],
+            zc: vec![0.0; n],
+            zl: vec![0.0; n],
+            psi_own: vec![DVec2::ZERO; n * own],
+            phi_own: vec![0.0; n * own],
+            y_own: vec![0.0; n * own],
+            nb: Partners::new(n, std::iter::empty::<(usize, usize)>()),
+            h: Vec::new(),
+            wgt: Vec::new(),
+            z: Vec::new(),
+            y: Vec::new(),
+            psi: Vec::new(),
+            phi: Vec::new(),
+            diff: Vec::new(),
+            pair_const: Vec::new(),
+            memory: Vec::new(),
+            current: Vec::new(),
+            steps: 0,
+        }
+    }
+
+    /// Sets up the rows of the state of `terms` and brings the variables of its pairs in from
+    /// memory (docs/maths.md §5 table): stage 2 of a slow step.
+    pub fn load(&mut self, model: &Model, terms: &Terms, positions: &[DVec2]) {
+        let (n, own) = (self.n, self.own);
+        for (i, x) in positions.iter().enumerate() {
+            for (r, (p, f)) in agent_rows(model, terms, *x, i).enumerate() {
+                self.psi_own[i * own + r] = p;
+                self.phi_own[i * own + r] = f;
+            }
+        }
+        self.nb = terms.partners.clone();
+        let slots = self.nb.len();
+        for v in [&mut self.h, &mut self.wgt, &mut self.z, &mut self.y] {
+            v.clear();
+            v.resize(slots, 0.0);
+        }
+        self.phi.resize(slots, 0.0);
+        self.pair_const.resize(slots, 0.0);
+        self.psi.resize(slots, DVec2::ZERO);
+        self.diff.resize(slots, DVec2::ZERO);
+        for i in 0..n {
+            for s in self.nb.slots(i) {
+                let p = &terms.pairs[self.nb.pair[s]];
+                let d = if p.i == i { p.diff } else { -p.diff };
+                self.h[s] = p.h;
+                self.wgt[s] = p.w_from(i);
+                self.diff[s] = d;
+                (self.psi[s], self.phi[s], self.pair_const[s]) = pair_row(model, p.h, d);
+            }
+        }
+        // The step's pairs and the remembered ones, both in increasing (i, j), merged.
+        let old = std::mem::take(&mut self.memory);
+        let mut old = old.into_iter().peekable();
+        self.current.clear();
+        let lower_slot = self.lower_slots(terms.pairs.len());
+        for (p, pair) in terms.pairs.iter().enumerate() {
+            let key = (pair.i, pair.j);
+            while let Some(m) = old.next_if(|m| (m.i, m.j) < key) {
+                if !m.is_zero() {
+                    self.memory.push(m);
+                }
+            }
+            let entry = old.next_if(|m| (m.i, m.j) == key).unwrap_or(Remembered {
+                i: pair.i,
+                j: pair.j,
+                z: [0.0; 2],
+                y: [0.0; 2],
+                last: usize::MAX,
+            });
+            let s = lower_slot[p];
+            let t = self.nb.mirror[s];
+            (self.z[s], self.z[t], self.y[s], self.y[t]) =
+                (entry.z[0], entry.z[1], entry.y[0], entry.y[1]);
+            self.current.push((self.memory.len(), s));
+            self.memory.push(entry);
+        }
+        self.memory.extend(old.filter(|m| !m.is_zero()));
+    }
+
+    /// For each pair of the step, the slot of its lower agent.
+    fn lower_slots(&self, pairs: usize) -> Vec<usize> {
+        let mut out = vec![0; pairs];
+        for i in 0..self.n {
+            for s in self.nb.slots(i).filter(|&s| self.nb.partner[s] > i) {
+                out[self.nb.pair[s]] = s;
+            }
+        }
+        out
+    }
+
+    /// Agent i's connectivity row from λ2 and ∂λ2/∂x_i as agent i knows them (exact, or its own
+    /// estimate).
+    pub fn set_connectivity(&mut self, model: &Model, i: usize, lambda2: f64, grad: DVec2) {
+        let r = i * self.own + self.layout.k;
+        (self.psi_own[r], self.phi_own[r]) = connectivity_row(model, self.n, lambda2, grad);
+    }
+
+    /// Advances `count` forward–backward substeps of size `eta` at the frozen rows: stage 3 of
+    /// a slow step. A pair back in range first takes the steps it missed, decaying alone; then
+    /// every variable below the smallest normal f64 is set to zero, as in the dense model.
+    pub fn advance(&mut self, xi: f64, eta: f64, count: usize) {
+        for &(m, s) in &self.current {
+            let e = self.memory[m];
+            if e.last == usize::MAX || e.last + 1 == self.steps {
+                continue;
+            }
+            let t = self.nb.mirror[s];
+            let mut v = [self.z[s], self.z[t], self.y[s], self.y[t]];
+            for _ in e.last + 1..self.steps {
+                v.iter_mut().for_each(flush_subnormal);
+                if v[0] == 0.0 && v[1] == 0.0 {
+                    break;
+                }
+                for _ in 0..count {
+                    // (20) with h_ij = 0: the dual term vanishes and Z only decays.
+                    for z in &mut v[..2] {
+                        *z += eta * (-xi * *z - 0.0);
+                    }
+                }
+            }
+            (self.z[s], self.z[t], self.y[s], self.y[t]) = (v[0], v[1], v[2], v[3]);
+        }
+        for v in [
+            &mut self.zc,
+            &mut self.zl,
+            &mut self.y_own,
+            &mut self.z,
+            &mut self.y,
+        ] {
+            v.iter_mut().for_each(flush_subnormal);
+        }
+        for w in &mut self.w {
+            flush_subnormal(&mut w.x);
+            flush_subnormal(&mut w.y);
+        }
+        for _ in 0..count {
+            self.substep(xi, eta);
+        }
+        for &(m, s) in &self.current {
+            let t = self.nb.mirror[s];
+            let e = &mut self.memory[m];
+            (e.z, e.y, e.last) = ([self.z[s], self.z[t]], [self.y[s], self.y[t]], self.steps);
+        }
+        self.steps += 1;
+    }
+
+    /// One forward–backward substep of (20), in the dense model's order of operations for every
+    /// agent: primal with the old duals, then the duals at the new primal. Sums run over the
+    /// partners in increasing order and start at +0, the dense sums with their ±0 terms left
+    /// out.
+    fn substep(&mut self, xi: f64, eta: f64) {
+        let (n, own, k) = (self.n, self.own, self.layout.k);
+        let (conn, clf) = (k, k + 1);
+        for i in 0..n {
+            let slots = self.nb.slots(i);
+            let mut f = DVec2::ZERO;
+            for s in slots.clone() {
+                f.x += self.psi[s].x * self.y[s];
+                f.y += self.psi[s].y * self.y[s];
+            }
+            let rows = i * own..(i + 1) * own;
+            for (p, y) in self.psi_own[rows.clone()].iter().zip(&self.y_own[rows]) {
+                f.x += p.x * y;
+                f.y += p.y * y;
+            }
+            let w = &mut self.w[i];
+            w.x += eta * (-w.x - f.x);
+            w.y += eta * (-w.y - f.y);
+            let (yc, yl) = (self.y_own[i * own + conn], self.y_own[i * own + clf]);
+            let (mut sc, mut sl) = (0.0, 0.0);
+            for s in slots {
+                let (j, t) = (self.nb.partner[s], self.nb.mirror[s]);
+                let z = &mut self.z[s];
+                *z += eta * (-xi * *z - self.h[s] * (self.y[s] - self.y[t]));
+                sc += self.h[s] * (yc - self.y_own[j * own + conn]);
+                sl += self.wgt[s] * (yl - self.y_own[j * own + clf]);
+            }
+            self.zc[i] += eta * (-xi * self.zc[i] - sc);
+            self.zl[i] += eta * (-xi * self.zl[i] - sl);
+        }
+        for i in 0..n {
+            let w = self.w[i];
+            let (tc, tl) = (self.theta_conn(i), self.theta_clf(i));
+            for s in self.nb.slots(i) {
+                let theta = self.h[s] * (self.z[s] - self.z[self.nb.mirror[s]]);
+                let g = (self.psi[s].x * w.x + self.psi[s].y * w.y) + self.phi[s] + theta;
+                self.y[s] = dual_projection(self.y[s] + eta * g);
+            }
+            for r in 0..own {
+                let theta = match r {
+                    r if r == conn => tc,
+                    r if r == clf => tl,
+                    _ => 0.0,
+                };
+                let q = i * own + r;
+                let p = self.psi_own[q];
+                let g = (p.x * w.x + p.y * w.y) + self.phi_own[q] + theta;
+                self.y_own[q] = dual_projection(self.y_own[q] + eta * g);
+            }
+        }
+    }
+
+    /// Σ_j h_ij (zc_i − zc_j), the z term of agent i's connectivity row.
+    fn theta_conn(&self, i: usize) -> f64 {
+        self.nb.slots(i).fold(0.0, |t, s| {
+            t + self.h[s] * (self.zc[i] - self.zc[self.nb.partner[s]])
+        })
+    }
+
+    /// Σ_j W_ij (zl_i − zl_j), the z term of agent i's CLF row.
+    fn theta_clf(&self, i: usize) -> f64 {
+        self.nb.slots(i).fold(0.0, |t, s| {
+            t + self.wgt[s] * (self.zl[i] - self.zl[self.nb.partner[s]])
+        })
+    }
+
+    /// Agent i's number of pair rows this step (its partners closer than d_c).
+    pub fn degree(&self, i: usize) -> usize {
+        self.nb.degree(i)
+    }
+
+    /// Solves agent `i`'s local QP (19) with `qp` at the current rows and mismatch variables:
+    /// its pair rows for its partners in increasing order, then obstacles, connectivity and CLF.
+    pub fn solve(&self, i: usize, qp: &mut LocalQp) -> Result<LocalSolution> {
+        let slots = self.nb.slots(i);
+        let degree = slots.len();
+        qp.reserve_pairs(degree);
+        let room = qp.m_nonbox() - (self.own - 4);
+        let q = i * self.own;
+        qp.solve_rows(
+            |r| {
+                if r < degree {
+                    let s = slots.start + r;
+                    let dz = self.z[s] - self.z[self.nb.mirror[s]];
+                    let row = pair_qp_row(
+                        self.h[s],
+                        self.diff[s],
+                        self.pair_const[s],
+                        dz,
+                        self.psi[s],
+                        self.phi[s] + self.h[s] * dz,
+                    );
+                    // Pair rows' natural units are the CBF row without the factor h_ij.
+                    (row, self.h[s])
+                } else if r < room {
+                    (QpRow::Constant { value: 0.0 }, 1.0)
+                } else {
+                    let o = r - room;
+                    let theta = match o {
+                        o if o == self.layout.k => self.theta_conn(i),
+                        o if o == self.layout.k + 1 => self.theta_clf(i),
+                        _ => 0.0,
+                    };
+                    (
+                        normalise(self.psi_own[q + o], self.phi_own[q + o] + theta),
+                        1.0,
+                    )
+                }
+            },
+            |r| self.nb.partner[slots.start + r],
+        )
+    }
+
+    /// The first fast variable that is non-finite or past [`DIVERGENCE_BOUND`], as (agent,
+    /// variable name, value), named and ordered as the dense model names them.
+    pub fn divergence(&self) -> Option<(usize, String, f64)> {
+        let bad = |v: f64| !v.is_finite() || v.abs() > DIVERGENCE_BOUND;
+        let layout = self.layout;
+        for i in 0..self.n {
+            for (c, v) in [self.w[i].x, self.w[i].y].into_iter().enumerate() {
+                if bad(v) {
+                    return Some((i, format!("w[{c}]"), v));
+                }
+            }
+            if let Some(s) = self.nb.slots(i).find(|&s| bad(self.z[s])) {
+                return Some((i, format!("Z[{i}][{}]", self.nb.partner[s]), self.z[s]));
+            }
+            if bad(self.zc[i]) {
+                return Some((i, "zc".into(), self.zc[i]));
+            }
+            if bad(self.zl[i]) {
+                return Some((i, "zl".into(), self.zl[i]));
+            }
+            let pairs = self
+                .nb
+                .slots(i)
+                .map(|s| (layout.pair(i, self.nb.partner[s]), self.y[s]));
+            let own = (0..self.own).map(|r| (layout.obstacle(0) + r, self.y_own[i * self.own + r]));
+            if let Some((r, v)) = pairs.chain(own).find(|&(_, v)| bad(v)) {
+                return Some((i, format!("y[{r}] ({})", layout.kind(i, r)), v));
+            }
+        }
+        None
+    }
+
+    /// Pairs remembered (in range this step, or away with a nonzero variable): the model's
+    /// memory beyond O(N).
+    pub fn remembered(&self) -> usize {
+        self.memory.len()
+    }
+
+    /// This state in the dense layout, for the tests that hold the two models to each other. A
+    /// remembered pair out of range shows its variables as of its last step in range.
+    pub fn dense_view(&self) -> FastState {
+        let (n, layout) = (self.n, self.layout);
+        let m = layout.m();
+        let mut zz = vec![0.0; n * n];
+        let mut y = vec![0.0; n * m];
+        for e in &self.memory {
+            zz[e.i * n + e.j] = e.z[0];
+            zz[e.j * n + e.i] = e.z[1];
+            y[e.i * m + layout.pair(e.i, e.j)] = e.y[0];
+            y[e.j * m + layout.pair(e.j, e.i)] = e.y[1];
+        }
+        for i in 0..n {
+            for r in 0..self.own {
+                y[i * m + layout.obstacle(0) + r] = self.y_own[i * self.own + r];
+            }
+        }
+        FastState {
+            layout,
+            w: self.w.clone(),
+            z: Mismatch {
+                n,
+                zz,
+                zc: self.zc.clone(),
+                zl: self.zl.clone(),
+            },
+            y,
+        }
+    }
+}
