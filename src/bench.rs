@@ -534,12 +534,25 @@ pub struct ScalingRow {
     /// Seconds per slow step by phase (`fast` the substeps, `qp` the local QPs, `other` the
     /// plant step and the metrics).
     pub seconds: Phases,
+    /// Pairs the neighbour-sparse model held at the end (closer than d_c, or remembered).
+    pub remembered_pairs: usize,
+    /// The process's peak resident memory after this size, in bytes (Linux; none elsewhere).
+    pub peak_memory_bytes: Option<u64>,
+}
+
+/// The process's peak resident set size (`VmHWM` of /proc/self/status), where the OS reports it.
+fn peak_memory() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib * 1024)
 }
 
 /// The slow-step cost of the distributed controller against N: a grid of each size of `sizes`
 /// (`generate grid`, no obstacles, the exact local-QP solver) run `steps` slow steps on the
-/// reference path, and the exponent x of time ∝ N^x fitted by least squares on the logarithms
-/// (none with fewer than two sizes).
+/// reference path after one untimed step (whose λ2 solves start cold, where every later one
+/// starts from the last), and the exponent x of time ∝ N^x fitted by least squares on the
+/// logarithms (none with fewer than two sizes).
 pub fn scaling(sizes: &[usize], steps: usize) -> Result<(Vec<ScalingRow>, Option<f64>)> {
     let bad = |why: String| Error::BadOption {
         option: "--scaling".into(),
@@ -568,13 +581,21 @@ pub fn scaling(sizes: &[usize], steps: usize) -> Result<(Vec<ScalingRow>, Option
         let mut s = crate::generate::generate(crate::generate::Shape::Grid, n, 0, 1)?;
         s.sim.qp = QpSolver::Exact;
         let mut sim = Simulation::new(s, RunOptions::default())?;
+        sim.step()?;
+        let before = sim.seconds;
         let start = Instant::now();
         for _ in 0..steps {
             sim.step()?;
         }
         let per = |v: f64| v / steps as f64;
         let wall = start.elapsed().as_secs_f64();
-        let p = sim.seconds;
+        let after = sim.seconds;
+        let p = PhaseSeconds {
+            terms: after.terms - before.terms,
+            fast: after.fast - before.fast,
+            qp: after.qp - before.qp,
+            ..PhaseSeconds::default()
+        };
         rows.push(ScalingRow {
             n,
             steps,
@@ -587,6 +608,8 @@ pub fn scaling(sizes: &[usize], steps: usize) -> Result<(Vec<ScalingRow>, Option
                 upload: 0.0,
                 other: per(wall - p.terms - p.fast - p.qp),
             },
+            remembered_pairs: sim.remembered_pairs().unwrap_or(0),
+            peak_memory_bytes: peak_memory(),
         });
     }
     let x = exponent(&rows);
@@ -611,19 +634,24 @@ fn exponent(rows: &[ScalingRow]) -> Option<f64> {
 /// The scaling rows as a table, with the fitted exponent.
 pub fn scaling_table(rows: &[ScalingRow], exponent: Option<f64>) -> String {
     let mut s = format!(
-        "{:>6} {:>6} {:>12} {:>10} {:>10} {:>10} {:>10}\n",
-        "N", "steps", "s/step", "terms", "fast", "qp", "other"
+        "{:>6} {:>6} {:>12} {:>10} {:>10} {:>10} {:>10} {:>8} {:>9}\n",
+        "N", "steps", "s/step", "terms", "fast", "qp", "other", "pairs", "peak MiB"
     );
     for r in rows {
+        let mib = r
+            .peak_memory_bytes
+            .map_or("-".to_string(), |b| format!("{:.0}", b as f64 / 1048576.0));
         s += &format!(
-            "{:>6} {:>6} {:>12.4e} {:>10.3e} {:>10.3e} {:>10.3e} {:>10.3e}\n",
+            "{:>6} {:>6} {:>12.4e} {:>10.3e} {:>10.3e} {:>10.3e} {:>10.3e} {:>8} {:>9}\n",
             r.n,
             r.steps,
             r.seconds_per_step,
             r.seconds.terms,
             r.seconds.fast,
             r.seconds.qp,
-            r.seconds.other
+            r.seconds.other,
+            r.remembered_pairs,
+            mib
         );
     }
     match exponent {
@@ -657,6 +685,8 @@ mod tests {
                 upload: 0.0,
                 other: 0.0,
             },
+            remembered_pairs: 0,
+            peak_memory_bytes: None,
         };
         for power in [1.0, 1.2, 2.0, 3.0] {
             let rows: Vec<ScalingRow> = [100, 200, 500, 1000]

@@ -14,7 +14,7 @@
 //!   five-agent value (a 1,000-agent grid at spacing 0.5 starts at λ2 = 0.0034).
 
 use crate::error::{Error, Result};
-use crate::model::terms::{laplacian_spectrum, weight_matrix};
+use crate::model::terms::Terms;
 use crate::model::{Model, positions};
 use crate::scenario::{AgentSpec, ObstacleSpec, Scenario, Target};
 use glam::DVec2;
@@ -42,8 +42,9 @@ impl Shape {
     }
 }
 
-/// Agents beyond this are refused: the start's λ2 (for chi) is a dense eigen-decomposition.
-pub const MAX_AGENTS: usize = 3000;
+/// Agents beyond this are refused: a run of them would not fit the memory of a workstation
+/// (about 2 KB per agent for the model and its solvers, more for the recorded series).
+pub const MAX_AGENTS: usize = 100_000;
 /// Spacing of the grid and the ring.
 const SPACING: f64 = 0.5;
 
@@ -165,8 +166,8 @@ pub fn generate(shape: Shape, n: usize, k: usize, seed: u64) -> Result<Scenario>
     }
     s.obstacles = obstacles;
     let model = Model::new(&s);
-    let spectrum = laplacian_spectrum(&weight_matrix(&model, &positions(&s)), n);
-    s.params.chi = (0.5 * spectrum.lambda2).min(0.1);
+    let lambda2 = Terms::evaluate(&model, &positions(&s)).lambda2();
+    s.params.chi = (0.5 * lambda2).min(0.1);
     s.validate()?;
     let violations = Model::new(&s).start_violations(&positions(&s));
     if let Some(v) = violations.first() {
@@ -203,7 +204,11 @@ mod tests {
                 let model = Model::new(&s);
                 let x = positions(&s);
                 assert!(model.start_violations(&x).is_empty(), "{shape:?} {n}");
-                let l2 = laplacian_spectrum(&weight_matrix(&model, &x), n).lambda2;
+                let l2 = crate::model::terms::laplacian_spectrum(
+                    &crate::model::terms::weight_matrix(&model, &x),
+                    n,
+                )
+                .lambda2;
                 assert!(
                     s.params.chi < l2 && s.params.chi > 0.0,
                     "{shape:?} {n}: {l2}"

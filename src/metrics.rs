@@ -2,8 +2,7 @@
 //! time series written next to them.
 
 use crate::model::Model;
-use crate::model::sparse_spectrum::SparseSpectrum;
-use crate::model::terms::{Terms, binary_lambda2_with};
+use crate::model::terms::Terms;
 use crate::qp::QpStatus;
 use crate::scenario::EstimatorPlan;
 use glam::DVec2;
@@ -130,8 +129,6 @@ pub struct Observer {
     repeated: usize,
     estimate: Option<EstimateStats>,
     pending_estimate: Option<(f64, f64)>,
-    /// The binary λ2's sparse solver, warm from the last sample.
-    binary_spectrum: SparseSpectrum,
 }
 
 /// What an estimated run's λ2 estimates did (docs/maths.md §10).
@@ -165,7 +162,6 @@ impl Observer {
             repeated: 0,
             estimate: None,
             pending_estimate: None,
-            binary_spectrum: SparseSpectrum::default(),
         }
     }
 
@@ -203,7 +199,6 @@ impl Observer {
         k: usize,
         t: f64,
     ) -> GraphSample {
-        let n = positions.len();
         if terms.pairs.is_empty() {
             for (i, x) in positions.iter().enumerate() {
                 for y in &positions[i + 1..] {
@@ -223,7 +218,7 @@ impl Observer {
         if positions.iter().any(|x| !model.in_target(*x)) {
             self.last_outside = Some(k);
         }
-        let l2b = binary_lambda2_with(model, n, &terms.pairs, &mut self.binary_spectrum);
+        let l2b = terms.lambda2_binary;
         let spectrum = &terms.spectrum;
         let l2w = spectrum.lambda2;
         self.min_l2_bin = self.min_l2_bin.min(l2b);

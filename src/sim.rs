@@ -18,8 +18,7 @@ use crate::model::estimator::Estimator;
 use crate::model::fast::FastState;
 use crate::model::rows::{LocalRows, RowLayout};
 use crate::model::sparse_fast::SparseFast;
-use crate::model::sparse_spectrum::SparseSpectrum;
-use crate::model::terms::Terms;
+use crate::model::terms::{Spectra, Terms};
 use crate::model::{Model, positions};
 use crate::qp::central::CentralQp;
 use crate::qp::local::{LocalQp, LocalSolution};
@@ -178,8 +177,8 @@ pub struct Simulation {
     controller: Controller,
     recorder: Recorder,
     invalid_start: Vec<String>,
-    /// The sparse λ2 solver, warm from the last step (used past `DENSE_UP_TO` agents).
-    spectrum: SparseSpectrum,
+    /// The sparse λ2 solvers, warm from the last step (used past `DENSE_UP_TO` agents).
+    spectrum: Spectra,
     /// Time per phase so far.
     pub seconds: PhaseSeconds,
 }
@@ -264,7 +263,7 @@ impl Simulation {
             controller,
             recorder,
             invalid_start,
-            spectrum: SparseSpectrum::default(),
+            spectrum: Spectra::default(),
             seconds: PhaseSeconds::default(),
         })
     }

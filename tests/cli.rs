@@ -323,8 +323,9 @@ fn inspect_prints_every_quantity() {
 
 /// `bench --scaling` times generated grids of each size and fits the exponent of time against
 /// N: every size gets a row with positive times and the fit is a finite number (its arithmetic
-/// is checked on exact powers in `bench::tests`; no timing is asserted). A size outside
-/// 2..=3000 is refused with exit 2, naming the option, and nothing is written.
+/// is checked on exact powers in `bench::tests`; no timing is asserted), with the pairs the
+/// model held and the peak memory. A size outside 2..=100 000 is refused with exit 2, naming
+/// the option, and nothing is written.
 #[test]
 fn bench_scaling_fits_the_exponent_and_refuses_bad_sizes() {
     let d = tmp();
@@ -343,7 +344,12 @@ fn bench_scaling_fits_the_exponent_and_refuses_bad_sizes() {
     for r in rows {
         assert!(r["seconds_per_step"].as_f64().unwrap() > 0.0);
         assert!(r["seconds"]["fast"].as_f64().unwrap() > 0.0);
+        assert!(r["peak_memory_bytes"].as_u64().unwrap() > 0);
     }
+    // The 10-agent grid (rows of 4, 4 and 2, spacing 0.5) has 7 + 6 pairs 0.5 apart and 6 + 3
+    // diagonal ones 0.71 apart within d_c = 0.9; in 3 steps of at most 0.05 each no pair moves
+    // past d_c, and none was ever away.
+    assert_eq!(rows[0]["remembered_pairs"].as_u64(), Some(22));
     assert!(v["exponent"].as_f64().unwrap().is_finite());
 
     let bad = tmp();

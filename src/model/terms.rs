@@ -235,6 +235,17 @@ pub fn clf(model: &Model, x: DVec2) -> (f64, f64, f64, DVec2) {
     }
 }
 
+/// The warm states of a state's two sparse λ2 solves (used past [`DENSE_UP_TO`] agents): the
+/// weighted Laplacian's, which the controller takes, and the binary graph's, which the metrics
+/// take. Each starts from the vectors of its last solve.
+#[derive(Debug, Clone, Default)]
+pub struct Spectra {
+    /// The weighted Laplacian's solver.
+    pub weighted: SparseSpectrum,
+    /// The binary graph's solver.
+    pub binary: SparseSpectrum,
+}
+
 /// Every term of docs/maths.md §3 at one frozen state, the pair terms for the pairs closer than
 /// d_c only (every other pair's are zero).
 #[derive(Debug, Clone)]
@@ -247,6 +258,8 @@ pub struct Terms {
     pub partners: Partners,
     /// Spectrum of the weighted Laplacian.
     pub spectrum: Spectrum,
+    /// λ2 of the binary graph of the same pairs, for the metrics (0 when disconnected).
+    pub lambda2_binary: f64,
     /// ∂λ2/∂x_i = Σ_j (∂a_ij/∂x_i)(v_i − v_j)².
     pub grad_lambda2: Vec<DVec2>,
     /// V_i.
@@ -262,18 +275,24 @@ pub struct Terms {
 impl Terms {
     /// Evaluates every term at `positions`.
     pub fn evaluate(model: &Model, positions: &[DVec2]) -> Terms {
-        Terms::evaluate_with(model, positions, &mut SparseSpectrum::default())
+        Terms::evaluate_with(model, positions, &mut Spectra::default())
     }
 
-    /// [`Terms::evaluate`] with the sparse spectrum solver `warm` (used past [`DENSE_UP_TO`]
-    /// agents), which starts from the vectors of its last solve: a simulation keeps one, so each
-    /// step's λ2 starts from the previous step's Fiedler vector.
-    pub fn evaluate_with(model: &Model, positions: &[DVec2], warm: &mut SparseSpectrum) -> Terms {
+    /// [`Terms::evaluate`] with the sparse spectrum solvers `warm`: a simulation keeps them, so
+    /// each step's λ2 starts from the previous step's vectors. Past [`DENSE_UP_TO`] agents the
+    /// two solves run side by side on rayon's threads.
+    pub fn evaluate_with(model: &Model, positions: &[DVec2], warm: &mut Spectra) -> Terms {
         let n = positions.len();
         let mut pairs = pair_terms(model, positions);
         let partners = Partners::new(n, pairs.iter().map(|p| (p.i, p.j)));
         let lap = SparseLaplacian::from_pairs(n, pairs.iter().map(|p| (p.i, p.j, p.a)));
-        let spectrum = spectrum_with(model.eigensolver, &lap, warm);
+        let mut weighted = || spectrum_with(model.eigensolver, &lap, &mut warm.weighted);
+        let mut binary = || binary_lambda2_with(model, n, &pairs, &mut warm.binary);
+        let (spectrum, lambda2_binary) = if n > DENSE_UP_TO {
+            rayon::join(weighted, binary)
+        } else {
+            (weighted(), binary())
+        };
         let fv = &spectrum.fiedler;
         // Summed over the partners in increasing j from +0, as over every j ≠ i: the terms of
         // the other pairs are ±0 and change no sum.
@@ -303,6 +322,7 @@ impl Terms {
             pairs,
             partners,
             spectrum,
+            lambda2_binary,
             grad_lambda2,
             v,
             h_clf,
