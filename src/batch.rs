@@ -24,6 +24,7 @@
 use crate::error::{Error, Result};
 use crate::gpu::batch::{GpuBatch, StepData, qp_row};
 use crate::gpu::layout::{self, Control, StepConstants};
+use crate::gpu::neighbours::NeighbourGpu;
 use crate::gpu::{GpuContext, GpuLayout, GpuPositions};
 use crate::metrics::step_time;
 use crate::model::Model;
@@ -96,8 +97,116 @@ pub fn run_batch_each(
             .map(|s| Simulation::new(s.clone(), opts.clone())?.run())
             .collect(),
         Backend::Cpu => run_lanes(scenarios, opts),
-        Backend::Gpu(ctx) => GpuRunner::new(ctx, scenarios, opts)?.run()?,
+        Backend::Gpu(ctx) => {
+            let n = scenarios.first().map_or(0, |s| s.agents.len());
+            match opts.gpu_layout.unwrap_or_else(|| GpuLayout::chosen(n)) {
+                GpuLayout::Neighbours => NeighbourRunner::new(ctx, scenarios, opts)?.run()?,
+                _ => GpuRunner::new(ctx, scenarios, opts)?.run()?,
+            }
+        }
     })
+}
+
+/// Distributed-controller scenarios of any size advanced in lockstep with their fast substeps
+/// on the GPU's neighbour layout ([`NeighbourGpu`]): every scenario's own [`Simulation`] of the
+/// neighbour-sparse model does stages 1–2 and 4–5 (terms and λ2, rows, QPs, metrics) on the
+/// CPU, and one submission a step runs the substeps of all of them.
+pub struct NeighbourRunner<'a> {
+    /// (index in the batch, simulation) of the scenarios still running.
+    sims: Vec<(usize, Simulation)>,
+    failed: Vec<(usize, Error)>,
+    gpu: NeighbourGpu<'a>,
+    adapter: String,
+    steps: usize,
+}
+
+impl<'a> NeighbourRunner<'a> {
+    /// Sets up the batch, checked as every GPU batch is.
+    pub fn new(
+        ctx: &'a GpuContext,
+        scenarios: &[Scenario],
+        opts: &RunOptions,
+    ) -> Result<NeighbourRunner<'a>> {
+        let sims = gpu_simulations(scenarios, opts, false)?;
+        let steps = scenarios[0].plan().steps;
+        Ok(NeighbourRunner {
+            sims: sims.into_iter().enumerate().collect(),
+            failed: Vec::new(),
+            gpu: NeighbourGpu::new(ctx),
+            adapter: ctx.adapter.name.clone(),
+            steps,
+        })
+    }
+
+    /// One slow step of every scenario still running; one that fails (diverging fast
+    /// variables, a strict stop) leaves the batch with its error.
+    pub fn step(&mut self) -> Result<()> {
+        let stages: Vec<_> = self.sims.iter_mut().map(|(_, s)| s.begin_step()).collect();
+        let t0 = Instant::now();
+        let (mut fast, mut eta, mut xi, mut count) = (Vec::new(), Vec::new(), Vec::new(), 0);
+        for (_, sim) in &mut self.sims {
+            let (f, substeps, e, x) = sim.sparse_fast_mut().expect("a neighbour-sparse run");
+            f.prepare(x, e, substeps);
+            count = substeps;
+            fast.push(f);
+            eta.push(e);
+            xi.push(x);
+        }
+        self.gpu.advance(&mut fast, &eta, &xi, count)?;
+        for f in fast {
+            f.commit();
+        }
+        let share = t0.elapsed().as_secs_f64() / self.sims.len().max(1) as f64;
+        let mut kept = Vec::with_capacity(self.sims.len());
+        for ((i, mut sim), stage) in std::mem::take(&mut self.sims).into_iter().zip(stages) {
+            sim.seconds.fast += share;
+            match sim.finish_step(stage) {
+                Ok(()) => kept.push((i, sim)),
+                Err(e) => self.failed.push((i, e)),
+            }
+        }
+        self.sims = kept;
+        Ok(())
+    }
+
+    /// Seconds per phase so far, summed over the scenarios still running (`fast` the device's
+    /// substeps, with their upload and readback).
+    pub fn phases(&self) -> PhaseSeconds {
+        self.sims.iter().map(|(_, s)| s.seconds).sum()
+    }
+
+    /// Scenario `b`'s current positions (none once it failed).
+    pub fn positions(&self, b: usize) -> &[DVec2] {
+        self.sims
+            .iter()
+            .find(|(i, _)| *i == b)
+            .map_or(&[], |(_, s)| s.positions())
+    }
+
+    /// Runs every scenario to the horizon; each gives its result or its own error. The outer
+    /// error is a fault of the device.
+    pub fn run(mut self) -> Result<Vec<Result<RunResult>>> {
+        let start = Instant::now();
+        for _ in 0..self.steps {
+            self.step()?;
+        }
+        let wall = start.elapsed().as_secs_f64();
+        let total = self.sims.len() + self.failed.len();
+        let mut out: Vec<Option<Result<RunResult>>> = (0..total).map(|_| None).collect();
+        for (i, e) in self.failed {
+            out[i] = Some(Err(e));
+        }
+        for (i, sim) in self.sims {
+            let mut r = sim.finish(wall);
+            r.backend = "gpu";
+            r.adapter = Some(self.adapter.clone());
+            out[i] = Some(Ok(r));
+        }
+        Ok(out
+            .into_iter()
+            .map(|r| r.expect("every scenario has an outcome"))
+            .collect())
+    }
 }
 
 /// The batch-major CPU backend: scenarios that share a row layout, a substep count and a step
@@ -238,6 +347,69 @@ pub fn lane_chunks(
     (groups.into_iter().flat_map(|(_, c)| c).collect(), failed)
 }
 
+/// Checks a GPU batch (every scenario distributed, with one λ2 source, one QP solver and the same
+/// dt, horizon and fast substep count) and sets up each scenario's simulation, its start checked
+/// as on the CPU path (an invalid start named with its scenario); `dense` as
+/// [`Simulation::with_dense_layout`].
+fn gpu_simulations(
+    scenarios: &[Scenario],
+    opts: &RunOptions,
+    dense: bool,
+) -> Result<Vec<Simulation>> {
+    let first = scenarios
+        .first()
+        .ok_or_else(|| Error::BadBatch("the batch is empty".into()))?;
+    let plan0 = first.plan();
+    for (b, s) in scenarios.iter().enumerate() {
+        if s.sim.lambda2 != first.sim.lambda2 {
+            return Err(Error::BadBatch(format!(
+                "scenario {b} ({}) differs from scenario 0 in sim.lambda2; a GPU batch takes \
+                     one",
+                s.name
+            )));
+        }
+        if s.sim.controller != ControllerKind::Distributed {
+            return Err(Error::BadBatch(format!(
+                "scenario {b} ({}) uses the centralized controller; the GPU path runs the distributed one",
+                s.name
+            )));
+        }
+        if s.sim.qp != first.sim.qp {
+            return Err(Error::BadBatch(format!(
+                "scenario {b} ({}) solves its QPs with {}, scenario 0 with {}; a GPU batch \
+                     uses one solver",
+                s.name,
+                s.sim.qp.name(),
+                first.sim.qp.name()
+            )));
+        }
+        let plan = s.plan();
+        if s.sim.dt != first.sim.dt || plan.steps != plan0.steps || plan.substeps != plan0.substeps
+        {
+            return Err(Error::BadBatch(format!(
+                "scenario {b} ({}) differs from scenario 0 in dt, horizon or fast substeps; a batch advances in lockstep",
+                s.name
+            )));
+        }
+    }
+    scenarios
+        .iter()
+        .map(|s| {
+            let sim = if dense {
+                Simulation::with_dense_layout(s.clone(), opts.clone())
+            } else {
+                Simulation::new(s.clone(), opts.clone())
+            };
+            sim.map_err(|e| match e {
+                Error::InvalidStart { why } => Error::InvalidStart {
+                    why: format!("scenario {}: {why}", s.name),
+                },
+                other => other,
+            })
+        })
+        .collect()
+}
+
 /// A part of the batch with its own GPU buffers: scenarios `first..first + count`.
 struct Half {
     batch: GpuBatch,
@@ -285,55 +457,9 @@ impl GpuRunner {
     /// Sets up the batch: every scenario distributed, with the same N, K, dt, horizon and fast
     /// substep count; starts checked as on the CPU path.
     pub fn new(ctx: &GpuContext, scenarios: &[Scenario], opts: &RunOptions) -> Result<GpuRunner> {
-        let first = scenarios
-            .first()
-            .ok_or_else(|| Error::BadBatch("the batch is empty".into()))?;
+        let sims = gpu_simulations(scenarios, opts, true)?;
+        let first = &scenarios[0];
         let plan0 = first.plan();
-        for (b, s) in scenarios.iter().enumerate() {
-            if s.sim.lambda2 != first.sim.lambda2 {
-                return Err(Error::BadBatch(format!(
-                    "scenario {b} ({}) differs from scenario 0 in sim.lambda2; a GPU batch takes \
-                     one",
-                    s.name
-                )));
-            }
-            if s.sim.controller != ControllerKind::Distributed {
-                return Err(Error::BadBatch(format!(
-                    "scenario {b} ({}) uses the centralized controller; the GPU path runs the distributed one",
-                    s.name
-                )));
-            }
-            if s.sim.qp != first.sim.qp {
-                return Err(Error::BadBatch(format!(
-                    "scenario {b} ({}) solves its QPs with {}, scenario 0 with {}; a GPU batch \
-                     uses one solver",
-                    s.name,
-                    s.sim.qp.name(),
-                    first.sim.qp.name()
-                )));
-            }
-            let plan = s.plan();
-            if s.sim.dt != first.sim.dt
-                || plan.steps != plan0.steps
-                || plan.substeps != plan0.substeps
-            {
-                return Err(Error::BadBatch(format!(
-                    "scenario {b} ({}) differs from scenario 0 in dt, horizon or fast substeps; a batch advances in lockstep",
-                    s.name
-                )));
-            }
-        }
-        let sims = scenarios
-            .iter()
-            .map(|s| {
-                Simulation::with_dense_layout(s.clone(), opts.clone()).map_err(|e| match e {
-                    Error::InvalidStart { why } => Error::InvalidStart {
-                        why: format!("scenario {}: {why}", s.name),
-                    },
-                    other => other,
-                })
-            })
-            .collect::<Result<Vec<_>>>()?;
         let models: Vec<Model> = sims.iter().map(|s| s.model().clone()).collect();
         let layout = opts
             .gpu_layout

@@ -7,7 +7,7 @@
 //! `wall_seconds`, and phase by phase (terms kernels submitted apart from the fast kernels, no
 //! overlap) for `seconds`, which add up to `sequential_wall_seconds`.
 
-use crate::batch::{GpuRunner, lane_chunks};
+use crate::batch::{GpuRunner, NeighbourRunner, lane_chunks};
 use crate::error::{Error, Result};
 use crate::gpu::GpuContext;
 use crate::gpu::GpuLayout;
@@ -99,6 +99,19 @@ pub fn fast_bytes(n: usize, m: usize) -> f64 {
     let state = (n * m + n * n + 4 * n) * 4 * 2;
     let frozen = n * m * 16 + n * n * 16 + n * size_of::<crate::gpu::layout::Agent>();
     (state + frozen) as f64
+}
+
+/// [`fast_flops`] and [`fast_bytes`] of the neighbour layout (`fast_neighbours`), for N agents
+/// with `own` rows besides their pair rows and `slots` partner slots in all: the same count
+/// with each agent's N − 1 partners and the N terms of its Θz sums replaced by its partners,
+/// 36·slots + 12·N·own + 14·N operations a substep; the state (Z and y per slot, the own rows'
+/// duals, w, zc, zl) read and written once, the rows (32 bytes a slot, 16 an own row) and the
+/// slot ranges read once.
+pub fn neighbour_cost(n: usize, own: usize, slots: usize) -> (f64, f64) {
+    let flops = 36 * slots + 12 * n * own + 14 * n;
+    let state = (2 * slots + n * own + 4 * n) * 4 * 2;
+    let frozen = 32 * slots + 16 * n * own + 16 * n;
+    (flops as f64, (state + frozen) as f64)
 }
 
 /// [`fast_flops`] of all of a slow step's substeps, and its [`fast_bytes`].
@@ -213,13 +226,7 @@ pub enum BenchBackend {
 /// Phase seconds summed over simulations (over worker threads), scaled to the wall time so
 /// that they add up to it.
 fn scaled_phases<'a>(sims: impl Iterator<Item = &'a Simulation>, wall: f64) -> Phases {
-    let mut sum = PhaseSeconds::default();
-    for s in sims {
-        sum.terms += s.seconds.terms;
-        sum.fast += s.seconds.fast;
-        sum.qp += s.seconds.qp;
-        sum.plant += s.seconds.plant;
-    }
+    let sum: PhaseSeconds = sims.map(|s| s.seconds).sum();
     let scale = wall / sum.total().max(1e-12);
     Phases {
         terms: sum.terms * scale,
@@ -334,12 +341,56 @@ fn cpu_result(scenarios: &[Scenario], steps: usize) -> Result<BenchResult> {
     ))
 }
 
+/// The GPU's neighbour layout: the closed loop by [`NeighbourRunner`] (terms, λ2, QPs and metrics
+/// on the CPU), its fast phase the device's substeps with their upload and readback, timed
+/// within it; operations and bytes counted at the start's pairs.
+fn neighbour_result(ctx: &GpuContext, scenarios: &[Scenario], steps: usize) -> Result<BenchResult> {
+    let opts = RunOptions {
+        gpu_layout: Some(GpuLayout::Neighbours),
+        ..RunOptions::default()
+    };
+    let mut runner = NeighbourRunner::new(ctx, scenarios, &opts)?;
+    let start = Instant::now();
+    for _ in 0..steps {
+        runner.step()?;
+    }
+    let wall = start.elapsed().as_secs_f64();
+    let phases = runner.phases();
+    let s0 = &scenarios[0];
+    let (model, plan) = (Model::new(s0), s0.plan());
+    let slots = 2 * Terms::evaluate(&model, &positions(s0)).pairs.len();
+    let (flops, bytes) = neighbour_cost(model.n, model.k() + 6, slots);
+    let mut result = BenchResult::new(
+        "gpu",
+        s0.sim.qp,
+        ctx.adapter.name.clone(),
+        scenarios.len(),
+        model.n,
+        steps,
+        (wall, wall, phases.fast),
+        Phases {
+            terms: phases.terms,
+            fast: phases.fast,
+            readback: 0.0,
+            qp: phases.qp,
+            upload: 0.0,
+            other: phases.plant,
+        },
+        (plan.substeps as f64 * flops, bytes),
+    );
+    result.layout = Some(GpuLayout::Neighbours.name());
+    Ok(result)
+}
+
 fn gpu_result(
     ctx: &GpuContext,
     scenarios: &[Scenario],
     steps: usize,
     layout: GpuLayout,
 ) -> Result<BenchResult> {
+    if layout == GpuLayout::Neighbours {
+        return neighbour_result(ctx, scenarios, steps);
+    }
     let b = scenarios.len();
     let opts = RunOptions {
         gpu_layout: Some(layout),

@@ -75,6 +75,20 @@ pub struct PhaseSeconds {
     pub plant: f64,
 }
 
+impl std::iter::Sum for PhaseSeconds {
+    /// Phase by phase, over several runs.
+    fn sum<I: Iterator<Item = PhaseSeconds>>(iter: I) -> PhaseSeconds {
+        iter.fold(PhaseSeconds::default(), |a, b| PhaseSeconds {
+            upload: a.upload + b.upload,
+            terms: a.terms + b.terms,
+            fast: a.fast + b.fast,
+            readback: a.readback + b.readback,
+            qp: a.qp + b.qp,
+            plant: a.plant + b.plant,
+        })
+    }
+}
+
 impl PhaseSeconds {
     /// The sum of the phases.
     pub fn total(&self) -> f64 {
@@ -382,6 +396,20 @@ impl Simulation {
                 fast: Fast::Dense(fast),
                 ..
             } => Some((fast, self.plan.substeps, self.plan.eta)),
+            _ => None,
+        }
+    }
+
+    /// The neighbour-sparse model's fast variables with the substep count, step eta and xi, for
+    /// a backend that runs stage 3 itself (between [`SparseFast::prepare`] and
+    /// [`SparseFast::commit`]); `None` for the dense layout and the centralized controller.
+    pub fn sparse_fast_mut(&mut self) -> Option<(&mut SparseFast, usize, f64, f64)> {
+        let xi = self.model.xi;
+        match &mut self.controller {
+            Controller::Distributed {
+                fast: Fast::Sparse(f),
+                ..
+            } => Some((f, self.plan.substeps, self.plan.eta, xi)),
             _ => None,
         }
     }

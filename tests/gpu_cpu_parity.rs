@@ -35,10 +35,17 @@ fn assert_check_passes(ctx: &GpuContext, s: &Scenario, states: usize, steps: usi
     assert!(report.pass(), "parity failed:\n{}", report.table());
     assert_eq!(
         report.rows.len(),
-        23 + position_kinds(ctx).len(),
-        "every quantity is compared (the fast ones in both layouts, the λ2 estimator, the closed \
-         loop with the QPs on the CPU and on the device)"
+        28 + position_kinds(ctx).len(),
+        "every quantity is compared (the fast ones in both dense layouts, the λ2 estimator, the \
+         closed loop with the QPs on the CPU and on the device, the neighbour layout's fast \
+         variables, controls and closed loop)"
     );
+    let neighbour = report
+        .rows
+        .iter()
+        .filter(|r| r.quantity.starts_with("neighbour layout"))
+        .count();
+    assert_eq!(neighbour, 5);
     let flags = report
         .rows
         .iter()
@@ -618,4 +625,32 @@ fn the_agents_own_lambda2_estimate_runs_on_the_gpu() {
         assert!(largest_gap(g, cpu) < 1e-6);
         assert_eq!(g.edges.len(), cpu.edges.len());
     }
+}
+
+/// Past the dense kernels' 16 agents the GPU path takes the neighbour layout by itself: a
+/// generated grid of 1,000 agents runs three steps on the device and lands where the CPU's
+/// neighbour-sparse model does, within 3·dt·1e-4 (each step moves an agent by dt·u, u within
+/// the controls' tolerance of `distcbf::check`), with the same pairs and the same flags.
+#[test]
+fn a_thousand_agent_grid_runs_on_the_neighbour_layout() {
+    let Some(ctx) = gpu() else { return };
+    let mut s = distcbf::generate::generate(distcbf::generate::Shape::Grid, 1000, 0, 1).unwrap();
+    s.sim.qp = distcbf::qp::QpSolver::Exact;
+    s.sim.horizon = 3.0 * s.sim.dt;
+    assert_eq!(GpuLayout::chosen(1000), GpuLayout::Neighbours);
+    let opts = RunOptions::default();
+    let g = &run_batch(Backend::Gpu(&ctx), std::slice::from_ref(&s), &opts).unwrap()[0];
+    let c = distcbf::Simulation::new(s.clone(), opts)
+        .unwrap()
+        .run()
+        .unwrap();
+    assert_eq!(g.backend, "gpu");
+    assert_eq!(g.final_positions.len(), 1000);
+    let gap = largest_gap(g, &c);
+    assert!(gap <= 3.0 * s.sim.dt * 1e-4, "{gap:e}");
+    assert_eq!(g.metrics.edge_events, c.metrics.edge_events);
+    assert_eq!(
+        (g.metrics.safe, g.metrics.connected),
+        (c.metrics.safe, c.metrics.connected)
+    );
 }

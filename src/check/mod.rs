@@ -27,6 +27,11 @@
 //! - local controls: abs 1e-4 (a QP's solution is Lipschitz in its data with constants O(1)
 //!   here), against the CPU's QP with the rows f32 flushed to zero held, as the GPU has them
 //!   (the CLF row of an agent deep in the target has coefficients near 1e-180).
+//! - the neighbour layout (`fast_neighbours`, any N), on a generated 200-agent swarm: its fast
+//!   variables after one slow step's substeps and the local controls from them as above;
+//!   positions after S plant steps within S·dt·1e-4 (each step moves an agent by dt·u, its u
+//!   within the controls' tolerance: a swarm of 200 has QPs whose active rows meet at narrow
+//!   angles, where the f32 error of z moves the vertex by more than in the paper's world).
 //! - positions after S plant steps: abs 1e-5 (each step moves agents by dt·|u| ≤ 0.07, and the
 //!   control error above enters once per step, damped by the barrier dynamics). Compared with
 //!   the scenario's QP solver, then with the exact QPs and the plant step on the GPU
@@ -36,14 +41,16 @@
 
 pub mod qp;
 
-use crate::batch::GpuRunner;
+use crate::batch::{GpuRunner, NeighbourRunner};
 use crate::error::{Error, Result};
 use crate::gpu::batch::{FullData, GpuBatch};
 use crate::gpu::layout::{GPU_REPEAT_TOL, StepConstants};
+use crate::gpu::neighbours::NeighbourGpu;
 use crate::gpu::{GpuContext, GpuLayout, GpuPositions};
 use crate::model::estimator::Estimator;
 use crate::model::fast::FastState;
 use crate::model::rows::{LocalRows, QpRow, RowKind, decide};
+use crate::model::sparse_fast::SparseFast;
 use crate::model::terms::Terms;
 use crate::model::{Model, positions};
 use crate::qp::QpSolver;
@@ -623,7 +630,7 @@ pub fn check(
         }
     }
     t.compare_scaled("QP rows (dir, rhs)", 1e-4, 1e-3, qd);
-    t.compare("local controls", 1e-4, 0.0, qu);
+    t.compare("local controls", CONTROL_TOL, 0.0, qu);
 
     // The closed loop: the scenario's own solver (Clarabel: QPs and plant step on the CPU), then
     // the exact QPs and the plant step on the GPU with each way of keeping positions it has.
@@ -728,10 +735,114 @@ pub fn check(
         );
     }
 
+    check_neighbours(ctx, &mut t, NEIGHBOUR_CHECK_AGENTS, steps, seed)?;
+
     Ok(CheckReport {
         adapter: ctx.adapter.name.clone(),
         states: b,
         steps,
         rows: t.rows,
     })
+}
+
+/// Tolerance of a local control computed from the GPU's fast variables (abs): a QP's solution is
+/// Lipschitz in its data with constants O(1) here.
+const CONTROL_TOL: f64 = 1e-4;
+
+/// Agents of the swarm the neighbour layout is checked on.
+pub const NEIGHBOUR_CHECK_AGENTS: usize = 200;
+
+/// Plant steps the neighbour layout's start runs on the CPU before its substeps are compared,
+/// so that they start from nonzero fast variables.
+const NEIGHBOUR_WARMUP: usize = 5;
+
+/// The neighbour layout (`fast_neighbours`, any N) against the CPU's neighbour-sparse model on a
+/// generated random swarm of `agents` agents and 10 obstacles: one slow step of substeps from
+/// the same state (its fast variables those of a few steps in), and a closed loop of `steps`
+/// plant steps from its start, both with the exact QPs. Tolerances as for the dense layouts: the
+/// kernel is the same arithmetic over fewer rows.
+fn check_neighbours(
+    ctx: &GpuContext,
+    t: &mut Table,
+    agents: usize,
+    steps: usize,
+    seed: u64,
+) -> Result<()> {
+    let mut s = crate::generate::generate(crate::generate::Shape::Random, agents, 10, seed)?;
+    s.sim.qp = QpSolver::Exact;
+    s.sim.horizon = (NEIGHBOUR_WARMUP.max(steps) + 1) as f64 * s.sim.dt;
+    let opts = RunOptions::default();
+    let mut sim = Simulation::new(s.clone(), opts.clone())?;
+    for _ in 0..NEIGHBOUR_WARMUP {
+        sim.step()?;
+    }
+    let _stage = sim.begin_step();
+    let (f, substeps, eta, xi) = sim.sparse_fast_mut().expect("a neighbour-sparse run");
+    let mut cpu = f.clone();
+    cpu.advance(xi, eta, substeps);
+    let mut gpu = f.clone();
+    gpu.prepare(xi, eta, substeps);
+    NeighbourGpu::new(ctx).advance(&mut [&mut gpu], &[eta], &[xi], substeps)?;
+    let place = |what: &str, k: usize| format!("{agents}-agent swarm, {what} {k}");
+    let pairs = |v: &dyn Fn(&SparseFast) -> &[f64], what: &str| -> Vec<(f64, f64, String)> {
+        v(&gpu)
+            .iter()
+            .zip(v(&cpu))
+            .enumerate()
+            .map(|(k, (g, c))| (*g, *c, place(what, k)))
+            .collect()
+    };
+    let w: Vec<(f64, f64, String)> = (0..agents)
+        .flat_map(|i| {
+            let (g, c) = (gpu.w[i], cpu.w[i]);
+            [(g.x, c.x, place("agent", i)), (g.y, c.y, place("agent", i))]
+        })
+        .collect();
+    let label = |q: &str| format!("neighbour layout: fast {q} ({substeps} substeps)");
+    t.compare(&label("w"), 1e-3, 1e-3, w);
+    let mut z = pairs(&|f| &f.z, "slot");
+    z.extend(pairs(&|f| &f.zc, "agent's zc"));
+    z.extend(pairs(&|f| &f.zl, "agent's zl"));
+    t.compare(&label("z"), 1e-3, 1e-3, z);
+    let mut y = pairs(&|f| &f.y, "slot");
+    y.extend(pairs(&|f| &f.y_own, "own row"));
+    t.compare(&label("y"), 1e-3, 1e-3, y);
+    let model = Model::new(&s);
+    let rho = s.plan().rho;
+    let mut controls = Vec::new();
+    for i in 0..agents {
+        let mut qp = LocalQp::with_pairs(0, model.k(), i, model.c, rho, QpSolver::Exact);
+        let (g, c) = (gpu.solve(i, &mut qp)?.u, cpu.solve(i, &mut qp)?.u);
+        controls.extend([(g.x, c.x, place("agent", i)), (g.y, c.y, place("agent", i))]);
+    }
+    t.compare(
+        &format!("neighbour layout: local controls ({agents} agents)"),
+        CONTROL_TOL,
+        0.0,
+        controls,
+    );
+
+    let mut cpu_sim = Simulation::new(s.clone(), opts.clone())?;
+    for _ in 0..steps {
+        cpu_sim.step()?;
+    }
+    let mut runner = NeighbourRunner::new(ctx, std::slice::from_ref(&s), &opts)?;
+    for _ in 0..steps {
+        runner.step()?;
+    }
+    let pos: Vec<(f64, f64, String)> = runner
+        .positions(0)
+        .iter()
+        .zip(cpu_sim.positions())
+        .enumerate()
+        .flat_map(|(i, (g, c))| [(g.x, c.x, place("agent", i)), (g.y, c.y, place("agent", i))])
+        .collect();
+    // x moves by dt·u each step, u within CONTROL_TOL of the CPU's.
+    t.compare(
+        &format!("neighbour layout: positions ({steps} plant steps, {agents} agents)"),
+        steps as f64 * s.sim.dt * CONTROL_TOL,
+        0.0,
+        pos,
+    );
+    Ok(())
 }

@@ -293,7 +293,11 @@ fn gpu_error(what: &str, e: impl std::fmt::Display) -> Error {
 }
 
 /// Maps the first `bytes` of `buffer` (MAP_READ), waiting for the device, and copies them out.
-fn map_read(device: &wgpu::Device, buffer: &wgpu::Buffer, bytes: u64) -> Result<Vec<u8>> {
+pub(crate) fn map_read(
+    device: &wgpu::Device,
+    buffer: &wgpu::Buffer,
+    bytes: u64,
+) -> Result<Vec<u8>> {
     let slice = buffer.slice(..bytes);
     let (tx, rx) = std::sync::mpsc::channel();
     slice.map_async(wgpu::MapMode::Read, move |r| {
@@ -441,9 +445,17 @@ impl GpuBatch {
             .first()
             .ok_or_else(|| Error::BadBatch("the batch is empty".into()))?;
         let (n, k) = (first.n, first.k());
+        if layout == GpuLayout::Neighbours {
+            return Err(Error::BadBatch(
+                "the neighbour layout runs the neighbour-sparse model (gpu::neighbours), not \
+                 the dense kernels of a GpuBatch"
+                    .into(),
+            ));
+        }
         if n > MAX_N {
             return Err(Error::BadBatch(format!(
-                "the GPU path supports up to {MAX_N} agents, got {n}"
+                "the dense GPU layouts (--gpu-layout scenario|agent) support up to {MAX_N} \
+                 agents, got {n}; --gpu-layout neighbours takes any number"
             )));
         }
         if let Some(bad) = models.iter().position(|m| m.n != n || m.k() != k) {
@@ -456,7 +468,8 @@ impl GpuBatch {
         let m = n - 1 + k + 6;
         if m > MAX_M {
             return Err(Error::BadBatch(format!(
-                "the GPU path supports up to {MAX_M} local rows per agent ((N−1) + K + 6), got {m}"
+                "the dense GPU layouts (--gpu-layout scenario|agent) support up to {MAX_M} local \
+                 rows per agent ((N−1) + K + 6), got {m}; --gpu-layout neighbours takes any number"
             )));
         }
         if plant == Some(GpuPositions::F64)
@@ -592,7 +605,7 @@ impl GpuBatch {
             bind(
                 match layout {
                     GpuLayout::Scenario => kernels::FAST_SCENARIO,
-                    GpuLayout::Agent => kernels::FAST_STEP,
+                    GpuLayout::Agent | GpuLayout::Neighbours => kernels::FAST_STEP,
                 },
                 &[
                     &globals,

@@ -144,8 +144,20 @@ pub const PLANT_DF32: KernelSpec = KernelSpec {
     overridable: false,
 };
 
+/// `fast_neighbours.wgsl`: the neighbour-sparse model's substeps, per agent of the batch, each
+/// over its partners (`GpuLayout::Neighbours`; two dispatches a substep).
+pub const FAST_NEIGHBOURS: KernelSpec = KernelSpec {
+    name: "fast_neighbours",
+    source: kernel_source!("fast_neighbours.wgsl"),
+    bindings: &[
+        Uniform, Read, Read, Read, Read, ReadWrite, ReadWrite, ReadWrite, ReadWrite,
+    ],
+    workgroup_size: 64,
+    overridable: false,
+};
+
 /// Every kernel.
-pub const ALL: [KernelSpec; 11] = [
+pub const ALL: [KernelSpec; 12] = [
     WEIGHTS,
     LAMBDA2,
     ESTIMATE,
@@ -157,6 +169,7 @@ pub const ALL: [KernelSpec; 11] = [
     QP_EXACT,
     PLANT_F64,
     PLANT_DF32,
+    FAST_NEIGHBOURS,
 ];
 
 /// A compiled kernel.

@@ -7,6 +7,7 @@
 pub mod batch;
 pub mod kernels;
 pub mod layout;
+pub mod neighbours;
 
 use crate::error::{Error, Result};
 
@@ -27,15 +28,21 @@ pub enum GpuLayout {
     /// One workgroup per scenario, one invocation per agent, two barriers a substep
     /// (`fast_step.wgsl`).
     Agent,
+    /// The neighbour-sparse model for any N: one invocation per agent of the batch over its
+    /// partners closer than d_c, two dispatches a substep (`fast_neighbours.wgsl`); terms, λ2,
+    /// rows and QPs on the CPU.
+    Neighbours,
 }
 
 impl GpuLayout {
-    /// The layout for scenarios of `n` agents when none is asked for.
+    /// The layout for scenarios of `n` agents when none is asked for: the scenario layout up to
+    /// [`SCENARIO_LAYOUT_UP_TO`] agents, the neighbour layout past them (where the dense
+    /// kernels' [`layout::MAX_N`] ends).
     pub fn chosen(n: usize) -> GpuLayout {
         if n <= SCENARIO_LAYOUT_UP_TO {
             GpuLayout::Scenario
         } else {
-            GpuLayout::Agent
+            GpuLayout::Neighbours
         }
     }
 
@@ -44,6 +51,7 @@ impl GpuLayout {
         match self {
             GpuLayout::Scenario => "scenario",
             GpuLayout::Agent => "agent",
+            GpuLayout::Neighbours => "neighbours",
         }
     }
 }

@@ -52,24 +52,24 @@ pub struct SparseFast {
     /// The dense layout, for names of variables that match the dense model's.
     layout: RowLayout,
     /// Rows per agent besides its pair rows: K + 6.
-    own: usize,
+    pub(crate) own: usize,
     /// w_i.
     pub w: Vec<DVec2>,
-    zc: Vec<f64>,
-    zl: Vec<f64>,
+    pub(crate) zc: Vec<f64>,
+    pub(crate) zl: Vec<f64>,
     /// Ψ, φ and the dual of agent i's own row r at `i · own + r`.
-    psi_own: Vec<DVec2>,
-    phi_own: Vec<f64>,
-    y_own: Vec<f64>,
+    pub(crate) psi_own: Vec<DVec2>,
+    pub(crate) phi_own: Vec<f64>,
+    pub(crate) y_own: Vec<f64>,
     /// The step's partners, and per slot: h_ij, W_ij, Z[i][j], the dual of the pair row, its Ψ
     /// and φ, D_ij and ½·gamma1·(‖D_ij‖² − d0²).
-    nb: Partners,
-    h: Vec<f64>,
-    wgt: Vec<f64>,
-    z: Vec<f64>,
-    y: Vec<f64>,
-    psi: Vec<DVec2>,
-    phi: Vec<f64>,
+    pub(crate) nb: Partners,
+    pub(crate) h: Vec<f64>,
+    pub(crate) wgt: Vec<f64>,
+    pub(crate) z: Vec<f64>,
+    pub(crate) y: Vec<f64>,
+    pub(crate) psi: Vec<DVec2>,
+    pub(crate) phi: Vec<f64>,
     diff: Vec<DVec2>,
     pair_const: Vec<f64>,
     /// Every remembered pair in increasing (i, j), and for each pair of the step its place
@@ -187,9 +187,19 @@ impl SparseFast {
     }
 
     /// Advances `count` forward–backward substeps of size `eta` at the frozen rows: stage 3 of
-    /// a slow step. A pair back in range first takes the steps it missed, decaying alone; then
-    /// every variable below the smallest normal f64 is set to zero, as in the dense model.
+    /// a slow step ([`Self::prepare`], the substeps, [`Self::commit`]).
     pub fn advance(&mut self, xi: f64, eta: f64, count: usize) {
+        self.prepare(xi, eta, count);
+        for _ in 0..count {
+            self.substep(xi, eta);
+        }
+        self.commit();
+    }
+
+    /// What comes before a step's substeps: a pair back in range first takes the steps it
+    /// missed, decaying alone; then every variable below the smallest normal f64 is set to
+    /// zero, as in the dense model. `count` substeps of size `eta` make a step.
+    pub fn prepare(&mut self, xi: f64, eta: f64, count: usize) {
         for &(m, s) in &self.current {
             let e = self.memory[m];
             if e.last == usize::MAX || e.last + 1 == self.steps {
@@ -224,9 +234,11 @@ impl SparseFast {
             flush_subnormal(&mut w.x);
             flush_subnormal(&mut w.y);
         }
-        for _ in 0..count {
-            self.substep(xi, eta);
-        }
+    }
+
+    /// What comes after a step's substeps (here or on a device): the pairs' variables go back
+    /// to memory.
+    pub fn commit(&mut self) {
         for &(m, s) in &self.current {
             let t = self.nb.mirror[s];
             let e = &mut self.memory[m];
