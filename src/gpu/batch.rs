@@ -415,8 +415,8 @@ impl Footprint {
     }
 }
 
-/// A storage buffer of `bytes` (within the limits [`Footprint::check`] checked).
-fn storage(device: &wgpu::Device, label: &str, bytes: usize) -> wgpu::Buffer {
+/// A storage buffer of `bytes` (within the limits its caller checked).
+pub(crate) fn storage(device: &wgpu::Device, label: &str, bytes: usize) -> wgpu::Buffer {
     device.create_buffer(&wgpu::BufferDescriptor {
         label: Some(label),
         size: bytes.max(16) as u64,

@@ -21,6 +21,26 @@ pub const GPU_REPEAT_TOL: f64 = 1e-4;
 /// rounding of a row through the box.
 pub const GPU_FEASIBILITY_MARGIN: f64 = 2e-7;
 
+/// `NeighbourGlobals` (uniform) of `fast_neighbours.wgsl`: agents in the batch, the own rows per
+/// agent and which of them are the connectivity and CLF rows, and the phase of the substep
+/// (0 primal, 1 duals).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
+pub struct NeighbourGlobals {
+    /// Agents across the batch.
+    pub agents: u32,
+    /// Rows per agent besides its pair rows, K + 6.
+    pub own: u32,
+    /// The connectivity row among them.
+    pub conn: u32,
+    /// The CLF row among them.
+    pub clf: u32,
+    /// 0: the primal half of a substep; 1: the duals.
+    pub phase: u32,
+    /// Padding to WGSL's 16-byte uniform size rule.
+    pub _pad: [u32; 3],
+}
+
 /// `Globals` (uniform): batch shape and the substep count of one dispatch.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
@@ -281,6 +301,21 @@ mod tests {
             "const HOPELESS: f32 = {:e};",
             crate::model::rows::HOPELESS_FACTOR
         )));
+
+        let nb = include_str!("../../shaders/fast_neighbours.wgsl");
+        let decl = nb.split("struct NeighbourGlobals {").nth(1).unwrap();
+        let decl = decl.split('}').next().unwrap();
+        for f in ["agents", "own", "conn", "clf", "phase"] {
+            assert!(
+                decl.contains(&format!("    {f}: u32,")),
+                "NeighbourGlobals.{f}"
+            );
+        }
+        assert_eq!(
+            decl.lines().filter(|l| l.contains(':')).count(),
+            size_of::<NeighbourGlobals>() / 4,
+            "field count of NeighbourGlobals"
+        );
 
         let l2 = include_str!("../../shaders/lambda2.wgsl");
         assert!(l2.contains(&format!("const REPEAT_TOL: f32 = {GPU_REPEAT_TOL:e};")));

@@ -11,22 +11,12 @@
 //! [`GpuLayout::Neighbours`]: super::GpuLayout::Neighbours
 
 use super::GpuContext;
+use super::batch::{map_read, storage};
 use super::kernels::{self, Kernel};
+use super::layout::NeighbourGlobals;
 use crate::error::{Error, Result};
 use crate::model::sparse_fast::SparseFast;
 use glam::DVec2;
-
-/// The kernel's uniform block (`NeighbourGlobals`).
-#[derive(Debug, Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-#[repr(C)]
-struct NeighbourGlobals {
-    agents: u32,
-    own: u32,
-    conn: u32,
-    clf: u32,
-    phase: u32,
-    pad: [u32; 3],
-}
 
 /// Invocations per workgroup (`@workgroup_size` of the kernel).
 const WORKGROUP: u32 = 64;
@@ -63,17 +53,6 @@ pub struct NeighbourGpu<'a> {
     kernel: Kernel,
     globals: [wgpu::Buffer; 2],
     buffers: Option<Buffers>,
-}
-
-fn storage(device: &wgpu::Device, label: &str, bytes: usize) -> wgpu::Buffer {
-    device.create_buffer(&wgpu::BufferDescriptor {
-        label: Some(label),
-        size: bytes.max(16) as u64,
-        usage: wgpu::BufferUsages::STORAGE
-            | wgpu::BufferUsages::COPY_SRC
-            | wgpu::BufferUsages::COPY_DST,
-        mapped_at_creation: false,
-    })
 }
 
 fn f32s(v: impl IntoIterator<Item = f64>) -> Vec<f32> {
@@ -265,7 +244,7 @@ impl<'a> NeighbourGpu<'a> {
                 conn: (own - 6) as u32,
                 clf: (own - 5) as u32,
                 phase: p as u32,
-                pad: [0; 3],
+                _pad: [0; 3],
             };
             queue.write_buffer(g, 0, bytemuck::bytes_of(&globals));
         }
@@ -322,7 +301,7 @@ impl<'a> NeighbourGpu<'a> {
             at += bytes as u64;
         }
         queue.submit([enc.finish()]);
-        let bytes = super::batch::map_read(device, &bufs.staging, at.max(4))?;
+        let bytes = map_read(device, &bufs.staging, at.max(4))?;
         let (zb, rest) = bytes.split_at(4 * slots);
         let (yb, rest) = rest.split_at(4 * slots);
         let (oyb, rest) = rest.split_at(4 * agents * own);
