@@ -42,9 +42,11 @@ impl Shape {
     }
 }
 
-/// Agents beyond this are refused: a run of them would not fit the memory of a workstation
-/// (about 2 KB per agent for the model and its solvers, more for the recorded series).
-pub const MAX_AGENTS: usize = 100_000;
+/// Agents beyond this are refused. A grid of 10,000 agents runs at about a second a step on two
+/// cores, its peak memory 68 MiB in `bench --scaling`. Generating 20,000 took 17 s for a grid
+/// (mostly the cold λ2 solve behind chi) and 39 s for a random tree, whose placement compares
+/// each new agent with every earlier one (O(N²)).
+pub const MAX_AGENTS: usize = 20_000;
 /// Spacing of the grid and the ring.
 const SPACING: f64 = 0.5;
 

@@ -324,7 +324,7 @@ fn inspect_prints_every_quantity() {
 /// `bench --scaling` times generated grids of each size and fits the exponent of time against
 /// N: every size gets a row with positive times and the fit is a finite number (its arithmetic
 /// is checked on exact powers in `bench::tests`; no timing is asserted), with the pairs the
-/// model held and the peak memory. A size outside 2..=100 000 is refused with exit 2, naming
+/// model held and the peak memory. A size outside 2..=20 000 is refused with exit 2, naming
 /// the option, and nothing is written.
 #[test]
 fn bench_scaling_fits_the_exponent_and_refuses_bad_sizes() {
