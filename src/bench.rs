@@ -16,6 +16,7 @@ use crate::gpu::layout::StepConstants;
 use crate::model::fast::FastState;
 use crate::model::lanes::{FastLanes, LANES};
 use crate::model::rows::LocalRows;
+use crate::model::sparse_fast::SparseFast;
 use crate::model::terms::Terms;
 use crate::model::{Model, positions};
 use crate::qp::QpSolver;
@@ -112,6 +113,14 @@ pub fn neighbour_cost(n: usize, own: usize, slots: usize) -> (f64, f64) {
     let state = (2 * slots + n * own + 4 * n) * 4 * 2;
     let frozen = 32 * slots + 16 * n * own + 16 * n;
     (flops as f64, (state + frozen) as f64)
+}
+
+/// [`neighbour_cost`] of all of a slow step's substeps at the pairs of `s`'s start.
+fn neighbour_step_cost(s: &Scenario) -> (f64, f64) {
+    let model = Model::new(s);
+    let slots = 2 * Terms::evaluate(&model, &positions(s)).pairs.len();
+    let (flops, bytes) = neighbour_cost(model.n, model.k() + 6, slots);
+    (s.plan().substeps as f64 * flops, bytes)
 }
 
 /// [`fast_flops`] of all of a slow step's substeps, and its [`fast_bytes`].
@@ -284,7 +293,7 @@ fn lanes_result(scenarios: &[Scenario], steps: usize) -> Result<BenchResult> {
         steps,
         (wall, wall, fast_wall),
         phases,
-        step_cost(&model, &plan),
+        neighbour_step_cost(&scenarios[0]),
     ))
 }
 
@@ -316,14 +325,24 @@ fn cpu_result(scenarios: &[Scenario], steps: usize) -> Result<BenchResult> {
     let wall = start.elapsed().as_secs_f64();
     let phases = scaled_phases(sims.iter(), wall);
 
-    // The fast phase alone: every scenario's substeps at its start rows, in parallel.
-    let (model, plan, rows) = start_rows(scenarios);
+    // The fast phase alone: every scenario's substeps at its start rows (the neighbour-sparse
+    // model, as the reference path runs it), in parallel.
+    let model = Model::new(&scenarios[0]);
+    let plan = scenarios[0].plan();
     let (substeps, eta) = (plan.substeps, plan.eta);
+    let loaded: Vec<SparseFast> = scenarios
+        .iter()
+        .map(|s| {
+            let x = positions(s);
+            let mut f = SparseFast::zeros(model.n, model.k());
+            f.load(&model, &Terms::evaluate(&model, &x), &x);
+            f
+        })
+        .collect();
     let start = Instant::now();
-    rows.par_iter().for_each(|r| {
-        let mut f = FastState::zeros(r.layout);
+    loaded.into_par_iter().for_each(|mut f| {
         for _ in 0..steps {
-            f.advance(r, model.xi, eta, substeps);
+            f.advance(model.xi, eta, substeps);
         }
         std::hint::black_box(&f);
     });
@@ -357,15 +376,12 @@ fn neighbour_result(ctx: &GpuContext, scenarios: &[Scenario], steps: usize) -> R
     let wall = start.elapsed().as_secs_f64();
     let phases = runner.phases();
     let s0 = &scenarios[0];
-    let (model, plan) = (Model::new(s0), s0.plan());
-    let slots = 2 * Terms::evaluate(&model, &positions(s0)).pairs.len();
-    let (flops, bytes) = neighbour_cost(model.n, model.k() + 6, slots);
     let mut result = BenchResult::new(
         "gpu",
         s0.sim.qp,
         ctx.adapter.name.clone(),
         scenarios.len(),
-        model.n,
+        s0.agents.len(),
         steps,
         (wall, wall, phases.fast),
         Phases {
@@ -376,7 +392,7 @@ fn neighbour_result(ctx: &GpuContext, scenarios: &[Scenario], steps: usize) -> R
             upload: 0.0,
             other: phases.plant,
         },
-        (plan.substeps as f64 * flops, bytes),
+        neighbour_step_cost(s0),
     );
     result.layout = Some(GpuLayout::Neighbours.name());
     Ok(result)

@@ -61,7 +61,7 @@ struct BatchArgs {
     /// GPU adapter, by index or part of its name.
     #[arg(long)]
     adapter: Option<String>,
-    /// The GPU path's layout of the fast substeps (default by N: `scenario` up to 16 agents).
+    /// The GPU path's layout of the fast substeps (default by N: `scenario` up to 16 agents, `neighbours` past).
     #[arg(long, value_enum)]
     gpu_layout: Option<GpuLayout>,
     /// How the GPU keeps positions when it solves the QPs itself (`--qp exact`; default f64
@@ -159,7 +159,7 @@ enum Command {
         /// GPU adapter, by index or part of its name (see `distcbf adapters`).
         #[arg(long)]
         adapter: Option<String>,
-        /// The GPU path's layout of the fast substeps (default by N: `scenario` up to 16 agents).
+        /// The GPU path's layout of the fast substeps (default by N: `scenario` up to 16 agents, `neighbours` past).
         #[arg(long, value_enum)]
         gpu_layout: Option<GpuLayout>,
         /// How the GPU keeps positions when it solves the QPs itself (`--qp exact`; default f64
