@@ -65,7 +65,7 @@ fn sizes_it_cannot_make_are_refused_naming_the_option() {
     let d = tempfile::tempdir().unwrap();
     for (args, says) in [
         (vec!["grid", "--agents", "1"], "option --agents"),
-        (vec!["grid", "--agents", "5000"], "option --agents"),
+        (vec!["grid", "--agents", "25000"], "option --agents"),
         (
             vec!["random", "--agents", "3", "--obstacles", "100"],
             "option --obstacles",
