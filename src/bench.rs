@@ -293,7 +293,7 @@ fn lanes_result(scenarios: &[Scenario], steps: usize) -> Result<BenchResult> {
         steps,
         (wall, wall, fast_wall),
         phases,
-        neighbour_step_cost(&scenarios[0]),
+        step_cost(&model, &plan),
     ))
 }
 
@@ -356,7 +356,7 @@ fn cpu_result(scenarios: &[Scenario], steps: usize) -> Result<BenchResult> {
         steps,
         (wall, wall, fast_wall),
         phases,
-        step_cost(&model, &plan),
+        neighbour_step_cost(&scenarios[0]),
     ))
 }
 

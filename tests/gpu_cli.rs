@@ -238,10 +238,23 @@ fn adapters_check_and_bench_run() {
         assert!(sum <= wall * 1.05 + 1e-3, "phases {sum} exceed wall {wall}");
         assert_eq!(r["N"], 5);
         assert!(r["scenario_steps_per_s"].as_f64().unwrap() > 0.0);
-        // The counted operations of the paper's fast phase (250 substeps of 1 610) at its rate.
+        // The counted operations of the paper's fast phase at its rate: 250 substeps of 1 610 in
+        // the dense layouts; the reference path runs the neighbour-sparse model, counted at the
+        // start's pairs (5 agents, 13 own rows each).
+        let per_substep = if r["backend"] == "reference" {
+            let s = distcbf::Scenario::paper();
+            let model = distcbf::model::Model::new(&s);
+            let x = distcbf::model::positions(&s);
+            let slots = 2 * distcbf::model::terms::Terms::evaluate(&model, &x)
+                .pairs
+                .len();
+            distcbf::bench::neighbour_cost(5, 13, slots).0
+        } else {
+            1610.0
+        };
         let gflops = r["fast_gflop_per_s"].as_f64().unwrap();
         let rate = r["fast_scenario_steps_per_s"].as_f64().unwrap();
-        assert!((gflops - 250.0 * 1610.0 * rate / 1e9).abs() <= 1e-9 * gflops.max(1.0));
+        assert!((gflops - 250.0 * per_substep * rate / 1e9).abs() <= 1e-9 * gflops.max(1.0));
     }
     let limits = &v["device_limits"];
     assert!(limits["max_storage_buffer_binding_size"].as_u64().unwrap() > 0);
