@@ -87,6 +87,13 @@ const QP_HANDED: u32 = 2u;
 // it and `cert` its row.
 const QP_DIVERGED: u32 = 3u;
 
+// The invocation's number across a dispatch of `size`-wide workgroups, which past the adapter's
+// per-dimension limit is folded into rows of nwg.x groups (`gpu::batch::fold`); the kernel skips
+// the numbers past its work.
+fn folded_index(gid: vec3<u32>, nwg: vec3<u32>, size: u32) -> u32 {
+    return gid.x + gid.y * nwg.x * size;
+}
+
 // Row r of agent i's local constraints: pairs j != i (increasing j), obstacles, connectivity, CLF, box.
 fn pair_row(i: u32, j: u32) -> u32 {
     return select(j - 1u, j, j < i);

@@ -23,8 +23,7 @@ const M2_FLOOR: f32 = 1e-3;
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let n = globals.n;
-    // A dispatch past the adapter's per-dimension limit is folded into rows of nwg.x groups.
-    let idx = gid.x + gid.y * nwg.x * 64u;
+    let idx = folded_index(gid, nwg, 64u);
     if (idx >= globals.batch * n) {
         return;
     }

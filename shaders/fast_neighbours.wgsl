@@ -109,9 +109,8 @@ fn dual(a: u32, info: vec4<u32>) {
 }
 
 @compute @workgroup_size(64)
-fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) groups: vec3<u32>) {
-    // Agents past 65 535 workgroups along x continue along y.
-    let a = gid.x + gid.y * groups.x * 64u;
+fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let a = folded_index(gid, nwg, 64u);
     if (a >= nb.agents) {
         return;
     }

@@ -42,8 +42,7 @@ override WORKGROUP: u32 = 64u;
 
 @compute @workgroup_size(WORKGROUP)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    // A dispatch past the adapter's per-dimension limit is folded into rows of nwg.x groups.
-    let b = gid.x + gid.y * nwg.x * WORKGROUP;
+    let b = folded_index(gid, nwg, WORKGROUP);
     if (b >= globals.batch) {
         return;
     }

@@ -23,8 +23,7 @@ const REPEAT_TOL: f32 = 1e-4;
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let n = globals.n;
-    // A dispatch past the adapter's per-dimension limit is folded into rows of nwg.x groups.
-    let b = gid.x + gid.y * nwg.x * 64u;
+    let b = folded_index(gid, nwg, 64u);
     if (b >= globals.batch) {
         return;
     }

@@ -236,7 +236,7 @@ fn not_finite_or_huge(v: f32) -> bool {
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let idx = gid.x + gid.y * nwg.x * 64u;
+    let idx = folded_index(gid, nwg, 64u);
     if (idx >= globals.batch * globals.n) {
         return;
     }

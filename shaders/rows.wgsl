@@ -26,8 +26,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let n = globals.n;
     let k = globals.k;
     let m = globals.m;
-    // A dispatch past the adapter's per-dimension limit is folded into rows of nwg.x groups.
-    let idx = gid.x + gid.y * nwg.x * 64u;
+    let idx = folded_index(gid, nwg, 64u);
     if (idx >= globals.batch * n) {
         return;
     }

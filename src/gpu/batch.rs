@@ -97,7 +97,7 @@ pub struct FullData {
 /// `groups` workgroups as (x, y) with x ≤ `per_row`: past the adapter's limit per dimension the
 /// groups are folded into rows, and every kernel numbers its group as x + y·(groups per row) and
 /// skips those past the batch.
-fn fold(groups: u32, per_row: u32) -> (u32, u32) {
+pub(crate) fn fold(groups: u32, per_row: u32) -> (u32, u32) {
     let x = groups.min(per_row).max(1);
     (x, groups.div_ceil(x))
 }
@@ -605,6 +605,7 @@ impl GpuBatch {
             bind(
                 match layout {
                     GpuLayout::Scenario => kernels::FAST_SCENARIO,
+                    // (The neighbour layout was refused above.)
                     GpuLayout::Agent | GpuLayout::Neighbours => kernels::FAST_STEP,
                 },
                 &[

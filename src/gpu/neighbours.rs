@@ -11,7 +11,7 @@
 //! [`GpuLayout::Neighbours`]: super::GpuLayout::Neighbours
 
 use super::GpuContext;
-use super::batch::{map_read, storage};
+use super::batch::{fold, map_read, storage};
 use super::kernels::{self, Kernel};
 use super::layout::NeighbourGlobals;
 use crate::error::{Error, Result};
@@ -265,12 +265,7 @@ impl<'a> NeighbourGpu<'a> {
         write(&bufs.y, bytemuck::cast_slice(&y));
         write(&bufs.own_y, bytemuck::cast_slice(&own_y));
         write(&bufs.state, bytemuck::cast_slice(&state));
-        let groups = (agents as u32).div_ceil(WORKGROUP).max(1);
-        let (gx, gy) = if groups <= per_dim {
-            (groups, 1)
-        } else {
-            (per_dim, groups.div_ceil(per_dim))
-        };
+        let (gx, gy) = fold((agents as u32).div_ceil(WORKGROUP), per_dim);
         let mut enc = device.create_command_encoder(&wgpu::CommandEncoderDescriptor {
             label: Some("neighbour substeps"),
         });
