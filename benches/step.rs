@@ -1,5 +1,6 @@
 //! One slow step of the paper scenario on the CPU reference path, stage by stage (terms, rows,
-//! fast substeps, local QPs) and whole, one local QP solve with each solver, and one whole slow
+//! fast substeps, local QPs) and whole, one local QP solve with each solver (as stated, and one
+//! that every stage of the infeasibility policy reaches), and one whole slow
 //! step of every backend for a batch of eight (reference, batch-major CPU, GPU where an adapter
 //! is found) with each solver.
 //!
@@ -126,6 +127,15 @@ fn stages(c: &mut Criterion) {
         let mut qp = LocalQp::new(rows.layout, 2, model.c, 1000.0, solver);
         g.bench_function(solver.name(), |b| {
             b.iter(|| qp.solve(black_box(&rows), black_box(&fast.z)).unwrap().u)
+        });
+        // The same QP made infeasible even with the CLF row relaxed: Z[2][0] − Z[0][2] = 100
+        // asks agent 2 to leave agent 0 at far more than c, so every row gets a slack.
+        let mut pushed = fast.z.clone();
+        pushed.zz[2 * model.n] += 100.0;
+        let status = qp.solve(&rows, &pushed).unwrap().status;
+        assert_eq!(status, distcbf::qp::QpStatus::SafetyRelaxed);
+        g.bench_function(format!("{}_all_rows_relaxed", solver.name()), |b| {
+            b.iter(|| qp.solve(black_box(&rows), black_box(&pushed)).unwrap().u)
         });
     }
     g.finish();

@@ -1,7 +1,8 @@
 //! Contract: the exact local-QP solver (`--qp exact`) is an option checked against Clarabel, the
 //! reference. On the paper scenario, and with gamma3 = 0.1 where local QPs turn CLF-infeasible,
 //! a run with it gives the same flags, relaxed-QP counts and edge events as with Clarabel, reach
-//! times within 0.1% and positions within 1e-5 of Clarabel's run; `check`'s QP section agrees.
+//! times within 0.1% and positions within 1e-5 of Clarabel's run; `check`'s QP section agrees,
+//! on every stage of the infeasibility policy.
 //!
 //! Tolerances: Clarabel's answers are within √(2·1e-13) ≈ 4.5e-7 of the exact minimiser
 //! (qp::settings); a difference of that size per step, applied for dt = 0.05 over thousands of
@@ -85,6 +86,8 @@ fn check_holds_the_exact_solver_against_clarabel() {
     let row = |q: &str| report.rows.iter().find(|r| r.quantity == q).unwrap();
     assert!(row("u, solved as stated").count > 1_000);
     assert!(row("u, CLF-relaxed / Clarabel's bound").count > 50);
+    assert!(row("u, all rows relaxed / √(2·cost excess)").count > 1_000);
+    assert!(row("cost, all rows relaxed: exact above Clarabel / rounding").count > 1_000);
     assert_eq!(row("status disagreements").max_abs, 0.0);
 
     // Through the binary, without a GPU.

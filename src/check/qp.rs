@@ -13,7 +13,10 @@
 //!   √(2·1e-13) ≈ 4.5e-7 of the minimiser (qp::settings), the exact solver's within rounding.
 //!   Where both relaxed the CLF row: within Clarabel's bound √(2e-13·max(1, cost)), the cost
 //!   ½‖u‖² + ½·rho·δ² being large when the slack is (the ratio is reported, tolerance 1).
-//!   The all-rows-relaxed QPs are Clarabel's on both sides and are not compared.
+//!   Where both relaxed every row: Clarabel's answer can sit beyond that bound (its slack weights
+//!   reach 1e6/scale²), so the exact answer is held to being the minimiser instead: its cost no
+//!   higher than Clarabel's, and the two answers as close as the cost difference allows for a
+//!   1-strongly convex cost (`all_relaxed`).
 //! - each solver's KKT residual on the QPs it solved as stated (primal and dual feasibility,
 //!   stationarity, complementarity, in the rows' normalised units): 1e-6 (see `qp::settings`).
 //! - status disagreements: none allowed where the QP's infeasibility depth (the least uniform
@@ -32,7 +35,7 @@ use crate::model::rows::{LocalRows, Mismatch, QpRow, RowLayout, decide, normalis
 use crate::model::terms::Terms;
 use crate::qp::exact::{self, FEASIBILITY_MARGIN, HalfPlane};
 use crate::qp::local::{LocalQp, LocalSolution};
-use crate::qp::{QpSolver, QpStatus};
+use crate::qp::{QpSolver, QpStatus, SAFETY_SLACK_FACTOR};
 use crate::scenario::Scenario;
 use glam::DVec2;
 use rand::{RngExt, SeedableRng};
@@ -537,19 +540,60 @@ fn depth(rows: &[QpRow], clf: usize, c: f64, without_clf: bool) -> f64 {
     exact::infeasibility_depth(&planes)
 }
 
+/// The relaxed cost ½‖u‖² + the slacks' costs at u: with the CLF row relaxed (`all = false`)
+/// its slack's ½·kappa·[value]₊² (kappa = rho·scale², qp::exact); with every row relaxed each
+/// row's, a safety row's slack weighted SAFETY_SLACK_FACTOR·rho, a violated constant row costing
+/// ½·weight·value². Also a bound on its rounding in f64: 4ε of the sum's size, and each row's
+/// value, rounded by up to 2ε·(|rhs| + ‖u‖), times its cost's derivative kappa·[value]₊ (with
+/// weights of 1e11 that is what dominates).
+fn relaxed_cost(p: &Pair, rho: f64, all: bool, u: DVec2) -> (f64, f64) {
+    let eps = f64::EPSILON;
+    p.rows
+        .iter()
+        .enumerate()
+        .filter(|&(r, _)| all || r == p.clf)
+        .fold((0.5 * u.length_squared(), 0.0), |(cost, err), (r, row)| {
+            let weight = if r == p.clf {
+                rho
+            } else {
+                rho * SAFETY_SLACK_FACTOR
+            };
+            let (term, slope_err) = match *row {
+                QpRow::Active { dir, rhs, scale } => {
+                    let (kappa, v) = (weight * scale * scale, (dir.dot(u) - rhs).max(0.0));
+                    (
+                        0.5 * kappa * v * v,
+                        kappa * v * 2.0 * eps * (rhs.abs() + u.length()),
+                    )
+                }
+                QpRow::Constant { value } => (0.5 * weight * value.max(0.0).powi(2), 0.0),
+            };
+            (cost + term, err + slope_err + 4.0 * eps * (cost + term))
+        })
+}
+
 /// Clarabel's accuracy on a CLF-relaxed QP: its relative gap 1e-13 is measured against
-/// max(1, cost), and the cost is 1-strongly convex in u, so ‖u − u*‖ ≤ √(2e-13·max(1, cost)).
-/// The cost is that of the exact answer, with kappa = rho·scale² of the CLF row (qp::exact).
+/// max(1, cost), and the cost is 1-strongly convex in u, so ‖u − u*‖ ≤ √(2e-13·max(1, cost)),
+/// the cost being that of the exact answer.
 fn relaxed_bound(p: &Pair, rho: f64) -> f64 {
-    let cost = match p.rows[p.clf] {
-        QpRow::Active { dir, rhs, scale } => {
-            let kappa = rho * scale * scale;
-            0.5 * p.exact.u.length_squared()
-                + 0.5 * kappa * (dir.dot(p.exact.u) - rhs).max(0.0).powi(2)
-        }
-        QpRow::Constant { .. } => 0.5 * p.exact.u.length_squared(),
-    };
-    (2e-13 * cost.max(1.0)).sqrt()
+    (2e-13 * relaxed_cost(p, rho, false, p.exact.u).0.max(1.0)).sqrt()
+}
+
+/// The all-rows-relaxed QPs both solvers relaxed: the exact answer's cost above Clarabel's over
+/// the two costs' rounding (zero where it is below), and the distance between the two answers
+/// over √(2·(Clarabel's cost − the exact one + that rounding)). Clarabel's weights reach
+/// 1e6/scale² and its answer can then sit 1e-5 off the minimiser, beyond its nominal bound. The
+/// cost is 1-strongly convex on the box, so if the exact answer is the box's minimiser, any point
+/// v of the box has ‖v − u*‖² ≤ 2·(f(v) − f(u*)): both ratios are at most 1. Clarabel's answer,
+/// feasible to its tolerance, is clamped to the box first.
+fn all_relaxed(p: &Pair, rho: f64, c: f64) -> (f64, f64) {
+    let clarabel = p.clarabel.u.clamp(DVec2::splat(-c), DVec2::splat(c));
+    let (fe, re) = relaxed_cost(p, rho, true, p.exact.u);
+    let (fc, rc) = relaxed_cost(p, rho, true, clarabel);
+    let rounding = re + rc;
+    let above = (fe - fc).max(0.0) / rounding;
+    let room = (2.0 * ((fc - fe).max(0.0) + rounding)).sqrt();
+    (above, (p.exact.u - clarabel).length() / room)
 }
 
 fn report(pairs: &[Pair], c: f64, rho: f64, from_states: usize) -> QpReport {
@@ -574,6 +618,19 @@ fn report(pairs: &[Pair], c: f64, rho: f64, from_states: usize) -> QpReport {
         1.0,
         0.0,
         both(QpStatus::ClfRelaxed).map(|p| (du(p) / relaxed_bound(p, rho), 0.0, p.place.clone())),
+    );
+    t.compare(
+        "cost, all rows relaxed: exact above Clarabel / rounding",
+        1.0,
+        0.0,
+        both(QpStatus::SafetyRelaxed).map(|p| (all_relaxed(p, rho, c).0, 0.0, p.place.clone())),
+    );
+    t.compare(
+        "u, all rows relaxed / √(2·cost excess)",
+        // At most 1 (all_relaxed); the distance and the root add a few ε of their own.
+        1.0 + 1e-9,
+        0.0,
+        both(QpStatus::SafetyRelaxed).map(|p| (all_relaxed(p, rho, c).1, 0.0, p.place.clone())),
     );
     for (name, pick) in [
         (

@@ -19,6 +19,8 @@
 //!    the cost is a quadratic; the side a·u ≥ b is turned into a min-norm problem by the change
 //!    of variables that makes its Hessian I + kappa·aaᵀ the identity, and the better of the two
 //!    sides' minimisers is the minimiser (they partition the feasible set).
+//! 4. [`min_penalised`] solves the all-rows-relaxed problem: min ½‖u‖² + Σ ½·kappa·[a·u − b]₊²
+//!    over the box, by Newton's method with exact line searches and then the box's edges.
 //!
 //! Nearly parallel rows: the one-dimensional bound of row q on the line of row r is
 //! t·(dir_q·d_r) ≤ slack with d_r the line's unit direction. Only when |dir_q·d_r| ≤
@@ -229,6 +231,161 @@ pub fn min_relaxed(hard: &[HalfPlane], soft: HalfPlane, kappa: f64, margin: f64)
         (Some(i), Some(o)) => Some(if cost(i) <= cost(o) { i } else { o }),
         (one, other) => one.or(other),
     }
+}
+
+/// A soft row of [`min_penalised`]: the cost ½·kappa·[row.value(u)]₊².
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Penalty {
+    /// The row, with a unit direction.
+    pub row: HalfPlane,
+    /// Its weight, finite and ≥ 0.
+    pub kappa: f64,
+}
+
+/// Newton iterations allowed in [`min_penalised`]: the method ends in finitely many (a handful
+/// on every QP of `check`); a problem that has not ended by then goes to the caller's fallback.
+const NEWTON_ITER: usize = 100;
+
+/// A Newton step of at most this, relative to 1 + ‖u‖, is the last of [`min_penalised`]: u is
+/// then within it of its cell's minimiser, so the step stays in the cell and lands on that
+/// minimiser, up to rounding.
+const STEP_TOL: f64 = 1e-12;
+
+/// min ½‖u‖² + Σ ½·kappa_r·[row_r.value(u)]₊² over the box |u|∞ ≤ c: the all-rows-relaxed
+/// problem of the infeasibility policy, with every slack eliminated (for a given u the best
+/// slack of a row is its violation [value]₊). `None` when a weight or a row is not finite, or
+/// when Newton's method has not ended within [`NEWTON_ITER`] iterations.
+///
+/// The cost f is strongly convex, once differentiable and quadratic on each cell of the
+/// arrangement of the rows' lines. Its unconstrained minimiser comes from Newton's method on f
+/// with its generalised Hessian I + Σ_{value > 0} kappa·dir·dirᵀ, each step followed by an exact
+/// line search ([`line_min`]); the method ends in finitely many steps on such piecewise
+/// quadratics (Mangasarian, "A finite Newton method for classification", 2002), here when a
+/// step is at rounding (u is its cell's minimiser) or the line search stops moving u. Where that
+/// minimiser lies outside the box, the box's minimiser lies on its boundary (f is convex), and
+/// each of the four edges is a one-dimensional problem that [`line_min`] solves exactly.
+pub fn min_penalised(penalties: &[Penalty], c: f64) -> Option<DVec2> {
+    let finite = |p: &Penalty| {
+        p.kappa.is_finite() && p.kappa >= 0.0 && p.row.dir.is_finite() && p.row.rhs.is_finite()
+    };
+    if !(c.is_finite() && c >= 0.0 && penalties.iter().all(finite)) {
+        return None;
+    }
+    let cost = |u: DVec2| {
+        penalties.iter().fold(0.5 * u.length_squared(), |f, p| {
+            f + 0.5 * p.kappa * p.row.value(u).max(0.0).powi(2)
+        })
+    };
+    let mut u = DVec2::ZERO;
+    let mut ended = false;
+    for _ in 0..NEWTON_ITER {
+        let (mut h, mut g) = (glam::DMat2::IDENTITY, u);
+        let mut pulled = Vec::with_capacity(penalties.len());
+        for p in penalties {
+            let v = p.row.value(u);
+            if v > 0.0 {
+                let dir = p.row.dir;
+                h += p.kappa * glam::DMat2::from_cols(dir * dir.x, dir * dir.y);
+                g += p.kappa * v * dir;
+                pulled.push(p);
+            }
+        }
+        // det H = 1 + Σ kappa_r + Σ_{r<s} kappa_r·kappa_s·(dir_r × dir_s)² (Cauchy–Binet), a sum
+        // of terms ≥ 0: h11·h22 − h12² would cancel to nothing once a weight is large. With
+        // it ≥ 1 the step H⁻¹g = adj(H)·g / det H is well defined. The step is the distance to
+        // the minimiser of u's cell; once it is at rounding, u is that minimiser, and inside its
+        // cell's closure, so the minimiser of f.
+        let mut det = 1.0;
+        for (r, p) in pulled.iter().enumerate() {
+            det += p.kappa;
+            for q in &pulled[r + 1..] {
+                det += p.kappa * q.kappa * p.row.dir.perp_dot(q.row.dir).powi(2);
+            }
+        }
+        let adj = glam::DMat2::from_cols_array(&[h.y_axis.y, -h.x_axis.y, -h.y_axis.x, h.x_axis.x]);
+        let d = -(adj * g) / det;
+        if d.length() <= STEP_TOL * (1.0 + u.length()) {
+            // The last step stays in u's cell and lands on its minimiser, up to rounding.
+            u += d;
+            ended = true;
+            break;
+        }
+        let next = u + line_min(penalties, u, d, 0.0, f64::INFINITY) * d;
+        if next == u {
+            // The exact line search along a descent direction stays at u only where the
+            // gradient is zero up to rounding.
+            ended = true;
+            break;
+        }
+        u = next;
+    }
+    if !ended || !u.is_finite() {
+        return None;
+    }
+    if u.abs().max_element() <= c {
+        return Some(u);
+    }
+    [DVec2::X, DVec2::Y, -DVec2::X, -DVec2::Y]
+        .into_iter()
+        .map(|side| {
+            let (from, along) = (c * side, side.perp());
+            from + line_min(penalties, from, along, -c, c) * along
+        })
+        .min_by(|a, b| cost(*a).total_cmp(&cost(*b)))
+}
+
+/// The exact minimiser over t ∈ [lo, hi] (lo finite) of φ(t) = f(u + t·d), f the cost of
+/// [`min_penalised`].
+///
+/// φ′(t) = u·d + t·‖d‖² + Σ kappa·β·[α + t·β]₊ (α = value(u), β = dir·d) is continuous, piecewise
+/// linear and non-decreasing, with breaks where a row's line is crossed. The breaks are sorted,
+/// the one interval where φ′ changes sign is found, and on it φ′ is linear, so its zero is
+/// exact. d = 0 gives t = 0.
+fn line_min(penalties: &[Penalty], u: DVec2, d: DVec2, lo: f64, hi: f64) -> f64 {
+    let dd = d.length_squared();
+    if dd == 0.0 {
+        return lo.max(0.0).min(hi);
+    }
+    let slope_at = |t: f64| {
+        penalties.iter().fold(u.dot(d) + t * dd, |s, p| {
+            let beta = p.row.dir.dot(d);
+            s + p.kappa * beta * (p.row.value(u) + t * beta).max(0.0)
+        })
+    };
+    let mut breaks: Vec<f64> = penalties
+        .iter()
+        .filter_map(|p| {
+            let beta = p.row.dir.dot(d);
+            (beta != 0.0 && p.kappa > 0.0).then(|| -p.row.value(u) / beta)
+        })
+        .filter(|t| *t > lo && *t < hi)
+        .collect();
+    breaks.sort_by(f64::total_cmp);
+    // The interval [a, b] of breaks (or ends) on which φ′ goes from < 0 to ≥ 0.
+    if slope_at(lo) >= 0.0 {
+        return lo;
+    }
+    let k = breaks.partition_point(|&t| slope_at(t) < 0.0);
+    let a = if k == 0 { lo } else { breaks[k - 1] };
+    let b = breaks.get(k).copied().unwrap_or(hi);
+    // φ′ is linear on [a, b]: φ′(t) = u·d + Σ kappa·β·α + t·(‖d‖² + Σ kappa·β²) over the rows
+    // positive inside. Its zero is taken from that form, with no row outside: a row whose
+    // break is a would add its rounding there times kappa (1e10 gives 1e-7 in t), and the
+    // form at a long interval's midpoint would cancel.
+    let mid = if b.is_finite() {
+        0.5 * (a + b)
+    } else {
+        a + 1.0
+    };
+    let (at0, rate) = penalties.iter().fold((u.dot(d), dd), |(at0, rate), p| {
+        let (alpha, beta) = (p.row.value(u), p.row.dir.dot(d));
+        if alpha + mid * beta > 0.0 {
+            (at0 + p.kappa * beta * alpha, rate + p.kappa * beta * beta)
+        } else {
+            (at0, rate)
+        }
+    });
+    (-at0 / rate).max(a).min(b)
 }
 
 /// How far the rows are from having a common point: the smallest δ such that every row relaxed
@@ -492,5 +649,151 @@ mod tests {
                 ),
             }
         }
+    }
+
+    /// The all-rows-relaxed problem: its answer meets the box's optimality conditions on the
+    /// gradient of the piecewise cost, and no point of a dense grid costs less.
+    #[test]
+    fn penalised_minimises_the_piecewise_cost() {
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let c = 1.0;
+        for case in 0..400 {
+            let penalties: Vec<Penalty> = (0..rng.random_range(0..16))
+                .map(|_| {
+                    let ang: f64 = rng.random_range(0.0..std::f64::consts::TAU);
+                    Penalty {
+                        row: HalfPlane {
+                            dir: DVec2::new(ang.cos(), ang.sin()),
+                            rhs: rng.random_range(-3.0..0.5),
+                        },
+                        kappa: 10f64.powf(rng.random_range(-2.0..12.0)),
+                    }
+                })
+                .collect();
+            let cost = |u: DVec2| {
+                penalties.iter().fold(0.5 * u.length_squared(), |f, p| {
+                    f + 0.5 * p.kappa * p.row.value(u).max(0.0).powi(2)
+                })
+            };
+            let u = min_penalised(&penalties, c).expect("finite problems end");
+            assert!(
+                u.abs().max_element() <= c,
+                "case {case}: {u} outside the box"
+            );
+            // The gradient u + Σ kappa·[value]₊·dir. u itself is a float, so even the best u is
+            // up to 4ε·(1 + ‖u‖) from the minimiser, where the gradient may differ by that times
+            // the curvature 1 + Σ kappa of the rows active or within that distance of their line
+            // (a weight of 1e12 makes that 1e-3); 1e-9 of the terms' size covers their rounding.
+            let (mut g, mut pulls, mut stiff) = (u, 1.0, 1.0);
+            let near = 4.0 * f64::EPSILON * (1.0 + u.length());
+            for p in &penalties {
+                let v = p.row.value(u);
+                g += p.kappa * v.max(0.0) * p.row.dir;
+                pulls += p.kappa * v.max(0.0);
+                if v > -near * (1.0 + p.row.rhs.abs()) {
+                    stiff += p.kappa;
+                }
+            }
+            let tol = 1e-9 * pulls + near * stiff;
+            for k in 0..2 {
+                let ok = if u[k] >= c {
+                    g[k] <= tol
+                } else if u[k] <= -c {
+                    g[k] >= -tol
+                } else {
+                    g[k].abs() <= tol
+                };
+                assert!(ok, "case {case}: gradient {g} at {u} (tolerance {tol:e})");
+            }
+            let steps = 100;
+            for i in 0..=steps {
+                for j in 0..=steps {
+                    let p = DVec2::new(
+                        -c + 2.0 * c * i as f64 / steps as f64,
+                        -c + 2.0 * c * j as f64 / steps as f64,
+                    );
+                    assert!(
+                        cost(u) <= cost(p) * (1.0 + 1e-12) + 1e-15,
+                        "case {case}: {} at {u} > {} at {p}",
+                        cost(u),
+                        cost(p)
+                    );
+                }
+            }
+        }
+        let bad = Penalty {
+            row: HalfPlane::unit(DVec2::X, 0.0),
+            kappa: f64::INFINITY,
+        };
+        assert_eq!(min_penalised(&[bad], 1.0), None);
+    }
+
+    /// Two opposite rows, one weighted 1.5e11 (a safety slack weight 1e6 at scale 389, seen in
+    /// `check`): the minimiser lies on the line through the origin along the rows' direction, at
+    /// α = 0.3·(kappa2 − kappa1)/(1 + kappa1 + kappa2). A step computed with det H = h11·h22 − h12²
+    /// and a line search from the middle of a long interval stopped 1.5e-5 off that line.
+    #[test]
+    fn penalised_with_huge_weights() {
+        let a = DVec2::new(-0.6176104474681314, 0.786484160792965);
+        let (k1, k2) = (12.35565882709293, 151555334439.99625);
+        let p = [
+            Penalty {
+                row: HalfPlane { dir: a, rhs: -0.3 },
+                kappa: k1,
+            },
+            Penalty {
+                row: HalfPlane { dir: -a, rhs: -0.3 },
+                kappa: k2,
+            },
+        ];
+        let u = min_penalised(&p, 1.0).expect("ends");
+        let alpha = 0.3 * (k2 - k1) / (1.0 + k1 + k2);
+        // Rounding of u (|u| = 0.3) in f64, with a few operations.
+        assert!(
+            (u - alpha * a).length() <= 1e-15,
+            "{u} against {}",
+            alpha * a
+        );
+
+        // On the box's edge u_y = −1, with a row weighted 1.2e10 whose line crosses the edge at
+        // the left end of the interval holding the answer: its rounding there, times its weight,
+        // moved a line search that summed every row 1.8e-7 off. The minimiser, from the same
+        // rows in exact rational arithmetic, is u_x = −0.3432538347189855.
+        let row = |x, y, rhs, kappa| Penalty {
+            row: HalfPlane::unit(DVec2::new(x, y), rhs),
+            kappa,
+        };
+        let p = [
+            row(
+                0.9995499571057072,
+                0.029998054103207484,
+                0.8919630957598021,
+                91.28925225919406,
+            ),
+            row(
+                -0.1349654008155068,
+                0.9908503118951467,
+                -0.9917482041453561,
+                56.20535844659529,
+            ),
+            row(
+                0.6977800603941476,
+                -0.7163120739707936,
+                -0.3,
+                1.2941912085286729,
+            ),
+            row(
+                -0.6977800603941476,
+                0.7163120739707936,
+                -0.3,
+                12165203322.87149,
+            ),
+        ];
+        let u = min_penalised(&p, 1.0).expect("ends");
+        // Rounding of a few operations on numbers of order 1.
+        assert!(
+            (u - DVec2::new(-0.3432538347189855, -1.0)).length() <= 1e-15,
+            "{u}"
+        );
     }
 }

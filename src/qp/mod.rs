@@ -16,8 +16,9 @@
 //!    [`SAFETY_SLACK_FACTOR`]·rho. Relaxed problems are rare and built fresh.
 //!
 //! A two-variable QP (the local QP (19)) may instead be solved by [`exact`] ([`QpSolver::Exact`]):
-//! the stated and the CLF-relaxed problems exactly, the all-rows-relaxed one still with Clarabel.
-//! Clarabel is the default and the reference; `check` holds the two against each other.
+//! every stage of the policy exactly (the all-rows-relaxed one by [`exact::min_penalised`], with
+//! Clarabel where that gives no answer). Clarabel is the default and the reference; `check`
+//! holds the two against each other.
 
 pub mod central;
 pub mod exact;
@@ -475,9 +476,8 @@ impl PolicySolver {
         Ok((status, x[..n].to_vec()))
     }
 
-    /// Solves the current rows through the policy, the stated and CLF-relaxed problems with
-    /// `solver` ([`QpSolver::Exact`] only for two variables), the all-rows-relaxed one with
-    /// Clarabel.
+    /// Solves the current rows through the policy with `solver` ([`QpSolver::Exact`] only for
+    /// two variables; its all-rows-relaxed stage falls back on Clarabel where it gives no answer).
     pub fn solve(&mut self, solver: QpSolver) -> Result<Outcome> {
         let m = self.rows.m();
         let violated: Vec<usize> = (0..m)
@@ -524,7 +524,14 @@ impl PolicySolver {
                 return self.fallback_failed();
             }
         }
-        let (status, x) = self.solve_relaxed(true)?;
+        let exact = match solver {
+            QpSolver::Exact => self.all_relaxed_exact(),
+            QpSolver::Clarabel => None,
+        };
+        let (status, x) = match exact {
+            Some(x) => (SolverStatus::Solved, x),
+            None => self.solve_relaxed(true)?,
+        };
         if is_solved(status) {
             return Ok(Outcome {
                 x,
@@ -650,6 +657,35 @@ impl PolicySolver {
                 exact::MinNorm::Infeasible { .. } => return None,
             },
         };
+        Some(vec![u.x, u.y])
+    }
+
+    /// The all-rows-relaxed problem with the exact solver: min ½‖u‖² + Σ ½·(weight/slack²)·
+    /// [coef·u − rhs]₊² over the box, the slacks of `solve_relaxed(true)` eliminated (a violated
+    /// constant row only adds a constant). `None` where [`exact::min_penalised`] gives no answer;
+    /// the caller then asks Clarabel.
+    fn all_relaxed_exact(&self) -> Option<Vec<f64>> {
+        let rs = &self.rows;
+        let penalties: Vec<exact::Penalty> = (0..rs.m())
+            .filter_map(|r| match rs.state[r] {
+                RowState::Active { slack, .. } => {
+                    let weight = if rs.clf_row == Some(r) {
+                        self.rho
+                    } else {
+                        self.rho * SAFETY_SLACK_FACTOR
+                    };
+                    let coef = glam::DVec2::new(rs.coef[r][0], rs.coef[r][1]);
+                    // [coef·u − rhs]₊ = ‖coef‖·[dir·u − rhs/‖coef‖]₊ for the unit row.
+                    let len2 = coef.length_squared();
+                    Some(exact::Penalty {
+                        row: exact::HalfPlane::unit(coef, rs.rhs[r]),
+                        kappa: weight / (slack * slack) * len2,
+                    })
+                }
+                _ => None,
+            })
+            .collect();
+        let u = exact::min_penalised(&penalties, rs.bound)?;
         Some(vec![u.x, u.y])
     }
 
