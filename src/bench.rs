@@ -12,11 +12,13 @@ use crate::error::{Error, Result};
 use crate::gpu::GpuContext;
 use crate::gpu::GpuLayout;
 use crate::gpu::batch::GpuBatch;
+use crate::gpu::laplacian::LaplacianGpu;
 use crate::gpu::layout::StepConstants;
 use crate::model::fast::FastState;
 use crate::model::lanes::{FastLanes, LANES};
 use crate::model::rows::LocalRows;
 use crate::model::sparse_fast::SparseFast;
+use crate::model::sparse_spectrum::{SparseLaplacian, SparseSpectrum};
 use crate::model::terms::Terms;
 use crate::model::{Model, positions};
 use crate::qp::QpSolver;
@@ -605,6 +607,81 @@ pub struct ScalingRow {
     pub remembered_pairs: usize,
     /// The process's peak resident memory after this size, in bytes (Linux; none elsewhere).
     pub peak_memory_bytes: Option<u64>,
+    /// With `--gpu-lambda2`: the weighted λ2 solve of each step timed with L·X on the CPU and on
+    /// the device.
+    pub lambda2: Option<Lambda2Timing>,
+}
+
+/// The sparse λ2 solve of a step (warm-started, the weighted Laplacian of its state) timed twice
+/// on the same Laplacians: the CPU's own products L·X, and the device's (`gpu::laplacian`).
+#[derive(Debug, Clone, Serialize)]
+pub struct Lambda2Timing {
+    /// The adapter of the device's products.
+    pub adapter: String,
+    /// Seconds per solve, products on the CPU.
+    pub cpu_seconds: f64,
+    /// Seconds per solve, products on the device.
+    pub device_seconds: f64,
+    /// Device products (one round trip each) per solve.
+    pub device_products_per_solve: f64,
+    /// Largest |λ2(device) − λ2(CPU)| over the solves.
+    pub max_lambda2_difference: f64,
+}
+
+/// Both solvers of [`Lambda2Timing`] with their warm states and running sums.
+struct Lambda2Bench<'a> {
+    device: LaplacianGpu<'a>,
+    adapter: String,
+    warm: (SparseSpectrum, SparseSpectrum),
+    seconds: (f64, f64),
+    solves: usize,
+    max_difference: f64,
+}
+
+impl<'a> Lambda2Bench<'a> {
+    fn new(ctx: &'a GpuContext) -> Result<Lambda2Bench<'a>> {
+        Ok(Lambda2Bench {
+            device: LaplacianGpu::new(ctx)?,
+            adapter: ctx.adapter.name.clone(),
+            warm: Default::default(),
+            seconds: (0.0, 0.0),
+            solves: 0,
+            max_difference: 0.0,
+        })
+    }
+
+    /// Both solves at `sim`'s state; timed when `timed`, else only to warm the solvers.
+    fn solve(&mut self, sim: &Simulation, timed: bool) -> Result<()> {
+        let pairs = crate::model::terms::pair_terms(sim.model(), sim.positions());
+        let n = sim.positions().len();
+        let lap = SparseLaplacian::from_pairs(n, pairs.iter().map(|p| (p.i, p.j, p.a)));
+        let products = self.device.products;
+        let t0 = Instant::now();
+        let cpu = self.warm.0.solve(&lap);
+        let t1 = Instant::now();
+        let dev = self.device.spectrum(&mut self.warm.1, &lap)?;
+        let t2 = Instant::now();
+        if timed {
+            self.seconds.0 += (t1 - t0).as_secs_f64();
+            self.seconds.1 += (t2 - t1).as_secs_f64();
+            self.solves += 1;
+            self.max_difference = self.max_difference.max((dev.lambda2 - cpu.lambda2).abs());
+        } else {
+            self.device.products = products;
+        }
+        Ok(())
+    }
+
+    fn timing(&self) -> Lambda2Timing {
+        let k = self.solves.max(1) as f64;
+        Lambda2Timing {
+            adapter: self.adapter.clone(),
+            cpu_seconds: self.seconds.0 / k,
+            device_seconds: self.seconds.1 / k,
+            device_products_per_solve: self.device.products as f64 / k,
+            max_lambda2_difference: self.max_difference,
+        }
+    }
 }
 
 /// The process's peak resident set size (`VmHWM` of /proc/self/status), where the OS reports it.
@@ -619,8 +696,14 @@ fn peak_memory() -> Option<u64> {
 /// (`generate grid`, no obstacles, the exact local-QP solver) run `steps` slow steps on the
 /// reference path after one untimed step (whose λ2 solves start cold, where every later one
 /// starts from the last), and the exponent x of time ∝ N^x fitted by least squares on the
-/// logarithms (none with fewer than two sizes).
-pub fn scaling(sizes: &[usize], steps: usize) -> Result<(Vec<ScalingRow>, Option<f64>)> {
+/// logarithms (none with fewer than two sizes). With `device`, each step's weighted λ2 is also
+/// solved again, outside the step's time, with L·X on the CPU and on the device
+/// ([`Lambda2Timing`]).
+pub fn scaling(
+    sizes: &[usize],
+    steps: usize,
+    device: Option<&GpuContext>,
+) -> Result<(Vec<ScalingRow>, Option<f64>)> {
     let bad = |why: String| Error::BadOption {
         option: "--scaling".into(),
         why,
@@ -649,13 +732,21 @@ pub fn scaling(sizes: &[usize], steps: usize) -> Result<(Vec<ScalingRow>, Option
         s.sim.qp = QpSolver::Exact;
         let mut sim = Simulation::new(s, RunOptions::default())?;
         sim.step()?;
+        let mut lambda2 = device.map(Lambda2Bench::new).transpose()?;
+        if let Some(l) = lambda2.as_mut() {
+            l.solve(&sim, false)?;
+        }
         let before = sim.seconds;
-        let start = Instant::now();
+        let mut wall = 0.0;
         for _ in 0..steps {
+            let start = Instant::now();
             sim.step()?;
+            wall += start.elapsed().as_secs_f64();
+            if let Some(l) = lambda2.as_mut() {
+                l.solve(&sim, true)?;
+            }
         }
         let per = |v: f64| v / steps as f64;
-        let wall = start.elapsed().as_secs_f64();
         let after = sim.seconds;
         let p = PhaseSeconds {
             terms: after.terms - before.terms,
@@ -677,6 +768,7 @@ pub fn scaling(sizes: &[usize], steps: usize) -> Result<(Vec<ScalingRow>, Option
             },
             remembered_pairs: sim.remembered_pairs().unwrap_or(0),
             peak_memory_bytes: peak_memory(),
+            lambda2: lambda2.map(|l| l.timing()),
         });
     }
     let x = exponent(&rows);
@@ -730,6 +822,28 @@ pub fn scaling_table(rows: &[ScalingRow], exponent: Option<f64>) -> String {
         }
         None => s += "time per step against N: name at least two sizes for an exponent\n",
     }
+    let timed: Vec<(usize, &Lambda2Timing)> = rows
+        .iter()
+        .filter_map(|r| r.lambda2.as_ref().map(|l| (r.n, l)))
+        .collect();
+    if let Some((_, first)) = timed.first() {
+        s += &format!(
+            "weighted λ2 per solve (sparse LOBPCG, warm), L·X on the CPU and on {}:\n{:>6} {:>12} \
+             {:>12} {:>10} {:>10} {:>12}\n",
+            first.adapter, "N", "cpu s", "device s", "device/cpu", "L·X/solve", "max |Δλ2|"
+        );
+        for (n, l) in timed {
+            s += &format!(
+                "{:>6} {:>12.4e} {:>12.4e} {:>10.2} {:>10.1} {:>12.2e}\n",
+                n,
+                l.cpu_seconds,
+                l.device_seconds,
+                l.device_seconds / l.cpu_seconds,
+                l.device_products_per_solve,
+                l.max_lambda2_difference
+            );
+        }
+    }
     s
 }
 
@@ -754,6 +868,7 @@ mod tests {
             },
             remembered_pairs: 0,
             peak_memory_bytes: None,
+            lambda2: None,
         };
         for power in [1.0, 1.2, 2.0, 3.0] {
             let rows: Vec<ScalingRow> = [100, 200, 500, 1000]

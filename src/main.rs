@@ -314,6 +314,10 @@ enum Command {
         /// exponent of time ∝ N^x.
         #[arg(long, value_delimiter = ',')]
         scaling: Option<Vec<usize>>,
+        /// With --scaling: also time each step's weighted λ2 solve with its products L·X on the
+        /// GPU (--adapter; f64 adapters only) against the CPU's, on the same Laplacians.
+        #[arg(long, requires = "scaling")]
+        gpu_lambda2: bool,
     },
     /// Evaluate one frozen state and print every term as JSON.
     Inspect {
@@ -676,9 +680,15 @@ fn run(cmd: Command) -> Result<(), Error> {
             backend,
             gpu_layout,
             scaling,
+            gpu_lambda2,
         } => {
             if let Some(sizes) = scaling {
-                let (rows, exponent) = distcbf::bench::scaling(&sizes, steps)?;
+                let ctx = if gpu_lambda2 {
+                    Some(GpuContext::new(adapter.as_deref())?)
+                } else {
+                    None
+                };
+                let (rows, exponent) = distcbf::bench::scaling(&sizes, steps, ctx.as_ref())?;
                 print!("{}", distcbf::bench::scaling_table(&rows, exponent));
                 let json = serde_json::json!({
                     "provenance": output::provenance(),

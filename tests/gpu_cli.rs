@@ -346,3 +346,54 @@ fn a_diverging_scenario_is_masked_out_of_the_gpu_batch() {
     assert!(status[0].iter().any(|s| s == "diverged") && status[0].iter().any(|s| s == "ok"));
     assert_eq!(status[0], status[1]);
 }
+
+/// `bench --scaling --gpu-lambda2` times each step's weighted λ2 with L·X on the device against
+/// the CPU's on the same Laplacians: the same LOBPCG in f64, so the two λ2 agree to the solver's
+/// tolerance (1e-9, its test against the dense decomposition), and every solve made device
+/// products. Without --scaling the flag is refused.
+#[test]
+fn bench_times_the_sparse_lambda2_with_products_on_the_device() {
+    if !have_gpu() {
+        return;
+    }
+    let ctx = distcbf::gpu::GpuContext::new(None).unwrap();
+    if !ctx.adapter.f64 {
+        eprintln!("skipping: {} has no SHADER_F64", ctx.adapter.name);
+        return;
+    }
+    let d = tempfile::tempdir().unwrap();
+    let o = bin()
+        .args([
+            "bench",
+            "--scaling",
+            "30",
+            "--steps",
+            "2",
+            "--gpu-lambda2",
+            "--out",
+        ])
+        .arg(d.path())
+        .output()
+        .unwrap();
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success(),
+        "{out}{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(out.contains("L·X on the CPU and on"), "{out}");
+    let v: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(d.path().join("bench.json")).unwrap()).unwrap();
+    let l = &v["scaling"][0]["lambda2"];
+    assert!(l["cpu_seconds"].as_f64().unwrap() > 0.0, "{l}");
+    assert!(l["device_seconds"].as_f64().unwrap() > 0.0, "{l}");
+    assert!(
+        l["device_products_per_solve"].as_f64().unwrap() >= 1.0,
+        "{l}"
+    );
+    assert!(l["max_lambda2_difference"].as_f64().unwrap() <= 1e-9, "{l}");
+
+    let o = bin().args(["bench", "--gpu-lambda2"]).output().unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--scaling"));
+}

@@ -35,10 +35,11 @@ fn assert_check_passes(ctx: &GpuContext, s: &Scenario, states: usize, steps: usi
     assert!(report.pass(), "parity failed:\n{}", report.table());
     assert_eq!(
         report.rows.len(),
-        28 + position_kinds(ctx).len(),
+        28 + position_kinds(ctx).len() + if ctx.adapter.f64 { 2 } else { 0 },
         "every quantity is compared (the fast ones in both dense layouts, the λ2 estimator, the \
          closed loop with the QPs on the CPU and on the device, the neighbour layout's fast \
-         variables, controls and closed loop)"
+         variables, controls and closed loop, and the sparse λ2 with L·X on the device where the \
+         adapter has f64)"
     );
     let neighbour = report
         .rows

@@ -44,6 +44,7 @@ pub mod qp;
 use crate::batch::{GpuRunner, NeighbourRunner};
 use crate::error::{Error, Result};
 use crate::gpu::batch::{FullData, GpuBatch};
+use crate::gpu::laplacian::LaplacianGpu;
 use crate::gpu::layout::{GPU_REPEAT_TOL, StepConstants};
 use crate::gpu::neighbours::NeighbourGpu;
 use crate::gpu::{GpuContext, GpuLayout, GpuPositions};
@@ -51,6 +52,7 @@ use crate::model::estimator::Estimator;
 use crate::model::fast::FastState;
 use crate::model::rows::{LocalRows, QpRow, RowKind, decide};
 use crate::model::sparse_fast::SparseFast;
+use crate::model::sparse_spectrum::{SparseLaplacian, SparseSpectrum};
 use crate::model::terms::Terms;
 use crate::model::{Model, positions};
 use crate::qp::QpSolver;
@@ -761,6 +763,46 @@ const NEIGHBOUR_WARMUP: usize = 5;
 /// the same state (its fast variables those of a few steps in), and a closed loop of `steps`
 /// plant steps from its start, both with the exact QPs. Tolerances as for the dense layouts: the
 /// kernel is the same arithmetic over fewer rows.
+/// The sparse λ2 solver with its products L·X on the device (`laplacian.wgsl`, f64) against the
+/// same solver on the CPU, from a cold start, at the weighted Laplacian of `positions`: λ2 and
+/// λ3. Both solves are the same LOBPCG in f64 to a residual of 1e-10, whose eigenvalues are
+/// within ‖r‖²/gap of the exact ones, so 1e-9 (the sparse solver's own test against the dense
+/// decomposition) holds unless the device's products are wrong. Adapters without SHADER_F64 have
+/// no such kernel, and the rows are left out.
+fn check_device_lambda2(
+    ctx: &GpuContext,
+    t: &mut Table,
+    model: &Model,
+    positions: &[DVec2],
+    agents: usize,
+) -> Result<()> {
+    if !ctx.adapter.f64 {
+        return Ok(());
+    }
+    let pairs = crate::model::terms::pair_terms(model, positions);
+    let lap = SparseLaplacian::from_pairs(agents, pairs.iter().map(|p| (p.i, p.j, p.a)));
+    let cpu = SparseSpectrum::default().solve(&lap);
+    let gpu = LaplacianGpu::new(ctx)?.spectrum(&mut SparseSpectrum::default(), &lap)?;
+    let place = format!("{agents}-agent swarm");
+    t.compare(
+        "sparse λ2, L·X on the device: λ2",
+        1e-9,
+        0.0,
+        [(gpu.lambda2, cpu.lambda2, place.clone())],
+    );
+    t.compare(
+        "sparse λ2, L·X on the device: λ3",
+        1e-9,
+        0.0,
+        [(
+            gpu.lambda3.unwrap_or(f64::NAN),
+            cpu.lambda3.unwrap_or(f64::NAN),
+            place,
+        )],
+    );
+    Ok(())
+}
+
 fn check_neighbours(
     ctx: &GpuContext,
     t: &mut Table,
@@ -776,6 +818,7 @@ fn check_neighbours(
     for _ in 0..NEIGHBOUR_WARMUP {
         sim.step()?;
     }
+    check_device_lambda2(ctx, t, &Model::new(&s), sim.positions(), agents)?;
     let _stage = sim.begin_step();
     let (f, substeps, eta, xi) = sim.sparse_fast_mut().expect("a neighbour-sparse run");
     let mut cpu = f.clone();

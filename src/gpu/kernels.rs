@@ -156,8 +156,18 @@ pub const FAST_NEIGHBOURS: KernelSpec = KernelSpec {
     overridable: false,
 };
 
+/// `laplacian.wgsl`: L·X of a weighted Laplacian in neighbour lists, in f64, per (agent,
+/// column): the sparse λ2 solver's product on the device (`gpu::laplacian`).
+pub const LAPLACIAN: KernelSpec = KernelSpec {
+    name: "laplacian",
+    source: kernel_source!("laplacian.wgsl"),
+    bindings: &[Uniform, Read, Read, Read, Read, Read, ReadWrite],
+    workgroup_size: 64,
+    overridable: false,
+};
+
 /// Every kernel.
-pub const ALL: [KernelSpec; 12] = [
+pub const ALL: [KernelSpec; 13] = [
     WEIGHTS,
     LAMBDA2,
     ESTIMATE,
@@ -170,6 +180,7 @@ pub const ALL: [KernelSpec; 12] = [
     PLANT_F64,
     PLANT_DF32,
     FAST_NEIGHBOURS,
+    LAPLACIAN,
 ];
 
 /// A compiled kernel.

@@ -6,6 +6,7 @@
 
 pub mod batch;
 pub mod kernels;
+pub mod laplacian;
 pub mod layout;
 pub mod neighbours;
 

@@ -114,6 +114,12 @@ impl SparseLaplacian {
         out
     }
 
+    /// The neighbour lists as they are held: agent i's neighbours `cols[start[i]..start[i + 1]]`
+    /// with their weights, and each agent's degree (a device upload's input).
+    pub fn parts(&self) -> (&[usize], &[usize], &[f64], &[f64]) {
+        (&self.start, &self.cols, &self.weights, &self.degree)
+    }
+
     /// The dense weight matrix (the dense decomposition's input).
     pub fn dense(&self) -> Vec<f64> {
         let n = self.n;
@@ -142,6 +148,16 @@ impl SparseSpectrum {
     /// The spectrum of `lap`: λ2 and its Fiedler vector (signed so that its largest-magnitude
     /// entry is positive, as the dense path signs it), the gap to λ1 = 0 or λ3, the flag, λ_max.
     pub fn solve(&mut self, lap: &SparseLaplacian) -> Spectrum {
+        self.solve_with(lap, |x| lap.apply(x))
+    }
+
+    /// [`SparseSpectrum::solve`] with the products L·X that LOBPCG asks for computed by `op`
+    /// (the device's, `gpu::laplacian`); the answer is checked with the CPU's own product.
+    pub fn solve_with(
+        &mut self,
+        lap: &SparseLaplacian,
+        op: impl Fn(ArrayView2<f64>) -> Array2<f64>,
+    ) -> Spectrum {
         let n = lap.n;
         if n < SPARSE_FROM {
             return dense_spectrum(&lap.dense(), n);
@@ -154,7 +170,7 @@ impl SparseSpectrum {
             }
         };
         let ones = Array2::from_elem((n, 1), 1.0 / (n as f64).sqrt());
-        let op = |x: ArrayView2<f64>| lap.apply(x);
+        let op = &op;
         // Jacobi preconditioning (the residual divided by each agent's degree; an isolated agent,
         // of degree 0, left as it is): a quarter fewer iterations on generated swarms.
         let jacobi = |mut r: ndarray::ArrayViewMut2<f64>| {
