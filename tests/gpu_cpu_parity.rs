@@ -655,3 +655,28 @@ fn a_thousand_agent_grid_runs_on_the_neighbour_layout() {
         (c.metrics.safe, c.metrics.connected)
     );
 }
+
+/// `check` on a scenario past the dense layouts' 16 agents (a generated 40-agent grid) checks
+/// the one layout that runs it, the neighbour layout, on that scenario itself, rather than
+/// refusing it on the dense limits: its five rows and, where the adapter has f64, the sparse λ2
+/// with its products on the device, each within tolerance.
+#[test]
+fn check_takes_a_scenario_past_the_dense_limits() {
+    let Some(ctx) = gpu() else { return };
+    let s = distcbf::generate::generate(distcbf::generate::Shape::Grid, 40, 0, 1).unwrap();
+    let report = check(&ctx, &s, 4, 20, 1).unwrap();
+    assert!(report.pass(), "{}", report.table());
+    let neighbour = report
+        .rows
+        .iter()
+        .filter(|r| r.quantity.starts_with("neighbour layout") && r.count > 0)
+        .count();
+    assert_eq!(neighbour, 5, "{}", report.table());
+    assert_eq!(
+        report.rows.len(),
+        5 + if ctx.adapter.f64 { 2 } else { 0 },
+        "{}",
+        report.table()
+    );
+    assert!(report.table().contains("40 agents"), "{}", report.table());
+}

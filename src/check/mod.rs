@@ -284,6 +284,18 @@ pub fn check(
 ) -> Result<CheckReport> {
     let model = Model::new(scenario);
     let n = model.n;
+    if crate::gpu::batch::dense_limits(n, model.k()).is_err() {
+        // Past the dense layouts only the neighbour layout runs such a scenario: it is checked
+        // on the scenario itself.
+        let mut t = Table::default();
+        check_neighbours(ctx, &mut t, scenario, steps)?;
+        return Ok(CheckReport {
+            adapter: ctx.adapter.name.clone(),
+            states: 0,
+            steps,
+            rows: t.rows,
+        });
+    }
     crate::resources::ensure_fits(
         "--states",
         "states",
@@ -737,7 +749,13 @@ pub fn check(
         );
     }
 
-    check_neighbours(ctx, &mut t, NEIGHBOUR_CHECK_AGENTS, steps, seed)?;
+    let swarm = crate::generate::generate(
+        crate::generate::Shape::Random,
+        NEIGHBOUR_CHECK_AGENTS,
+        10,
+        seed,
+    )?;
+    check_neighbours(ctx, &mut t, &swarm, steps)?;
 
     Ok(CheckReport {
         adapter: ctx.adapter.name.clone(),
@@ -758,11 +776,6 @@ pub const NEIGHBOUR_CHECK_AGENTS: usize = 200;
 /// so that they start from nonzero fast variables.
 const NEIGHBOUR_WARMUP: usize = 5;
 
-/// The neighbour layout (`fast_neighbours`, any N) against the CPU's neighbour-sparse model on a
-/// generated random swarm of `agents` agents and 10 obstacles: one slow step of substeps from
-/// the same state (its fast variables those of a few steps in), and a closed loop of `steps`
-/// plant steps from its start, both with the exact QPs. Tolerances as for the dense layouts: the
-/// kernel is the same arithmetic over fewer rows.
 /// The sparse λ2 solver with its products L·X on the device (`laplacian.wgsl`, f64) against the
 /// same solver on the CPU, from a cold start, at the weighted Laplacian of `positions`: λ2 and
 /// λ3. Both solves are the same LOBPCG in f64 to a residual of 1e-10, whose eigenvalues are
@@ -803,14 +816,20 @@ fn check_device_lambda2(
     Ok(())
 }
 
+/// The neighbour layout (`fast_neighbours`, any N) against the CPU's neighbour-sparse model on
+/// `scenario` (a generated random swarm of [`NEIGHBOUR_CHECK_AGENTS`] agents and 10 obstacles,
+/// or a scenario past the dense layouts' limits): one slow step of substeps from the same state
+/// (its fast variables those of a few steps in), and a closed loop of `steps` plant steps from
+/// its start, both with the exact QPs; and the sparse λ2 with its products on the device.
+/// Tolerances as for the dense layouts: the kernel is the same arithmetic over fewer rows.
 fn check_neighbours(
     ctx: &GpuContext,
     t: &mut Table,
-    agents: usize,
+    scenario: &Scenario,
     steps: usize,
-    seed: u64,
 ) -> Result<()> {
-    let mut s = crate::generate::generate(crate::generate::Shape::Random, agents, 10, seed)?;
+    let mut s = scenario.clone();
+    let agents = s.agents.len();
     s.sim.qp = QpSolver::Exact;
     s.sim.horizon = (NEIGHBOUR_WARMUP.max(steps) + 1) as f64 * s.sim.dt;
     let opts = RunOptions::default();

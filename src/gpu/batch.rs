@@ -427,6 +427,26 @@ pub(crate) fn storage(device: &wgpu::Device, label: &str, bytes: usize) -> wgpu:
     })
 }
 
+/// The local rows per agent M = (N − 1) + K + 6 of scenarios of `n` agents and `k` obstacles,
+/// refused past the dense layouts' limits ([`MAX_N`] agents, [`MAX_M`] rows) with the layout
+/// that takes them named.
+pub fn dense_limits(n: usize, k: usize) -> Result<usize> {
+    if n > MAX_N {
+        return Err(Error::BadBatch(format!(
+            "the dense GPU layouts (--gpu-layout scenario|agent) support up to {MAX_N} agents, \
+             got {n}; --gpu-layout neighbours takes any number"
+        )));
+    }
+    let m = n.saturating_sub(1) + k + 6;
+    if m > MAX_M {
+        return Err(Error::BadBatch(format!(
+            "the dense GPU layouts (--gpu-layout scenario|agent) support up to {MAX_M} local \
+             rows per agent ((N−1) + K + 6), got {m}; --gpu-layout neighbours takes any number"
+        )));
+    }
+    Ok(m)
+}
+
 impl GpuBatch {
     /// Buffers and pipelines for the scenarios of `models` (all with the same N and K), each
     /// advancing `substeps` fast substeps of size `consts[b].eta` per slow step; with `plant`,
@@ -452,24 +472,12 @@ impl GpuBatch {
                     .into(),
             ));
         }
-        if n > MAX_N {
-            return Err(Error::BadBatch(format!(
-                "the dense GPU layouts (--gpu-layout scenario|agent) support up to {MAX_N} \
-                 agents, got {n}; --gpu-layout neighbours takes any number"
-            )));
-        }
+        let m = dense_limits(n, k)?;
         if let Some(bad) = models.iter().position(|m| m.n != n || m.k() != k) {
             return Err(Error::BadBatch(format!(
                 "scenario {bad} has {} agents and {} obstacles, scenario 0 has {n} and {k}",
                 models[bad].n,
                 models[bad].k()
-            )));
-        }
-        let m = n - 1 + k + 6;
-        if m > MAX_M {
-            return Err(Error::BadBatch(format!(
-                "the dense GPU layouts (--gpu-layout scenario|agent) support up to {MAX_M} local \
-                 rows per agent ((N−1) + K + 6), got {m}; --gpu-layout neighbours takes any number"
             )));
         }
         if plant == Some(GpuPositions::F64)
