@@ -24,6 +24,17 @@ fn have_gpu() -> bool {
     }
 }
 
+/// The standard output of a command that must have succeeded (its output shown if not).
+fn succeeded(o: &std::process::Output) -> String {
+    let out = String::from_utf8_lossy(&o.stdout).into_owned();
+    assert!(
+        o.status.success(),
+        "{out}{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    out
+}
+
 fn metrics(dir: &std::path::Path) -> serde_json::Value {
     serde_json::from_slice(&std::fs::read(dir.join("metrics.json")).unwrap()).unwrap()
 }
@@ -166,12 +177,7 @@ fn adapters_check_and_bench_run() {
         .args(["check", "--states", "6", "--steps", "30"])
         .output()
         .unwrap();
-    let out = String::from_utf8_lossy(&o.stdout);
-    assert!(
-        o.status.success(),
-        "{out}{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
+    let out = succeeded(&o);
     for q in [
         "h_ij",
         "lambda2",
@@ -375,12 +381,7 @@ fn bench_times_the_sparse_lambda2_with_products_on_the_device() {
         .arg(d.path())
         .output()
         .unwrap();
-    let out = String::from_utf8_lossy(&o.stdout);
-    assert!(
-        o.status.success(),
-        "{out}{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
+    let out = succeeded(&o);
     assert!(out.contains("L·X on the CPU and on"), "{out}");
     let v: serde_json::Value =
         serde_json::from_slice(&std::fs::read(d.path().join("bench.json")).unwrap()).unwrap();
