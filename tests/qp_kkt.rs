@@ -18,6 +18,7 @@ use distcbf::qp::local::LocalQp;
 use distcbf::qp::{QpSolver, QpStatus};
 use distcbf::{Error, RunOptions, Scenario, Simulation};
 use glam::DVec2;
+use rand::RngExt;
 
 const TOL: f64 = 1e-6;
 
@@ -137,69 +138,102 @@ fn central_qp_meets_kkt() {
     let mut qp = CentralQp::new(5, model.k(), model.c, 1000.0);
     for case in 0..40 {
         let x = random_valid_state(&mut r, &model, 5);
+        assert_central_kkt(&model, &mut qp, &x, &format!("case {case}"));
+    }
+}
+
+/// A 40-agent swarm's centralized QP, whose rows are those of the pairs in range: one solver
+/// through states whose pairs in range differ (rows rebuilt between them) meets the KKT
+/// conditions at each.
+#[test]
+fn central_qp_of_a_swarm_meets_kkt_as_its_pairs_change() {
+    let s = distcbf::generate::generate(distcbf::generate::Shape::Random, 40, 3, 2).unwrap();
+    let model = distcbf::model::Model::new(&s);
+    let start = distcbf::model::positions(&s);
+    let mut qp = CentralQp::new(40, model.k(), model.c, 1000.0);
+    let mut r = rng(5);
+    let mut pair_sets = std::collections::HashSet::new();
+    for case in 0..12 {
+        // Every agent moved by up to 0.15 in each coordinate: pairs near d_c enter and leave.
+        let x: Vec<DVec2> = start
+            .iter()
+            .map(|p| *p + 0.15 * DVec2::new(r.random_range(-1.0..1.0), r.random_range(-1.0..1.0)))
+            .collect();
         let terms = Terms::evaluate(&model, &x);
-        let sol = qp.solve(&model, &terms, &x).unwrap();
-        assert_eq!(sol.status, QpStatus::Solved, "case {case}");
-        let rows = central_rows(&model, &terms, &x);
-        let mut stationarity: Vec<DVec2> = sol.u.clone();
-        for (kind, y) in &sol.row_duals {
-            let row = rows
-                .iter()
-                .find(|r| r.kind == *kind)
-                .expect("dual of an existing row");
-            let norm = row
-                .coeffs
-                .iter()
-                .map(|c| c.1.length_squared())
-                .sum::<f64>()
-                .sqrt();
-            let v = row.value(&sol.u);
-            assert!(*y >= -1e-9, "case {case} {kind}: dual {y}");
-            assert!(v <= TOL * norm, "case {case} {kind}: violated by {v}");
-            assert_close(
-                y * v,
-                0.0,
-                TOL,
-                0.0,
-                &format!("case {case} {kind} complementarity"),
-            );
-            for (a, c) in &row.coeffs {
-                stationarity[*a] += *y * *c;
-            }
+        pair_sets.insert(terms.pairs.iter().map(|p| (p.i, p.j)).collect::<Vec<_>>());
+        assert_central_kkt(&model, &mut qp, &x, &format!("swarm case {case}"));
+    }
+    assert!(
+        pair_sets.len() > 1,
+        "the pairs in range changed between states"
+    );
+}
+
+/// Solves the centralized QP at `x` and checks primal and dual feasibility, complementarity
+/// and stationarity of its answer (rows of `central_rows` and the box) to TOL.
+fn assert_central_kkt(model: &distcbf::model::Model, qp: &mut CentralQp, x: &[DVec2], case: &str) {
+    let terms = Terms::evaluate(model, x);
+    let sol = qp.solve(model, &terms, x).unwrap();
+    assert_eq!(sol.status, QpStatus::Solved, "{case}");
+    let rows = central_rows(model, &terms, x);
+    let mut stationarity: Vec<DVec2> = sol.u.clone();
+    for (kind, y) in &sol.row_duals {
+        let row = rows
+            .iter()
+            .find(|r| r.kind == *kind)
+            .expect("dual of an existing row");
+        let norm = row
+            .coeffs
+            .iter()
+            .map(|c| c.1.length_squared())
+            .sum::<f64>()
+            .sqrt();
+        let v = row.value(&sol.u);
+        assert!(*y >= -1e-9, "{case} {kind}: dual {y}");
+        assert!(v <= TOL * norm, "{case} {kind}: violated by {v}");
+        assert_close(
+            y * v,
+            0.0,
+            TOL,
+            0.0,
+            &format!("{case} {kind} complementarity"),
+        );
+        for (a, c) in &row.coeffs {
+            stationarity[*a] += *y * *c;
         }
-        let nv = 10;
-        for k in 0..nv {
-            let (plus, minus) = (sol.box_duals[k], sol.box_duals[nv + k]);
-            let uk = if k % 2 == 0 {
-                sol.u[k / 2].x
-            } else {
-                sol.u[k / 2].y
-            };
-            assert!(uk.abs() <= model.c + TOL);
-            assert_close(plus * (uk - model.c), 0.0, TOL, 0.0, "box complementarity");
-            assert_close(
-                minus * (-uk - model.c),
-                0.0,
-                TOL,
-                0.0,
-                "box complementarity",
-            );
-            let s = &mut stationarity[k / 2];
-            if k % 2 == 0 {
-                s.x += plus - minus
-            } else {
-                s.y += plus - minus
-            }
+    }
+    let nv = 2 * x.len();
+    for k in 0..nv {
+        let (plus, minus) = (sol.box_duals[k], sol.box_duals[nv + k]);
+        let uk = if k % 2 == 0 {
+            sol.u[k / 2].x
+        } else {
+            sol.u[k / 2].y
+        };
+        assert!(uk.abs() <= model.c + TOL);
+        assert_close(plus * (uk - model.c), 0.0, TOL, 0.0, "box complementarity");
+        assert_close(
+            minus * (-uk - model.c),
+            0.0,
+            TOL,
+            0.0,
+            "box complementarity",
+        );
+        let s = &mut stationarity[k / 2];
+        if k % 2 == 0 {
+            s.x += plus - minus
+        } else {
+            s.y += plus - minus
         }
-        for (a, s) in stationarity.iter().enumerate() {
-            assert_close(
-                s.length(),
-                0.0,
-                TOL,
-                0.0,
-                &format!("case {case} agent {a} stationarity"),
-            );
-        }
+    }
+    for (a, s) in stationarity.iter().enumerate() {
+        assert_close(
+            s.length(),
+            0.0,
+            TOL,
+            0.0,
+            &format!("{case} agent {a} stationarity"),
+        );
     }
 }
 

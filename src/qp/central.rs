@@ -23,25 +23,45 @@ pub struct CentralSolution {
     pub box_duals: Vec<f64>,
 }
 
-/// The centralized QP solver, built once per run with every possible row (pairs out of range
-/// are left out through the redundant placeholder row) and reused across steps.
+/// The centralized QP solver. Its rows are those of the pairs in range (closer than d_c: a pair
+/// beyond has no row in (16)), every agent's obstacle rows, the connectivity row and the CLF
+/// row; the solver is kept from step to step and built again when the pairs in range change, so
+/// that a swarm's QP has O(N) rows rather than one per pair.
 pub struct CentralQp {
     n: usize,
     k: usize,
+    c: f64,
+    rho: f64,
+    /// The pairs with a row, in increasing (i, j).
+    pairs: Vec<(usize, usize)>,
     kinds: Vec<CentralKind>,
     policy: PolicySolver,
 }
 
 impl CentralQp {
-    /// The solver for N agents and K obstacles.
+    /// The solver for N agents and K obstacles (its pair rows come with the first solve).
     pub fn new(n: usize, k: usize, c: f64, rho: f64) -> CentralQp {
+        let mut qp = CentralQp {
+            n,
+            k,
+            c,
+            rho,
+            pairs: Vec::new(),
+            kinds: Vec::new(),
+            policy: PolicySolver::new(RowSet::new(2 * n, c, Vec::new(), None), rho),
+        };
+        qp.rows_for(Vec::new());
+        qp
+    }
+
+    /// Rows for the pairs `pairs` (increasing (i, j)) and every other row, a new solver for them.
+    fn rows_for(&mut self, pairs: Vec<(usize, usize)>) {
+        let (n, k) = (self.n, self.k);
         let mut kinds = Vec::new();
         let mut cols = Vec::new();
-        for i in 0..n {
-            for j in i + 1..n {
-                kinds.push(CentralKind::Pair(i, j));
-                cols.push(vec![2 * i, 2 * i + 1, 2 * j, 2 * j + 1]);
-            }
+        for &(i, j) in &pairs {
+            kinds.push(CentralKind::Pair(i, j));
+            cols.push(vec![2 * i, 2 * i + 1, 2 * j, 2 * j + 1]);
         }
         for i in 0..n {
             for kk in 0..k {
@@ -54,23 +74,21 @@ impl CentralQp {
         kinds.push(CentralKind::Clf);
         cols.push((0..2 * n).collect());
         let clf = cols.len() - 1;
-        CentralQp {
-            n,
-            k,
-            kinds,
-            policy: PolicySolver::new(RowSet::new(2 * n, c, cols, Some(clf)), rho),
-        }
+        self.pairs = pairs;
+        self.kinds = kinds;
+        self.policy = PolicySolver::new(RowSet::new(2 * n, self.c, cols, Some(clf)), self.rho);
     }
 
     fn slot(&self, kind: CentralKind) -> usize {
-        let n = self.n;
-        let pairs = n * (n - 1) / 2;
+        let pairs = self.pairs.len();
         match kind {
-            // Pairs (i, j), i < j, in row-major order of the upper triangle.
-            CentralKind::Pair(i, j) => i * n - i * (i + 1) / 2 + (j - i - 1),
+            CentralKind::Pair(i, j) => self
+                .pairs
+                .binary_search(&(i, j))
+                .expect("every pair row's pair is in range"),
             CentralKind::Obstacle(i, k) => pairs + i * self.k + k,
-            CentralKind::Connectivity => pairs + n * self.k,
-            CentralKind::Clf => pairs + n * self.k + 1,
+            CentralKind::Connectivity => pairs + self.n * self.k,
+            CentralKind::Clf => pairs + self.n * self.k + 1,
         }
     }
 
@@ -81,6 +99,10 @@ impl CentralQp {
         terms: &Terms,
         positions: &[DVec2],
     ) -> Result<CentralSolution> {
+        let in_range: Vec<(usize, usize)> = terms.pairs.iter().map(|p| (p.i, p.j)).collect();
+        if in_range != self.pairs {
+            self.rows_for(in_range);
+        }
         for s in self.policy.rows.state.iter_mut() {
             *s = RowState::Satisfied;
         }
@@ -146,21 +168,23 @@ impl CentralQp {
 mod tests {
     use super::*;
 
+    /// The rows follow the pairs in range: their slots, then every agent's obstacle rows, the
+    /// connectivity row and the CLF row.
     #[test]
-    fn pair_slots_enumerate_the_upper_triangle() {
-        let qp = CentralQp::new(5, 2, 1.0, 1000.0);
-        let mut want = 0;
-        for i in 0..5 {
-            for j in i + 1..5 {
-                assert_eq!(qp.slot(CentralKind::Pair(i, j)), want);
-                assert_eq!(qp.kinds[want], CentralKind::Pair(i, j));
-                want += 1;
-            }
+    fn rows_follow_the_pairs_in_range() {
+        let mut qp = CentralQp::new(5, 2, 1.0, 1000.0);
+        assert_eq!(qp.kinds.len(), 5 * 2 + 2);
+        let pairs = vec![(0, 3), (1, 2), (2, 4)];
+        qp.rows_for(pairs.clone());
+        for (s, &(i, j)) in pairs.iter().enumerate() {
+            assert_eq!(qp.slot(CentralKind::Pair(i, j)), s);
+            assert_eq!(qp.kinds[s], CentralKind::Pair(i, j));
         }
         assert_eq!(
             qp.kinds[qp.slot(CentralKind::Obstacle(3, 1))],
             CentralKind::Obstacle(3, 1)
         );
         assert_eq!(qp.kinds[qp.slot(CentralKind::Clf)], CentralKind::Clf);
+        assert_eq!(qp.kinds.len(), 3 + 5 * 2 + 2);
     }
 }
