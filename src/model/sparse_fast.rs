@@ -24,6 +24,169 @@ use super::terms::Terms;
 use crate::error::Result;
 use crate::qp::local::{LocalQp, LocalSolution};
 use glam::DVec2;
+use rayon::prelude::*;
+
+/// Units of a substep's work (a partner slot or an own row each) from which its loops over the
+/// agents run in parallel: tens of µs of work a loop, against a few µs to start one.
+const PARALLEL_FROM: usize = 8192;
+
+/// What a substep reads and does not change: the step's partners and frozen rows, the row
+/// indices of the connectivity and CLF rows among an agent's own rows, and the step sizes.
+struct Frozen<'a> {
+    nb: &'a Partners,
+    h: &'a [f64],
+    wgt: &'a [f64],
+    psi: &'a [DVec2],
+    phi: &'a [f64],
+    psi_own: &'a [DVec2],
+    phi_own: &'a [f64],
+    own: usize,
+    conn: usize,
+    clf: usize,
+    xi: f64,
+    eta: f64,
+}
+
+impl Frozen<'_> {
+    /// The primal half of a substep for `agents`, with the old duals `y` and `y_own`: their
+    /// w_i, Z[i][·], zc_i and zl_i, held in `w`, `zc`, `zl` from agent `at.0` and in `z` from
+    /// slot `at.1`.
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    fn primal(
+        &self,
+        agents: std::ops::Range<usize>,
+        at: (usize, usize),
+        y: &[f64],
+        y_own: &[f64],
+        w: &mut [DVec2],
+        z: &mut [f64],
+        zc: &mut [f64],
+        zl: &mut [f64],
+    ) {
+        let Frozen {
+            nb,
+            h,
+            wgt,
+            psi,
+            psi_own,
+            own,
+            conn,
+            clf,
+            xi,
+            eta,
+            ..
+        } = *self;
+        let (a0, s0) = at;
+        for i in agents {
+            let slots = nb.slots(i);
+            let mut f = DVec2::ZERO;
+            for s in slots.clone() {
+                f.x += psi[s].x * y[s];
+                f.y += psi[s].y * y[s];
+            }
+            let rows = i * own..(i + 1) * own;
+            for (p, y) in psi_own[rows.clone()].iter().zip(&y_own[rows]) {
+                f.x += p.x * y;
+                f.y += p.y * y;
+            }
+            let w = &mut w[i - a0];
+            w.x += eta * (-w.x - f.x);
+            w.y += eta * (-w.y - f.y);
+            let (yc, yl) = (y_own[i * own + conn], y_own[i * own + clf]);
+            let (mut sc, mut sl) = (0.0, 0.0);
+            for s in slots {
+                let (j, t) = (nb.partner[s], nb.mirror[s]);
+                let z = &mut z[s - s0];
+                *z += eta * (-xi * *z - h[s] * (y[s] - y[t]));
+                sc += h[s] * (yc - y_own[j * own + conn]);
+                sl += wgt[s] * (yl - y_own[j * own + clf]);
+            }
+            let (zc, zl) = (&mut zc[i - a0], &mut zl[i - a0]);
+            *zc += eta * (-xi * *zc - sc);
+            *zl += eta * (-xi * *zl - sl);
+        }
+    }
+
+    /// The dual half of a substep for `agents`, at the new primal `w`, `z`, `zc`, `zl`: their
+    /// duals, held in `y` from slot `at.0` and in `y_own` from own row `at.1`.
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    fn dual(
+        &self,
+        agents: std::ops::Range<usize>,
+        at: (usize, usize),
+        w: &[DVec2],
+        z: &[f64],
+        zc: &[f64],
+        zl: &[f64],
+        y: &mut [f64],
+        y_own: &mut [f64],
+    ) {
+        let Frozen {
+            nb,
+            h,
+            wgt,
+            psi,
+            phi,
+            psi_own,
+            phi_own,
+            own,
+            conn,
+            clf,
+            eta,
+            ..
+        } = *self;
+        let (s0, q0) = at;
+        for i in agents {
+            let wi = w[i];
+            let (tc, tl) = (theta(nb, h, zc, i), theta(nb, wgt, zl, i));
+            for s in nb.slots(i) {
+                let theta = h[s] * (z[s] - z[nb.mirror[s]]);
+                let g = (psi[s].x * wi.x + psi[s].y * wi.y) + phi[s] + theta;
+                y[s - s0] = dual_projection(y[s - s0] + eta * g);
+            }
+            for r in 0..own {
+                let theta = match r {
+                    r if r == conn => tc,
+                    r if r == clf => tl,
+                    _ => 0.0,
+                };
+                let q = i * own + r;
+                let p = psi_own[q];
+                let g = (p.x * wi.x + p.y * wi.y) + phi_own[q] + theta;
+                y_own[q - q0] = dual_projection(y_own[q - q0] + eta * g);
+            }
+        }
+    }
+}
+
+/// The agents of a substep's parallel loops, cut into chunks: the boundaries a_0 = 0 < … <
+/// a_c = N, and where they fall among the partner slots and the own rows.
+struct Chunks {
+    agents: Vec<usize>,
+    slots: Vec<usize>,
+    rows: Vec<usize>,
+}
+
+/// `v` cut at the ascending boundaries `bounds` (the first 0, the last `v.len()`).
+fn split<'a, T>(mut v: &'a mut [T], bounds: &[usize]) -> Vec<&'a mut [T]> {
+    let mut parts = Vec::with_capacity(bounds.len().saturating_sub(1));
+    for w in bounds.windows(2) {
+        let (head, tail) = std::mem::take(&mut v).split_at_mut(w[1] - w[0]);
+        parts.push(head);
+        v = tail;
+    }
+    parts
+}
+
+/// Σ_j coef_ij (v_i − v_j) over agent i's partners in increasing order, from +0: the z term of
+/// its connectivity row (coef = h, v = zc) or CLF row (coef = W, v = zl).
+#[inline]
+fn theta(nb: &Partners, coef: &[f64], v: &[f64], i: usize) -> f64 {
+    nb.slots(i)
+        .fold(0.0, |t, s| t + coef[s] * (v[i] - v[nb.partner[s]]))
+}
 
 /// A pair's fast variables while it is remembered: (Z[i][j], Z[j][i]), (y of agent i's row of the
 /// pair, y of agent j's), and the slow step of the last substeps it took part in.
@@ -190,8 +353,9 @@ impl SparseFast {
     /// a slow step ([`Self::prepare`], the substeps, [`Self::commit`]).
     pub fn advance(&mut self, xi: f64, eta: f64, count: usize) {
         self.prepare(xi, eta, count);
+        let chunks = self.chunks();
         for _ in 0..count {
-            self.substep(xi, eta);
+            self.substep(xi, eta, &chunks);
         }
         self.commit();
     }
@@ -250,71 +414,115 @@ impl SparseFast {
     /// One forward–backward substep of (20), in the dense model's order of operations for every
     /// agent: primal with the old duals, then the duals at the new primal. Sums run over the
     /// partners in increasing order and start at +0, the dense sums with their ±0 terms left
-    /// out.
-    fn substep(&mut self, xi: f64, eta: f64) {
-        let (n, own, k) = (self.n, self.own, self.layout.k);
-        let (conn, clf) = (k, k + 1);
-        for i in 0..n {
-            let slots = self.nb.slots(i);
-            let mut f = DVec2::ZERO;
-            for s in slots.clone() {
-                f.x += self.psi[s].x * self.y[s];
-                f.y += self.psi[s].y * self.y[s];
-            }
-            let rows = i * own..(i + 1) * own;
-            for (p, y) in self.psi_own[rows.clone()].iter().zip(&self.y_own[rows]) {
-                f.x += p.x * y;
-                f.y += p.y * y;
-            }
-            let w = &mut self.w[i];
-            w.x += eta * (-w.x - f.x);
-            w.y += eta * (-w.y - f.y);
-            let (yc, yl) = (self.y_own[i * own + conn], self.y_own[i * own + clf]);
-            let (mut sc, mut sl) = (0.0, 0.0);
-            for s in slots {
-                let (j, t) = (self.nb.partner[s], self.nb.mirror[s]);
-                let z = &mut self.z[s];
-                *z += eta * (-xi * *z - self.h[s] * (self.y[s] - self.y[t]));
-                sc += self.h[s] * (yc - self.y_own[j * own + conn]);
-                sl += self.wgt[s] * (yl - self.y_own[j * own + clf]);
-            }
-            self.zc[i] += eta * (-xi * self.zc[i] - sc);
-            self.zl[i] += eta * (-xi * self.zl[i] - sl);
+    /// out. Each half is a loop over agents that writes only the agent's own variables, so it
+    /// runs over the chunks of agents ([`Self::chunks`]) in parallel, each agent's arithmetic
+    /// unchanged.
+    fn substep(&mut self, xi: f64, eta: f64, chunks: &Chunks) {
+        let k = self.layout.k;
+        let SparseFast {
+            w,
+            zc,
+            zl,
+            psi_own,
+            phi_own,
+            y_own,
+            nb,
+            h,
+            wgt,
+            z,
+            y,
+            psi,
+            phi,
+            own,
+            ..
+        } = self;
+        let frozen = Frozen {
+            nb,
+            h,
+            wgt,
+            psi,
+            phi,
+            psi_own,
+            phi_own,
+            own: *own,
+            conn: k,
+            clf: k + 1,
+            xi,
+            eta,
+        };
+        let Chunks {
+            agents,
+            slots,
+            rows,
+        } = chunks;
+        let c = agents.len() - 1;
+        if c > 1 {
+            let parts: Vec<_> = split(w, agents)
+                .into_iter()
+                .zip(split(z, slots))
+                .zip(split(zc, agents))
+                .zip(split(zl, agents))
+                .enumerate()
+                .collect();
+            parts.into_par_iter().for_each(|(c, (((w, z), zc), zl))| {
+                let at = (agents[c], slots[c]);
+                frozen.primal(agents[c]..agents[c + 1], at, y, y_own, w, z, zc, zl)
+            });
+            let parts: Vec<_> = split(y, slots)
+                .into_iter()
+                .zip(split(y_own, rows))
+                .enumerate()
+                .collect();
+            parts.into_par_iter().for_each(|(c, (y, y_own))| {
+                let at = (slots[c], rows[c]);
+                frozen.dual(agents[c]..agents[c + 1], at, w, z, zc, zl, y, y_own)
+            });
+        } else {
+            let n = w.len();
+            frozen.primal(0..n, (0, 0), y, y_own, w, z, zc, zl);
+            frozen.dual(0..n, (0, 0), w, z, zc, zl, y, y_own);
         }
-        for i in 0..n {
-            let w = self.w[i];
-            let (tc, tl) = (self.theta_conn(i), self.theta_clf(i));
-            for s in self.nb.slots(i) {
-                let theta = self.h[s] * (self.z[s] - self.z[self.nb.mirror[s]]);
-                let g = (self.psi[s].x * w.x + self.psi[s].y * w.y) + self.phi[s] + theta;
-                self.y[s] = dual_projection(self.y[s] + eta * g);
+    }
+
+    /// The agents' split for a substep's parallel loops: one chunk below [`PARALLEL_FROM`]
+    /// units of work (a slot or an own row each; a parallel loop costs a few microseconds to
+    /// start), else a few per thread of about the same work.
+    fn chunks(&self) -> Chunks {
+        let n = self.n;
+        let work = self.nb.len() + n * self.own;
+        let count = if work < PARALLEL_FROM {
+            1
+        } else {
+            (4 * rayon::current_num_threads()).min(n).max(1)
+        };
+        let mut bounds = vec![0];
+        let (mut done, mut at) = (0, 0);
+        for c in 1..count {
+            let target = work * c / count;
+            while at < n && done < target {
+                done += self.nb.degree(at) + self.own;
+                at += 1;
             }
-            for r in 0..own {
-                let theta = match r {
-                    r if r == conn => tc,
-                    r if r == clf => tl,
-                    _ => 0.0,
-                };
-                let q = i * own + r;
-                let p = self.psi_own[q];
-                let g = (p.x * w.x + p.y * w.y) + self.phi_own[q] + theta;
-                self.y_own[q] = dual_projection(self.y_own[q] + eta * g);
+            if at > *bounds.last().expect("starts with 0") && at < n {
+                bounds.push(at);
             }
+        }
+        bounds.push(n);
+        Chunks {
+            slots: bounds.iter().map(|&a| self.nb.start[a]).collect(),
+            rows: bounds.iter().map(|&a| a * self.own).collect(),
+            agents: bounds,
         }
     }
 
     /// Σ_j h_ij (zc_i − zc_j), the z term of agent i's connectivity row.
     fn theta_conn(&self, i: usize) -> f64 {
-        self.nb.slots(i).fold(0.0, |t, s| {
-            t + self.h[s] * (self.zc[i] - self.zc[self.nb.partner[s]])
-        })
+        theta(&self.nb, &self.h, &self.zc, i)
     }
 
     /// Σ_j W_ij (zl_i − zl_j), the z term of agent i's CLF row.
     fn theta_clf(&self, i: usize) -> f64 {
-        self.nb.slots(i).fold(0.0, |t, s| {
-            t + self.wgt[s] * (self.zl[i] - self.zl[self.nb.partner[s]])
-        })
+        theta(&self.nb, &self.wgt, &self.zl, i)
     }
 
     /// Agent i's number of pair rows this step (its partners closer than d_c).
@@ -431,5 +639,50 @@ impl SparseFast {
             },
             y,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::generate::{Shape, generate};
+
+    /// The substeps' loops over chunks of agents in parallel give every variable bit for bit as
+    /// one chunk in order does: each agent's arithmetic is the same, whoever runs it. On a
+    /// 1,000-agent grid (past PARALLEL_FROM), 60 substeps from its start.
+    #[test]
+    fn parallel_substeps_equal_sequential_ones_bit_for_bit() {
+        let s = generate(Shape::Grid, 1000, 3, 1).unwrap();
+        let model = Model::new(&s);
+        let x = crate::model::positions(&s);
+        let terms = Terms::evaluate(&model, &x);
+        let mut par = SparseFast::zeros(model.n, model.k());
+        par.load(&model, &terms, &x);
+        let mut seq = par.clone();
+        let (xi, eta, count) = (0.5, 0.1, 60);
+        let chunks = par.chunks();
+        assert!(
+            chunks.agents.len() > 3,
+            "the grid is split: {:?}",
+            chunks.agents
+        );
+        par.advance(xi, eta, count);
+        seq.prepare(xi, eta, count);
+        let one = Chunks {
+            agents: vec![0, model.n],
+            slots: vec![0, seq.nb.len()],
+            rows: vec![0, model.n * seq.own],
+        };
+        for _ in 0..count {
+            seq.substep(xi, eta, &one);
+        }
+        seq.commit();
+        assert!(
+            par.w.iter().any(|w| *w != DVec2::ZERO),
+            "the substeps moved w"
+        );
+        assert_eq!(par.w, seq.w);
+        assert_eq!((&par.z, &par.y, &par.y_own), (&seq.z, &seq.y, &seq.y_own));
+        assert_eq!((&par.zc, &par.zl), (&seq.zc, &seq.zl));
     }
 }
