@@ -27,8 +27,11 @@ use glam::DVec2;
 use rayon::prelude::*;
 
 /// Units of a substep's work (a partner slot or an own row each) from which its loops over the
-/// agents run in parallel: tens of µs of work a loop, against a few µs to start one.
-const PARALLEL_FROM: usize = 8192;
+/// agents run in parallel. A parallel loop costs about 20 µs more than its work on two threads
+/// here, and a unit 2.5–6.5 ns, so two threads pay from about 40 µs of work a loop: a
+/// 1,000-agent grid at its start (13 600 units) ran its fast phase 15% slower in parallel, the
+/// same grid packed into Ω (35 000 units) 1.7 times faster.
+const PARALLEL_FROM: usize = 16_384;
 
 /// What a substep reads and does not change: the step's partners and frozen rows, the row
 /// indices of the connectivity and CLF rows among an agent's own rows, and the step sizes.
@@ -649,10 +652,10 @@ mod tests {
 
     /// The substeps' loops over chunks of agents in parallel give every variable bit for bit as
     /// one chunk in order does: each agent's arithmetic is the same, whoever runs it. On a
-    /// 1,000-agent grid (past PARALLEL_FROM), 60 substeps from its start.
+    /// 1,000-agent grid with 10 obstacles (past PARALLEL_FROM), 60 substeps from its start.
     #[test]
     fn parallel_substeps_equal_sequential_ones_bit_for_bit() {
-        let s = generate(Shape::Grid, 1000, 3, 1).unwrap();
+        let s = generate(Shape::Grid, 1000, 10, 1).unwrap();
         let model = Model::new(&s);
         let x = crate::model::positions(&s);
         let terms = Terms::evaluate(&model, &x);
