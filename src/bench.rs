@@ -18,8 +18,8 @@ use crate::model::fast::FastState;
 use crate::model::lanes::{FastLanes, LANES};
 use crate::model::rows::LocalRows;
 use crate::model::sparse_fast::SparseFast;
-use crate::model::sparse_spectrum::{SparseLaplacian, SparseSpectrum};
-use crate::model::terms::Terms;
+use crate::model::sparse_spectrum::SparseSpectrum;
+use crate::model::terms::{Terms, weighted_laplacian};
 use crate::model::{Model, positions};
 use crate::qp::QpSolver;
 use crate::scenario::{RunPlan, Scenario};
@@ -634,6 +634,8 @@ struct Lambda2Bench<'a> {
     adapter: String,
     warm: (SparseSpectrum, SparseSpectrum),
     seconds: (f64, f64),
+    /// Device products of the timed solves.
+    products: usize,
     solves: usize,
     max_difference: f64,
 }
@@ -645,6 +647,7 @@ impl<'a> Lambda2Bench<'a> {
             adapter: ctx.adapter.name.clone(),
             warm: Default::default(),
             seconds: (0.0, 0.0),
+            products: 0,
             solves: 0,
             max_difference: 0.0,
         })
@@ -653,8 +656,7 @@ impl<'a> Lambda2Bench<'a> {
     /// Both solves at `sim`'s state; timed when `timed`, else only to warm the solvers.
     fn solve(&mut self, sim: &Simulation, timed: bool) -> Result<()> {
         let pairs = crate::model::terms::pair_terms(sim.model(), sim.positions());
-        let n = sim.positions().len();
-        let lap = SparseLaplacian::from_pairs(n, pairs.iter().map(|p| (p.i, p.j, p.a)));
+        let lap = weighted_laplacian(sim.positions().len(), &pairs);
         let products = self.device.products;
         let t0 = Instant::now();
         let cpu = self.warm.0.solve(&lap);
@@ -664,10 +666,9 @@ impl<'a> Lambda2Bench<'a> {
         if timed {
             self.seconds.0 += (t1 - t0).as_secs_f64();
             self.seconds.1 += (t2 - t1).as_secs_f64();
+            self.products += self.device.products - products;
             self.solves += 1;
             self.max_difference = self.max_difference.max((dev.lambda2 - cpu.lambda2).abs());
-        } else {
-            self.device.products = products;
         }
         Ok(())
     }
@@ -678,7 +679,7 @@ impl<'a> Lambda2Bench<'a> {
             adapter: self.adapter.clone(),
             cpu_seconds: self.seconds.0 / k,
             device_seconds: self.seconds.1 / k,
-            device_products_per_solve: self.device.products as f64 / k,
+            device_products_per_solve: self.products as f64 / k,
             max_lambda2_difference: self.max_difference,
         }
     }

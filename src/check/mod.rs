@@ -52,7 +52,7 @@ use crate::model::estimator::Estimator;
 use crate::model::fast::FastState;
 use crate::model::rows::{LocalRows, QpRow, RowKind, decide};
 use crate::model::sparse_fast::SparseFast;
-use crate::model::sparse_spectrum::{SparseLaplacian, SparseSpectrum};
+use crate::model::sparse_spectrum::SparseSpectrum;
 use crate::model::terms::Terms;
 use crate::model::{Model, positions};
 use crate::qp::QpSolver;
@@ -787,13 +787,13 @@ fn check_device_lambda2(
     t: &mut Table,
     model: &Model,
     positions: &[DVec2],
-    agents: usize,
 ) -> Result<()> {
     if !ctx.adapter.f64 {
         return Ok(());
     }
+    let agents = positions.len();
     let pairs = crate::model::terms::pair_terms(model, positions);
-    let lap = SparseLaplacian::from_pairs(agents, pairs.iter().map(|p| (p.i, p.j, p.a)));
+    let lap = crate::model::terms::weighted_laplacian(agents, &pairs);
     let cpu = SparseSpectrum::default().solve(&lap);
     let gpu = LaplacianGpu::new(ctx)?.spectrum(&mut SparseSpectrum::default(), &lap)?;
     let place = format!("{agents}-agent swarm");
@@ -837,7 +837,7 @@ fn check_neighbours(
     for _ in 0..NEIGHBOUR_WARMUP {
         sim.step()?;
     }
-    check_device_lambda2(ctx, t, &Model::new(&s), sim.positions(), agents)?;
+    check_device_lambda2(ctx, t, &Model::new(&s), sim.positions())?;
     let _stage = sim.begin_step();
     let (f, substeps, eta, xi) = sim.sparse_fast_mut().expect("a neighbour-sparse run");
     let mut cpu = f.clone();

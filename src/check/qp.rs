@@ -619,18 +619,25 @@ fn report(pairs: &[Pair], c: f64, rho: f64, from_states: usize) -> QpReport {
         0.0,
         both(QpStatus::ClfRelaxed).map(|p| (du(p) / relaxed_bound(p, rho), 0.0, p.place.clone())),
     );
+    let relaxed: Vec<((f64, f64), &String)> = both(QpStatus::SafetyRelaxed)
+        .map(|p| (all_relaxed(p, rho, c), &p.place))
+        .collect();
     t.compare(
         "cost, all rows relaxed: exact above Clarabel / rounding",
         1.0,
         0.0,
-        both(QpStatus::SafetyRelaxed).map(|p| (all_relaxed(p, rho, c).0, 0.0, p.place.clone())),
+        relaxed
+            .iter()
+            .map(|(r, place)| (r.0, 0.0, (*place).clone())),
     );
     t.compare(
         "u, all rows relaxed / √(2·cost excess)",
         // At most 1 (all_relaxed); the distance and the root add a few ε of their own.
         1.0 + 1e-9,
         0.0,
-        both(QpStatus::SafetyRelaxed).map(|p| (all_relaxed(p, rho, c).1, 0.0, p.place.clone())),
+        relaxed
+            .iter()
+            .map(|(r, place)| (r.1, 0.0, (*place).clone())),
     );
     for (name, pick) in [
         (

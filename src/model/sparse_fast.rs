@@ -51,15 +51,15 @@ struct Frozen<'a> {
 }
 
 impl Frozen<'_> {
-    /// The primal half of a substep for `agents`, with the old duals `y` and `y_own`: their
-    /// w_i, Z[i][·], zc_i and zl_i, held in `w`, `zc`, `zl` from agent `at.0` and in `z` from
-    /// slot `at.1`.
+    /// The primal half of a substep for chunk `c` of `chunks`, with the old duals `y` and
+    /// `y_own`: its agents' w_i, Z[i][·], zc_i and zl_i, in `w`, `z`, `zc`, `zl` (the chunk's
+    /// parts of them).
     #[allow(clippy::too_many_arguments)]
     #[inline(always)]
     fn primal(
         &self,
-        agents: std::ops::Range<usize>,
-        at: (usize, usize),
+        chunks: &Chunks,
+        c: usize,
         y: &[f64],
         y_own: &[f64],
         w: &mut [DVec2],
@@ -80,8 +80,8 @@ impl Frozen<'_> {
             eta,
             ..
         } = *self;
-        let (a0, s0) = at;
-        for i in agents {
+        let (a0, s0) = (chunks.agents[c], chunks.slots[c]);
+        for i in a0..chunks.agents[c + 1] {
             let slots = nb.slots(i);
             let mut f = DVec2::ZERO;
             for s in slots.clone() {
@@ -111,14 +111,14 @@ impl Frozen<'_> {
         }
     }
 
-    /// The dual half of a substep for `agents`, at the new primal `w`, `z`, `zc`, `zl`: their
-    /// duals, held in `y` from slot `at.0` and in `y_own` from own row `at.1`.
+    /// The dual half of a substep for chunk `c` of `chunks`, at the new primal `w`, `z`, `zc`,
+    /// `zl`: its agents' duals, in `y` and `y_own` (the chunk's parts of them).
     #[allow(clippy::too_many_arguments)]
     #[inline(always)]
     fn dual(
         &self,
-        agents: std::ops::Range<usize>,
-        at: (usize, usize),
+        chunks: &Chunks,
+        c: usize,
         w: &[DVec2],
         z: &[f64],
         zc: &[f64],
@@ -140,9 +140,9 @@ impl Frozen<'_> {
             eta,
             ..
         } = *self;
-        let (s0, q0) = at;
-        for i in agents {
-            let wi = w[i];
+        let (s0, q0) = (chunks.slots[c], chunks.rows[c]);
+        let agents = chunks.agents[c]..chunks.agents[c + 1];
+        for (i, &wi) in agents.clone().zip(&w[agents]) {
             let (tc, tl) = (theta(nb, h, zc, i), theta(nb, wgt, zl, i));
             for s in nb.slots(i) {
                 let theta = h[s] * (z[s] - z[nb.mirror[s]]);
@@ -453,43 +453,34 @@ impl SparseFast {
             xi,
             eta,
         };
-        let Chunks {
-            agents,
-            slots,
-            rows,
-        } = chunks;
-        let c = agents.len() - 1;
-        if c > 1 {
-            let parts: Vec<_> = split(w, agents)
+        if chunks.agents.len() > 2 {
+            let parts: Vec<_> = split(w, &chunks.agents)
                 .into_iter()
-                .zip(split(z, slots))
-                .zip(split(zc, agents))
-                .zip(split(zl, agents))
+                .zip(split(z, &chunks.slots))
+                .zip(split(zc, &chunks.agents))
+                .zip(split(zl, &chunks.agents))
                 .enumerate()
                 .collect();
             parts.into_par_iter().for_each(|(c, (((w, z), zc), zl))| {
-                let at = (agents[c], slots[c]);
-                frozen.primal(agents[c]..agents[c + 1], at, y, y_own, w, z, zc, zl)
+                frozen.primal(chunks, c, y, y_own, w, z, zc, zl)
             });
-            let parts: Vec<_> = split(y, slots)
+            let parts: Vec<_> = split(y, &chunks.slots)
                 .into_iter()
-                .zip(split(y_own, rows))
+                .zip(split(y_own, &chunks.rows))
                 .enumerate()
                 .collect();
-            parts.into_par_iter().for_each(|(c, (y, y_own))| {
-                let at = (slots[c], rows[c]);
-                frozen.dual(agents[c]..agents[c + 1], at, w, z, zc, zl, y, y_own)
-            });
+            parts
+                .into_par_iter()
+                .for_each(|(c, (y, y_own))| frozen.dual(chunks, c, w, z, zc, zl, y, y_own));
         } else {
-            let n = w.len();
-            frozen.primal(0..n, (0, 0), y, y_own, w, z, zc, zl);
-            frozen.dual(0..n, (0, 0), w, z, zc, zl, y, y_own);
+            // One chunk, every agent: no thread is worth starting.
+            frozen.primal(chunks, 0, y, y_own, w, z, zc, zl);
+            frozen.dual(chunks, 0, w, z, zc, zl, y, y_own);
         }
     }
 
     /// The agents' split for a substep's parallel loops: one chunk below [`PARALLEL_FROM`]
-    /// units of work (a slot or an own row each; a parallel loop costs a few microseconds to
-    /// start), else a few per thread of about the same work.
+    /// units of work (a slot or an own row each), else a few per thread of about the same work.
     fn chunks(&self) -> Chunks {
         let n = self.n;
         let work = self.nb.len() + n * self.own;

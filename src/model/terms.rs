@@ -205,6 +205,12 @@ pub fn dense_spectrum(a: &[f64], n: usize) -> Spectrum {
     }
 }
 
+/// The weighted Laplacian of `n` agents whose edges are `pairs` (the pairs closer than d_c, with
+/// their weights a_ij): the matrix whose spectrum the controller takes.
+pub fn weighted_laplacian(n: usize, pairs: &[Pair]) -> SparseLaplacian {
+    SparseLaplacian::from_pairs(n, pairs.iter().map(|p| (p.i, p.j, p.a)))
+}
+
 /// λ2 of the binary graph of `pairs` (its edges: every pair closer than d_c), with the sparse
 /// solver `warm` past [`DENSE_UP_TO`] agents. It is set to exactly 0 when the graph is
 /// disconnected (checked by search), so that `> 0` means connected without round-off.
@@ -285,7 +291,7 @@ impl Terms {
         let n = positions.len();
         let mut pairs = pair_terms(model, positions);
         let partners = Partners::new(n, pairs.iter().map(|p| (p.i, p.j)));
-        let lap = SparseLaplacian::from_pairs(n, pairs.iter().map(|p| (p.i, p.j, p.a)));
+        let lap = weighted_laplacian(n, &pairs);
         let mut weighted = || spectrum_with(model.eigensolver, &lap, &mut warm.weighted);
         let mut binary = || binary_lambda2_with(model, n, &pairs, &mut warm.binary);
         let (spectrum, lambda2_binary) = if n > DENSE_UP_TO {

@@ -276,8 +276,24 @@ pub fn min_penalised(penalties: &[Penalty], c: f64) -> Option<DVec2> {
             f + 0.5 * p.kappa * p.row.value(u).max(0.0).powi(2)
         })
     };
+    let u = newton(penalties)?;
+    if u.abs().max_element() <= c {
+        return Some(u);
+    }
+    box_rows(c)
+        .into_iter()
+        .map(|edge| {
+            let (from, along) = (edge.rhs * edge.dir, edge.dir.perp());
+            from + line_min(penalties, from, along, -c, c) * along
+        })
+        .min_by(|a, b| cost(*a).total_cmp(&cost(*b)))
+}
+
+/// The unconstrained minimiser of the cost of [`min_penalised`] by Newton's method with exact
+/// line searches from the origin; `None` if it has not ended within [`NEWTON_ITER`] steps or
+/// left the finite numbers.
+fn newton(penalties: &[Penalty]) -> Option<DVec2> {
     let mut u = DVec2::ZERO;
-    let mut ended = false;
     for _ in 0..NEWTON_ITER {
         let (mut h, mut g) = (glam::DMat2::IDENTITY, u);
         let mut pulled = Vec::with_capacity(penalties.len());
@@ -306,32 +322,17 @@ pub fn min_penalised(penalties: &[Penalty], c: f64) -> Option<DVec2> {
         let d = -(adj * g) / det;
         if d.length() <= STEP_TOL * (1.0 + u.length()) {
             // The last step stays in u's cell and lands on its minimiser, up to rounding.
-            u += d;
-            ended = true;
-            break;
+            return Some(u + d).filter(|u| u.is_finite());
         }
         let next = u + line_min(penalties, u, d, 0.0, f64::INFINITY) * d;
         if next == u {
             // The exact line search along a descent direction stays at u only where the
             // gradient is zero up to rounding.
-            ended = true;
-            break;
+            return Some(u).filter(|u| u.is_finite());
         }
         u = next;
     }
-    if !ended || !u.is_finite() {
-        return None;
-    }
-    if u.abs().max_element() <= c {
-        return Some(u);
-    }
-    [DVec2::X, DVec2::Y, -DVec2::X, -DVec2::Y]
-        .into_iter()
-        .map(|side| {
-            let (from, along) = (c * side, side.perp());
-            from + line_min(penalties, from, along, -c, c) * along
-        })
-        .min_by(|a, b| cost(*a).total_cmp(&cost(*b)))
+    None
 }
 
 /// The exact minimiser over t ∈ [lo, hi] (lo finite) of φ(t) = f(u + t·d), f the cost of

@@ -416,6 +416,16 @@ impl PolicySolver {
         Ok((sol.status, sol.x.clone(), z))
     }
 
+    /// The cost weight of row r's slack in the relaxed problems, in the row's natural units:
+    /// rho for the CLF row, [`SAFETY_SLACK_FACTOR`]·rho for a safety row.
+    fn slack_weight(&self, r: usize) -> f64 {
+        if self.rows.clf_row == Some(r) {
+            self.rho
+        } else {
+            self.rho * SAFETY_SLACK_FACTOR
+        }
+    }
+
     /// Solves the relaxed problem: slacks on the CLF row only (`all = false`) or on every
     /// non-box row that is not satisfied (`all = true`). Returns the status and u.
     fn solve_relaxed(&self, all: bool) -> Result<(SolverStatus, Vec<f64>)> {
@@ -428,11 +438,7 @@ impl PolicySolver {
         let mut slack_rows = Vec::new();
         for r in 0..rs.m() {
             let relaxed = all || rs.clf_row == Some(r);
-            let weight = if rs.clf_row == Some(r) {
-                self.rho
-            } else {
-                self.rho * SAFETY_SLACK_FACTOR
-            };
+            let weight = self.slack_weight(r);
             match rs.state[r] {
                 RowState::Satisfied => {}
                 RowState::Active { slack, .. } => {
@@ -669,11 +675,7 @@ impl PolicySolver {
         let penalties: Vec<exact::Penalty> = (0..rs.m())
             .filter_map(|r| match rs.state[r] {
                 RowState::Active { slack, .. } => {
-                    let weight = if rs.clf_row == Some(r) {
-                        self.rho
-                    } else {
-                        self.rho * SAFETY_SLACK_FACTOR
-                    };
+                    let weight = self.slack_weight(r);
                     let coef = glam::DVec2::new(rs.coef[r][0], rs.coef[r][1]);
                     // [coef·u − rhs]₊ = ‖coef‖·[dir·u − rhs/‖coef‖]₊ for the unit row.
                     let len2 = coef.length_squared();
