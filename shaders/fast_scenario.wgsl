@@ -1,16 +1,25 @@
 // Kernel `fast_scenario`: all forward-backward substeps of the fast dynamics (20) of one slow
-// step, one invocation per scenario (docs/maths.md §5): the same arithmetic as `fast_step`, each
-// invocation looping over its scenario's agents itself, with the scenario's y, Z, zc, zl and w in
-// private memory for the whole loop and the frozen rows read from storage. No workgroup memory
-// and no barrier: a SIMD group or warp advances as many scenarios in lockstep as it has lanes.
+// step, one invocation per scenario (docs/maths.md §5): the arithmetic of `fast_step`, each
+// invocation advancing its scenario's agents itself. No workgroup memory and no barrier: a SIMD
+// group or warp advances as many scenarios in lockstep as it has lanes.
+//
+// The kernel is specialised to the batch's N and K when its pipeline is built (`gpu::unrolled`):
+// the constants N, K and M = (N-1) + K + 6 are declared before it, and the line `// SUBSTEP`
+// below is replaced by one substep written out agent by agent and row by row. The state and the
+// frozen data are loaded into the `_io` arrays by loops, then copied whole into function-scope
+// arrays that the substeps index only by constants: a compiler keeps those as values (registers,
+// or fixed stack slots where they do not fit), where arrays indexed at run time cost a gather or
+// a scatter per access on a SIMD CPU (llvmpipe) and local-memory traffic on a GPU. The frozen
+// data are the rows, h_ij and W_ij = h_ij h_i h_j.
+// One substep:
 //   primal, with the duals of the previous substep, agent by agent:
 //     w_i  += eta (-w_i - Psi_i^T y_i)
 //     Z_ij += eta (-xi Z_ij - h_ij (Y_ij - Y_ji))
 //     zc_i += eta (-xi zc_i - sum_j h_ij (yc_i - yc_j))
-//     zl_i += eta (-xi zl_i - sum_j W_ij (yl_i - yl_j)),   W_ij = h_ij h_i h_j
+//     zl_i += eta (-xi zl_i - sum_j W_ij (yl_i - yl_j))
 //   then the duals at the new primal: y_i = max(0, y_i + eta g_i(w_i; z, x)).
-// Private state per invocation: N*M + N*N + 4N floats (130 for the paper's N = 5, M = 17;
-// 1 344, 5.4 KB, at the limits N = 16, M = 64).
+// Private values per invocation: 5 N*M + 3 N*N + 4N floats (520 for the paper's N = 5, M = 17;
+// 5 952, 23.8 KB, at the limits N = 16, M = 64), held twice: in the `_io` arrays and as values.
 //
 // Bindings (group 0), those of `fast_step`:
 //   0 uniform               globals   Globals              (substeps per dispatch)
@@ -31,11 +40,16 @@
 @group(0) @binding(6) var<storage, read_write> fast_z: array<f32>;
 @group(0) @binding(7) var<storage, read_write> fast_y: array<f32>;
 
-var<private> y: array<f32, 1024>;  // MAX_N * MAX_M, agent i's rows at i * m
-var<private> z: array<f32, 256>;   // MAX_N * MAX_N, Z_ij at i * n + j
-var<private> zc: array<f32, 16>;
-var<private> zl: array<f32, 16>;
-var<private> w: array<vec2<f32>, 16>;
+// The state as loaded and stored: agent i's duals at i * M, Z_ij at i * N + j.
+var<private> y_io: array<f32, N * M>;
+var<private> z_io: array<f32, N * N>;
+var<private> zc_io: array<f32, N>;
+var<private> zl_io: array<f32, N>;
+var<private> w_io: array<vec2<f32>, N>;
+// The frozen rows (Psi_i row r in .xy, phi_i row r in .z), h_ij and W_ij.
+var<private> rp_io: array<vec4<f32>, N * M>;
+var<private> hp_io: array<f32, N * N>;
+var<private> wp_io: array<f32, N * N>;
 
 // Invocations per workgroup, set when the pipeline is built (`gpu::kernels`).
 override WORKGROUP: u32 = 64u;
@@ -46,88 +60,51 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     if (b >= globals.batch) {
         return;
     }
-    let n = globals.n;
-    let m = globals.m;
     let p = params[b];
-    let conn = n - 1u + globals.k;
-    let clf = conn + 1u;
-    let zb = b * (n * n + 2u * n);
-    for (var i = 0u; i < n; i++) {
-        for (var r = 0u; r < m; r++) {
-            y[i * m + r] = fast_y[(b * n + i) * m + r];
+    let eta = p.eta;
+    let xi = p.xi;
+    let zb = b * (N * N + 2u * N);
+    for (var i = 0u; i < globals.n; i++) {
+        let hi = agents[b * N + i].h;
+        for (var r = 0u; r < globals.m; r++) {
+            y_io[i * M + r] = fast_y[(b * N + i) * M + r];
+            rp_io[i * M + r] = rows[(b * N + i) * M + r];
         }
-        for (var j = 0u; j < n; j++) {
-            z[i * n + j] = fast_z[zb + i * n + j];
+        for (var j = 0u; j < globals.n; j++) {
+            z_io[i * N + j] = fast_z[zb + i * N + j];
+            let h = pairs[(b * N + i) * N + j].x;
+            hp_io[i * N + j] = h;
+            wp_io[i * N + j] = h * hi * agents[b * N + j].h;
         }
-        zc[i] = fast_z[zb + n * n + i];
-        zl[i] = fast_z[zb + n * n + n + i];
-        w[i] = fast_w[b * n + i];
+        zc_io[i] = fast_z[zb + N * N + i];
+        zl_io[i] = fast_z[zb + N * N + N + i];
+        w_io[i] = fast_w[b * N + i];
     }
+    var y = y_io;
+    var z = z_io;
+    var zc = zc_io;
+    var zl = zl_io;
+    var w = w_io;
+    let rp = rp_io;
+    let hp = hp_io;
+    let wp = wp_io;
     for (var s = 0u; s < globals.substeps; s++) {
-        // Primal, with the duals of the previous substep (agent i writes only its own w, Z row,
-        // zc and zl, and reads only y, so the agents' order does not matter).
-        for (var i = 0u; i < n; i++) {
-            let base = (b * n + i) * m;
-            var force = vec2<f32>(0.0);
-            for (var r = 0u; r < m; r++) {
-                force += rows[base + r].xy * y[i * m + r];
-            }
-            w[i] = w[i] + p.eta * (-w[i] - force);
-            let hi = agents[b * n + i].h;
-            var sc = 0.0;
-            var sl = 0.0;
-            for (var j = 0u; j < n; j++) {
-                if (j == i) {
-                    continue;
-                }
-                let h = pairs[(b * n + i) * n + j].x;
-                let wgt = h * hi * agents[b * n + j].h;
-                let dy = y[i * m + pair_row(i, j)] - y[j * m + pair_row(j, i)];
-                let zij = z[i * n + j];
-                z[i * n + j] = zij + p.eta * (-p.xi * zij - h * dy);
-                sc += h * (y[i * m + conn] - y[j * m + conn]);
-                sl += wgt * (y[i * m + clf] - y[j * m + clf]);
-            }
-            zc[i] = zc[i] + p.eta * (-p.xi * zc[i] - sc);
-            zl[i] = zl[i] + p.eta * (-p.xi * zl[i] - sl);
-        }
-        // Duals at the new primal.
-        for (var i = 0u; i < n; i++) {
-            let base = (b * n + i) * m;
-            let hi = agents[b * n + i].h;
-            var tc = 0.0;
-            var tl = 0.0;
-            for (var j = 0u; j < n; j++) {
-                let h = pairs[(b * n + i) * n + j].x;
-                tc += h * (zc[i] - zc[j]);
-                tl += h * hi * agents[b * n + j].h * (zl[i] - zl[j]);
-            }
-            for (var r = 0u; r < m; r++) {
-                var theta = 0.0;
-                if (r < n - 1u) {
-                    let j = partner(i, r);
-                    let h = pairs[(b * n + i) * n + j].x;
-                    theta = h * (z[i * n + j] - z[j * n + i]);
-                } else if (r == conn) {
-                    theta = tc;
-                } else if (r == clf) {
-                    theta = tl;
-                }
-                let psi = rows[base + r];
-                let g = dot(psi.xy, w[i]) + psi.z + theta;
-                y[i * m + r] = max(0.0, y[i * m + r] + p.eta * g);
-            }
-        }
+        // SUBSTEP
     }
-    for (var i = 0u; i < n; i++) {
-        for (var r = 0u; r < m; r++) {
-            fast_y[(b * n + i) * m + r] = y[i * m + r];
+    y_io = y;
+    z_io = z;
+    zc_io = zc;
+    zl_io = zl;
+    w_io = w;
+    for (var i = 0u; i < globals.n; i++) {
+        for (var r = 0u; r < globals.m; r++) {
+            fast_y[(b * N + i) * M + r] = y_io[i * M + r];
         }
-        for (var j = 0u; j < n; j++) {
-            fast_z[zb + i * n + j] = z[i * n + j];
+        for (var j = 0u; j < globals.n; j++) {
+            fast_z[zb + i * N + j] = z_io[i * N + j];
         }
-        fast_z[zb + n * n + i] = zc[i];
-        fast_z[zb + n * n + n + i] = zl[i];
-        fast_w[b * n + i] = w[i];
+        fast_z[zb + N * N + i] = zc_io[i];
+        fast_z[zb + N * N + N + i] = zl_io[i];
+        fast_w[b * N + i] = w_io[i];
     }
 }

@@ -199,9 +199,9 @@ pub const LOOP_BUDGET: usize = 30_000;
 /// (`est_sub` estimator steps a substep), for the kernels whose loops grow with the substeps.
 fn loop_cost(name: &str, n: usize, m: usize, est_sub: usize) -> Option<(usize, usize)> {
     match name {
-        // Per substep: the primal loop over agents, rows and partners, the dual loop over
-        // agents, partners and rows; the loads and stores of the state once.
-        "fast_scenario" => Some((2 * n * (m + n) + 2 * n + 1, 2 * n * (m + n + 1) + 2)),
+        // Per substep one iteration (its body is written out, `gpu::unrolled`); the loops over
+        // agents, rows and partners that load and store the state once.
+        "fast_scenario" => Some((1, 2 * n * (m + n + 1) + 2)),
         // Per Euler step: the Laplacian sums over agents and neighbours, the update loop.
         "estimator" => Some((est_sub * (n * n + 2 * n + 1) + 1, 2 * n + 2)),
         _ => None,
@@ -550,7 +550,7 @@ impl GpuBatch {
         });
         let est_sub = consts[0].estimator.as_ref().map_or(0, |e| e.sub);
         let bind = |spec: kernels::KernelSpec, buffers: &[&wgpu::Buffer]| {
-            let kernel = Kernel::new(device, spec);
+            let kernel = Kernel::sized(device, spec, n, k);
             let Some((per_substep, fixed)) = loop_cost(spec.name, n, m, est_sub) else {
                 let group = kernel.bind(device, buffers);
                 return (kernel, group, None);

@@ -29,6 +29,21 @@ pub struct KernelSpec {
     /// Whether the size is the kernel's `WORKGROUP` override, set when the pipeline is built:
     /// `workgroup_size`, lowered to the device's limits where they are smaller.
     pub overridable: bool,
+    /// Whether `source` is a template specialised to the batch's N and K when the pipeline is
+    /// built ([`Kernel::sized`], `gpu::unrolled`).
+    pub sized: bool,
+}
+
+impl KernelSpec {
+    /// The kernel's WGSL for N = `n` agents and K = `k` obstacles: `source` itself, or a sized
+    /// kernel's specialisation.
+    pub fn source_for(&self, n: usize, k: usize) -> std::borrow::Cow<'static, str> {
+        if self.sized {
+            super::unrolled::fast_scenario(self.source, n, k).into()
+        } else {
+            self.source.into()
+        }
+    }
 }
 
 macro_rules! kernel_source {
@@ -48,6 +63,7 @@ pub const WEIGHTS: KernelSpec = KernelSpec {
     bindings: &[Uniform, Read, Read, ReadWrite, ReadWrite],
     workgroup_size: 64,
     overridable: false,
+    sized: false,
 };
 
 /// `lambda2.wgsl`: spectrum, Fiedler vector and ∂λ2/∂x_i, per scenario.
@@ -57,6 +73,7 @@ pub const LAMBDA2: KernelSpec = KernelSpec {
     bindings: &[Uniform, Read, ReadWrite, ReadWrite],
     workgroup_size: 64,
     overridable: false,
+    sized: false,
 };
 
 /// `estimate.wgsl`: each agent's own λ2 estimate at the start of the step, per (scenario,
@@ -67,6 +84,7 @@ pub const ESTIMATE: KernelSpec = KernelSpec {
     bindings: &[Uniform, Read, Read, Read, ReadWrite],
     workgroup_size: 64,
     overridable: false,
+    sized: false,
 };
 
 /// `estimator.wgsl`: the λ2 estimator advanced over the step, per scenario.
@@ -76,6 +94,7 @@ pub const ESTIMATOR: KernelSpec = KernelSpec {
     bindings: &[Uniform, Read, Read, ReadWrite],
     workgroup_size: 64,
     overridable: false,
+    sized: false,
 };
 
 /// `rows.wgsl`: Ψ_i and φ_i, per (scenario, agent).
@@ -85,6 +104,7 @@ pub const ROWS: KernelSpec = KernelSpec {
     bindings: &[Uniform, Read, Read, Read, Read, Read, ReadWrite],
     workgroup_size: 64,
     overridable: false,
+    sized: false,
 };
 
 /// `fast_step.wgsl`: every fast substep of one slow step, one workgroup per scenario.
@@ -96,16 +116,18 @@ pub const FAST_STEP: KernelSpec = KernelSpec {
     ],
     workgroup_size: 16,
     overridable: false,
+    sized: false,
 };
 
 /// `fast_scenario.wgsl`: the substeps of `fast_step`, one invocation per scenario (the same
-/// bindings).
+/// bindings), written out for the batch's N and K.
 pub const FAST_SCENARIO: KernelSpec = KernelSpec {
     name: "fast_scenario",
     source: kernel_source!("fast_scenario.wgsl"),
     bindings: FAST_STEP.bindings,
     workgroup_size: 64,
     overridable: true,
+    sized: true,
 };
 
 /// `qp_rows.wgsl`: the normalised local-QP rows at the current z, per (scenario, agent).
@@ -115,6 +137,7 @@ pub const QP_ROWS: KernelSpec = KernelSpec {
     bindings: &[Uniform, Read, Read, Read, Read, Read, Read, ReadWrite],
     workgroup_size: 64,
     overridable: false,
+    sized: false,
 };
 
 /// `qp_exact.wgsl`: each agent's local QP solved exactly in f32, per (scenario, agent).
@@ -124,6 +147,7 @@ pub const QP_EXACT: KernelSpec = KernelSpec {
     bindings: &[Uniform, Read, Read, ReadWrite],
     workgroup_size: 64,
     overridable: false,
+    sized: false,
 };
 
 /// `plant_f64.wgsl`: the plant step with f64 positions (adapters with SHADER_F64).
@@ -133,6 +157,7 @@ pub const PLANT_F64: KernelSpec = KernelSpec {
     bindings: &[Uniform, Read, Read, ReadWrite, ReadWrite],
     workgroup_size: 64,
     overridable: false,
+    sized: false,
 };
 
 /// `plant_df32.wgsl`: the plant step with positions as compensated pairs of f32.
@@ -142,6 +167,7 @@ pub const PLANT_DF32: KernelSpec = KernelSpec {
     bindings: PLANT_F64.bindings,
     workgroup_size: 64,
     overridable: false,
+    sized: false,
 };
 
 /// `fast_neighbours.wgsl`: the neighbour-sparse model's substeps, per agent of the batch, each
@@ -154,6 +180,7 @@ pub const FAST_NEIGHBOURS: KernelSpec = KernelSpec {
     ],
     workgroup_size: 64,
     overridable: false,
+    sized: false,
 };
 
 /// `laplacian.wgsl`: L·X of a weighted Laplacian in neighbour lists, in f64, per (agent,
@@ -164,6 +191,7 @@ pub const LAPLACIAN: KernelSpec = KernelSpec {
     bindings: &[Uniform, Read, Read, Read, Read, Read, ReadWrite],
     workgroup_size: 64,
     overridable: false,
+    sized: false,
 };
 
 /// Every kernel.
@@ -208,8 +236,14 @@ pub fn workgroup_size(spec: &KernelSpec, limits: &wgpu::Limits) -> u32 {
 }
 
 impl Kernel {
-    /// Compiles `spec` on `device`.
+    /// Compiles `spec`, a kernel of any size, on `device`.
     pub fn new(device: &wgpu::Device, spec: KernelSpec) -> Kernel {
+        assert!(!spec.sized, "kernel {} is built for a size", spec.name);
+        Kernel::sized(device, spec, 0, 0)
+    }
+
+    /// Compiles `spec` for batches of N = `n` agents and K = `k` obstacles on `device`.
+    pub fn sized(device: &wgpu::Device, spec: KernelSpec, n: usize, k: usize) -> Kernel {
         let entries: Vec<wgpu::BindGroupLayoutEntry> = spec
             .bindings
             .iter()
@@ -241,7 +275,7 @@ impl Kernel {
         };
         let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
             label: Some(spec.name),
-            source: wgpu::ShaderSource::Wgsl(spec.source.into()),
+            source: wgpu::ShaderSource::Wgsl(spec.source_for(n, k)),
         });
         let pipeline_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
             label: Some(spec.name),
@@ -302,14 +336,26 @@ mod tests {
     #[test]
     fn kernels_validate_and_bindings_match_the_layouts() {
         for spec in ALL {
-            let module = naga::front::wgsl::parse_str(spec.source)
-                .unwrap_or_else(|e| panic!("{}: {}", spec.name, e.emit_to_string(spec.source)));
-            naga::valid::Validator::new(
-                naga::valid::ValidationFlags::all(),
-                naga::valid::Capabilities::FLOAT64,
-            )
-            .validate(&module)
-            .unwrap_or_else(|e| panic!("{}: {e:?}", spec.name));
+            // A sized kernel at the smallest, the paper's and the largest sizes of the dense
+            // layouts (N = 16 with M = 64 rows).
+            use crate::gpu::layout::{MAX_M, MAX_N};
+            let sizes: &[(usize, usize)] = if spec.sized {
+                &[(1, 0), (5, 7), (MAX_N, MAX_M - (MAX_N - 1) - 6)]
+            } else {
+                &[(0, 0)]
+            };
+            for &(n, k) in sizes {
+                let source = spec.source_for(n, k);
+                let module = naga::front::wgsl::parse_str(&source).unwrap_or_else(|e| {
+                    panic!("{} ({n}, {k}): {}", spec.name, e.emit_to_string(&source))
+                });
+                naga::valid::Validator::new(
+                    naga::valid::ValidationFlags::all(),
+                    naga::valid::Capabilities::FLOAT64,
+                )
+                .validate(&module)
+                .unwrap_or_else(|e| panic!("{} ({n}, {k}): {e:?}", spec.name));
+            }
             for (i, b) in spec.bindings.iter().enumerate() {
                 let want = match b {
                     Uniform => "var<uniform>",

@@ -9,6 +9,7 @@ pub mod kernels;
 pub mod laplacian;
 pub mod layout;
 pub mod neighbours;
+pub mod unrolled;
 
 use crate::error::{Error, Result};
 
