@@ -64,6 +64,8 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let eta = p.eta;
     let xi = p.xi;
     let zb = b * (N * N + 2u * N);
+    // The loads and stores loop to globals.n and globals.m (equal to N and M): bounded by the
+    // constants, these loops too would be unrolled, for nothing but a longer compile.
     for (var i = 0u; i < globals.n; i++) {
         let hi = agents[b * N + i].h;
         for (var r = 0u; r < globals.m; r++) {
