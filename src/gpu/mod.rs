@@ -25,7 +25,8 @@ pub const SOFTWARE_ADAPTER_HINT: &str =
 #[serde(rename_all = "lowercase")]
 pub enum GpuLayout {
     /// One invocation per scenario, all its agents and substeps, no barriers
-    /// (`fast_scenario.wgsl`): a SIMD group runs as many scenarios as it has lanes.
+    /// (`fast_scenario.wgsl`, compiled for the batch's N and K): a SIMD group runs as many
+    /// scenarios as it has lanes.
     Scenario,
     /// One workgroup per scenario, one invocation per agent, two barriers a substep
     /// (`fast_step.wgsl`).
