@@ -29,19 +29,18 @@ pub struct KernelSpec {
     /// Whether the size is the kernel's `WORKGROUP` override, set when the pipeline is built:
     /// `workgroup_size`, lowered to the device's limits where they are smaller.
     pub overridable: bool,
-    /// Whether `source` is a template specialised to the batch's N and K when the pipeline is
-    /// built ([`Kernel::sized`], `gpu::unrolled`).
-    pub sized: bool,
+    /// For a kernel specialised to the batch's N and K when its pipeline is built
+    /// ([`Kernel::sized`]): what writes its WGSL from `source`, N and K (`gpu::unrolled`).
+    pub specialise: Option<fn(&str, usize, usize) -> String>,
 }
 
 impl KernelSpec {
     /// The kernel's WGSL for N = `n` agents and K = `k` obstacles: `source` itself, or a sized
     /// kernel's specialisation.
     pub fn source_for(&self, n: usize, k: usize) -> std::borrow::Cow<'static, str> {
-        if self.sized {
-            super::unrolled::fast_scenario(self.source, n, k).into()
-        } else {
-            self.source.into()
+        match self.specialise {
+            Some(write) => write(self.source, n, k).into(),
+            None => self.source.into(),
         }
     }
 }
@@ -63,7 +62,7 @@ pub const WEIGHTS: KernelSpec = KernelSpec {
     bindings: &[Uniform, Read, Read, ReadWrite, ReadWrite],
     workgroup_size: 64,
     overridable: false,
-    sized: false,
+    specialise: None,
 };
 
 /// `lambda2.wgsl`: spectrum, Fiedler vector and ∂λ2/∂x_i, per scenario.
@@ -73,7 +72,7 @@ pub const LAMBDA2: KernelSpec = KernelSpec {
     bindings: &[Uniform, Read, ReadWrite, ReadWrite],
     workgroup_size: 64,
     overridable: false,
-    sized: false,
+    specialise: None,
 };
 
 /// `estimate.wgsl`: each agent's own λ2 estimate at the start of the step, per (scenario,
@@ -84,7 +83,7 @@ pub const ESTIMATE: KernelSpec = KernelSpec {
     bindings: &[Uniform, Read, Read, Read, ReadWrite],
     workgroup_size: 64,
     overridable: false,
-    sized: false,
+    specialise: None,
 };
 
 /// `estimator.wgsl`: the λ2 estimator advanced over the step, per scenario.
@@ -94,7 +93,7 @@ pub const ESTIMATOR: KernelSpec = KernelSpec {
     bindings: &[Uniform, Read, Read, ReadWrite],
     workgroup_size: 64,
     overridable: false,
-    sized: false,
+    specialise: None,
 };
 
 /// `rows.wgsl`: Ψ_i and φ_i, per (scenario, agent).
@@ -104,7 +103,7 @@ pub const ROWS: KernelSpec = KernelSpec {
     bindings: &[Uniform, Read, Read, Read, Read, Read, ReadWrite],
     workgroup_size: 64,
     overridable: false,
-    sized: false,
+    specialise: None,
 };
 
 /// `fast_step.wgsl`: every fast substep of one slow step, one workgroup per scenario.
@@ -116,7 +115,7 @@ pub const FAST_STEP: KernelSpec = KernelSpec {
     ],
     workgroup_size: 16,
     overridable: false,
-    sized: false,
+    specialise: None,
 };
 
 /// `fast_scenario.wgsl`: the substeps of `fast_step`, one invocation per scenario (the same
@@ -127,7 +126,7 @@ pub const FAST_SCENARIO: KernelSpec = KernelSpec {
     bindings: FAST_STEP.bindings,
     workgroup_size: 64,
     overridable: true,
-    sized: true,
+    specialise: Some(super::unrolled::fast_scenario),
 };
 
 /// `qp_rows.wgsl`: the normalised local-QP rows at the current z, per (scenario, agent).
@@ -137,7 +136,7 @@ pub const QP_ROWS: KernelSpec = KernelSpec {
     bindings: &[Uniform, Read, Read, Read, Read, Read, Read, ReadWrite],
     workgroup_size: 64,
     overridable: false,
-    sized: false,
+    specialise: None,
 };
 
 /// `qp_exact.wgsl`: each agent's local QP solved exactly in f32, per (scenario, agent).
@@ -147,7 +146,7 @@ pub const QP_EXACT: KernelSpec = KernelSpec {
     bindings: &[Uniform, Read, Read, ReadWrite],
     workgroup_size: 64,
     overridable: false,
-    sized: false,
+    specialise: None,
 };
 
 /// `plant_f64.wgsl`: the plant step with f64 positions (adapters with SHADER_F64).
@@ -157,7 +156,7 @@ pub const PLANT_F64: KernelSpec = KernelSpec {
     bindings: &[Uniform, Read, Read, ReadWrite, ReadWrite],
     workgroup_size: 64,
     overridable: false,
-    sized: false,
+    specialise: None,
 };
 
 /// `plant_df32.wgsl`: the plant step with positions as compensated pairs of f32.
@@ -167,7 +166,7 @@ pub const PLANT_DF32: KernelSpec = KernelSpec {
     bindings: PLANT_F64.bindings,
     workgroup_size: 64,
     overridable: false,
-    sized: false,
+    specialise: None,
 };
 
 /// `fast_neighbours.wgsl`: the neighbour-sparse model's substeps, per agent of the batch, each
@@ -180,7 +179,7 @@ pub const FAST_NEIGHBOURS: KernelSpec = KernelSpec {
     ],
     workgroup_size: 64,
     overridable: false,
-    sized: false,
+    specialise: None,
 };
 
 /// `laplacian.wgsl`: L·X of a weighted Laplacian in neighbour lists, in f64, per (agent,
@@ -191,7 +190,7 @@ pub const LAPLACIAN: KernelSpec = KernelSpec {
     bindings: &[Uniform, Read, Read, Read, Read, Read, ReadWrite],
     workgroup_size: 64,
     overridable: false,
-    sized: false,
+    specialise: None,
 };
 
 /// Every kernel.
@@ -238,7 +237,11 @@ pub fn workgroup_size(spec: &KernelSpec, limits: &wgpu::Limits) -> u32 {
 impl Kernel {
     /// Compiles `spec`, a kernel of any size, on `device`.
     pub fn new(device: &wgpu::Device, spec: KernelSpec) -> Kernel {
-        assert!(!spec.sized, "kernel {} is built for a size", spec.name);
+        assert!(
+            spec.specialise.is_none(),
+            "kernel {} is built for a size",
+            spec.name
+        );
         Kernel::sized(device, spec, 0, 0)
     }
 
@@ -339,7 +342,7 @@ mod tests {
             // A sized kernel at the smallest, the paper's and the largest sizes of the dense
             // layouts (N = 16 with M = 64 rows).
             use crate::gpu::layout::{MAX_M, MAX_N};
-            let sizes: &[(usize, usize)] = if spec.sized {
+            let sizes: &[(usize, usize)] = if spec.specialise.is_some() {
                 &[(1, 0), (5, 7), (MAX_N, MAX_M - (MAX_N - 1) - 6)]
             } else {
                 &[(0, 0)]

@@ -9,7 +9,7 @@
 
 use std::fmt::Write;
 
-use crate::model::rows::RowLayout;
+use crate::model::rows::{RowKind, RowLayout};
 
 /// The line of `fast_scenario.wgsl` that one substep replaces.
 const SUBSTEP: &str = "        // SUBSTEP\n";
@@ -91,9 +91,8 @@ fn duals(src: &mut String, rl: RowLayout) {
         }
         for r in 0..m {
             let q = i * m + r;
-            let theta = match r {
-                _ if r + 1 < n => {
-                    let j = if r < i { r } else { r + 1 };
+            let theta = match rl.kind(i, r) {
+                RowKind::Pair(j) => {
                     format!(
                         " + hp[{}] * (z[{}] - z[{}])",
                         i * n + j,
@@ -101,9 +100,9 @@ fn duals(src: &mut String, rl: RowLayout) {
                         j * n + i
                     )
                 }
-                _ if r == rl.connectivity() => " + tc".to_string(),
-                _ if r == rl.clf() => " + tl".to_string(),
-                _ => String::new(),
+                RowKind::Connectivity => " + tc".to_string(),
+                RowKind::Clf => " + tl".to_string(),
+                RowKind::Obstacle(_) | RowKind::Box(_) => String::new(),
             };
             let _ = write!(
                 src,
