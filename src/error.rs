@@ -100,6 +100,10 @@ pub enum Error {
         /// The underlying error, as text.
         why: String,
     },
+    /// A figure could not be drawn from the data (no finite extent to show): its data files are
+    /// written all the same, and the figure is skipped with a note.
+    #[error("figure not drawn: {0}")]
+    Figure(String),
     /// An input JSON file (state or mismatch variables) is malformed.
     #[error("{path}: {why}")]
     BadInput {

@@ -23,6 +23,7 @@ pub mod inspect;
 pub mod mc;
 pub mod metrics;
 pub mod model;
+pub mod outdir;
 pub mod output;
 pub mod qp;
 pub mod resources;

@@ -400,26 +400,41 @@ fn run(cmd: Command) -> Result<(), Error> {
             }
             // Every input is checked: take the directory (its lock, and a staging directory that
             // is swapped in whole at the end, or removed if the run fails).
-            let staged = output::StagedDir::new(&dir)?;
+            let staged = distcbf::outdir::StagedDir::new(&dir)?;
             let result = match &ctx {
                 Some(ctx) => run_batch(Backend::Gpu(ctx), std::slice::from_ref(&s), &opts)?
                     .pop()
                     .expect("one result per scenario"),
                 None => sim.run()?,
             };
-            let model = distcbf::model::Model::new(&s);
-            let fig1 = distcbf::figures::trajectories(&model, &result.trajectory, &snapshots)?;
-            let fig2 = distcbf::figures::connectivity(&result.graph, s.params.chi)?;
+            // The data first; a figure that cannot be drawn is skipped with a note.
             output::write_run(staged.path(), &s, &opts, &result)?;
-            fig1.write(staged.path(), "trajectories")?;
-            fig2.write(staged.path(), "connectivity")?;
+            let (model, dir_in) = (distcbf::model::Model::new(&s), staged.path());
+            use distcbf::figures::{self, animation, or_note};
+            or_note(
+                "trajectories.png",
+                figures::trajectories(&model, &result.trajectory, &snapshots)
+                    .and_then(|f| f.write(dir_in, "trajectories")),
+            )?;
+            or_note(
+                "connectivity.png",
+                figures::connectivity(&result.graph, s.params.chi)
+                    .and_then(|f| f.write(dir_in, "connectivity")),
+            )?;
             if animate {
-                use distcbf::figures::animation;
-                let gif = animation::gif(&model, &result.trajectory)?;
-                output::write_atomic(&staged.path().join("trajectories.gif"), &gif)?;
+                or_note(
+                    "trajectories.gif",
+                    animation::gif(&model, &result.trajectory).and_then(|gif| {
+                        output::write_atomic(&dir_in.join("trajectories.gif"), &gif)
+                    }),
+                )?;
                 let title = format!("{} ({} controller)", s.name, s.sim.controller.name());
-                let page = animation::html(&model, &result.trajectory, &title);
-                output::write_atomic(&staged.path().join("trajectories.html"), page.as_bytes())?;
+                or_note(
+                    "trajectories.html",
+                    animation::html(&model, &result.trajectory, &title).and_then(|page| {
+                        output::write_atomic(&dir_in.join("trajectories.html"), page.as_bytes())
+                    }),
+                )?;
             }
             staged.commit()?;
             print_summary(&s, &result, &dir);
@@ -513,26 +528,42 @@ fn run(cmd: Command) -> Result<(), Error> {
                     ..RunOptions::default()
                 },
             };
-            let cells = sweep.scenarios(&batch.scenario, &set)?;
             let dir = batch
                 .out
                 .unwrap_or_else(|| PathBuf::from("out").join(format!("{}-sweep", base.name)));
-            let both = sweep.controllers.len() > 1;
-            let names: Vec<String> = cells.iter().map(|(c, _)| c.name(both)).collect();
+            let count = sweep.count()?;
+            eprintln!(
+                "sweep: {count} cells ({}{}), {} runs each, into {}",
+                sweep
+                    .axes
+                    .iter()
+                    .map(|a| format!("{} values of {}", a.values.len(), a.key))
+                    .collect::<Vec<_>>()
+                    .join(" × "),
+                if sweep.controllers.len() > 1 {
+                    " × 2 controllers"
+                } else {
+                    ""
+                },
+                sweep.batch.runs,
+                dir.display()
+            );
             // One progress line (or bar) per cell, its rate measured within the cell.
             let (mut current, mut report) = (usize::MAX, progress_reporter());
-            let mut progress = |cell: usize, count: usize, done: usize, owned: usize| {
-                if cell != current {
-                    eprintln!("sweep: cell {} of {count}: {}", cell + 1, names[cell]);
-                    (current, report) = (cell, progress_reporter());
-                }
-                report(done, owned);
-            };
+            let mut progress =
+                |cell: usize, count: usize, name: &str, done: usize, owned: usize| {
+                    if cell != current {
+                        eprintln!("sweep: cell {} of {count}: {name}", cell + 1);
+                        (current, report) = (cell, progress_reporter());
+                    }
+                    report(done, owned);
+                };
             let backend = |s: &Scenario| match s.sim.controller {
                 ControllerKind::Distributed => backend_of(&ctx, batch.backend),
                 ControllerKind::Centralized => backend_of(&None, batch.backend),
             };
-            let results = sweep.run(&cells, &backend, &dir, &mut progress)?;
+            let results = sweep.run(&batch.scenario, &set, &backend, &dir, &mut progress)?;
+            let both = sweep.controllers.len() > 1;
             for (cell, summary) in &results {
                 println!(
                     "{}: success {} of {}",
@@ -682,6 +713,8 @@ fn run(cmd: Command) -> Result<(), Error> {
             scaling,
             gpu_lambda2,
         } => {
+            // Where bench.json goes is checked before anything is timed.
+            distcbf::outdir::resolve(&out, "--out")?;
             if let Some(sizes) = scaling {
                 let ctx = if gpu_lambda2 {
                     Some(GpuContext::new(adapter.as_deref())?)
@@ -726,12 +759,13 @@ fn run(cmd: Command) -> Result<(), Error> {
 
 /// Writes `json` as `out/bench.json` (atomically) and says so.
 fn write_bench(out: &std::path::Path, json: &serde_json::Value) -> Result<(), Error> {
-    std::fs::create_dir_all(out).map_err(|e| Error::Write {
+    let resolved = distcbf::outdir::resolve(out, "--out")?;
+    std::fs::create_dir_all(&resolved).map_err(|e| Error::Write {
         path: out.to_path_buf(),
         why: e.to_string(),
     })?;
     let text = serde_json::to_string_pretty(json).expect("json serializes");
-    output::write_atomic(&out.join("bench.json"), (text + "\n").as_bytes())?;
+    output::write_atomic(&resolved.join("bench.json"), (text + "\n").as_bytes())?;
     println!("wrote {}", out.join("bench.json").display());
     Ok(())
 }

@@ -808,9 +808,64 @@ impl Scenario {
     }
 }
 
-/// Applies one `section.key=value` (or `name=value`) override to a parsed scenario table. The value
-/// is read as a TOML value (`0.1`, `true`, `"x"`, `[1, 2]`), or as a bare string when it is not one
-/// (`sim.controller=centralized`).
+/// Reads one override value: exactly one TOML value (`0.1`, `1e-1`, `true`, `"x"`, `[1, 2]`)
+/// with nothing after it — no comment, no second key — or else a bare word of ASCII letters,
+/// digits and `_ - . +`, read as a string (`centralized`). `Err` says why the text is neither.
+pub fn parse_value(raw: &str) -> std::result::Result<toml::Value, String> {
+    let raw = raw.trim();
+    if let Ok(v) = raw.parse::<toml::Value>() {
+        return Ok(v);
+    }
+    // A number TOML cannot hold is an error, not a bare word.
+    if raw.parse::<f64>().is_ok_and(|v| v.is_infinite()) {
+        return Err(format!(
+            "{raw} is out of the range of a 64-bit float (magnitude below 1.8e308)"
+        ));
+    }
+    let bare = !raw.is_empty()
+        && raw
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || "_-.+".contains(c));
+    if bare {
+        Ok(toml::Value::String(raw.to_string()))
+    } else {
+        Err(format!(
+            "`{}` is not one TOML value (a number, true/false, a quoted string or an array, with \
+             nothing after it) nor a bare word of letters, digits and _ - . +",
+            raw.escape_debug()
+        ))
+    }
+}
+
+/// The canonical text of a value, equal for equal values: `0.1`, `0.10` and `1e-1` all read
+/// `0.1`, `1` and `1.0` read `1`, a string is its text unquoted, an array its canonical items.
+pub fn canonical_value(v: &toml::Value) -> String {
+    match v {
+        toml::Value::Float(f) if *f == 0.0 => "0".into(),
+        toml::Value::Float(f) if f.fract() == 0.0 && f.abs() < 1e15 => format!("{f}"),
+        // Debug is the shortest text that reads back exactly, with an exponent past 1e16 or
+        // below 1e-5, so that no value is hundreds of digits long.
+        toml::Value::Float(f) => format!("{f:?}"),
+        toml::Value::Integer(i) => i.to_string(),
+        toml::Value::String(s) => s.clone(),
+        toml::Value::Boolean(b) => b.to_string(),
+        toml::Value::Datetime(d) => d.to_string(),
+        toml::Value::Array(a) => format!(
+            "[{}]",
+            a.iter().map(canonical_value).collect::<Vec<_>>().join(",")
+        ),
+        toml::Value::Table(t) => format!(
+            "{{{}}}",
+            t.iter()
+                .map(|(k, v)| format!("{k}={}", canonical_value(v)))
+                .collect::<Vec<_>>()
+                .join(",")
+        ),
+    }
+}
+
+/// Applies one `section.key=value` (or `name=value`) override to a parsed scenario table. The
+/// value is read by [`parse_value`].
 fn apply_override(table: &mut toml::Table, spec: &str) -> Result<()> {
     let bad = |why: &str| Error::BadOption {
         option: format!("--set {spec}"),
@@ -820,17 +875,7 @@ fn apply_override(table: &mut toml::Table, spec: &str) -> Result<()> {
         .split_once('=')
         .ok_or_else(|| bad("expected section.key=value"))?;
     let key = key.trim();
-    let raw = raw.trim();
-    let value = match toml::from_str::<toml::Table>(&format!("v = {raw}")) {
-        Ok(mut t) => t.remove("v").expect("the table has key v"),
-        // A number TOML cannot hold is an error, not a bare word.
-        Err(_) if raw.parse::<f64>().is_ok_and(|v| v.is_infinite()) => {
-            return Err(bad(&format!(
-                "{raw} is out of the range of a 64-bit float (magnitude below 1.8e308)"
-            )));
-        }
-        Err(_) => toml::Value::String(raw.to_string()),
-    };
+    let value = parse_value(raw).map_err(|why| bad(&why))?;
     if value.is_table() {
         return Err(bad("a table cannot be set; set its fields one by one"));
     }
@@ -948,6 +993,51 @@ mod tests {
         assert!(e.to_string().contains("gamma9"), "{e}");
         let e = Scenario::from_toml_str(PAPER_TOML, "paper", &["params.d_c".into()]).unwrap_err();
         assert!(e.to_string().contains("section.key=value"), "{e}");
+    }
+
+    #[test]
+    fn a_value_is_one_toml_value_with_nothing_after_it() {
+        for (raw, want) in [
+            ("0.1", toml::Value::Float(0.1)),
+            (" 1e-1 ", toml::Value::Float(0.1)),
+            ("2", toml::Value::Integer(2)),
+            ("true", toml::Value::Boolean(true)),
+            ("\"a b\"", toml::Value::String("a b".into())),
+            ("centralized", toml::Value::String("centralized".into())),
+        ] {
+            assert_eq!(parse_value(raw).unwrap(), want, "{raw}");
+        }
+        for raw in [
+            "0.4 #/../../elsewhere",
+            "0.4 # a comment",
+            "0.4\nparams.chi = 1",
+            "0.4 0.5",
+            "a/b",
+            "x\0y",
+            "",
+            "1e400",
+        ] {
+            assert!(parse_value(raw).is_err(), "{raw:?} was accepted");
+        }
+        let e = Scenario::from_toml_str(PAPER_TOML, "paper", &["params.xi=0.4 # c".into()])
+            .unwrap_err()
+            .to_string();
+        assert!(e.starts_with("option --set params.xi=0.4 # c: "), "{e}");
+    }
+
+    #[test]
+    fn equal_values_have_one_canonical_text() {
+        let canon = |raw: &str| canonical_value(&parse_value(raw).unwrap());
+        for raw in ["0.1", "0.10", "1e-1", "0.100000000000000000001"] {
+            assert_eq!(canon(raw), "0.1", "{raw}");
+        }
+        assert_eq!(canon("1"), "1");
+        assert_eq!(canon("1.0"), "1");
+        assert_eq!(canon("-0.0"), "0");
+        assert_eq!(canon("1e300"), "1e300");
+        assert_eq!(canon("1e-12"), "1e-12");
+        assert_eq!(canon("\"exact\""), "exact");
+        assert_eq!(canon("[1, 2.50]"), "[1,2.5]");
     }
 
     #[test]

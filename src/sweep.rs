@@ -19,17 +19,26 @@ use crate::sim::RunOptions;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
-/// One swept key and its values, as given (`--grid KEY=VALUES`).
+/// One swept key and its values (`--grid KEY=VALUES`). Each value is held as the TOML text of
+/// its parsed value (`0.1`, `"exact"`), so that a cell sets exactly what was parsed; equal values
+/// (`0.1`, `0.10`, `1e-1`) are one value.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Axis {
     /// A scenario key, as `--set` takes it.
     pub key: String,
-    /// The values, as `--set` takes them.
+    /// The values, as TOML text.
     pub values: Vec<String>,
 }
 
 /// Points of a grid axis beyond this are refused (a typo like `0:1:1e6`).
 pub const MAX_POINTS: usize = 10_000;
+
+/// Cells of a whole sweep (the product of its axes and controllers) beyond this are refused:
+/// every cell is a batch directory of its own.
+pub const MAX_CELLS: usize = 10_000;
+
+/// The longest cell directory name in bytes (file systems allow 255 in one component).
+pub const MAX_CELL_NAME: usize = 200;
 
 fn bad_grid(why: String) -> Error {
     Error::BadOption {
@@ -45,10 +54,33 @@ fn format_value(x: f64) -> String {
     format!("{rounded}")
 }
 
+/// The canonical text of a value's TOML text (see [`crate::scenario::canonical_value`]); a text
+/// that does not parse (an edited `sweep.json`) stands for itself.
+pub fn label(text: &str) -> String {
+    crate::scenario::parse_value(text)
+        .map(|v| crate::scenario::canonical_value(&v))
+        .unwrap_or_else(|_| text.to_string())
+}
+
+/// `text` as part of a directory name: ASCII letters, digits and `. _ + - [ ]` stand for
+/// themselves, every other byte (a separator, `,` and `=` of the cell name, `%`, a space, NUL)
+/// is written `%XX`, so that no value can name another directory.
+fn path_safe(text: &str) -> String {
+    let mut out = String::with_capacity(text.len());
+    for b in text.bytes() {
+        if b.is_ascii_alphanumeric() || b"._+-[]".contains(&b) {
+            out.push(b as char);
+        } else {
+            out.push_str(&format!("%{b:02X}"));
+        }
+    }
+    out
+}
+
 impl Axis {
-    /// Parses `KEY=VALUES`: a comma list (`0.1,0.3,1.0`, any value `--set` takes), a linear
-    /// range `A:B:N` (N points from A to B inclusive), or a logarithmic one `log:A:B:N`
-    /// (A, B > 0).
+    /// Parses `KEY=VALUES`: a comma list (`0.1,0.3,1.0`, each one value as `--set` takes it), a
+    /// linear range `A:B:N` (N points from A to B inclusive), or a logarithmic one `log:A:B:N`
+    /// (A, B > 0). Equal values are kept once, in their first place.
     pub fn parse(arg: &str) -> Result<Axis> {
         let (key, spec) = arg
             .split_once('=')
@@ -56,6 +88,16 @@ impl Axis {
         let key = key.trim().to_string();
         if key.is_empty() {
             return Err(bad_grid(format!("no key in `{arg}`")));
+        }
+        if let Some(c) = key
+            .chars()
+            .find(|c| !(c.is_ascii_alphanumeric() || "_.".contains(*c)))
+        {
+            return Err(bad_grid(format!(
+                "the key `{}` holds {c:?}; a key is `name` or SECTION.FIELD in letters, digits \
+                 and _",
+                key.escape_debug()
+            )));
         }
         let number = |s: &str| -> Result<f64> {
             s.trim()
@@ -88,7 +130,7 @@ impl Axis {
                 .collect()
         };
         let parts: Vec<&str> = spec.split(':').collect();
-        let values = match parts.as_slice() {
+        let texts = match parts.as_slice() {
             ["log", a, b, n] => {
                 let (a, b, n) = (number(a)?, number(b)?, points(n)?);
                 if a <= 0.0 || b <= 0.0 {
@@ -99,28 +141,49 @@ impl Axis {
                 range(a.ln(), b.ln(), n, &f64::exp)
             }
             [a, b, n] => range(number(a)?, number(b)?, points(n)?, &|v| v),
-            [_] => spec.split(',').map(|v| v.trim().to_string()).collect(),
+            [_] => spec.split(',').map(str::to_string).collect(),
             _ => {
                 return Err(bad_grid(format!(
                     "`{spec}` is neither a comma list, A:B:N nor log:A:B:N"
                 )));
             }
         };
-        if values.iter().any(String::is_empty) {
-            return Err(bad_grid(format!("an empty value in `{arg}`")));
+        if texts.len() > MAX_POINTS {
+            return Err(bad_grid(format!(
+                "`{key}` has {} values, more than {MAX_POINTS}",
+                texts.len()
+            )));
         }
+        let mut values = Vec::with_capacity(texts.len());
         let mut seen = std::collections::BTreeSet::new();
-        if let Some(dup) = values.iter().find(|v| !seen.insert(v.as_str())) {
-            return Err(bad_grid(format!("`{dup}` appears twice in `{arg}`")));
+        for t in &texts {
+            if t.trim().is_empty() {
+                return Err(bad_grid(format!("an empty value in `{arg}`")));
+            }
+            let v = crate::scenario::parse_value(t)
+                .map_err(|why| bad_grid(format!("in `{key}`: {why}")))?;
+            if v.is_table() {
+                return Err(bad_grid(format!(
+                    "in `{key}`: a table cannot be swept; sweep its fields one by one"
+                )));
+            }
+            if seen.insert(crate::scenario::canonical_value(&v)) {
+                values.push(v.to_string());
+            }
         }
         Ok(Axis { key, values })
+    }
+
+    /// The canonical text of every value, for tables and figures.
+    pub fn labels(&self) -> Vec<String> {
+        self.values.iter().map(|v| label(v)).collect()
     }
 }
 
 /// One cell of a grid: a value of every axis, and the controller.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Cell {
-    /// (key, value) per axis, in axis order.
+    /// (key, value as TOML text) per axis, in axis order.
     pub values: Vec<(String, String)>,
     /// Controller of the cell's runs.
     pub controller: ControllerKind,
@@ -135,41 +198,112 @@ impl Cell {
             .collect()
     }
 
-    /// The cell's directory name under `cells/`: its overrides joined by commas, and the
-    /// controller when the sweep runs both.
+    /// The cell's values as `KEY=VALUE ...`, canonical, for messages.
+    pub fn describe(&self) -> String {
+        self.values
+            .iter()
+            .map(|(k, v)| format!("{k}={}", label(v)))
+            .collect::<Vec<_>>()
+            .join(" ")
+    }
+
+    /// The cell's directory name under `cells/`: `KEY=VALUE` per axis, joined by commas (and the
+    /// controller when the sweep runs both), made of the parsed values' canonical text, never of
+    /// the text typed, with every character that is not plainly safe in a file name escaped.
     pub fn name(&self, both: bool) -> String {
-        let mut name = self.overrides().join(",");
+        let mut parts: Vec<String> = self
+            .values
+            .iter()
+            .map(|(k, v)| format!("{}={}", path_safe(k), path_safe(&label(v))))
+            .collect();
         if both {
-            name.push_str(&format!(",controller={}", self.controller.name()));
+            parts.push(format!("controller={}", self.controller.name()));
         }
-        name
+        parts.join(",")
     }
 }
 
-/// Every cell of `axes` × `controllers`, the last axis varying fastest, controllers innermost.
-pub fn cells(axes: &[Axis], controllers: &[ControllerKind]) -> Vec<Cell> {
-    let mut cells = vec![Vec::new()];
-    for axis in axes {
-        cells = cells
-            .into_iter()
-            .flat_map(|prefix: Vec<(String, String)>| {
-                axis.values.iter().map(move |v| {
-                    let mut c = prefix.clone();
-                    c.push((axis.key.clone(), v.clone()));
-                    c
-                })
-            })
-            .collect();
+/// The number of cells of `axes` × `controllers`, after checking the grid as a whole: no key
+/// twice, at most [`MAX_CELLS`] cells, and cell names that fit in a directory name.
+pub fn cell_count(axes: &[Axis], controllers: &[ControllerKind]) -> Result<usize> {
+    for (k, a) in axes.iter().enumerate() {
+        if axes[..k].iter().any(|b| b.key == a.key) {
+            return Err(bad_grid(format!(
+                "`{}` is swept twice; give all its values in one --grid",
+                a.key
+            )));
+        }
     }
-    cells
-        .into_iter()
-        .flat_map(|values| {
-            controllers.iter().map(move |&controller| Cell {
-                values: values.clone(),
-                controller,
+    let count = axes
+        .iter()
+        .map(|a| a.values.len())
+        .chain([controllers.len()])
+        .try_fold(1usize, |n, m| n.checked_mul(m).filter(|&n| n <= MAX_CELLS));
+    let sizes = axes
+        .iter()
+        .map(|a| format!("{} values of {}", a.values.len(), a.key))
+        .collect::<Vec<_>>()
+        .join(" × ");
+    let Some(count) = count else {
+        return Err(bad_grid(format!(
+            "the grid ({sizes}) has more than {MAX_CELLS} cells, the most a sweep runs; \
+             split it into several sweeps"
+        )));
+    };
+    // The longest name takes the longest value of every axis.
+    let longest = Cell {
+        values: axes
+            .iter()
+            .map(|a| {
+                let v = a.values.iter().max_by_key(|v| {
+                    let c = Cell {
+                        values: vec![(a.key.clone(), v.to_string())],
+                        controller: ControllerKind::Distributed,
+                    };
+                    c.name(false).len()
+                });
+                (a.key.clone(), v.cloned().unwrap_or_default())
             })
-        })
-        .collect()
+            .collect(),
+        controller: ControllerKind::Centralized,
+    }
+    .name(controllers.len() > 1);
+    if longest.len() > MAX_CELL_NAME {
+        return Err(bad_grid(format!(
+            "a cell's directory name would be {} bytes ({}…), longer than the {MAX_CELL_NAME} \
+             a name may have; sweep fewer keys or shorter values",
+            longest.len(),
+            &longest[..40]
+        )));
+    }
+    Ok(count)
+}
+
+/// Cell `k` of `axes` × `controllers` in grid order: the last axis varying fastest, controllers
+/// innermost.
+pub fn cell(axes: &[Axis], controllers: &[ControllerKind], k: usize) -> Cell {
+    let controller = controllers[k % controllers.len()];
+    let mut rest = k / controllers.len();
+    let mut values = vec![(String::new(), String::new()); axes.len()];
+    for (a, axis) in axes.iter().enumerate().rev() {
+        let n = axis.values.len();
+        values[a] = (axis.key.clone(), axis.values[rest % n].clone());
+        rest /= n;
+    }
+    Cell { values, controller }
+}
+
+/// Every cell of `axes` × `controllers` in grid order, made one at a time.
+pub fn cells<'a>(
+    axes: &'a [Axis],
+    controllers: &'a [ControllerKind],
+) -> impl Iterator<Item = Cell> + 'a {
+    let count = axes
+        .iter()
+        .map(|a| a.values.len())
+        .product::<usize>()
+        .saturating_mul(controllers.len());
+    (0..count).map(move |k| cell(axes, controllers, k))
 }
 
 /// `sweep.json`: the grid of a sweep directory and the batch of its cells. The grid may grow
@@ -241,40 +375,28 @@ pub struct Sweep {
 }
 
 impl Sweep {
-    /// The scenario of every cell: `name_or_path` with `set`, then the cell's values, then its
-    /// controller, validated before any run. The base is loaded first, so that an error of the
-    /// cells alone is blamed on `--grid` with the cell's values.
-    pub fn scenarios(&self, name_or_path: &str, set: &[String]) -> Result<Vec<(Cell, Scenario)>> {
-        Scenario::load(name_or_path, set)?;
-        cells(&self.axes, &self.controllers)
-            .into_iter()
-            .map(|cell| {
-                let mut overrides = set.to_vec();
-                overrides.extend(cell.overrides());
-                let mut s = Scenario::load(name_or_path, &overrides).map_err(|e| {
-                    if e.is_input_error() {
-                        bad_grid(format!("{}: {e}", cell.overrides().join(" ")))
-                    } else {
-                        e
-                    }
-                })?;
-                s.sim.controller = cell.controller;
-                Ok((cell, s))
-            })
-            .collect()
+    /// The scenario of one cell: `source` with `set`, then the cell's values, then its
+    /// controller, validated; an error of the cell's values is blamed on `--grid`, naming them.
+    pub fn scenario(&self, cell: &Cell, source: &str, set: &[String]) -> Result<Scenario> {
+        let mut overrides = set.to_vec();
+        overrides.extend(cell.overrides());
+        let mut s = Scenario::load(source, &overrides).map_err(|e| {
+            if e.is_input_error() {
+                bad_grid(format!("{}: {e}", cell.describe()))
+            } else {
+                e
+            }
+        })?;
+        s.sim.controller = cell.controller;
+        Ok(s)
     }
 
-    /// Runs (or resumes) every cell into `dir/cells/NAME` and writes `sweep.csv` and the
-    /// figures; `backend` gives each cell's backend from its scenario, `progress` hears
-    /// (cell, cells, runs done, runs owned) after every saved chunk.
-    pub fn run<'a>(
-        &self,
-        cells: &[(Cell, Scenario)],
-        backend: &dyn Fn(&Scenario) -> Backend<'a>,
-        dir: &Path,
-        progress: &mut dyn FnMut(usize, usize, usize, usize),
-    ) -> Result<Vec<(Cell, Summary)>> {
-        let both = self.controllers.len() > 1;
+    /// The number of cells, after the grid's own checks ([`cell_count`]).
+    pub fn count(&self) -> Result<usize> {
+        cell_count(&self.axes, &self.controllers)
+    }
+
+    fn spec(&self) -> SweepSpec {
         SweepSpec {
             axes: self.axes.clone(),
             controllers: self.controllers.clone(),
@@ -284,24 +406,94 @@ impl Sweep {
             schema: crate::output::SCHEMA_VERSION,
             distcbf: env!("CARGO_PKG_VERSION").into(),
         }
-        .write(dir)?;
-        let mut out = Vec::with_capacity(cells.len());
-        for (k, (cell, scenario)) in cells.iter().enumerate() {
-            let cell_dir = dir.join("cells").join(cell.name(both));
+    }
+
+    /// Runs (or resumes) every cell of the grid, each a batch of `source` with `set` and the
+    /// cell's values, into `dir/cells/NAME`, and writes `sweep.csv` and the figures; `backend`
+    /// gives each cell's backend from its scenario, `progress` hears (cell, cells, its name, runs
+    /// done, runs owned) after every saved chunk.
+    ///
+    /// The sweep directory's lock is held throughout, and nothing is written until every cell has
+    /// been checked: its scenario valid, its directory new or holding its own batch, and the
+    /// directory's `sweep.json` (if any) the same runs, seed and shard — so a refused sweep
+    /// changes nothing.
+    pub fn run<'a>(
+        &self,
+        source: &str,
+        set: &[String],
+        backend: &dyn Fn(&Scenario) -> Backend<'a>,
+        dir: &Path,
+        progress: &mut dyn FnMut(usize, usize, &str, usize, usize),
+    ) -> Result<Vec<(Cell, Summary)>> {
+        let count = self.count()?;
+        let both = self.controllers.len() > 1;
+        Scenario::load(source, set)?;
+        let dir = &crate::outdir::resolve(dir, "--out")?;
+        let _lock = crate::outdir::DirLock::take(dir, "--out")?;
+        let spec = self.spec();
+        let spec_path = dir.join("sweep.json");
+        if spec_path.exists() {
+            let old: SweepSpec = crate::output::read_json(&spec_path)?;
+            // The grid may grow; the runs of every cell may not change.
+            let runs = SweepSpec {
+                axes: spec.axes.clone(),
+                controllers: spec.controllers.clone(),
+                ..old.clone()
+            };
+            if let Some(what) = runs.difference(&spec).or_else(|| {
+                (old.shard != spec.shard).then(|| {
+                    let s = |s: Option<(usize, usize)>| {
+                        s.map_or("none".to_string(), |(k, n)| format!("{k}/{n}"))
+                    };
+                    format!("shard ({} vs {})", s(old.shard), s(spec.shard))
+                })
+            }) {
+                return Err(Error::BadOption {
+                    option: "--out".into(),
+                    why: format!(
+                        "{} holds a different sweep: {what}, its sweep.json vs this command",
+                        dir.display()
+                    ),
+                });
+            }
+        }
+        let cell_dir = |cell: &Cell| dir.join("cells").join(cell.name(both));
+        for cell in cells(&self.axes, &self.controllers) {
+            let scenario = self.scenario(&cell, source, set)?;
+            let d = cell_dir(&cell);
+            if d.exists() {
+                let want = mc::spec_of(backend(&scenario), &scenario, &self.batch);
+                mc::open_dir(&d, &want, scenario.agents.len()).map_err(|e| match e {
+                    Error::BadOption { option, why } => Error::BadOption {
+                        option,
+                        why: format!("cell {}: {why}", cell.describe()),
+                    },
+                    e => e,
+                })?;
+            }
+        }
+        spec.write(dir)?;
+        let mut out = Vec::with_capacity(count);
+        for (k, cell) in cells(&self.axes, &self.controllers).enumerate() {
+            let scenario = self.scenario(&cell, source, set)?;
+            let name = cell.name(both);
             let mut report: Box<Progress<'_>> =
-                Box::new(|done, owned| progress(k, cells.len(), done, owned));
+                Box::new(|done, owned| progress(k, count, &name, done, owned));
             let rows = mc::run_mc(
-                backend(scenario),
-                scenario,
+                backend(&scenario),
+                &scenario,
                 &self.batch,
                 &self.run,
-                &cell_dir,
+                &cell_dir(&cell),
                 &mut report,
             )?;
-            out.push((cell.clone(), Summary::of(&rows)));
+            out.push((cell, Summary::of(&rows)));
         }
         write_table(dir, &self.axes, both, &out)?;
-        write_figures(dir, &self.axes, &self.controllers, &out)?;
+        crate::figures::or_note(
+            "the sweep figures",
+            write_figures(dir, &self.axes, &self.controllers, &out),
+        )?;
         Ok(out)
     }
 }
@@ -315,6 +507,10 @@ pub fn merge(dirs: &[PathBuf], out: &Path, allow_partial: bool) -> Result<Vec<(C
         why,
     };
     let read = |d: &Path| -> Result<SweepSpec> { crate::output::read_json(&d.join("sweep.json")) };
+    let _held = dirs
+        .iter()
+        .map(|d| crate::outdir::ReadLock::take(d, "merge"))
+        .collect::<Result<Vec<_>>>()?;
     let first = dirs
         .first()
         .ok_or_else(|| refuse("give at least one directory".into()))?;
@@ -332,6 +528,8 @@ pub fn merge(dirs: &[PathBuf], out: &Path, allow_partial: bool) -> Result<Vec<(C
         shard: None,
         ..spec0.clone()
     };
+    let out = &crate::outdir::resolve(out, "--out")?;
+    let _lock = crate::outdir::DirLock::take(out, "--out")?;
     let existing = out.join("sweep.json");
     if existing.exists() {
         let old = read(out)?;
@@ -381,7 +579,10 @@ pub fn merge(dirs: &[PathBuf], out: &Path, allow_partial: bool) -> Result<Vec<(C
         summaries.push((cell, Summary::of(&rows)));
     }
     write_table(out, &merged.axes, both, &summaries)?;
-    write_figures(out, &merged.axes, &merged.controllers, &summaries)?;
+    crate::figures::or_note(
+        "the sweep figures",
+        write_figures(out, &merged.axes, &merged.controllers, &summaries),
+    )?;
     Ok(summaries)
 }
 
@@ -609,7 +810,9 @@ mod tests {
             "params.xi",
             "=1",
             "params.xi=",
-            "params.xi=1,1",
+            "params.xi=0.4 #/../../elsewhere",
+            "params.xi=a/b",
+            "params/../x=1",
             "params.xi=0:1:0",
             "params.xi=0:1:1e6",
             "params.xi=log:0:1:3",
@@ -622,14 +825,55 @@ mod tests {
     }
 
     #[test]
+    fn equal_values_are_one_value_and_names_come_from_them() {
+        let a = Axis::parse("params.xi=0.1,0.10,1e-1,0.3,\"exact\",exact").unwrap();
+        assert_eq!(a.values, ["0.1", "0.3", "\"exact\""]);
+        assert_eq!(a.labels(), ["0.1", "0.3", "exact"]);
+        let c = cell(&[a], &[ControllerKind::Distributed], 2);
+        assert_eq!(c.name(false), "params.xi=exact");
+        // A string value with path characters is escaped, never a path.
+        let a = Axis::parse("name=\"../x/\"").unwrap();
+        let c = cell(&[a], &[ControllerKind::Distributed], 0);
+        assert_eq!(c.name(false), "name=..%2Fx%2F");
+        assert!(!c.name(false).contains('/'));
+    }
+
+    #[test]
+    fn grids_are_bounded_and_keys_unique() {
+        let big = |k: &str| Axis::parse(&format!("{k}=0:1:10000")).unwrap();
+        let d = [ControllerKind::Distributed];
+        assert_eq!(cell_count(&[big("params.xi")], &d).unwrap(), 10_000);
+        for axes in [
+            vec![big("params.xi"), big("params.chi")],
+            vec![big("params.xi"), big("params.chi"), big("params.tau")],
+        ] {
+            let e = cell_count(&axes, &d).unwrap_err().to_string();
+            assert!(
+                e.starts_with("option --grid: ") && e.contains("more than 10000"),
+                "{e}"
+            );
+        }
+        let twice = [
+            Axis::parse("params.xi=0.3,0.5").unwrap(),
+            Axis::parse("params.xi=0.4").unwrap(),
+        ];
+        let e = cell_count(&twice, &d).unwrap_err().to_string();
+        assert!(e.contains("`params.xi` is swept twice"), "{e}");
+        let long = Axis::parse(&format!("name=\"{}\"", "x".repeat(300))).unwrap();
+        let e = cell_count(&[long], &d).unwrap_err().to_string();
+        assert!(e.contains("longer than the 200"), "{e}");
+    }
+
+    #[test]
     fn cells_are_the_product_with_the_last_axis_fastest() {
         let axes = [
             Axis::parse("a.x=1,2").unwrap(),
             Axis::parse("b.y=3,4,5").unwrap(),
         ];
         let both = [ControllerKind::Distributed, ControllerKind::Centralized];
-        let c = cells(&axes, &both);
+        let c: Vec<Cell> = cells(&axes, &both).collect();
         assert_eq!(c.len(), 12);
+        assert_eq!(cell_count(&axes, &both).unwrap(), 12);
         assert_eq!(c[0].name(true), "a.x=1,b.y=3,controller=distributed");
         assert_eq!(c[1].name(true), "a.x=1,b.y=3,controller=centralized");
         assert_eq!(c[2].name(false), "a.x=1,b.y=4");

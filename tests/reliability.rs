@@ -663,11 +663,7 @@ fn a_run_directory_is_replaced_whole_or_left_as_it_was() {
     lock.try_lock().unwrap();
     let o = run(&short);
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
-    assert!(
-        stderr(&o).contains("another distcbf run is writing"),
-        "{}",
-        stderr(&o)
-    );
+    assert!(stderr(&o).contains("is being written by"), "{}", stderr(&o));
     drop(lock);
     assert!(run(&short).status.success());
 }

@@ -244,18 +244,23 @@ fn bad_grids_are_refused_naming_the_option_and_write_nothing() {
     for (grid, says) in [
         ("params.xi=0:1:0", "point count"),
         ("params.xi=log:-1:1:3", "positive ends"),
-        ("params.xi=0.5,0.5", "appears twice"),
+        ("params.xi=0.4 #/../../elsewhere", "is not one TOML value"),
+        ("params.xi=0.3:0.5:10000", "more than 10000 cells"),
         (
             "params.xi=0.5,-1",
-            "params.xi=-1: scenario field `params.xi`",
+            "params.xi=-1 params.chi=0.1: scenario field `params.xi`",
         ),
         ("params.nope=1", "params.nope=1"),
+        ("params.chi=0.3", "`params.chi` is swept twice"),
     ] {
-        let o = sweep(&dir, &["--grid", grid]);
+        // The second axis makes the 10,000-point one too many cells.
+        let o = sweep(&dir, &["--grid", grid, "--grid", "params.chi=0.1,0.2"]);
         let err = String::from_utf8_lossy(&o.stderr);
         assert_eq!(o.status.code(), Some(2), "{grid}: {err}");
+        // The plan may come first; the error is the one line that says why.
+        let line = err.lines().last().unwrap_or("");
         assert!(
-            err.starts_with("error: option --grid: ") && err.contains(says),
+            line.starts_with("error: option --grid: ") && line.contains(says),
             "{grid}: {err}"
         );
         assert!(!dir.exists(), "{grid} wrote {}", dir.display());

@@ -230,7 +230,7 @@ const PAGE: &str = include_str!("animation.html");
 const CANVAS: (f64, f64) = (800.0, 640.0);
 
 /// The run as a self-contained HTML page.
-pub fn html(model: &Model, samples: &[TrajectorySample], title: &str) -> String {
+pub fn html(model: &Model, samples: &[TrajectorySample], title: &str) -> Result<String> {
     let frames = frames(samples, model.n);
     let all = frames.iter().flat_map(|f| f.x.iter().map(|p| (p.x, p.y)));
     let world = all
@@ -241,8 +241,13 @@ pub fn html(model: &Model, samples: &[TrajectorySample], title: &str) -> String 
                 .flat_map(|o| super::circle(o.center, o.radius)),
         )
         .chain(super::ellipse(model, 1.0));
-    let (xr, yr) = equal_ranges(world, CANVAS.0, CANVAS.1);
-    let pts = |v: Vec<(f64, f64)>| v.into_iter().map(|(x, y)| [x, y]).collect::<Vec<_>>();
+    let (xr, yr) = equal_ranges(world, CANVAS.0, CANVAS.1).map_err(crate::error::Error::Figure)?;
+    let pts = |v: Vec<(f64, f64)>| {
+        v.into_iter()
+            .filter(|(x, y)| x.is_finite() && y.is_finite())
+            .map(|(x, y)| [x, y])
+            .collect::<Vec<_>>()
+    };
     let colors: Vec<String> = AGENT_COLORS
         .iter()
         .map(|c| format!("rgb({},{},{})", c.0, c.1, c.2))
@@ -267,7 +272,7 @@ pub fn html(model: &Model, samples: &[TrajectorySample], title: &str) -> String 
         .replace('&', "&amp;")
         .replace('<', "&lt;")
         .replace('>', "&gt;");
-    PAGE.replace("__TITLE__", &title).replace("__DATA__", &data)
+    Ok(PAGE.replace("__TITLE__", &title).replace("__DATA__", &data))
 }
 
 #[cfg(test)]
@@ -306,7 +311,7 @@ mod tests {
     #[test]
     fn the_page_embeds_its_data_and_nothing_from_outside() {
         let model = Model::new(&crate::Scenario::paper());
-        let page = html(&model, &samples(3, 5), "a <b> & c");
+        let page = html(&model, &samples(3, 5), "a <b> & c").unwrap();
         assert!(page.contains("<title>distcbf: a &lt;b&gt; &amp; c</title>"));
         assert!(!page.contains("__DATA__") && !page.contains("__TITLE__"));
         assert!(!page.contains("http://") && !page.contains("https://") && !page.contains("src="));

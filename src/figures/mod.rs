@@ -55,12 +55,39 @@ fn err(e: impl std::fmt::Display) -> String {
     e.to_string()
 }
 
+/// A figure's result with a drawing failure turned into a note on stderr (`what` names the
+/// figure): the data a figure shows is never lost to it. Errors of writing pass through.
+pub fn or_note(what: &str, r: Result<()>) -> Result<()> {
+    match r {
+        Err(Error::Figure(why)) => {
+            eprintln!("note: {what} not drawn: {why}");
+            Ok(())
+        }
+        r => r,
+    }
+}
+
+/// `lo..hi` as an axis range: both ends finite and apart (equal ends are widened by 0.5 on each
+/// side, or by half their size), else why there is nothing to draw.
+fn axis(lo: f64, hi: f64, what: &str) -> std::result::Result<std::ops::Range<f64>, String> {
+    let (lo, hi) = if hi == lo {
+        let pad = (0.5 * lo.abs()).max(0.5);
+        (lo - pad, hi + pad)
+    } else {
+        (lo, hi)
+    };
+    if lo.is_finite() && hi.is_finite() && (hi - lo).is_finite() && hi > lo {
+        Ok(lo..hi)
+    } else {
+        Err(format!(
+            "the {what} has no finite extent ({lo:e} to {hi:e})"
+        ))
+    }
+}
+
 fn render(p: &impl Plot, (w, h): (u32, u32)) -> Result<Figure> {
     register_font();
-    let fail = |why: String| Error::Write {
-        path: "figure".into(),
-        why,
-    };
+    let fail = Error::Figure;
     let mut buf = vec![0u8; (w * h * 3) as usize];
     {
         let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
@@ -70,7 +97,10 @@ fn render(p: &impl Plot, (w, h): (u32, u32)) -> Result<Figure> {
     let mut png = Vec::new();
     image::codecs::png::PngEncoder::new(&mut png)
         .write_image(&buf, w, h, image::ColorType::Rgb8)
-        .map_err(|e| fail(e.to_string()))?;
+        .map_err(|e| Error::Write {
+            path: "figure.png".into(),
+            why: e.to_string(),
+        })?;
     let mut svg = String::new();
     {
         let root = SVGBackend::with_string(&mut svg, (w, h)).into_drawing_area();
@@ -89,7 +119,9 @@ fn ellipse(model: &Model, level: f64) -> Vec<(f64, f64)> {
     let (a, b, d) = (s.x_axis.x, s.y_axis.x, s.y_axis.y);
     let tr = a + d;
     let disc = ((a - d) * (a - d) / 4.0 + b * b).sqrt();
-    let (l1, l2) = (tr / 2.0 + disc, tr / 2.0 - disc);
+    // The smaller eigenvalue from the determinant: tr/2 − disc cancels to 0 when l1 ≫ l2.
+    let l1 = tr / 2.0 + disc;
+    let l2 = (a * d - b * b) / l1;
     let v1 = if b.abs() > 1e-15 {
         DVec2::new(l1 - d, b).normalize()
     } else if a >= d {
@@ -160,31 +192,32 @@ fn equal_ranges(
     points: impl Iterator<Item = (f64, f64)>,
     w: f64,
     h: f64,
-) -> (std::ops::Range<f64>, std::ops::Range<f64>) {
+) -> std::result::Result<(std::ops::Range<f64>, std::ops::Range<f64>), String> {
     let (mut x0, mut x1, mut y0, mut y1) = (
         f64::INFINITY,
         f64::NEG_INFINITY,
         f64::INFINITY,
         f64::NEG_INFINITY,
     );
-    for (x, y) in points {
+    // A point off to infinity (an ellipse of a degenerate Σ) has no place on a chart.
+    for (x, y) in points.filter(|(x, y)| x.is_finite() && y.is_finite()) {
         x0 = x0.min(x);
         x1 = x1.max(x);
         y0 = y0.min(y);
         y1 = y1.max(y);
     }
     if !x0.is_finite() {
-        return (-1.0..1.0, -1.0..1.0);
+        return Ok((-1.0..1.0, -1.0..1.0));
     }
     let pad = 0.05 * (x1 - x0).max(y1 - y0).max(1e-3);
     let (mut x0, mut x1, mut y0, mut y1) = (x0 - pad, x1 + pad, y0 - pad, y1 + pad);
     let scale = ((x1 - x0) / w).max((y1 - y0) / h);
-    let (cx, cy) = ((x0 + x1) / 2.0, (y0 + y1) / 2.0);
+    let (cx, cy) = (x0 / 2.0 + x1 / 2.0, y0 / 2.0 + y1 / 2.0);
     x0 = cx - scale * w / 2.0;
     x1 = cx + scale * w / 2.0;
     y0 = cy - scale * h / 2.0;
     y1 = cy + scale * h / 2.0;
-    (x0..x1, y0..y1)
+    Ok((axis(x0, x1, "plane")?, axis(y0, y1, "plane")?))
 }
 
 type WorldChart<'a, DB> = ChartContext<
@@ -209,7 +242,7 @@ fn world_chart<'a, DB: DrawingBackend>(
         )
         .chain(ellipse(model, 1.0));
     let (w, h) = root.dim_in_pixel();
-    let (xr, yr) = equal_ranges(pts, w as f64 - 80.0, h as f64 - 90.0);
+    let (xr, yr) = equal_ranges(pts, w as f64 - 80.0, h as f64 - 90.0)?;
     let mut chart = ChartBuilder::on(root)
         .caption(title, ("sans-serif", 22))
         .margin(10)
@@ -513,6 +546,7 @@ impl Plot for Connectivity<'_> {
                 let est = g.lambda2_estimate.map_or(0.0, |e| e.1);
                 g.lambda2_binary.max(g.lambda2_weighted).max(est)
             })
+            .filter(|v| v.is_finite())
             .fold(self.chi, f64::max)
             * 1.1
             + 1e-9;
@@ -521,7 +555,7 @@ impl Plot for Connectivity<'_> {
             .margin(10)
             .x_label_area_size(35)
             .y_label_area_size(50)
-            .build_cartesian_2d(0.0..t1, 0.0..ymax)
+            .build_cartesian_2d(axis(0.0, t1, "time")?, axis(0.0, ymax, "λ2 axis")?)
             .map_err(err)?;
         chart
             .configure_mesh()
@@ -612,22 +646,20 @@ impl Plot for Histogram<'_> {
         let (lo, hi) = self
             .values
             .iter()
+            .filter(|v| v.is_finite())
             .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
                 (a.min(*v), b.max(*v))
             });
-        let (lo, hi) = if lo.is_finite() {
-            if hi > lo {
-                (lo, hi)
-            } else {
-                (lo - 0.5, hi + 0.5)
-            }
+        let range = if lo.is_finite() {
+            axis(lo, hi, "histogram")?
         } else {
-            (0.0, 1.0)
+            0.0..1.0
         };
+        let (lo, hi) = (range.start, range.end);
         let bins = ((self.values.len() as f64).sqrt().ceil() as usize).clamp(1, 40);
         let width = (hi - lo) / bins as f64;
         let mut counts = vec![0usize; bins];
-        for v in self.values {
+        for v in self.values.iter().filter(|v| v.is_finite()) {
             counts[(((v - lo) / width) as usize).min(bins - 1)] += 1;
         }
         // Counts on an integer axis, so that its ticks are whole runs.
@@ -766,7 +798,7 @@ impl Plot for SweepCurve<'_> {
             .margin(12)
             .x_label_area_size(40)
             .y_label_area_size(55)
-            .build_cartesian_2d(-0.5..(n as f64 - 0.5), self.y.0..self.y.1)
+            .build_cartesian_2d(-0.5..(n as f64 - 0.5), axis(self.y.0, self.y.1, "y axis")?)
             .map_err(err)?;
         chart
             .configure_mesh()

@@ -41,6 +41,8 @@ fn refuse_merge_target(dirs: &[PathBuf], out: &Path, spec: &BatchSpec) -> Result
 /// Merges shard directories into `out`: they must hold the same batch (scenario, seed, sampler,
 /// runs) and disjoint runs.
 pub fn merge(dirs: &[PathBuf], out: &Path, allow_partial: bool) -> Result<Rows> {
+    let out = &crate::outdir::resolve(out, "--out")?;
+    let _lock = crate::outdir::DirLock::take(out, "--out")?;
     let (spec, rows) = merged_rows(dirs, out, allow_partial)?;
     write_merged(out, &spec, &rows)?;
     Ok(rows)
@@ -53,6 +55,11 @@ pub fn merged_rows(dirs: &[PathBuf], out: &Path, allow_partial: bool) -> Result<
         option: "merge".into(),
         why: "give at least one directory".into(),
     })?;
+    // Each input is held for reading, so that no writer changes it while it is read.
+    let _held = dirs
+        .iter()
+        .map(|d| crate::outdir::ReadLock::take(d, "merge"))
+        .collect::<Result<Vec<_>>>()?;
     let spec0 = read_spec(&first.join("batch.json"))?;
     let merged_spec = BatchSpec {
         shard: None,
@@ -73,6 +80,7 @@ pub fn merged_rows(dirs: &[PathBuf], out: &Path, allow_partial: bool) -> Result<
             });
         }
         let rows = Rows::read(d)?;
+        rows.check_consistent(d)?;
         if merged.header.is_empty() {
             merged.header = rows.header.clone();
         } else if rows.header != merged.header && !rows.header.is_empty() {
@@ -134,5 +142,5 @@ pub fn write_merged(out: &Path, spec: &BatchSpec, merged: &Rows) -> Result<()> {
     merged.write(out)?;
     write_summary(out, merged)?;
     let scenario = Scenario::from_toml_str(&spec.scenario_toml, &spec.scenario, &[])?;
-    write_figures(out, &scenario, merged)
+    crate::figures::or_note("the batch figures", write_figures(out, &scenario, merged))
 }

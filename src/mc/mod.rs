@@ -53,16 +53,9 @@ pub struct BatchOptions {
 /// Called after every chunk with (runs done in this directory, runs it owns).
 pub type Progress<'a> = dyn FnMut(usize, usize) + 'a;
 
-/// Runs (or resumes) a batch into `dir`; returns its rows.
-pub fn run_mc(
-    backend: Backend<'_>,
-    scenario: &Scenario,
-    opts: &BatchOptions,
-    run_opts: &RunOptions,
-    dir: &Path,
-    progress: &mut Progress<'_>,
-) -> Result<Rows> {
-    let spec = BatchSpec {
+/// The identity of the batch that `opts` run of `scenario` on `backend`.
+pub fn spec_of(backend: Backend<'_>, scenario: &Scenario, opts: &BatchOptions) -> BatchSpec {
+    BatchSpec {
         scenario: scenario.name.clone(),
         scenario_toml: scenario.to_toml(),
         runs: opts.runs,
@@ -74,7 +67,69 @@ pub fn run_mc(
         schema: crate::output::SCHEMA_VERSION,
         distcbf: env!("CARGO_PKG_VERSION").into(),
         commit: option_env!("DISTCBF_GIT_COMMIT").map(String::from),
-    };
+    }
+}
+
+/// The stems of the batch figures, each written as PNG and SVG.
+const FIGURES: [&str; 3] = ["reach_time_hist", "closest_pair_hist", "paths_overlay"];
+
+/// The files of a batch directory besides `batch.json`.
+fn batch_files() -> impl Iterator<Item = String> {
+    ["runs.csv", "timing.csv", "paths.csv", "summary.json"]
+        .into_iter()
+        .map(String::from)
+        .chain(
+            FIGURES
+                .iter()
+                .flat_map(|f| [format!("{f}.png"), format!("{f}.svg")]),
+        )
+}
+
+/// The rows of `dir` for the batch `spec` of `n` agents: none where the directory is new, its
+/// rows where it holds this batch, checked cell by cell; refused where it holds another batch,
+/// or a batch's files without the `batch.json` that says which batch they are. Writes nothing.
+pub fn open_dir(dir: &Path, spec: &BatchSpec, n: usize) -> Result<Rows> {
+    let spec_path = dir.join("batch.json");
+    if spec_path.exists() {
+        let old = read_spec(&spec_path)?;
+        if let Some(what) = old.difference(spec) {
+            return Err(Error::BadOption {
+                option: "--out".into(),
+                why: format!(
+                    "{} holds a different batch: {what}, its batch.json vs this command",
+                    dir.display()
+                ),
+            });
+        }
+    } else if let Some(f) = batch_files().find(|f| dir.join(f).exists()) {
+        return Err(Error::BadInput {
+            path: spec_path,
+            why: format!(
+                "missing, while the directory holds {f}: without it nothing says which batch its \
+                 rows belong to, so they are not resumed; restore it, or give a new directory"
+            ),
+        });
+    }
+    let mut rows = Rows::read(dir)?;
+    if rows.header.is_empty() {
+        rows.header = header(n);
+    }
+    rows.check_resumable(&dir.join("runs.csv"), &header(n), spec)?;
+    rows.check_consistent(dir)?;
+    Ok(rows)
+}
+
+/// Runs (or resumes) a batch into `dir`; returns its rows. The directory's lock is held
+/// throughout (see [`crate::outdir`]), and everything in it is checked before anything is written.
+pub fn run_mc(
+    backend: Backend<'_>,
+    scenario: &Scenario,
+    opts: &BatchOptions,
+    run_opts: &RunOptions,
+    dir: &Path,
+    progress: &mut Progress<'_>,
+) -> Result<Rows> {
+    let spec = spec_of(backend, scenario, opts);
     // The directory's runs, their rows held until the batch ends, and a chunk of simulations
     // at a time: refused up front when the machine cannot hold them.
     let owned_count = match spec.shard {
@@ -94,27 +149,19 @@ pub fn run_mc(
         opts.chunk.min(owned_count),
         scenario.agents.len() as u64 * crate::resources::SCENARIO_BYTES_PER_AGENT,
     )?;
+    let dir = &crate::outdir::resolve(dir, "--out")?;
+    let _lock = crate::outdir::DirLock::take(dir, "--out")?;
+    let mut rows = open_dir(dir, &spec, scenario.agents.len())?;
     std::fs::create_dir_all(dir).map_err(|e| Error::Write {
         path: dir.to_path_buf(),
         why: e.to_string(),
     })?;
     let spec_path = dir.join("batch.json");
-    if spec_path.exists() {
-        let old = read_spec(&spec_path)?;
-        if let Some(what) = old.difference(&spec) {
-            return Err(Error::BadOption {
-                option: "--out".into(),
-                why: format!(
-                    "{} holds a different batch: {what}, its batch.json vs this command",
-                    dir.display()
-                ),
-            });
-        }
-    } else {
+    if !spec_path.exists() {
         let text = serde_json::to_string_pretty(&spec).expect("spec serializes") + "\n";
         write_atomic(&spec_path, text.as_bytes())?;
     }
-    // A batch killed while writing leaves at most an unrenamed temporary file behind.
+    // Under the lock, a temporary file is one that a killed batch left behind.
     if let Ok(entries) = std::fs::read_dir(dir) {
         for e in entries.flatten() {
             if e.file_name()
@@ -125,12 +172,10 @@ pub fn run_mc(
             }
         }
     }
-    let mut rows = Rows::read(dir)?;
-    let n = scenario.agents.len();
-    if rows.header.is_empty() {
-        rows.header = header(n);
+    if !rows.sorted {
+        rows.write(dir)?;
+        rows.sorted = true;
     }
-    rows.check_resumable(&dir.join("runs.csv"), &header(n), &spec)?;
     let owned: Vec<usize> = (0..opts.runs).filter(|&i| spec.owns(i)).collect();
     let todo: Vec<usize> = owned
         .iter()
@@ -171,7 +216,7 @@ pub fn run_mc(
         progress(done, owned.len());
     }
     write_summary(dir, &rows)?;
-    write_figures(dir, scenario, &rows)?;
+    crate::figures::or_note("the batch figures", write_figures(dir, scenario, &rows))?;
     Ok(rows)
 }
 

@@ -105,29 +105,48 @@ pub(super) fn read_spec(path: &Path) -> Result<BatchSpec> {
     crate::output::read_json(path)
 }
 
-/// The metric columns of `runs.csv`, in order, after `index`, `seed`, `redraws` and the start.
-pub const METRIC_COLUMNS: [&str; 20] = [
-    "min_pair_distance",
-    "min_obstacle_clearance",
-    "min_lambda2_binary",
-    "min_lambda2_weighted",
-    "reach_time",
-    "edge_events",
-    "clf_relaxed",
-    "safety_relaxed",
-    "qp_failed",
-    "max_tracking_error",
-    "max_gap_to_centralized",
-    "lambda2_repeated",
-    "safe",
-    "connected",
-    "reached",
-    "steps",
-    "max_lambda2_estimate_error",
-    "max_grad_lambda2_estimate_error",
-    "lambda2_estimate_false_safe",
-    "estimator_condition_failures",
+/// What a cell of `runs.csv` holds, checked on every read (resume and merge alike).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Kind {
+    /// A whole number ≥ 0.
+    Count,
+    /// A float (`inf` and `NaN` included: a run can measure them).
+    Number,
+    /// A float, or empty where the run has none (no obstacles, never reached).
+    OptNumber,
+    /// A whole number ≥ 0, or empty where the run has none.
+    OptCount,
+    /// `true` or `false`.
+    Bool,
+}
+
+/// The metric columns of `runs.csv`, in order, after `index`, `seed`, `redraws` and the start,
+/// each with what it holds.
+pub const METRIC_COLUMNS: [(&str, Kind); 20] = [
+    ("min_pair_distance", Kind::Number),
+    ("min_obstacle_clearance", Kind::OptNumber),
+    ("min_lambda2_binary", Kind::Number),
+    ("min_lambda2_weighted", Kind::Number),
+    ("reach_time", Kind::OptNumber),
+    ("edge_events", Kind::Count),
+    ("clf_relaxed", Kind::Count),
+    ("safety_relaxed", Kind::Count),
+    ("qp_failed", Kind::Count),
+    ("max_tracking_error", Kind::OptNumber),
+    ("max_gap_to_centralized", Kind::OptNumber),
+    ("lambda2_repeated", Kind::Count),
+    ("safe", Kind::Bool),
+    ("connected", Kind::Bool),
+    ("reached", Kind::Bool),
+    ("steps", Kind::Count),
+    ("max_lambda2_estimate_error", Kind::OptNumber),
+    ("max_grad_lambda2_estimate_error", Kind::OptNumber),
+    ("lambda2_estimate_false_safe", Kind::OptCount),
+    ("estimator_condition_failures", Kind::OptCount),
 ];
+
+/// The `status` of a row: a finished run, or how it failed.
+pub const STATUSES: [&str; 3] = ["ok", "diverged", "failed"];
 
 /// The header of `runs.csv` for N agents.
 pub fn header(n: usize) -> Vec<String> {
@@ -136,7 +155,7 @@ pub fn header(n: usize) -> Vec<String> {
         h.push(format!("x{i}"));
         h.push(format!("y{i}"));
     }
-    h.extend(METRIC_COLUMNS.iter().map(|s| s.to_string()));
+    h.extend(METRIC_COLUMNS.iter().map(|(s, _)| s.to_string()));
     h.extend(["status".to_string(), "error".to_string()]);
     h
 }
@@ -210,7 +229,7 @@ pub fn failed_row(index: usize, seed: u64, draw: &Draw, error: &Error) -> Vec<St
 }
 
 /// The rows of a batch directory, by index, with the header they were written under.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone)]
 pub struct Rows {
     /// Column names.
     pub header: Vec<String>,
@@ -222,12 +241,19 @@ pub struct Rows {
     pub paths: BTreeMap<usize, Vec<Vec<String>>>,
     /// The line of `runs.csv` each run was read from (for messages about the file).
     pub(super) lines: BTreeMap<usize, usize>,
+    /// The first line of `timing.csv` and `paths.csv` (by file) that holds each run.
+    pub(super) row_lines: BTreeMap<(&'static str, usize), usize>,
+    /// Which of `timing.csv` and `paths.csv` the directory lacks.
+    pub(super) absent: Vec<&'static str>,
+    /// Whether `runs.csv` listed its runs in increasing order, as this program writes them (a
+    /// file sorted by hand otherwise is written back in order).
+    pub sorted: bool,
     /// Runs of the batch that a partial merge did not have (empty otherwise).
     pub missing: Vec<usize>,
 }
 
-/// A CSV file as its header and rows of strings.
-type Table = (Vec<String>, Vec<Vec<String>>);
+/// A CSV file as its header and its rows of strings, each with its line in the file.
+type Table = (Vec<String>, Vec<(usize, Vec<String>)>);
 
 fn read_csv(path: &Path) -> Result<Option<Table>> {
     if !path.exists() {
@@ -246,56 +272,250 @@ fn read_csv(path: &Path) -> Result<Option<Table>> {
         .collect();
     let mut rows = Vec::new();
     for rec in r.records() {
-        rows.push(
-            rec.map_err(|e| bad(e.to_string()))?
-                .iter()
-                .map(String::from)
-                .collect(),
-        );
+        let rec = rec.map_err(|e| bad(e.to_string()))?;
+        let line = rec.position().map_or(0, |p| p.line() as usize);
+        rows.push((line, rec.iter().map(String::from).collect()));
     }
     Ok(Some((header, rows)))
 }
 
-fn index_of(path: &Path, row: &[String]) -> Result<usize> {
+/// `timing.csv` or `paths.csv`, by the path's file name.
+fn file_id(path: &Path) -> &'static str {
+    if path.ends_with("timing.csv") {
+        "timing.csv"
+    } else {
+        "paths.csv"
+    }
+}
+
+fn index_of(path: &Path, line: usize, row: &[String]) -> Result<usize> {
     row.first()
         .and_then(|s| s.parse().ok())
         .ok_or_else(|| Error::BadInput {
             path: path.to_path_buf(),
-            why: format!("row without a run index: {row:?}"),
+            why: format!(
+                "line {line}: a row without a run index (`{}`)",
+                row.first().map_or("", String::as_str)
+            ),
         })
 }
 
+/// What column `name` of `runs.csv` holds; `None` for `error` (any text) and for a name this
+/// version does not write (the header check names it).
+fn kind_of(name: &str) -> Option<Kind> {
+    match name {
+        "index" | "seed" | "redraws" => Some(Kind::Count),
+        "status" | "error" => None,
+        _ if (name.starts_with('x') || name.starts_with('y'))
+            && name[1..].parse::<usize>().is_ok() =>
+        {
+            Some(Kind::Number)
+        }
+        _ => METRIC_COLUMNS
+            .iter()
+            .find(|(n, _)| *n == name)
+            .map(|(_, k)| *k),
+    }
+}
+
+/// Why `cell` is not what `kind` holds, if it is not; `metric` says the column is a metric, which
+/// a failed run leaves empty.
+fn cell_fault(cell: &str, kind: Kind, finished: bool, metric: bool) -> Option<&'static str> {
+    if metric && !finished {
+        return (!cell.is_empty()).then_some("a run that did not finish has no metrics");
+    }
+    let count = || cell.parse::<u64>().is_ok();
+    let number = || cell.parse::<f64>().is_ok();
+    let fine = match kind {
+        Kind::Count => count(),
+        Kind::OptCount => cell.is_empty() || count(),
+        Kind::Number => number(),
+        Kind::OptNumber => cell.is_empty() || number(),
+        Kind::Bool => cell == "true" || cell == "false",
+    };
+    (!fine).then_some(match kind {
+        Kind::Count => "is not a whole number",
+        Kind::OptCount => "is neither empty nor a whole number",
+        Kind::Number => "is not a number",
+        Kind::OptNumber => "is neither empty nor a number",
+        Kind::Bool => "is neither true nor false",
+    })
+}
+
+impl Default for Rows {
+    fn default() -> Rows {
+        Rows {
+            header: Vec::new(),
+            runs: BTreeMap::new(),
+            timing: BTreeMap::new(),
+            paths: BTreeMap::new(),
+            lines: BTreeMap::new(),
+            row_lines: BTreeMap::new(),
+            absent: Vec::new(),
+            sorted: true,
+            missing: Vec::new(),
+        }
+    }
+}
+
 impl Rows {
-    /// Reads what a batch directory holds (nothing when it is new).
+    /// Reads what a batch directory holds (nothing when it is new), trusting nothing it did not
+    /// check: every cell of `runs.csv` against its column's type (naming the line and column),
+    /// one row per run, and `timing.csv` and `paths.csv` holding exactly the finished runs of
+    /// `runs.csv` (a file deleted or cut by hand is named, not silently left short).
     pub fn read(dir: &Path) -> Result<Rows> {
         let mut out = Rows::default();
         let p = dir.join("runs.csv");
+        let bad = |path: &Path, why: String| Error::BadInput {
+            path: path.to_path_buf(),
+            why,
+        };
+        let mut last = None;
         if let Some((h, rows)) = read_csv(&p)? {
-            out.header = h;
-            for (k, r) in rows.into_iter().enumerate() {
-                let i = index_of(&p, &r)?;
-                out.lines.insert(i, k + 2);
+            let kinds: Vec<Option<Kind>> = h.iter().map(|n| kind_of(n)).collect();
+            let status = h.iter().position(|n| n == "status");
+            let first_metric = h.iter().position(|n| n == METRIC_COLUMNS[0].0);
+            for (line, r) in rows {
+                let i = index_of(&p, line, &r)?;
+                if let Some(c) = status {
+                    let st = r.get(c).map_or("", String::as_str);
+                    if !STATUSES.contains(&st) {
+                        return Err(bad(
+                            &p,
+                            format!(
+                                "line {line}, column {} (`status`): `{st}` is not one of {}",
+                                c + 1,
+                                STATUSES.join(", ")
+                            ),
+                        ));
+                    }
+                    let finished = st == "ok";
+                    for (c, (cell, kind)) in r.iter().zip(&kinds).enumerate() {
+                        let Some(kind) = kind else { continue };
+                        let metric = first_metric.is_some_and(|m| c >= m);
+                        if let Some(why) = cell_fault(cell, *kind, finished, metric) {
+                            return Err(bad(
+                                &p,
+                                format!(
+                                    "line {line}, column {} (`{}`): `{cell}` {why}",
+                                    c + 1,
+                                    h[c]
+                                ),
+                            ));
+                        }
+                    }
+                }
+                out.sorted &= last.is_none_or(|l| l < i);
+                last = Some(i);
+                out.lines.insert(i, line);
                 if out.runs.insert(i, r).is_some() {
-                    return Err(Error::BadInput {
-                        path: p.clone(),
-                        why: format!("line {}: run {i} appears a second time", k + 2),
-                    });
+                    return Err(bad(
+                        &p,
+                        format!("line {line}: run {i} appears a second time"),
+                    ));
                 }
             }
+            out.header = h;
         }
+        let number = |path: &Path, line: usize, row: &[String], c: usize, name: &str| {
+            let cell = row.get(c).map_or("", String::as_str);
+            cell.parse::<f64>().map(|_| ()).map_err(|_| {
+                bad(
+                    path,
+                    format!(
+                        "line {line}, column {} (`{name}`): `{cell}` is not a number",
+                        c + 1
+                    ),
+                )
+            })
+        };
         let p = dir.join("timing.csv");
-        if let Some((_, rows)) = read_csv(&p)? {
-            for r in rows {
-                out.timing.insert(index_of(&p, &r)?, r);
+        match read_csv(&p)? {
+            Some((_, rows)) => {
+                for (line, r) in rows {
+                    let i = index_of(&p, line, &r)?;
+                    number(&p, line, &r, 1, "wall_seconds")?;
+                    out.row_lines.entry((file_id(&p), i)).or_insert(line);
+                    out.timing.insert(i, r);
+                }
             }
+            None => out.absent.push(file_id(&p)),
         }
         let p = dir.join("paths.csv");
-        if let Some((_, rows)) = read_csv(&p)? {
-            for r in rows {
-                out.paths.entry(index_of(&p, &r)?).or_default().push(r);
+        match read_csv(&p)? {
+            Some((_, rows)) => {
+                for (line, r) in rows {
+                    let i = index_of(&p, line, &r)?;
+                    for (c, name) in [(2, "t"), (3, "x"), (4, "y")] {
+                        number(&p, line, &r, c, name)?;
+                    }
+                    out.row_lines.entry((file_id(&p), i)).or_insert(line);
+                    out.paths.entry(i).or_default().push(r);
+                }
             }
+            None => out.absent.push(file_id(&p)),
         }
         Ok(out)
+    }
+
+    /// Refuses rows whose files disagree: `timing.csv` and `paths.csv` must hold exactly the
+    /// finished runs of `runs.csv` (a file deleted, cut or edited by hand is named, never left
+    /// short or resumed from).
+    pub fn check_consistent(&self, dir: &Path) -> Result<()> {
+        let bad = |file: &str, why: String| {
+            Err(Error::BadInput {
+                path: dir.join(file),
+                why,
+            })
+        };
+        let finished: std::collections::BTreeSet<usize> =
+            match self.header.iter().position(|n| n == "status") {
+                Some(c) => self
+                    .runs
+                    .iter()
+                    .filter(|(_, r)| r.get(c).is_some_and(|s| s == "ok"))
+                    .map(|(i, _)| *i)
+                    .collect(),
+                None => self.runs.keys().copied().collect(),
+            };
+        for file in ["timing.csv", "paths.csv"] {
+            let has = |i: &usize| match file {
+                "timing.csv" => self.timing.contains_key(i),
+                _ => self.paths.contains_key(i),
+            };
+            if self.absent.contains(&file) && !finished.is_empty() {
+                return bad(
+                    file,
+                    format!(
+                        "the file is missing while runs.csv holds {} finished runs; restore it, \
+                         or run the batch again into a new directory",
+                        finished.len()
+                    ),
+                );
+            }
+            let held: Vec<usize> = match file {
+                "timing.csv" => self.timing.keys().copied().collect(),
+                _ => self.paths.keys().copied().collect(),
+            };
+            if let Some(i) = held.iter().find(|i| !finished.contains(i)) {
+                let line = self.row_lines.get(&(file, *i)).copied().unwrap_or(0);
+                return bad(
+                    file,
+                    format!("line {line}: run {i} is not a finished run of runs.csv"),
+                );
+            }
+            if let Some(i) = finished.iter().find(|i| !has(i)) {
+                return bad(
+                    file,
+                    format!(
+                        "finished run {i} of runs.csv (line {}) has no row here; the file was \
+                         cut or edited",
+                        self.lines.get(i).copied().unwrap_or(0)
+                    ),
+                );
+            }
+        }
+        Ok(())
     }
 
     /// Refuses to resume from rows this batch could not have written: another header, a row of
