@@ -32,7 +32,7 @@ fn refuse(option: &str, why: String) -> Error {
     }
 }
 
-/// The directory that `path` (given as `option`) names, absolute, with its parent created: the
+/// The directory that `path` (given as `option`) names, absolute, nothing created: the
 /// parent resolved through its links, the last component followed where it is a link to a
 /// directory. Refused (naming `option`) where `path` does not end in a directory name, is a
 /// dangling link or a link to anything but a directory, or is a file.
@@ -85,9 +85,33 @@ pub fn resolve(path: &Path, option: &str) -> Result<PathBuf> {
             ));
         }
     }
-    std::fs::create_dir_all(&parent).map_err(|e| write_err(&parent, e))?;
-    let parent = std::fs::canonicalize(&parent).map_err(|e| write_err(&parent, e))?;
-    Ok(parent.join(name))
+    Ok(absolute(&parent)?.join(name))
+}
+
+/// `path` made absolute without creating anything (a refused writer must leave no trace): its
+/// longest existing ancestor resolved through its links, the names below it appended.
+fn absolute(path: &Path) -> Result<PathBuf> {
+    let mut existing = path.to_path_buf();
+    let mut rest = Vec::new();
+    while !existing.exists() {
+        match (existing.file_name(), existing.parent()) {
+            (Some(n), Some(p)) => {
+                rest.push(n.to_os_string());
+                existing = if p.as_os_str().is_empty() {
+                    PathBuf::from(".")
+                } else {
+                    p.to_path_buf()
+                };
+            }
+            // Only `..` and `.` ends are left, or a root that is not there.
+            _ => break,
+        }
+    }
+    let mut out = std::fs::canonicalize(&existing).map_err(|e| write_err(&existing, e))?;
+    for n in rest.into_iter().rev() {
+        out.push(n);
+    }
+    Ok(out)
 }
 
 /// The lock file of `dir`: `.distcbf-lock-NAME` in its parent.
@@ -166,6 +190,8 @@ impl DirLock {
                 format!("{} does not end in a directory name", dir.display()),
             )
         })?;
+        let parent = path.parent().expect("a lock file lies in a directory");
+        std::fs::create_dir_all(parent).map_err(|e| write_err(parent, e))?;
         let mut file = std::fs::OpenOptions::new()
             .create(true)
             .truncate(false)

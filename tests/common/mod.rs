@@ -84,3 +84,43 @@ pub fn exact_qp_2d(rows: &[(DVec2, f64)]) -> Option<DVec2> {
         .filter(|u| feasible(*u))
         .min_by(|u, v| u.length_squared().total_cmp(&v.length_squared()))
 }
+
+/// The `distcbf` binary of this build, with no Slurm variables inherited and Mesa's runtime
+/// directory set.
+pub fn bin() -> std::process::Command {
+    let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_distcbf"));
+    c.env_remove("SLURM_ARRAY_TASK_ID")
+        .env_remove("SLURM_ARRAY_TASK_COUNT")
+        .env_remove("SLURM_ARRAY_TASK_MIN")
+        .env_remove("SLURM_ARRAY_TASK_STEP")
+        .env("XDG_RUNTIME_DIR", std::env::temp_dir());
+    c
+}
+
+/// A command's standard error, as text.
+pub fn stderr(o: &std::process::Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// Every file under `dir` (recursively, hidden ones included) with its bytes, sorted by path:
+/// for "left exactly as it was". Empty where `dir` does not exist.
+pub fn snapshot(dir: &std::path::Path) -> Vec<(std::path::PathBuf, Vec<u8>)> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        let Ok(entries) = std::fs::read_dir(&d) else {
+            continue;
+        };
+        for e in entries.flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                let bytes = std::fs::read(&p).unwrap_or_default();
+                out.push((p.strip_prefix(dir).unwrap().to_path_buf(), bytes));
+            }
+        }
+    }
+    out.sort();
+    out
+}
