@@ -51,7 +51,7 @@ pub enum Error {
     },
     /// A fast variable became non-finite or exceeded the divergence bound.
     #[error(
-        "scenario {scenario}: fast variable {variable} of agent {agent} diverged at t = {t:.4} (value {value:e})"
+        "scenario {scenario}: fast variable {variable} of agent {agent} diverged at t = {t:.4} (value {value:e}); a fast substep `sim.eta` too large for these rows makes the substeps diverge: try a smaller one"
     )]
     FastDiverged {
         /// Scenario name.

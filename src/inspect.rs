@@ -140,6 +140,15 @@ pub fn inspect(
         },
     });
     if let Some(steps) = fast_steps {
+        if steps > crate::scenario::MAX_SUBSTEPS {
+            return Err(Error::BadOption {
+                option: "--fast-steps".into(),
+                why: format!(
+                    "{steps} substeps are too many (at most {}, as for a slow step's substeps)",
+                    crate::scenario::MAX_SUBSTEPS
+                ),
+            });
+        }
         let eta = scenario.plan().eta;
         let mut fast = FastState::zeros(rows.layout);
         fast.advance(&rows, model.xi, eta, steps);

@@ -255,9 +255,9 @@ enum Command {
         /// Solver of the local QPs; overrides the scenario's `sim.qp` (default clarabel).
         #[arg(long, value_enum)]
         qp: Option<QpSolver>,
-        /// Random valid states to evaluate (special states are added).
-        #[arg(long, default_value_t = 32)]
-        states: usize,
+        /// Random valid states to evaluate (special states are added; default 32).
+        #[arg(long)]
+        states: Option<usize>,
         /// Fast substeps, and plant steps of the closed loop, S.
         #[arg(long, default_value_t = 100)]
         steps: usize,

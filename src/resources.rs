@@ -15,7 +15,15 @@ pub fn available_memory() -> Option<u64> {
 /// Refuses `count` items of about `bytes_each` bytes (named `what`, asked for by `option`) when
 /// they would not fit in the available memory.
 pub fn ensure_fits(option: &str, what: &str, count: usize, bytes_each: u64) -> Result<()> {
-    let need = (count as u64).saturating_mul(bytes_each);
+    let Some(need) = (count as u64).checked_mul(bytes_each) else {
+        return Err(Error::BadOption {
+            option: option.into(),
+            why: format!(
+                "{count} {what} of about {} kB each need more bytes than a 64-bit count holds",
+                bytes_each / 1000
+            ),
+        });
+    };
     match available_memory() {
         Some(have) if need > have => Err(Error::BadOption {
             option: option.into(),

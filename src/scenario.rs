@@ -321,6 +321,9 @@ fn validate_name(name: &str) -> Result<()> {
     Err(Error::bad("name", why))
 }
 
+/// The most fast substeps of one slow step (`sim.eta`), and of `inspect --fast-steps`.
+pub const MAX_SUBSTEPS: usize = 10_000_000;
+
 /// Default rho of docs/maths.md §6.
 pub const DEFAULT_CLF_SLACK_WEIGHT: f64 = 1000.0;
 
@@ -607,11 +610,11 @@ impl Scenario {
         }
         // The plan's casts saturate, so these hold for any positive finite values.
         let plan = self.plan();
-        if plan.substeps > 10_000_000 {
+        if plan.substeps > MAX_SUBSTEPS {
             return Err(Error::bad(
                 "sim.eta",
                 format!(
-                    "dt/(tau·eta) = {:.3e} fast substeps per slow step is too many (at most 1e7)",
+                    "dt/(tau·eta) = {:.3e} fast substeps per slow step is too many (at most {MAX_SUBSTEPS})",
                     s.dt / (p.tau * s.eta)
                 ),
             ));

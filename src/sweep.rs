@@ -474,27 +474,50 @@ impl Sweep {
         }
         spec.write(dir)?;
         let mut out = Vec::with_capacity(count);
+        // Cells whose starts could not be drawn (a swept d0 or obstacle leaves none valid): the
+        // others still run, and sweep.csv says why these have no runs.
+        let mut undrawn: Vec<(String, String)> = Vec::new();
         for (k, cell) in cells(&self.axes, &self.controllers).enumerate() {
             let scenario = self.scenario(&cell, source, set)?;
             let name = cell.name(both);
             let mut report: Box<Progress<'_>> =
                 Box::new(|done, owned| progress(k, count, &name, done, owned));
-            let rows = mc::run_mc(
+            let result = mc::run_mc(
                 backend(&scenario),
                 &scenario,
                 &self.batch,
                 &self.run,
                 &cell_dir(&cell),
                 &mut report,
-            )?;
-            out.push((cell, Summary::of(&rows)));
+            );
+            drop(report);
+            match result {
+                Ok(rows) => out.push((cell, Summary::of(&rows), String::new())),
+                Err(Error::BadOption { option, why }) if option == "--sampler" => {
+                    eprintln!(
+                        "warning: cell {}: {why}; the other cells go on",
+                        cell.describe()
+                    );
+                    undrawn.push((cell.describe(), why.clone()));
+                    let none = Summary::of(&mc::Rows::default());
+                    out.push((cell, none, format!("no start drawn: {why}")));
+                }
+                Err(e) => return Err(e),
+            }
         }
         write_table(dir, &self.axes, both, &out)?;
         crate::figures::or_note(
             "the sweep figures",
             write_figures(dir, &self.axes, &self.controllers, &out),
         )?;
-        Ok(out)
+        if let Some((first, why)) = undrawn.first() {
+            return Err(bad_grid(format!(
+                "{} of {count} cells could not draw their starts and have no runs (sweep.csv \
+                 marks them), the first {first}: {why}",
+                undrawn.len()
+            )));
+        }
+        Ok(out.into_iter().map(|(c, s, _)| (c, s)).collect())
     }
 }
 
@@ -576,14 +599,14 @@ pub fn merge(dirs: &[PathBuf], out: &Path, allow_partial: bool) -> Result<Vec<(C
     let mut summaries = Vec::with_capacity(planned.len());
     for (cell, cell_out, spec, rows) in planned {
         mc::write_merged(&cell_out, &spec, &rows)?;
-        summaries.push((cell, Summary::of(&rows)));
+        summaries.push((cell, Summary::of(&rows), String::new()));
     }
     write_table(out, &merged.axes, both, &summaries)?;
     crate::figures::or_note(
         "the sweep figures",
         write_figures(out, &merged.axes, &merged.controllers, &summaries),
     )?;
-    Ok(summaries)
+    Ok(summaries.into_iter().map(|(c, s, _)| (c, s)).collect())
 }
 
 /// Whether `dir` is a sweep directory (it holds `sweep.json`).
@@ -595,8 +618,9 @@ fn opt(v: Option<f64>) -> String {
     v.map(|x| format!("{x}")).unwrap_or_default()
 }
 
-/// The columns of `sweep.csv` after the axes' keys (and `controller`).
-pub const SWEEP_COLUMNS: [&str; 19] = [
+/// The columns of `sweep.csv` after the axes' keys (and `controller`); `error` says why a cell
+/// has no runs.
+pub const SWEEP_COLUMNS: [&str; 20] = [
     "runs",
     "successes",
     "success_rate",
@@ -616,18 +640,24 @@ pub const SWEEP_COLUMNS: [&str; 19] = [
     "safety_relaxed_rate",
     "max_gap_to_centralized_median",
     "complete",
+    "error",
 ];
 
 /// Writes `sweep.csv`: one row per cell.
-pub fn write_table(dir: &Path, axes: &[Axis], both: bool, cells: &[(Cell, Summary)]) -> Result<()> {
+pub fn write_table(
+    dir: &Path,
+    axes: &[Axis],
+    both: bool,
+    cells: &[(Cell, Summary, String)],
+) -> Result<()> {
     let mut header: Vec<&str> = axes.iter().map(|a| a.key.as_str()).collect();
     if both {
         header.push("controller");
     }
     header.extend(SWEEP_COLUMNS);
     let mut rows = Vec::with_capacity(cells.len());
-    for (cell, s) in cells {
-        let mut row: Vec<String> = cell.values.iter().map(|(_, v)| v.clone()).collect();
+    for (cell, s, error) in cells {
+        let mut row: Vec<String> = cell.values.iter().map(|(_, v)| label(v)).collect();
         if both {
             row.push(cell.controller.name().into());
         }
@@ -652,6 +682,7 @@ pub fn write_table(dir: &Path, axes: &[Axis], both: bool, cells: &[(Cell, Summar
             opt(s.safety_relaxed_rate),
             opt(s.max_gap_to_centralized.median),
             s.complete.to_string(),
+            error.clone(),
         ]);
         rows.push(row);
     }
@@ -672,13 +703,13 @@ pub fn write_figures(
     dir: &Path,
     axes: &[Axis],
     controllers: &[ControllerKind],
-    cells: &[(Cell, Summary)],
+    cells: &[(Cell, Summary, String)],
 ) -> Result<()> {
     use crate::figures::{SweepSeries, heatmap, sweep_curve};
     let both = controllers.len() > 1;
     for (a, axis) in axes.iter().enumerate() {
         // Cells grouped by everything but this key's value, in grid order.
-        let mut groups: Vec<(String, Vec<&(Cell, Summary)>)> = Vec::new();
+        let mut groups: Vec<(String, Vec<&(Cell, Summary, String)>)> = Vec::new();
         for c in cells {
             let mut rest: Vec<String> =
                 c.0.values
@@ -710,7 +741,7 @@ pub fn write_figures(
                     label: label.clone(),
                     points: g
                         .iter()
-                        .filter_map(|(c, s)| {
+                        .filter_map(|(c, s, _)| {
                             let (v, lo, hi) = f(s)?;
                             Some((position(c)?, v, lo, hi))
                         })
@@ -755,10 +786,10 @@ pub fn write_figures(
             let rate = |vx: &String, vy: &String| {
                 cells
                     .iter()
-                    .find(|(c, _)| {
+                    .find(|(c, _, _)| {
                         c.controller == controller && c.values[0].1 == *vx && c.values[1].1 == *vy
                     })
-                    .and_then(|(_, s)| s.success_rate)
+                    .and_then(|(_, s, _)| s.success_rate)
             };
             let grid: Vec<Option<f64>> = x
                 .values

@@ -30,7 +30,7 @@ fn gpu() -> Option<GpuContext> {
 }
 
 fn assert_check_passes(ctx: &GpuContext, s: &Scenario, states: usize, steps: usize, seed: u64) {
-    let report = check(ctx, s, states, steps, seed).unwrap();
+    let report = check(ctx, s, Some(states), steps, seed).unwrap();
     eprintln!("{}", report.table());
     assert!(report.pass(), "parity failed:\n{}", report.table());
     assert_eq!(
@@ -664,7 +664,10 @@ fn a_thousand_agent_grid_runs_on_the_neighbour_layout() {
 fn check_takes_a_scenario_past_the_dense_limits() {
     let Some(ctx) = gpu() else { return };
     let s = distcbf::generate::generate(distcbf::generate::Shape::Grid, 40, 0, 1).unwrap();
-    let report = check(&ctx, &s, 4, 20, 1).unwrap();
+    // A number of random states is refused: they are checked on the dense layouts only.
+    let e = check(&ctx, &s, Some(4), 20, 1).unwrap_err().to_string();
+    assert!(e.starts_with("option --states: "), "{e}");
+    let report = check(&ctx, &s, None, 20, 1).unwrap();
     assert!(report.pass(), "{}", report.table());
     let neighbour = report
         .rows

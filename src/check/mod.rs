@@ -272,19 +272,33 @@ fn rows_table(rows: &[CheckRow]) -> String {
     s
 }
 
+/// Random states of `check` unless `--states` says otherwise.
+pub const DEFAULT_STATES: usize = 32;
+
 /// Compares every kernel with the CPU reference on `n_states` random valid states (seeded by
-/// `seed`) plus [`special_states`], with S = `steps` fast substeps from zero, and a closed loop of
-/// S plant steps from the scenario's start.
+/// `seed`; [`DEFAULT_STATES`] when `None`) plus [`special_states`], with S = `steps` fast
+/// substeps from zero, and a closed loop of S plant steps from the scenario's start. A scenario
+/// past the dense layouts' limits is checked on its own start by the neighbour layout, and
+/// refuses a number of random states.
 pub fn check(
     ctx: &GpuContext,
     scenario: &Scenario,
-    n_states: usize,
+    n_states: Option<usize>,
     steps: usize,
     seed: u64,
 ) -> Result<CheckReport> {
     let model = Model::new(scenario);
     let n = model.n;
-    if crate::gpu::batch::dense_limits(n, model.k()).is_err() {
+    if let Err(why) = crate::gpu::batch::dense_limits(n, model.k()) {
+        if n_states.is_some() {
+            return Err(Error::BadOption {
+                option: "--states".into(),
+                why: format!(
+                    "random states are checked on the dense layouts only ({why}); this scenario \
+                     is checked on its own start by the neighbour layout, without --states"
+                ),
+            });
+        }
         // Past the dense layouts only the neighbour layout runs such a scenario: it is checked
         // on the scenario itself.
         let mut t = Table::default();
@@ -296,6 +310,7 @@ pub fn check(
             rows: t.rows,
         });
     }
+    let n_states = n_states.unwrap_or(DEFAULT_STATES);
     crate::resources::ensure_fits(
         "--states",
         "states",

@@ -41,6 +41,11 @@ pub fn shard_from(arg: Option<&str>) -> Result<Option<(usize, usize)>> {
                 };
                 let min = number("SLURM_ARRAY_TASK_MIN", 0)?;
                 let step = number("SLURM_ARRAY_TASK_STEP", 1)?;
+                if step == 0 {
+                    return Err(bad(
+                        "SLURM_ARRAY_TASK_STEP 0 is invalid: an array's step is at least 1".into(),
+                    ));
+                }
                 let id: usize = id
                     .trim()
                     .parse()

@@ -110,7 +110,8 @@ impl Model {
         for (i, j) in neighbours::pairs_within(positions, self.d0) {
             let d = positions[i].distance(positions[j]);
             out.push(format!(
-                "agents {i} and {j} are {d:.6} apart, closer than d0 = {}",
+                "agents {i} and {j} are {} apart, closer than d0 = {}",
+                below(d, self.d0),
                 self.d0
             ));
         }
@@ -119,7 +120,8 @@ impl Model {
                 let d = x.distance(o.center);
                 if d < o.radius {
                     out.push(format!(
-                        "agent {i} is inside obstacle {k} (distance {d:.6} < radius {})",
+                        "agent {i} is inside obstacle {k} (distance {} < radius {})",
+                        below(d, o.radius),
                         o.radius
                     ));
                 }
@@ -139,4 +141,13 @@ impl Model {
 /// Agent positions of a scenario as vectors.
 pub fn positions(s: &Scenario) -> Vec<DVec2> {
     s.agents.iter().map(|a| DVec2::from(a.position)).collect()
+}
+
+/// `value` (below `bound`) with six decimals, or as many more as it takes to read below `bound`
+/// (0.29999999999 is not shown as 0.300000 beside d0 = 0.3).
+fn below(value: f64, bound: f64) -> String {
+    (6..=17)
+        .map(|digits| format!("{value:.digits$}"))
+        .find(|text| text.parse::<f64>().is_ok_and(|v| v < bound))
+        .unwrap_or_else(|| format!("{value:?}"))
 }
