@@ -609,6 +609,9 @@ pub fn merge(dirs: &[PathBuf], out: &Path, allow_partial: bool) -> Result<Vec<(C
     Ok(summaries.into_iter().map(|(c, s, _)| (c, s)).collect())
 }
 
+/// A cell, its summary, and why it has no runs (empty where it has them).
+pub type CellResult = (Cell, Summary, String);
+
 /// Whether `dir` is a sweep directory (it holds `sweep.json`).
 pub fn is_sweep(dir: &Path) -> bool {
     dir.join("sweep.json").is_file()
@@ -648,7 +651,7 @@ pub fn write_table(
     dir: &Path,
     axes: &[Axis],
     both: bool,
-    cells: &[(Cell, Summary, String)],
+    cells: &[CellResult],
 ) -> Result<()> {
     let mut header: Vec<&str> = axes.iter().map(|a| a.key.as_str()).collect();
     if both {
@@ -703,13 +706,13 @@ pub fn write_figures(
     dir: &Path,
     axes: &[Axis],
     controllers: &[ControllerKind],
-    cells: &[(Cell, Summary, String)],
+    cells: &[CellResult],
 ) -> Result<()> {
     use crate::figures::{SweepSeries, heatmap, sweep_curve};
     let both = controllers.len() > 1;
     for (a, axis) in axes.iter().enumerate() {
         // Cells grouped by everything but this key's value, in grid order.
-        let mut groups: Vec<(String, Vec<&(Cell, Summary, String)>)> = Vec::new();
+        let mut groups: Vec<(String, Vec<&CellResult>)> = Vec::new();
         for c in cells {
             let mut rest: Vec<String> =
                 c.0.values
