@@ -31,7 +31,8 @@ fn a_start_just_inside_d0_shows_the_digits_that_make_it_so() {
 #[test]
 fn options_and_variables_at_fault_are_named() {
     // Each case: the command, its environment, what the one error line must say.
-    let cases: [(&[&str], &[(&str, &str)], &str); 4] = [
+    type Case<'a> = (&'a [&'a str], &'a [(&'a str, &'a str)], &'a str);
+    let cases: [Case; 4] = [
         (
             &["batch", "--runs", "2", "--backend", "cpu", "--out", "b"],
             &[
