@@ -647,12 +647,7 @@ pub const SWEEP_COLUMNS: [&str; 20] = [
 ];
 
 /// Writes `sweep.csv`: one row per cell.
-pub fn write_table(
-    dir: &Path,
-    axes: &[Axis],
-    both: bool,
-    cells: &[CellResult],
-) -> Result<()> {
+pub fn write_table(dir: &Path, axes: &[Axis], both: bool, cells: &[CellResult]) -> Result<()> {
     let mut header: Vec<&str> = axes.iter().map(|a| a.key.as_str()).collect();
     if both {
         header.push("controller");

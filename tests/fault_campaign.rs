@@ -10,6 +10,11 @@
 //! deleted or duplicated, unknown keys, files cut short, an estimated λ2 with an extreme
 //! `[estimator]` value. Every run is capped at a horizon of
 //! 0.2 (4 slow steps) so that a case that passes validation still ends in well under a second.
+//!
+//! Beside them: values with comments, quotes and path characters in `--set` and `--grid`, grids
+//! with repeated keys and equal values, extreme targets through every command that draws a
+//! figure, hand edits of a finished batch before it is resumed, and two writers started together
+//! into one directory or one inside the other.
 
 use proptest::prelude::*;
 use std::collections::BTreeSet;
@@ -174,6 +179,8 @@ fn assert_contract(o: &Output, cwd: &Path, out_root: &str, inputs: &[&str], case
             || inputs
                 .iter()
                 .any(|f| e.starts_with(&format!("error: {f}: ")))
+            // A file of the case's own directory, named by its path (a batch file edited by hand).
+            || e.starts_with(&format!("error: {}/", cwd.display()))
             || e.contains("'--")
             || e.contains("'<")
             || e.starts_with("error: unexpected argument '")
@@ -390,6 +397,273 @@ proptest! {
     }
 }
 
+/// Values a user might type into `--set` or `--grid` that must never become a path: comments,
+/// separators, quotes, a second key, long text.
+const PATHLIKE: &[&str] = &[
+    "0.4 #/../../elsewhere",
+    "0.4#x",
+    "../x",
+    "/abs",
+    "a/b",
+    "\"../../x\"",
+    "\"a/b\"",
+    "\"..\"",
+    "'x/y'",
+    "0.4\nparams.chi = 1",
+    "x y",
+    "0.1",
+    "0.10",
+    "1e-1",
+    "\"exact\"",
+    "exact",
+    "%2F",
+    "[0.1, 0.2]",
+];
+
+/// Extreme but finite targets: a Σ that is huge, tiny or nearly singular, a far centre.
+const TARGETS: &[&str] = &[
+    "target.sigma=[[1e12, 0.0], [0.0, 1e-12]]",
+    "target.sigma=[[1e-300, 0.0], [0.0, 1e-300]]",
+    "target.sigma=[[1e300, 0.0], [0.0, 1e300]]",
+    "target.sigma=[[1.0, 0.999999999], [0.999999999, 1.0]]",
+    "target.sigma=[[100.0, 0.0], [0.0, 100.0]]",
+    "target.center=[1e300, -1e300]",
+    "target.center=[1e-300, 0.0]",
+];
+
+/// A finished three-run batch, made once and copied for every hand-edit case.
+fn finished_batch() -> &'static Path {
+    static DIR: std::sync::OnceLock<tempfile::TempDir> = std::sync::OnceLock::new();
+    DIR.get_or_init(|| {
+        let d = tempfile::tempdir().unwrap();
+        let o = bin()
+            .args([
+                "batch",
+                "--runs",
+                "3",
+                "--backend",
+                "cpu",
+                "--set",
+                "sim.horizon=0.2",
+            ])
+            .arg("--out")
+            .arg(d.path().join("b"))
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        d
+    })
+    .path()
+}
+
+/// Junk a hand edit puts into a cell of a batch file.
+const JUNK: &[&str] = &[
+    "abc",
+    "maybe",
+    "",
+    "-1",
+    "1e999",
+    "nan",
+    "9999999999999999999999",
+    "ok",
+];
+
+/// 24 cases per property of the slower kinds (each runs a batch or two processes).
+fn slow_config() -> ProptestConfig {
+    let mut c = config();
+    if std::env::var_os("PROPTEST_CASES").is_none() {
+        c.cases = 24;
+    }
+    c
+}
+
+proptest! {
+    #![proptest_config(config())]
+
+    /// Values with comments and path characters through `--set` (run) and `--grid` (sweep,
+    /// with a second axis repeating a key or values equal to each other): nothing escapes the
+    /// results' root, and an accepted grid names its cells within `cells/`.
+    #[test]
+    fn typed_values_never_become_paths(
+        value in 0..PATHLIKE.len(),
+        other in 0..PATHLIKE.len(),
+        key in prop_oneof![Just("params.xi"), Just("name"), Just("sim.qp"), Just("params.xi")],
+        repeat_key in any::<bool>(),
+        sweep in any::<bool>(),
+    ) {
+        let d = tempfile::tempdir().unwrap();
+        let (v, w) = (PATHLIKE[value], PATHLIKE[other]);
+        let mut c = bin();
+        c.current_dir(d.path());
+        if sweep {
+            c.args(["sweep", "--runs", "1", "--backend", "cpu", "--set", "sim.horizon=0.2"])
+                .args(["--grid", &format!("{key}={v},{w}")]);
+            if repeat_key {
+                c.args(["--grid", &format!("{key}={w}")]);
+            }
+        } else {
+            c.args(["run", "--set", "sim.horizon=0.2", "--set", &format!("{key}={v}")]);
+        }
+        c.args(["--out", "res"]);
+        let o = c.output().unwrap();
+        let case = format!("{} {key}={v:?},{w:?} (repeat {repeat_key})",
+            if sweep { "sweep" } else { "run" });
+        assert_contract(&o, d.path(), "res", &[], &case);
+        if sweep && repeat_key {
+            prop_assert_eq!(o.status.code(), Some(2), "{}", case);
+        }
+        if sweep && o.status.success() {
+            for p in tree(&d.path().join("res/cells")) {
+                prop_assert_eq!(p.components().count() >= 1, true);
+                let top = p.components().next().unwrap().as_os_str().to_string_lossy().into_owned();
+                prop_assert!(top.starts_with(&format!("{key}=")) || top.starts_with(".distcbf-lock-"),
+                    "{} under cells/ for {}", p.display(), case);
+            }
+        }
+    }
+
+    /// Extreme targets through run (either controller, with the animation) and batch: no panic,
+    /// and a command that succeeds has written its data whatever became of its figures.
+    #[test]
+    fn extreme_targets_never_panic_in_the_figures(
+        target in 0..TARGETS.len(),
+        batch in any::<bool>(),
+        centralized in any::<bool>(),
+    ) {
+        let d = tempfile::tempdir().unwrap();
+        let controller = if centralized { "centralized" } else { "distributed" };
+        let mut c = bin();
+        c.current_dir(d.path());
+        if batch {
+            c.args(["batch", "--runs", "2", "--backend", "cpu"]);
+        } else {
+            c.args(["run", "--animate"]);
+        }
+        c.args(["--controller", controller, "--set", "sim.horizon=0.05", "--set", TARGETS[target]])
+            .args(["--out", "res"]);
+        let o = c.output().unwrap();
+        let case = format!("{} {controller} {}", if batch { "batch" } else { "run" }, TARGETS[target]);
+        assert_contract(&o, d.path(), "res", &[], &case);
+        if o.status.success() {
+            let data = if batch { "runs.csv" } else { "metrics.json" };
+            prop_assert!(d.path().join("res").join(data).is_file(), "{}", case);
+        }
+    }
+}
+
+proptest! {
+    #![proptest_config(slow_config())]
+
+    /// A finished batch edited by hand (a cell replaced, a line deleted, duplicated or moved, a
+    /// file deleted) and resumed: refused with exit 2 and the directory untouched, or resumed
+    /// (exit 0) into rows that a further resume leaves byte for byte.
+    #[test]
+    fn hand_edited_batches_are_refused_or_resumed_whole(
+        file in prop_oneof![Just("runs.csv"), Just("timing.csv"), Just("paths.csv"), Just("batch.json")],
+        edit in 0usize..5,
+        line in any::<usize>(),
+        column in any::<usize>(),
+        junk in 0..JUNK.len(),
+    ) {
+        let d = tempfile::tempdir().unwrap();
+        let b = d.path().join("b");
+        copy_dir(&finished_batch().join("b"), &b);
+        let path = b.join(file);
+        let text = std::fs::read_to_string(&path).unwrap();
+        let mut lines: Vec<String> = text.lines().map(String::from).collect();
+        let k = line % lines.len();
+        match edit {
+            0 => {
+                let mut cells: Vec<String> = lines[k].split(',').map(String::from).collect();
+                let c = column % cells.len();
+                cells[c] = JUNK[junk].to_string();
+                lines[k] = cells.join(",");
+            }
+            1 => { lines.remove(k); }
+            2 => { let l = lines[k].clone(); lines.insert(k, l); }
+            3 => { let l = lines.remove(k); lines.push(l); }
+            _ => { lines.clear(); }
+        }
+        if edit == 4 {
+            std::fs::remove_file(&path).unwrap();
+        } else {
+            std::fs::write(&path, lines.join("\n") + "\n").unwrap();
+        }
+        let resume = || {
+            bin()
+                .args(["batch", "--runs", "3", "--backend", "cpu", "--set", "sim.horizon=0.2"])
+                .arg("--out")
+                .arg(&b)
+                .output()
+                .unwrap()
+        };
+        let before = snapshot(&b);
+        let o = resume();
+        let case = format!("{file}: edit {edit} at line {}, column {column}, junk {:?}", k + 1, JUNK[junk]);
+        assert_contract(&o, d.path(), "b", &[], &case);
+        match o.status.code() {
+            Some(2) => prop_assert_eq!(snapshot(&b), before, "a refused resume changed {}", case),
+            Some(0) => {
+                let after = snapshot(&b);
+                let o = resume();
+                prop_assert!(o.status.success(), "{}", case);
+                prop_assert_eq!(snapshot(&b), after, "a second resume changed {}", case);
+                let runs = std::fs::read_to_string(b.join("runs.csv")).unwrap();
+                prop_assert_eq!(runs.lines().count(), 4, "{}: {}", case, runs);
+            }
+            code => prop_assert!(false, "exit {:?} for {}: {}", code, case,
+                String::from_utf8_lossy(&o.stderr)),
+        }
+    }
+
+    /// Two writers started together, into one directory or one inside the other: each exits 0 or
+    /// 2 (a refusal naming who holds the directory), never 1, and whatever exited 0 has all its
+    /// files in place at the end.
+    #[test]
+    fn two_writers_never_delete_each_others_files(
+        first in 0usize..3,
+        second in 0usize..3,
+        nesting in 0usize..3,
+    ) {
+        let d = tempfile::tempdir().unwrap();
+        let writer = |kind: usize, out: &Path| {
+            let mut c = bin();
+            match kind {
+                0 => c.args(["run", "--set", "sim.horizon=5"]),
+                1 => c.args(["batch", "--runs", "3", "--chunk", "1", "--backend", "cpu",
+                             "--set", "sim.horizon=2"]),
+                _ => c.args(["sweep", "--grid", "params.xi=0.3,0.5", "--runs", "1",
+                             "--backend", "cpu", "--set", "sim.horizon=2"]),
+            };
+            c.arg("--out").arg(out).stdout(std::process::Stdio::null())
+                .stderr(std::process::Stdio::piped());
+            c.spawn().unwrap()
+        };
+        let x = d.path().join("X");
+        let (a, b) = match nesting {
+            0 => (x.clone(), x.clone()),
+            1 => (x.clone(), x.join("sub")),
+            _ => (x.join("sub"), x.clone()),
+        };
+        let pa = writer(first, &a);
+        let pb = writer(second, &b);
+        let (oa, ob) = (pa.wait_with_output().unwrap(), pb.wait_with_output().unwrap());
+        let case = format!("writers {first} into {} and {second} into {}", a.display(), b.display());
+        for (o, kind, out) in [(&oa, first, &a), (&ob, second, &b)] {
+            let err = String::from_utf8_lossy(&o.stderr);
+            prop_assert!(matches!(o.status.code(), Some(0) | Some(2)), "{}: {}", case, err);
+            prop_assert!(!err.contains("panicked"), "{}: {}", case, err);
+            if o.status.success() {
+                let want = ["metrics.json", "runs.csv", "sweep.csv"][kind];
+                prop_assert!(out.join(want).is_file(), "{}: {} lost its {}", case, out.display(), want);
+            } else {
+                prop_assert!(err.contains("is being written by") || err.contains("lies inside")
+                    || err.contains("holds files a run does not write"), "{}: {}", case, err);
+            }
+        }
+    }
+}
+
 /// A small tmpfs, unmounted when dropped; `None` (with a message) where this process may not
 /// mount one.
 struct Tmpfs(PathBuf);
@@ -418,10 +692,18 @@ impl Drop for Tmpfs {
     }
 }
 
+/// Every file under `dir` with its bytes, but the lock files (they name the process that last
+/// wrote beside them).
 fn snapshot(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
     tree(dir)
         .into_iter()
         .filter(|p| dir.join(p).is_file())
+        .filter(|p| {
+            !p.file_name()
+                .unwrap()
+                .to_string_lossy()
+                .starts_with(".distcbf-lock-")
+        })
         .map(|p| {
             let bytes = std::fs::read(dir.join(&p)).unwrap();
             (p, bytes)
@@ -467,7 +749,7 @@ fn a_run_on_a_full_disk_fails_and_leaves_the_earlier_result() {
     assert!(!disk.0.join("fresh").exists());
     assert_eq!(
         snapshot(&disk.0).len(),
-        before.len() + 1,
+        before.len(),
         "only .distcbf-lock-fresh is new"
     );
     assert!(disk.0.join(".distcbf-lock-fresh").is_file());
