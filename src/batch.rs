@@ -188,6 +188,7 @@ impl<'a> NeighbourRunner<'a> {
     pub fn run(mut self) -> Result<Vec<Result<RunResult>>> {
         let start = Instant::now();
         for _ in 0..self.steps {
+            crate::cancel::check()?;
             self.step()?;
         }
         let wall = start.elapsed().as_secs_f64();
@@ -222,6 +223,12 @@ fn run_lanes(scenarios: &[Scenario], opts: &RunOptions) -> Vec<Result<RunResult>
         .map(|mut chunk| {
             let start = Instant::now();
             for _ in 0..chunk.steps() {
+                if crate::cancel::requested() {
+                    // The batch is given up: its caller discards what these runs had done.
+                    let stopped = chunk.sims.drain(..).map(|(i, _)| (i, Error::Interrupted));
+                    chunk.failed.extend(stopped);
+                    break;
+                }
                 chunk.step();
             }
             let wall = start.elapsed().as_secs_f64();
@@ -776,6 +783,7 @@ impl GpuRunner {
     pub fn run(mut self) -> Result<Vec<Result<RunResult>>> {
         let start = Instant::now();
         while self.k < self.steps {
+            crate::cancel::check()?;
             self.step()?;
         }
         let wall = start.elapsed().as_secs_f64();

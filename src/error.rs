@@ -104,6 +104,9 @@ pub enum Error {
     /// written all the same, and the figure is skipped with a note.
     #[error("figure not drawn: {0}")]
     Figure(String),
+    /// The call was asked to stop ([`crate::cancel`]) before it finished.
+    #[error("interrupted before the run finished")]
+    Interrupted,
     /// An input JSON file (state or mismatch variables) is malformed.
     #[error("{path}: {why}")]
     BadInput {

@@ -47,6 +47,21 @@ impl Shape {
 /// (mostly the cold λ2 solve behind chi) and 39 s for a random tree, whose placement compares
 /// each new agent with every earlier one (O(N²)).
 pub const MAX_AGENTS: usize = 20_000;
+
+/// Agents of a ring beyond this are refused. A ring's λ2 is repeated (λ2 = λ3) and small against
+/// λ_max — (2π/N)² of it — so the sparse solve does not converge within its iterations and falls
+/// back on the dense O(N³) decomposition: generating 1,000 agents took 10.6 s, 2,000 took 140 s.
+pub const MAX_RING_AGENTS: usize = 1_000;
+
+impl Shape {
+    /// The most agents this shape is generated with.
+    pub fn max_agents(self) -> usize {
+        match self {
+            Shape::Ring => MAX_RING_AGENTS,
+            Shape::Grid | Shape::Random => MAX_AGENTS,
+        }
+    }
+}
 /// Spacing of the grid and the ring.
 const SPACING: f64 = 0.5;
 
@@ -97,11 +112,18 @@ fn start(shape: Shape, n: usize, d0: f64, rng: &mut ChaCha8Rng) -> Result<Vec<DV
 
 /// The scenario `shape` of `n` agents and `k` obstacles, drawn with `seed`.
 pub fn generate(shape: Shape, n: usize, k: usize, seed: u64) -> Result<Scenario> {
-    if !(2..=MAX_AGENTS).contains(&n) {
-        return Err(bad(
-            "--agents",
-            format!("must be from 2 to {MAX_AGENTS}, got {n}"),
-        ));
+    let most = shape.max_agents();
+    if !(2..=most).contains(&n) {
+        let why = if shape == Shape::Ring && n > most {
+            format!(
+                "a ring takes from 2 to {most} agents, got {n}: its repeated, small λ2 is solved \
+                 only by the dense O(N³) decomposition past that (2,000 agents take minutes); a \
+                 grid or a random tree takes up to {MAX_AGENTS}"
+            )
+        } else {
+            format!("must be from 2 to {most}, got {n}")
+        };
+        return Err(bad("--agents", why));
     }
     if k > 10 * n {
         return Err(bad(

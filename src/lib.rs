@@ -14,6 +14,7 @@
 
 pub mod batch;
 pub mod bench;
+pub mod cancel;
 pub mod check;
 pub mod error;
 pub mod figures;

@@ -374,14 +374,6 @@ fn run(cmd: Command) -> Result<(), Error> {
             if let Some(q) = qp {
                 s.sim.qp = q;
             }
-            if gap && s.sim.controller == ControllerKind::Centralized {
-                return Err(Error::BadOption {
-                    option: "--gap".into(),
-                    why: "it measures the distributed controller against the centralized one; \
-                          the centralized controller has no gap"
-                        .into(),
-                });
-            }
             let opts = RunOptions {
                 record_every,
                 gap,
@@ -389,6 +381,7 @@ fn run(cmd: Command) -> Result<(), Error> {
                 gpu_layout,
                 gpu_positions,
                 allow_invalid_start,
+                trajectory_file: None,
             };
             let dir = out.unwrap_or_else(|| {
                 PathBuf::from("out").join(format!("{}-{}", s.name, s.sim.controller.name()))
@@ -401,11 +394,18 @@ fn run(cmd: Command) -> Result<(), Error> {
             // Every input is checked: take the directory (its lock, and a staging directory that
             // is swapped in whole at the end, or removed if the run fails).
             let staged = distcbf::outdir::StagedDir::new(&dir)?;
+            // trajectory.csv is written into the staging directory as the run goes, so that
+            // memory does not grow with the horizon.
+            drop(sim);
+            let opts = RunOptions {
+                trajectory_file: Some(staged.path().join("trajectory.csv")),
+                ..opts
+            };
             let result = match &ctx {
                 Some(ctx) => run_batch(Backend::Gpu(ctx), std::slice::from_ref(&s), &opts)?
                     .pop()
                     .expect("one result per scenario"),
-                None => sim.run()?,
+                None => Simulation::new(s.clone(), opts.clone())?.run()?,
             };
             // The data first; a figure that cannot be drawn is skipped with a note.
             output::write_run(staged.path(), &s, &opts, &result)?;
@@ -789,11 +789,9 @@ fn batch_setup(
         seed: args.seed,
         sampler,
         shard,
-        chunk: args.chunk.unwrap_or(if ctx.is_some() {
-            64
-        } else {
-            8 * rayon::current_num_threads()
-        }),
+        chunk: args
+            .chunk
+            .unwrap_or_else(|| distcbf::mc::default_chunk(ctx.is_some())),
         path_every: 100,
     };
     Ok((opts, ctx))

@@ -334,17 +334,58 @@ pub struct TrajectorySample {
     pub v: f64,
 }
 
+/// The columns of `trajectory.csv`.
+pub const TRAJECTORY_HEADER: [&str; 7] = ["t", "agent", "x", "y", "ux", "uy", "V"];
+
+impl TrajectorySample {
+    /// Its row of `trajectory.csv`, every number in the shortest form that reads back exactly
+    /// (the control empty at the final time).
+    pub fn csv_row(&self) -> [String; 7] {
+        let (ux, uy) = self.u.map_or((String::new(), String::new()), |u| {
+            (format!("{}", u.x), format!("{}", u.y))
+        });
+        [
+            format!("{}", self.t),
+            self.agent.to_string(),
+            format!("{}", self.x.x),
+            format!("{}", self.x.y),
+            ux,
+            uy,
+            format!("{}", self.v),
+        ]
+    }
+}
+
+/// Agent states a streaming recorder keeps in memory for the figures and the animation (about
+/// 64 MB): a run that records more keeps every k-th recorded instant (and the last).
+pub const KEPT_SAMPLES: usize = 1_000_000;
+
+/// `trajectory.csv` written row by row as the states are recorded, so that a long run's memory
+/// does not grow with its horizon.
+#[derive(Debug)]
+struct Stream {
+    writer: csv::Writer<std::io::BufWriter<std::fs::File>>,
+    path: std::path::PathBuf,
+    /// Keep every this many recorded instants in memory.
+    keep_every: usize,
+    /// Instants recorded so far.
+    recorded: usize,
+    /// The first write that failed.
+    error: Option<String>,
+}
+
 /// The metrics and the recorded series of one run, fed one sampled state at a time. Every
 /// backend records through this, so their outputs are computed alike (in f64, from positions).
-#[derive(Debug, Clone)]
+#[derive(Debug)]
 pub struct Recorder {
     /// The metric accumulator.
     pub observer: Observer,
     record_every: usize,
-    /// Recorded agent states.
+    /// Recorded agent states: all of them, or with a stream a bounded decimated copy.
     pub trajectory: Vec<TrajectorySample>,
     /// Recorded graph samples.
     pub graph: Vec<GraphSample>,
+    stream: Option<Stream>,
 }
 
 impl Recorder {
@@ -355,7 +396,58 @@ impl Recorder {
             record_every: record_every.max(1),
             trajectory: Vec::new(),
             graph: Vec::new(),
+            stream: None,
         }
+    }
+
+    /// A recorder that writes its agent states to `path` (as `trajectory.csv`) as they are
+    /// recorded, of a run of `steps` slow steps, keeping about `kept` of them in memory (every
+    /// k-th recorded instant and the last; [`KEPT_SAMPLES`] in a run).
+    pub fn streaming(
+        model: &Model,
+        record_every: usize,
+        steps: usize,
+        path: &std::path::Path,
+        kept: usize,
+    ) -> crate::error::Result<Recorder> {
+        let err = |e: &dyn std::fmt::Display| crate::error::Error::Write {
+            path: path.to_path_buf(),
+            why: e.to_string(),
+        };
+        let file = std::fs::File::create(path).map_err(|e| err(&e))?;
+        let mut writer = csv::Writer::from_writer(std::io::BufWriter::new(file));
+        writer
+            .write_record(TRAJECTORY_HEADER)
+            .map_err(|e| err(&e))?;
+        let every = record_every.max(1);
+        let instants = steps / every + 2;
+        let keep_every = (instants.saturating_mul(model.n.max(1)))
+            .div_ceil(kept.max(1))
+            .max(1);
+        let mut r = Recorder::new(model, record_every);
+        r.stream = Some(Stream {
+            writer,
+            path: path.to_path_buf(),
+            keep_every,
+            recorded: 0,
+            error: None,
+        });
+        Ok(r)
+    }
+
+    /// Where the agent states were streamed, or the first write that failed (`None` where they
+    /// are held in memory): flushes the file.
+    pub fn finish_stream(&mut self) -> Option<Result<std::path::PathBuf, String>> {
+        let s = self.stream.as_mut()?;
+        if s.error.is_none()
+            && let Err(e) = s.writer.flush()
+        {
+            s.error = Some(e.to_string());
+        }
+        Some(match &s.error {
+            Some(e) => Err(e.clone()),
+            None => Ok(s.path.clone()),
+        })
     }
 
     /// Takes in sample `k` at time `t` with its terms, and the control `u` applied from it (None
@@ -372,14 +464,30 @@ impl Recorder {
         let g = self.observer.observe(model, x, terms, k, t);
         if k.is_multiple_of(self.record_every) || u.is_none() {
             self.graph.push(g);
-            for (i, p) in x.iter().enumerate() {
-                self.trajectory.push(TrajectorySample {
-                    t,
-                    agent: i,
-                    x: *p,
-                    u: u.map(|u| u[i]),
-                    v: terms.v[i],
-                });
+            let samples = x.iter().enumerate().map(|(i, p)| TrajectorySample {
+                t,
+                agent: i,
+                x: *p,
+                u: u.map(|u| u[i]),
+                v: terms.v[i],
+            });
+            let keep = match &mut self.stream {
+                None => true,
+                Some(s) => {
+                    for sample in samples.clone() {
+                        if s.error.is_none()
+                            && let Err(e) = s.writer.write_record(sample.csv_row())
+                        {
+                            s.error = Some(e.to_string());
+                        }
+                    }
+                    let keep = s.recorded.is_multiple_of(s.keep_every) || u.is_none();
+                    s.recorded += 1;
+                    keep
+                }
+            };
+            if keep {
+                self.trajectory.extend(samples);
             }
         }
     }
@@ -395,5 +503,43 @@ impl Recorder {
     ) {
         let terms = Terms::evaluate(model, x);
         self.sample(model, x, &terms, k, t, u);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_streaming_recorder_writes_every_state_and_keeps_a_bounded_copy() {
+        let model = Model::new(&crate::Scenario::paper());
+        let x = crate::model::positions(&crate::Scenario::paper());
+        let terms = Terms::evaluate(&model, &x);
+        let d = tempfile::tempdir().unwrap();
+        let path = d.path().join("trajectory.csv");
+        // 100 steps recorded every step: 101 instants of 5 agents, about 50 states kept.
+        let mut streamed = Recorder::streaming(&model, 1, 100, &path, 50).unwrap();
+        let mut held = Recorder::new(&model, 1);
+        let u = vec![DVec2::new(0.1, -0.2); 5];
+        for k in 0..=100 {
+            let control = (k < 100).then_some(u.as_slice());
+            streamed.sample(&model, &x, &terms, k, k as f64 * 0.05, control);
+            held.sample(&model, &x, &terms, k, k as f64 * 0.05, control);
+        }
+        assert_eq!(streamed.finish_stream(), Some(Ok(path.clone())));
+        assert_eq!(held.finish_stream(), None);
+        let mut want = csv::Writer::from_writer(Vec::new());
+        want.write_record(TRAJECTORY_HEADER).unwrap();
+        for s in &held.trajectory {
+            want.write_record(s.csv_row()).unwrap();
+        }
+        assert_eq!(std::fs::read(&path).unwrap(), want.into_inner().unwrap());
+        // ceil(102·5/50) = 11: instants 0, 11, …, 99 and the final one, 5 agents each.
+        let times: Vec<f64> = streamed.trajectory.iter().step_by(5).map(|s| s.t).collect();
+        assert_eq!(times.len(), 11);
+        assert_eq!(times[1], 11.0 * 0.05);
+        assert_eq!(*times.last().unwrap(), 5.0);
+        assert!(streamed.trajectory.last().unwrap().u.is_none());
+        assert_eq!(streamed.graph.len(), held.graph.len());
     }
 }

@@ -2,6 +2,7 @@
 //! renamed into place), `metrics.json` last. A run that fails writes nothing.
 
 use crate::error::{Error, Result};
+use crate::metrics::TRAJECTORY_HEADER;
 use crate::scenario::Scenario;
 use crate::sim::{RunOptions, RunResult};
 use serde_json::json;
@@ -147,23 +148,31 @@ pub fn write_run(
         path: dir.to_path_buf(),
         why: e.to_string(),
     })?;
-    let traj = csv_bytes(
-        &["t", "agent", "x", "y", "ux", "uy", "V"],
-        result.trajectory.iter().map(|s| {
-            let (ux, uy) =
-                s.u.map_or((String::new(), String::new()), |u| (num(u.x), num(u.y)));
-            vec![
-                num(s.t),
-                s.agent.to_string(),
-                num(s.x.x),
-                num(s.x.y),
-                ux,
-                uy,
-                num(s.v),
-            ]
-        }),
-    );
-    write_atomic(&dir.join("trajectory.csv"), &traj)?;
+    // A streamed trajectory is in its file already (written as the run went); only a file
+    // elsewhere is copied in.
+    let traj_path = dir.join("trajectory.csv");
+    match &result.trajectory_file {
+        Some(Err(why)) => {
+            return Err(Error::Write {
+                path: traj_path,
+                why: why.clone(),
+            });
+        }
+        Some(Ok(p)) if *p == traj_path => {}
+        Some(Ok(p)) => {
+            std::fs::copy(p, &traj_path).map_err(|e| Error::Write {
+                path: traj_path.clone(),
+                why: e.to_string(),
+            })?;
+        }
+        None => {
+            let traj = csv_bytes(
+                &TRAJECTORY_HEADER,
+                result.trajectory.iter().map(|s| s.csv_row()),
+            );
+            write_atomic(&traj_path, &traj)?;
+        }
+    }
     // An estimated run adds the smallest and largest of the agents' λ2 estimates.
     let estimated = scenario.sim.lambda2 == crate::scenario::Lambda2Source::Estimated;
     let mut graph_header = vec!["t", "lambda2_binary", "lambda2_weighted", "edges"];

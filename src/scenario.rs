@@ -819,6 +819,15 @@ pub fn parse_value(raw: &str) -> std::result::Result<toml::Value, String> {
     if let Ok(v) = raw.parse::<toml::Value>() {
         return Ok(v);
     }
+    // A whole number past a 64-bit integer is still a number: a float (which an integer field
+    // refuses by its type).
+    let digits = raw.strip_prefix(['-', '+']).unwrap_or(raw);
+    if !digits.is_empty()
+        && digits.bytes().all(|b| b.is_ascii_digit())
+        && let Some(v) = raw.parse::<f64>().ok().filter(|v| v.is_finite())
+    {
+        return Ok(toml::Value::Float(v));
+    }
     // A number TOML cannot hold is an error, not a bare word.
     if raw.parse::<f64>().is_ok_and(|v| v.is_infinite()) {
         return Err(format!(
@@ -1007,6 +1016,7 @@ mod tests {
             ("true", toml::Value::Boolean(true)),
             ("\"a b\"", toml::Value::String("a b".into())),
             ("centralized", toml::Value::String("centralized".into())),
+            ("100000000000000000000", toml::Value::Float(1e20)),
         ] {
             assert_eq!(parse_value(raw).unwrap(), want, "{raw}");
         }

@@ -43,6 +43,10 @@ pub struct RunOptions {
     /// How the GPU path keeps positions where it solves the QPs and steps the plant itself
     /// (`--qp exact`); `None`: f64 where the adapter has it.
     pub gpu_positions: Option<crate::gpu::GpuPositions>,
+    /// Write the recorded agent states to this file (as `trajectory.csv`) while the run goes,
+    /// keeping only a bounded copy in memory ([`crate::metrics::KEPT_SAMPLES`]); `None` keeps
+    /// them all in memory.
+    pub trajectory_file: Option<std::path::PathBuf>,
 }
 
 impl Default for RunOptions {
@@ -54,6 +58,7 @@ impl Default for RunOptions {
             allow_invalid_start: false,
             gpu_layout: None,
             gpu_positions: None,
+            trajectory_file: None,
         }
     }
 }
@@ -120,19 +125,24 @@ pub struct RunResult {
     /// Where the GPU solved the QPs (`--qp exact`): how it kept the positions, and how many
     /// QPs it handed to the CPU (infeasible with the CLF row relaxed).
     pub gpu_plant: Option<(crate::gpu::GpuPositions, usize)>,
+    /// Where the agent states were written as the run went (`RunOptions::trajectory_file`), or
+    /// why that failed; `trajectory` then holds a bounded copy.
+    pub trajectory_file: Option<std::result::Result<std::path::PathBuf, String>>,
 }
 
 impl RunResult {
     /// The result of a finished run from its recorder.
     pub fn new(
-        recorder: Recorder,
+        mut recorder: Recorder,
         steps: usize,
         dt: f64,
         wall_seconds: f64,
         invalid_start: Vec<String>,
         final_positions: Vec<DVec2>,
     ) -> RunResult {
+        let trajectory_file = recorder.finish_stream();
         RunResult {
+            trajectory_file,
             metrics: recorder.observer.finish(steps, dt, wall_seconds),
             edges: recorder.observer.events,
             trajectory: recorder.trajectory,
@@ -219,6 +229,14 @@ impl Simulation {
         if let Some(first) = invalid_start.first().filter(|_| !opts.allow_invalid_start) {
             return Err(Error::InvalidStart { why: first.clone() });
         }
+        if opts.gap && scenario.sim.controller == ControllerKind::Centralized {
+            return Err(Error::BadOption {
+                option: "--gap".into(),
+                why: "it measures the distributed controller against the centralized one; the \
+                      centralized controller has no gap"
+                    .into(),
+            });
+        }
         if opts.record_every == 0 {
             return Err(Error::BadOption {
                 option: "--record-every".into(),
@@ -266,7 +284,16 @@ impl Simulation {
                 central: CentralQp::new(model.n, model.k(), model.c, rho),
             },
         };
-        let recorder = Recorder::new(&model, opts.record_every);
+        let recorder = match &opts.trajectory_file {
+            Some(path) => Recorder::streaming(
+                &model,
+                opts.record_every,
+                plan.steps,
+                path,
+                crate::metrics::KEPT_SAMPLES,
+            )?,
+            None => Recorder::new(&model, opts.record_every),
+        };
         Ok(Simulation {
             scenario,
             model,
@@ -633,6 +660,7 @@ impl Simulation {
         }
         let start = Instant::now();
         while self.k < self.plan.steps {
+            crate::cancel::check()?;
             self.step()?;
         }
         let wall = start.elapsed().as_secs_f64();

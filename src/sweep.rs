@@ -482,11 +482,16 @@ impl Sweep {
             let name = cell.name(both);
             let mut report: Box<Progress<'_>> =
                 Box::new(|done, owned| progress(k, count, &name, done, owned));
+            // The gap is the distributed controller's against the centralized one.
+            let run = RunOptions {
+                gap: self.run.gap && scenario.sim.controller == ControllerKind::Distributed,
+                ..self.run.clone()
+            };
             let result = mc::run_mc(
                 backend(&scenario),
                 &scenario,
                 &self.batch,
-                &self.run,
+                &run,
                 &cell_dir(&cell),
                 &mut report,
             );

@@ -66,6 +66,11 @@ fn sizes_it_cannot_make_are_refused_naming_the_option() {
     for (args, says) in [
         (vec!["grid", "--agents", "1"], "option --agents"),
         (vec!["grid", "--agents", "25000"], "option --agents"),
+        // A ring's repeated λ2 is solved only densely past 1,000 agents: refused at once.
+        (
+            vec!["ring", "--agents", "1001"],
+            "option --agents: a ring takes from 2 to 1000 agents, got 1001",
+        ),
         (
             vec!["random", "--agents", "3", "--obstacles", "100"],
             "option --obstacles",

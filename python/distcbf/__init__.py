@@ -8,8 +8,10 @@
 >>> r.metrics["reach_time"], r.positions.shape
 
 Every change to a scenario is a ``section.key=value`` override of the command line's ``--set``,
-checked when it is made. Errors carry the command line's one-line messages: ``ValueError`` for
-bad input, ``RuntimeError`` for a failure of the run itself. Runs release the GIL.
+checked when it is made. Errors carry the command line's one-line messages, naming the Python
+argument at fault: ``ValueError`` for bad input, ``RuntimeError`` for a failure of the run
+itself. Runs release the GIL, and Ctrl-C (``KeyboardInterrupt``) stops a run or a batch within a
+step; a stopped batch keeps the chunks it saved, so that calling it again resumes it.
 """
 
 from __future__ import annotations
@@ -130,13 +132,16 @@ def run(
     qp: Optional[str] = None,
     record_every: int = 1,
     gap: bool = False,
+    allow_invalid_start: bool = False,
 ) -> RunResult:
     """Simulates ``scenario``; ``controller`` (``"distributed"`` or ``"centralized"``) and
     ``qp`` (``"clarabel"`` or ``"exact"``) are overrides of ``sim.controller`` and ``sim.qp``,
-    made on a copy. ``record_every`` keeps every k-th step (and the last); ``gap`` also solves the
-    centralized QP each step and reports ``max_gap_to_centralized``."""
+    made on a copy. ``record_every`` keeps every k-th step (and the last); ``gap`` (distributed
+    controller only) also solves the centralized QP each step and reports
+    ``max_gap_to_centralized``; ``allow_invalid_start`` runs from a start that breaks a safety
+    condition or has λ2 < chi."""
     s = _with(scenario, **{"sim.controller": controller, "sim.qp": qp})
-    d = _native.run(s._source, s._overrides, record_every, gap)
+    d = _native.run(s._source, s._overrides, record_every, gap, allow_invalid_start)
     d["metrics"] = json.loads(d["metrics"])
     return RunResult(**d)
 
@@ -151,14 +156,19 @@ def batch(
     qp: Optional[str] = None,
     backend: str = "cpu",
     out: "Optional[str | os.PathLike[str]]" = None,
+    chunk: Optional[int] = None,
 ) -> Dict[str, Any]:
     """A Monte-Carlo batch of ``runs`` starts drawn from (``seed``, i), as the columns of its
-    ``runs.csv`` (numpy arrays; ``pandas.DataFrame(result)`` makes a table). With ``out`` the
-    batch directory is kept there (and resumed if it holds this batch), else it is temporary."""
+    ``runs.csv`` (numpy arrays typed by column, also for ``runs=0``; ``pandas.DataFrame(result)``
+    makes a table). With ``out`` the batch directory is kept there (and resumed if it holds this
+    batch), else it is temporary. ``chunk`` runs are saved at a time (the command line's default:
+    64 on a GPU, 8 per CPU thread); it never changes a row."""
     s = _with(scenario, **{"sim.controller": controller, "sim.qp": qp})
 
     def into(directory: str) -> Dict[str, Any]:
-        return _native.batch(s._source, s._overrides, directory, runs, seed, sampler, perturb, backend)
+        return _native.batch(
+            s._source, s._overrides, directory, runs, seed, sampler, perturb, backend, chunk
+        )
 
     if out is not None:
         return into(os.fspath(out))

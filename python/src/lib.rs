@@ -1,8 +1,11 @@
 //! `distcbf._native`: the simulator for Python. A scenario crosses as its source (`paper` or a
 //! TOML file) and its `--set` overrides, loaded and validated by `Scenario::load` each time, so
 //! that the Python `Scenario` object and the command line share one override mechanism. Runs
-//! and batches release the GIL. Errors arrive with the command line's one-line messages:
-//! `ValueError` for bad input (exit 2 there), `RuntimeError` for a failure of the run itself.
+//! and batches release the GIL and run on a thread of their own while the calling thread
+//! handles Python's signals, so that Ctrl-C stops them within a slow step (a batch keeps the
+//! chunks it saved). Errors arrive with the command line's one-line messages, the options named
+//! as the Python arguments: `ValueError` for bad input (exit 2 there), `RuntimeError` for a
+//! failure of the run itself.
 
 use distcbf::batch::Backend;
 use distcbf::gpu::GpuContext;
@@ -13,11 +16,63 @@ use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
 
+/// The Python argument (or override) that stands for a command-line option.
+fn argument(option: &str) -> String {
+    match option.strip_prefix("--set ") {
+        Some(o) => format!("override `{o}`"),
+        None => format!(
+            "argument {}",
+            option.trim_start_matches("--").replace('-', "_")
+        ),
+    }
+}
+
 fn py_err(e: Error) -> PyErr {
+    let text = match &e {
+        Error::BadOption { option, why } => format!("{}: {why}", argument(option)),
+        Error::InvalidStart { why } => {
+            format!("invalid start: {why} (allow_invalid_start=True runs anyway)")
+        }
+        e => e.to_string(),
+    };
     if e.is_input_error() {
-        PyValueError::new_err(e.to_string())
+        PyValueError::new_err(text)
     } else {
-        PyRuntimeError::new_err(e.to_string())
+        PyRuntimeError::new_err(text)
+    }
+}
+
+/// Runs `work` on a thread of its own, the GIL released, while this thread takes the GIL for a
+/// moment every 50 ms to let Python handle its signals: an exception a handler raises (Ctrl-C's
+/// KeyboardInterrupt) asks the work to stop ([`distcbf::cancel`]) and is raised once it has.
+fn interruptible<T: Send>(
+    py: Python<'_>,
+    work: impl FnOnce() -> Result<T, Error> + Send,
+) -> PyResult<T> {
+    distcbf::cancel::clear();
+    let (done, signal) = py.detach(|| {
+        std::thread::scope(|scope| {
+            let handle = scope.spawn(work);
+            let mut signal = None;
+            while !handle.is_finished() {
+                std::thread::sleep(std::time::Duration::from_millis(50));
+                if signal.is_none()
+                    && let Err(e) = Python::attach(|py| py.check_signals())
+                {
+                    distcbf::cancel::request();
+                    signal = Some(e);
+                }
+            }
+            (handle.join(), signal)
+        })
+    });
+    distcbf::cancel::clear();
+    if let Some(e) = signal {
+        return Err(e);
+    }
+    match done {
+        Ok(result) => result.map_err(py_err),
+        Err(panic) => std::panic::resume_unwind(panic),
     }
 }
 
@@ -78,27 +133,27 @@ fn array3<'py>(py: Python<'py>, data: Vec<f64>, shape: [usize; 3]) -> PyResult<B
 /// One run: `metrics` (the metrics.json object, as a JSON string), `t` (T,), `positions`
 /// (T, N, 2), `controls` (T − 1, N, 2), `lambda2_binary` and `lambda2_weighted` (T,).
 #[pyfunction]
-#[pyo3(signature = (source, overrides, record_every = 1, gap = false))]
+#[pyo3(signature = (source, overrides, record_every = 1, gap = false, allow_invalid_start = false))]
 fn run<'py>(
     py: Python<'py>,
     source: &str,
     overrides: Vec<String>,
     record_every: usize,
     gap: bool,
+    allow_invalid_start: bool,
 ) -> PyResult<Bound<'py, PyDict>> {
     let s = load(source, &overrides)?;
     let opts = RunOptions {
         record_every,
         gap,
+        allow_invalid_start,
         ..RunOptions::default()
     };
-    let (result, metrics) = py
-        .detach(|| {
-            let result = Simulation::new(s.clone(), opts.clone())?.run()?;
-            let metrics = distcbf::output::metrics_json(&s, &opts, &result);
-            Ok((result, metrics))
-        })
-        .map_err(py_err)?;
+    let (result, metrics) = interruptible(py, || {
+        let result = Simulation::new(s.clone(), opts.clone())?.run()?;
+        let metrics = distcbf::output::metrics_json(&s, &opts, &result);
+        Ok((result, metrics))
+    })?;
     let n = s.agents.len();
     let traj = &result.trajectory;
     let instants = traj.len() / n.max(1);
@@ -124,32 +179,42 @@ fn run<'py>(
     Ok(out)
 }
 
-/// A column of `runs.csv` as a numpy array: `status` and `error` as lists of str; otherwise
-/// bool where every value is `true`/`false`, int64 where every value is an integer, float64
-/// where every value is a number or empty (NaN: a null metric, or a run that failed).
+/// A column of `runs.csv` as a numpy array, typed by what the column holds
+/// ([`mc::kind_of`]), the same for any rows, none included: `status` and `error` as lists of
+/// str; `seed` as uint64 (seeds span u64); counts as int64, or float64 with NaN where a run that
+/// did not finish has none; numbers as float64 (NaN for empty); flags as bool, or a list of
+/// True/False/None where a run has none.
 fn column<'py>(py: Python<'py>, name: &str, values: &[&str]) -> PyResult<Bound<'py, PyAny>> {
-    if name == "status" || name == "error" {
-        return Ok(PyList::new(py, values)?.into_any());
-    }
-    if values.iter().all(|v| *v == "true" || *v == "false") {
-        let b: Vec<bool> = values.iter().map(|v| *v == "true").collect();
-        return Ok(PyArray1::from_vec(py, b).into_any());
-    }
-    if values.iter().all(|v| v.parse::<i64>().is_ok()) {
-        let i: Vec<i64> = values.iter().map(|v| v.parse().unwrap_or(0)).collect();
-        return Ok(PyArray1::from_vec(py, i).into_any());
-    }
-    if values
-        .iter()
-        .all(|v| v.is_empty() || v.parse::<f64>().is_ok())
-    {
-        let f: Vec<f64> = values
-            .iter()
-            .map(|v| v.parse().unwrap_or(f64::NAN))
-            .collect();
-        return Ok(PyArray1::from_vec(py, f).into_any());
-    }
-    Ok(PyList::new(py, values)?.into_any())
+    let float = |v: &&str| v.parse::<f64>().unwrap_or(f64::NAN);
+    let floats = || -> Bound<'py, PyAny> {
+        PyArray1::from_vec(py, values.iter().map(float).collect()).into_any()
+    };
+    let all_set = values.iter().all(|v| !v.is_empty());
+    Ok(match mc::kind_of(name) {
+        _ if name == "seed" && all_set => {
+            let s: Vec<u64> = values.iter().map(|v| v.parse().unwrap_or(0)).collect();
+            PyArray1::from_vec(py, s).into_any()
+        }
+        Some(mc::Kind::Count | mc::Kind::OptCount) if all_set => {
+            let i: Vec<i64> = values.iter().map(|v| v.parse().unwrap_or(0)).collect();
+            PyArray1::from_vec(py, i).into_any()
+        }
+        Some(mc::Kind::Count | mc::Kind::OptCount | mc::Kind::Number | mc::Kind::OptNumber) => {
+            floats()
+        }
+        Some(mc::Kind::Bool) if all_set => {
+            let b: Vec<bool> = values.iter().map(|v| *v == "true").collect();
+            PyArray1::from_vec(py, b).into_any()
+        }
+        Some(mc::Kind::Bool) => {
+            let b: Vec<Option<bool>> = values
+                .iter()
+                .map(|v| (!v.is_empty()).then_some(*v == "true"))
+                .collect();
+            PyList::new(py, b)?.into_any()
+        }
+        None => PyList::new(py, values)?.into_any(),
+    })
 }
 
 /// A Monte-Carlo batch into `out` (resumed if it holds this batch), as the columns of its
@@ -201,24 +266,28 @@ fn batch<'py>(
         seed,
         sampler,
         shard: None,
-        chunk: chunk.unwrap_or(64),
+        chunk: chunk.unwrap_or_else(|| mc::default_chunk(ctx.is_some())),
         path_every: 100,
     };
-    let rows = py
-        .detach(|| {
-            let backend = Backend::chosen(ctx.as_ref(), backend == "reference");
-            mc::run_mc(
-                backend,
-                &s,
-                &opts,
-                &RunOptions::default(),
-                &out,
-                &mut |_, _| {},
-            )
-        })
-        .map_err(py_err)?;
+    let rows = interruptible(py, || {
+        let backend = Backend::chosen(ctx.as_ref(), backend == "reference");
+        mc::run_mc(
+            backend,
+            &s,
+            &opts,
+            &RunOptions::default(),
+            &out,
+            &mut |_, _| {},
+        )
+    })?;
+    // The header of a batch with no runs is the one its runs.csv would have.
+    let header = if rows.header.is_empty() {
+        mc::header(s.agents.len())
+    } else {
+        rows.header.clone()
+    };
     let cols = PyDict::new(py);
-    for (c, name) in rows.header.iter().enumerate() {
+    for (c, name) in header.iter().enumerate() {
         let values: Vec<&str> = rows
             .runs
             .values()
@@ -231,6 +300,9 @@ fn batch<'py>(
 
 #[pymodule]
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    // NumPy's C API is fetched now, while nothing is interrupted: fetched on a first call that a
+    // Ctrl-C cuts short, it would fail inside the call.
+    let _ = numpy::PyArray1::<f64>::zeros(m.py(), 0, false);
     m.add_function(wrap_pyfunction!(scenario, m)?)?;
     m.add_function(wrap_pyfunction!(scenario_toml, m)?)?;
     m.add_function(wrap_pyfunction!(run, m)?)?;

@@ -1,6 +1,11 @@
 """The Python API against the figures README gives for the paper scenario, and its errors."""
 
+import os
+import signal
+import subprocess
+import sys
 import threading
+import time
 
 import numpy as np
 import pandas as pd
@@ -116,3 +121,82 @@ def test_runs_release_the_gil():
         ticks += 1
     t.join()
     assert ticks > 10_000, f"{ticks} iterations while the run was in flight"
+
+
+def test_errors_name_the_python_arguments():
+    with pytest.raises(ValueError, match=r"^argument record_every: must be at least 1$"):
+        distcbf.run(short(horizon=1), record_every=0)
+    with pytest.raises(ValueError, match=r"^argument gap: .*centralized controller has no gap"):
+        distcbf.run(short(horizon=1), controller="centralized", gap=True)
+    s = short(horizon=1)
+    s["params.d0"] = 0.6
+    with pytest.raises(ValueError, match=r"allow_invalid_start=True runs anyway\)$") as e:
+        distcbf.run(s)
+    assert "--" not in str(e.value)
+    r = distcbf.run(s, allow_invalid_start=True)
+    assert r.metrics["invalid_start"]
+    # A whole number past a 64-bit integer is a number for a float field, checked as one.
+    with pytest.raises(ValueError, match=r"^scenario field `params.xi`: eta·xi = 1e19 "):
+        s["params.xi"] = 10**20
+    s["params.xi"] = 10**20 / 10**20
+    assert s["params.xi"] == 1.0
+
+
+def test_batch_columns_are_typed_for_any_rows():
+    empty = distcbf.batch(short(horizon=1), runs=0)
+    assert empty["index"].dtype == np.int64 and len(empty["index"]) == 0
+    assert empty["seed"].dtype == np.uint64
+    assert empty["safe"].dtype == bool and empty["reach_time"].dtype == np.float64
+    assert empty["status"] == [] and "x4" in empty
+    big = 2**63 + 5
+    b = distcbf.batch(short(horizon=1), runs=1, seed=big)
+    assert b["seed"].dtype == np.uint64 and int(b["seed"][0]) == big
+
+
+SLOW = """
+import sys, distcbf
+s = distcbf.load_scenario("paper")
+kind, out = sys.argv[1], sys.argv[2]
+print("started", flush=True)
+try:
+    if kind == "run":
+        distcbf.run(s)
+    else:
+        s["sim.horizon"] = 40
+        distcbf.batch(s, runs=12, chunk=2, out=out)
+except KeyboardInterrupt:
+    print("interrupted", flush=True)
+    sys.exit(3)
+"""
+
+
+@pytest.mark.parametrize("kind", ["run", "batch"])
+def test_ctrl_c_stops_a_long_call_promptly(tmp_path, kind):
+    # A full paper run takes over ten seconds here, a 12-run batch of horizon 40 several: SIGINT
+    # a second and a half in must end either within a few seconds with KeyboardInterrupt.
+    out = tmp_path / "b"
+    p = subprocess.Popen(
+        [sys.executable, "-c", SLOW, kind, str(out)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    assert p.stdout.readline().strip() == "started"
+    time.sleep(1.5)
+    sent = time.monotonic()
+    p.send_signal(signal.SIGINT)
+    stdout, stderr = p.communicate(timeout=60)
+    waited = time.monotonic() - sent
+    assert p.returncode == 3, stderr
+    assert "interrupted" in stdout, stderr
+    assert "PanicException" not in stderr, stderr
+    assert waited < 5.0, f"{waited:.1f} s from SIGINT to KeyboardInterrupt"
+    if kind == "batch":
+        # Some chunks were saved, and the directory resumes into the whole batch.
+        s = distcbf.load_scenario("paper")
+        s["sim.horizon"] = 40
+        runs_csv = out / "runs.csv"
+        saved = runs_csv.read_text().count("\n") - 1 if runs_csv.exists() else 0
+        assert 0 <= saved < 12
+        b = distcbf.batch(s, runs=12, chunk=2, out=out)
+        assert list(b["index"]) == list(range(12)) and b["status"] == ["ok"] * 12

@@ -20,7 +20,9 @@ pub use merge::{merge, merged_rows, write_merged};
 pub use sampler::{Draw, MAX_REDRAWS, Sampler, draw_start, with_start};
 pub use slurm::shard_from;
 use store::read_spec;
-pub use store::{BatchSpec, METRIC_COLUMNS, Rows, failed_row, failure_status, header, row};
+pub use store::{
+    BatchSpec, Kind, METRIC_COLUMNS, Rows, failed_row, failure_status, header, kind_of, row,
+};
 pub use summary::{Quantiles, Summary, quantile, wilson95, write_summary};
 
 use crate::batch::{Backend, run_batch_each};
@@ -48,6 +50,16 @@ pub struct BatchOptions {
     pub chunk: usize,
     /// Record paths every this many steps (for `paths.csv` and the overlay figure).
     pub path_every: usize,
+}
+
+/// Runs per saved chunk unless the caller says otherwise: 64 on a GPU (one batch of the device),
+/// 8 per CPU thread on the CPU. The chunk never changes a row, only how often rows are saved.
+pub fn default_chunk(gpu: bool) -> usize {
+    if gpu {
+        64
+    } else {
+        8 * rayon::current_num_threads()
+    }
 }
 
 /// Called after every chunk with (runs done in this directory, runs it owns).
@@ -182,8 +194,10 @@ pub fn run_mc(
         .copied()
         .filter(|i| !rows.runs.contains_key(i))
         .collect();
+    // A batch's paths are its rows, held in memory; no run streams a file of its own.
     let run_opts = RunOptions {
         record_every: opts.path_every.max(1),
+        trajectory_file: None,
         ..run_opts.clone()
     };
     let mut done = owned.len() - todo.len();
@@ -205,6 +219,8 @@ pub fn run_mc(
         // A run that fails (diverging fast variables, a strict stop, a GPU scenario masked out)
         // becomes a row with its status; the others go on.
         let results = run_batch_each(backend, &scenarios, &run_opts)?;
+        // A stop requested during the chunk: its runs are not recorded, the saved ones stay.
+        crate::cancel::check()?;
         for ((i, d), r) in chunk.iter().zip(&draws).zip(&results) {
             match r {
                 Ok(run) => rows.add(*i, opts.seed, d, run),

@@ -300,9 +300,9 @@ fn index_of(path: &Path, line: usize, row: &[String]) -> Result<usize> {
         })
 }
 
-/// What column `name` of `runs.csv` holds; `None` for `error` (any text) and for a name this
-/// version does not write (the header check names it).
-fn kind_of(name: &str) -> Option<Kind> {
+/// What column `name` of `runs.csv` holds; `None` for `status` and `error` (text) and for a name
+/// this version does not write (the header check names it).
+pub fn kind_of(name: &str) -> Option<Kind> {
     match name {
         "index" | "seed" | "redraws" => Some(Kind::Count),
         "status" | "error" => None,
