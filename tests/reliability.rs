@@ -4,52 +4,11 @@
 //! refuses to write into one of its inputs or over a directory that holds another batch, and
 //! leaves that directory exactly as it was.
 
+mod common;
+
+use common::{batch, bin, snapshot, stderr};
 use std::path::Path;
-use std::process::{Command, Output};
-
-fn bin() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_distcbf"));
-    c.env_remove("SLURM_ARRAY_TASK_ID")
-        .env_remove("SLURM_ARRAY_TASK_COUNT")
-        .env_remove("SLURM_ARRAY_TASK_MIN");
-    c
-}
-
-fn batch(dir: &Path, extra: &[&str]) -> Output {
-    bin()
-        .args([
-            "batch",
-            "--backend",
-            "cpu",
-            "--set",
-            "sim.horizon=1",
-            "--out",
-        ])
-        .arg(dir)
-        .args(extra)
-        .output()
-        .unwrap()
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
-
-/// Every file of a directory with its bytes, for "left exactly as it was".
-fn snapshot(dir: &Path) -> Vec<(String, Vec<u8>)> {
-    let mut files: Vec<_> = std::fs::read_dir(dir)
-        .unwrap()
-        .flatten()
-        .map(|e| {
-            (
-                e.file_name().to_string_lossy().into_owned(),
-                std::fs::read(e.path()).unwrap(),
-            )
-        })
-        .collect();
-    files.sort();
-    files
-}
+use std::process::Output;
 
 #[test]
 fn resuming_with_another_qp_solver_is_refused_naming_it() {

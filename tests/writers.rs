@@ -10,26 +10,10 @@
 
 mod common;
 
-use common::{bin, snapshot, stderr};
+use common::{batch, bin, snapshot, stderr};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Output};
+use std::process::Child;
 use std::time::{Duration, Instant};
-
-fn batch(dir: &Path, extra: &[&str]) -> Output {
-    bin()
-        .args([
-            "batch",
-            "--backend",
-            "cpu",
-            "--set",
-            "sim.horizon=1",
-            "--out",
-        ])
-        .arg(dir)
-        .args(extra)
-        .output()
-        .unwrap()
-}
 
 /// Holds `dir`'s lock as another process would, its file naming process 1.
 fn hold_lock(dir: &Path) -> std::fs::File {

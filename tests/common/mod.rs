@@ -97,6 +97,23 @@ pub fn bin() -> std::process::Command {
     c
 }
 
+/// A short batch (`--backend cpu`, horizon 1) into `dir` with `extra` options.
+pub fn batch(dir: &std::path::Path, extra: &[&str]) -> std::process::Output {
+    bin()
+        .args([
+            "batch",
+            "--backend",
+            "cpu",
+            "--set",
+            "sim.horizon=1",
+            "--out",
+        ])
+        .arg(dir)
+        .args(extra)
+        .output()
+        .unwrap()
+}
+
 /// A command's standard error, as text.
 pub fn stderr(o: &std::process::Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
