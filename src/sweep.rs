@@ -870,6 +870,10 @@ mod tests {
         let c = cell(&[a], &[ControllerKind::Distributed], 0);
         assert_eq!(c.name(false), "name=..%2Fx%2F");
         assert!(!c.name(false).contains('/'));
+        // NUL, the `=` of the cell name and `%` itself are escaped too.
+        let a = Axis::parse("name=\"a\\u0000b=d%\"").unwrap();
+        let c = cell(&[a], &[ControllerKind::Distributed], 0);
+        assert_eq!(c.name(false), "name=a%00b%3Dd%25");
     }
 
     #[test]
