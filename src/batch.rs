@@ -62,7 +62,7 @@ impl<'a> Backend<'a> {
         }
     }
 
-    /// `cpu` or `gpu`, as files record it.
+    /// `reference`, `cpu` or `gpu`, as files record it.
     pub fn name(&self) -> &'static str {
         match self {
             Backend::Reference => "reference",
@@ -235,7 +235,11 @@ fn run_lanes(scenarios: &[Scenario], opts: &RunOptions) -> Vec<Result<RunResult>
             let results = chunk
                 .sims
                 .into_iter()
-                .map(|(i, sim)| (i, sim.finish(wall)))
+                .map(|(i, sim)| {
+                    let mut r = sim.finish(wall);
+                    r.backend = Backend::Cpu.name();
+                    (i, r)
+                })
                 .collect();
             (results, chunk.failed)
         })

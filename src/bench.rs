@@ -7,6 +7,7 @@
 //! `wall_seconds`, and phase by phase (terms kernels submitted apart from the fast kernels, no
 //! overlap) for `seconds`, which add up to `sequential_wall_seconds`.
 
+use crate::backend::BackendKind;
 use crate::batch::{GpuRunner, NeighbourRunner, lane_chunks};
 use crate::error::{Error, Result};
 use crate::gpu::GpuContext;
@@ -221,17 +222,6 @@ pub fn perturbed_copies(s: &Scenario, b: usize, steps: usize, seed: u64) -> Resu
         out.push(c);
     }
     Ok(out)
-}
-
-/// The CPU backends `bench` times.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum BenchBackend {
-    /// The per-scenario reference path.
-    Reference,
-    /// The batch-major CPU path.
-    Cpu,
-    /// The GPU path.
-    Gpu,
 }
 
 /// Phase seconds summed over simulations (over worker threads), scaled to the wall time so
@@ -474,7 +464,7 @@ pub fn bench(
     batches: &[usize],
     steps: usize,
     solvers: &[QpSolver],
-    backends: &[BenchBackend],
+    backends: &[BackendKind],
     layouts: &[GpuLayout],
 ) -> Result<Vec<BenchResult>> {
     let chosen = [GpuLayout::chosen(scenario.agents.len())];
@@ -483,6 +473,12 @@ pub fn bench(
     } else {
         layouts
     };
+    if backends.contains(&BackendKind::Auto) {
+        return Err(Error::BadOption {
+            option: "--backend".into(),
+            why: "bench times named backends: give reference, cpu or gpu, not auto".into(),
+        });
+    }
     if backends.is_empty() {
         return Err(Error::BadOption {
             option: "--backend".into(),
@@ -525,14 +521,15 @@ pub fn bench(
             }
             for backend in backends {
                 match (backend, ctx) {
-                    (BenchBackend::Reference, _) => out.push(cpu_result(&scenarios, steps)?),
-                    (BenchBackend::Cpu, _) => out.push(lanes_result(&scenarios, steps)?),
-                    (BenchBackend::Gpu, Some(ctx)) => {
+                    (BackendKind::Reference, _) => out.push(cpu_result(&scenarios, steps)?),
+                    (BackendKind::Cpu, _) => out.push(lanes_result(&scenarios, steps)?),
+                    (BackendKind::Gpu, Some(ctx)) => {
                         for &layout in layouts {
                             out.push(gpu_result(ctx, &scenarios, steps, layout)?);
                         }
                     }
-                    (BenchBackend::Gpu, None) => {
+                    (BackendKind::Auto, _) => unreachable!("refused above"),
+                    (BackendKind::Gpu, None) => {
                         return Err(Error::BadOption {
                             option: "--backend".into(),
                             why: "gpu needs an adapter (drop it, or use --cpu-only)".into(),

@@ -12,6 +12,7 @@
 //! - [`sim`]: the closed loop.
 //! - [`metrics`], [`output`], [`inspect`]: what a run reports.
 
+pub mod backend;
 pub mod batch;
 pub mod bench;
 pub mod cancel;

@@ -1,6 +1,7 @@
 //! The `distcbf` command line.
 
 use clap::{Parser, Subcommand, ValueEnum};
+use distcbf::backend::{BackendKind, Chosen, choose};
 use distcbf::batch::{Backend, run_batch};
 use distcbf::gpu::{GpuContext, GpuLayout, GpuPositions, list_adapters};
 use distcbf::inspect::{inspect, read_mismatch, read_state};
@@ -56,8 +57,8 @@ struct BatchArgs {
     #[arg(long, default_value_t = 0.05)]
     perturb: f64,
     /// Where to simulate.
-    #[arg(long, value_enum, default_value_t = BackendArg::Auto)]
-    backend: BackendArg,
+    #[arg(long, value_enum, default_value_t = BackendKind::Auto)]
+    backend: BackendKind,
     /// GPU adapter, by index or part of its name.
     #[arg(long)]
     adapter: Option<String>,
@@ -109,19 +110,6 @@ enum SweepController {
     Both,
 }
 
-/// Which path simulates.
-#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
-enum BackendArg {
-    /// A hardware GPU when there is one (distributed controller), else the CPU path.
-    Auto,
-    /// The GPU kernels (distributed controller); fails without an adapter.
-    Gpu,
-    /// The f64 CPU path (a batch runs batch-major, scenarios of one size in SIMD lanes).
-    Cpu,
-    /// The f64 CPU reference path, one scenario at a time per core.
-    Reference,
-}
-
 #[derive(Subcommand)]
 enum Command {
     /// Simulate a scenario and write metrics.json, trajectory.csv, graph.csv, edges.csv.
@@ -154,8 +142,8 @@ enum Command {
         #[arg(long)]
         allow_invalid_start: bool,
         /// Where to simulate.
-        #[arg(long, value_enum, default_value_t = BackendArg::Auto)]
-        backend: BackendArg,
+        #[arg(long, value_enum, default_value_t = BackendKind::Auto)]
+        backend: BackendKind,
         /// GPU adapter, by index or part of its name (see `distcbf adapters`).
         #[arg(long)]
         adapter: Option<String>,
@@ -301,7 +289,7 @@ enum Command {
             default_value = "reference,cpu,gpu",
             value_delimiter = ','
         )]
-        backend: Vec<distcbf::bench::BenchBackend>,
+        backend: Vec<BackendKind>,
         /// Local-QP solvers, comma-separated: a row per (backend, solver, B).
         #[arg(long, value_enum, default_value = "clarabel", value_delimiter = ',')]
         qp: Vec<QpSolver>,
@@ -387,7 +375,7 @@ fn run(cmd: Command) -> Result<(), Error> {
                 PathBuf::from("out").join(format!("{}-{}", s.name, s.sim.controller.name()))
             });
             let sim = Simulation::new(s.clone(), opts.clone())?;
-            let ctx = gpu_for(backend, adapter.as_deref(), s.sim.controller)?;
+            let chosen = chosen(backend, adapter.as_deref(), s.sim.controller)?;
             for w in sim_start_warnings(&sim) {
                 eprintln!("warning: {w}");
             }
@@ -401,11 +389,14 @@ fn run(cmd: Command) -> Result<(), Error> {
                 trajectory_file: Some(staged.path().join("trajectory.csv")),
                 ..opts
             };
-            let result = match &ctx {
-                Some(ctx) => run_batch(Backend::Gpu(ctx), std::slice::from_ref(&s), &opts)?
+            // One scenario on the CPU is the reference path whatever the CPU backend.
+            let result = match chosen.backend() {
+                Backend::Gpu(ctx) => run_batch(Backend::Gpu(ctx), std::slice::from_ref(&s), &opts)?
                     .pop()
                     .expect("one result per scenario"),
-                None => Simulation::new(s.clone(), opts.clone())?.run()?,
+                Backend::Cpu | Backend::Reference => {
+                    Simulation::new(s.clone(), opts.clone())?.run()?
+                }
             };
             // The data first; a figure that cannot be drawn is skipped with a note.
             output::write_run(staged.path(), &s, &opts, &result)?;
@@ -465,13 +456,13 @@ fn run(cmd: Command) -> Result<(), Error> {
             if let Some(c) = controller {
                 s.sim.controller = c;
             }
-            let (opts, ctx) = batch_setup(&batch, &s, s.sim.controller)?;
+            let (opts, chosen) = batch_setup(&batch, &s, s.sim.controller)?;
             let dir = batch
                 .out
                 .unwrap_or_else(|| PathBuf::from("out").join(format!("{}-batch", s.name)));
             let mut report = progress_reporter();
             let rows = distcbf::mc::run_mc(
-                backend_of(&ctx, batch.backend),
+                chosen.backend(),
                 &s,
                 &opts,
                 &RunOptions {
@@ -516,7 +507,7 @@ fn run(cmd: Command) -> Result<(), Error> {
                 });
             }
             // A GPU only for distributed cells; the centralized ones run on the CPU.
-            let (opts, ctx) = batch_setup(&batch, &base, controllers[0])?;
+            let (opts, chosen) = batch_setup(&batch, &base, controllers[0])?;
             let sweep = distcbf::sweep::Sweep {
                 axes,
                 controllers,
@@ -559,8 +550,8 @@ fn run(cmd: Command) -> Result<(), Error> {
                     report(done, owned);
                 };
             let backend = |s: &Scenario| match s.sim.controller {
-                ControllerKind::Distributed => backend_of(&ctx, batch.backend),
-                ControllerKind::Centralized => backend_of(&None, batch.backend),
+                ControllerKind::Distributed => chosen.backend(),
+                ControllerKind::Centralized => chosen.cpu_backend(),
             };
             let results = sweep.run(&batch.scenario, &set, &backend, &dir, &mut progress)?;
             let both = sweep.controllers.len() > 1;
@@ -673,7 +664,12 @@ fn run(cmd: Command) -> Result<(), Error> {
             let ctx = if cpu_only {
                 None
             } else {
-                Some(GpuContext::new(adapter.as_deref())?)
+                choose(
+                    BackendKind::Gpu,
+                    adapter.as_deref(),
+                    ControllerKind::Distributed,
+                )?
+                .ctx
             };
             if let Some(ctx) = &ctx {
                 let report = distcbf::check::check(ctx, &s, states, steps, seed)?;
@@ -733,12 +729,17 @@ fn run(cmd: Command) -> Result<(), Error> {
             let s = load_scenario(&scenario, &[])?;
             let backend: Vec<_> = backend
                 .into_iter()
-                .filter(|b| !(cpu_only && *b == distcbf::bench::BenchBackend::Gpu))
+                .filter(|b| !(cpu_only && *b == BackendKind::Gpu))
                 .collect();
-            let ctx = if cpu_only || !backend.contains(&distcbf::bench::BenchBackend::Gpu) {
+            let ctx = if cpu_only || !backend.contains(&BackendKind::Gpu) {
                 None
             } else {
-                Some(GpuContext::new(adapter.as_deref())?)
+                choose(
+                    BackendKind::Gpu,
+                    adapter.as_deref(),
+                    ControllerKind::Distributed,
+                )?
+                .ctx
             };
             let results =
                 distcbf::bench::bench(ctx.as_ref(), &s, &batch, steps, &qp, &backend, &gpu_layout)?;
@@ -778,12 +779,12 @@ fn batch_setup(
     args: &BatchArgs,
     s: &Scenario,
     controller: ControllerKind,
-) -> Result<(distcbf::mc::BatchOptions, Option<GpuContext>), Error> {
+) -> Result<(distcbf::mc::BatchOptions, Chosen), Error> {
     let shard = distcbf::mc::shard_from(args.shard.as_deref())?;
     let sampler = sampler(args.sampler, args.perturb);
     // Fail on a sampler that cannot work before opening a device.
     distcbf::mc::draw_start(s, sampler, args.seed, 0)?;
-    let ctx = gpu_for(args.backend, args.adapter.as_deref(), controller)?;
+    let chosen = chosen(args.backend, args.adapter.as_deref(), controller)?;
     let opts = distcbf::mc::BatchOptions {
         runs: args.runs,
         seed: args.seed,
@@ -791,15 +792,10 @@ fn batch_setup(
         shard,
         chunk: args
             .chunk
-            .unwrap_or_else(|| distcbf::mc::default_chunk(ctx.is_some())),
+            .unwrap_or_else(|| distcbf::mc::default_chunk(chosen.ctx.is_some())),
         path_every: 100,
     };
-    Ok((opts, ctx))
-}
-
-/// The backend of a batch: the GPU context where there is one, else the CPU path asked for.
-fn backend_of(ctx: &Option<GpuContext>, arg: BackendArg) -> Backend<'_> {
-    Backend::chosen(ctx.as_ref(), arg == BackendArg::Reference)
+    Ok((opts, chosen))
 }
 
 fn load_scenario(name: &str, set: &[String]) -> Result<Scenario, Error> {
@@ -848,54 +844,17 @@ fn progress_reporter() -> impl FnMut(usize, usize) {
     }
 }
 
-/// The GPU context a run uses: required with `gpu`; with `auto` a hardware adapter (or the one
-/// named by `--adapter`), else the CPU path with a note on stderr; none with `cpu` or for the
-/// centralized controller under `auto`.
-fn gpu_for(
-    backend: BackendArg,
+/// The backend `kind` resolves to, its reason printed as a note.
+fn chosen(
+    kind: BackendKind,
     adapter: Option<&str>,
     controller: ControllerKind,
-) -> Result<Option<GpuContext>, Error> {
-    match backend {
-        BackendArg::Cpu | BackendArg::Reference => Ok(None),
-        BackendArg::Gpu => {
-            if controller == ControllerKind::Centralized {
-                return Err(Error::BadOption {
-                    option: "--backend gpu".into(),
-                    why: "the GPU path runs the distributed controller; use --backend cpu for the centralized one".into(),
-                });
-            }
-            GpuContext::new(adapter).map(Some)
-        }
-        BackendArg::Auto => {
-            if controller == ControllerKind::Centralized {
-                return Ok(None);
-            }
-            match GpuContext::new(adapter) {
-                // A software adapter runs the kernels on the CPU, slower than the f64 CPU path:
-                // `auto` takes one only when it is asked for by name.
-                Ok(ctx) if ctx.adapter.device_type == "Cpu" && adapter.is_none() => {
-                    eprintln!(
-                        "note: only a software adapter ({}) was found; running on the CPU path \
-                         (--backend gpu runs on it)",
-                        ctx.adapter.name
-                    );
-                    Ok(None)
-                }
-                Ok(ctx) => {
-                    eprintln!(
-                        "note: running on {} ({})",
-                        ctx.adapter.name, ctx.adapter.backend
-                    );
-                    Ok(Some(ctx))
-                }
-                Err(e) => {
-                    eprintln!("note: {e}; running on the CPU path");
-                    Ok(None)
-                }
-            }
-        }
+) -> Result<Chosen, Error> {
+    let chosen = choose(kind, adapter, controller)?;
+    if let Some(why) = &chosen.why {
+        eprintln!("note: {why}");
     }
+    Ok(chosen)
 }
 
 fn sim_start_warnings(sim: &Simulation) -> Vec<String> {

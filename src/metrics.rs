@@ -357,8 +357,10 @@ impl TrajectorySample {
 }
 
 /// Agent states a streaming recorder keeps in memory for the figures and the animation (about
-/// 64 MB): a run that records more keeps every k-th recorded instant (and the last).
-pub const KEPT_SAMPLES: usize = 1_000_000;
+/// 16 MB; the paper's 16,001 instants of 5 agents are 80,005): a run that records more keeps
+/// every k-th recorded instant (and the last). The animation shows at most 200 frames, and a
+/// path of 250 points per agent of a 1,000-agent swarm draws as smoothly as all of them.
+pub const KEPT_SAMPLES: usize = 250_000;
 
 /// `trajectory.csv` written row by row as the states are recorded, so that a long run's memory
 /// does not grow with its horizon.

@@ -116,7 +116,8 @@ pub struct RunResult {
     pub invalid_start: Vec<String>,
     /// Final positions.
     pub final_positions: Vec<DVec2>,
-    /// `cpu` or `gpu`.
+    /// Where it ran, as files name it ([`crate::batch::Backend::name`]): `reference`, `cpu` (the
+    /// batch-major lanes) or `gpu`.
     pub backend: &'static str,
     /// The GPU adapter, on the GPU path.
     pub adapter: Option<String>,
@@ -149,7 +150,7 @@ impl RunResult {
             graph: recorder.graph,
             invalid_start,
             final_positions,
-            backend: "cpu",
+            backend: "reference",
             adapter: None,
             gpu_lambda2_repeated: None,
             gpu_plant: None,

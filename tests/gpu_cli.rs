@@ -81,7 +81,8 @@ fn a_missing_adapter_is_an_error_for_gpu_and_a_fallback_for_auto() {
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(String::from_utf8_lossy(&o.stderr).contains("running on the CPU path"));
-    assert_eq!(metrics(&d.path().join("a"))["backend"], "cpu");
+    // A single run on the CPU takes the reference path, and says so.
+    assert_eq!(metrics(&d.path().join("a"))["backend"], "reference");
 
     let o = bin()
         .args(["run", "--backend", "gpu", "--controller", "centralized"])

@@ -713,7 +713,7 @@ fn files_carry_provenance_and_other_schemas_are_refused() {
     assert!(m["provenance"]["cpu_features_built"].is_array());
     assert_eq!(
         (m["backend"].as_str(), m["qp"].as_str()),
-        (Some("cpu"), Some("clarabel"))
+        (Some("reference"), Some("clarabel"))
     );
 
     let dir = d.path().join("b");

@@ -158,7 +158,8 @@ def batch(
     out: "Optional[str | os.PathLike[str]]" = None,
     chunk: Optional[int] = None,
 ) -> Dict[str, Any]:
-    """A Monte-Carlo batch of ``runs`` starts drawn from (``seed``, i), as the columns of its
+    """A Monte-Carlo batch of ``runs`` starts drawn from (``seed``, i) on ``backend`` (``"cpu"``,
+    ``"reference"``, ``"gpu"``, or ``"auto"``: a hardware GPU where there is one), as the columns of its
     ``runs.csv`` (numpy arrays typed by column, also for ``runs=0``; ``pandas.DataFrame(result)``
     makes a table). With ``out`` the batch directory is kept there (and resumed if it holds this
     batch), else it is temporary. ``chunk`` runs are saved at a time (the command line's default:

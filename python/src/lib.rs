@@ -7,8 +7,7 @@
 //! as the Python arguments: `ValueError` for bad input (exit 2 there), `RuntimeError` for a
 //! failure of the run itself.
 
-use distcbf::batch::Backend;
-use distcbf::gpu::GpuContext;
+use distcbf::backend::BackendKind;
 use distcbf::mc::{self, BatchOptions, Sampler};
 use distcbf::{Error, RunOptions, Scenario, Simulation};
 use numpy::{PyArray1, PyArrayMethods};
@@ -251,28 +250,19 @@ fn batch<'py>(
             ));
         }
     };
-    let ctx = match backend {
-        "cpu" | "reference" => None,
-        "gpu" => Some(GpuContext::new(None).map_err(py_err)?),
-        other => {
-            return Err(bad(
-                "backend",
-                format!("`{other}`: expected cpu, reference or gpu"),
-            ));
-        }
-    };
+    let kind = BackendKind::parse(backend, "backend").map_err(py_err)?;
+    let chosen = distcbf::backend::choose(kind, None, s.sim.controller).map_err(py_err)?;
     let opts = BatchOptions {
         runs,
         seed,
         sampler,
         shard: None,
-        chunk: chunk.unwrap_or_else(|| mc::default_chunk(ctx.is_some())),
+        chunk: chunk.unwrap_or_else(|| mc::default_chunk(chosen.ctx.is_some())),
         path_every: 100,
     };
     let rows = interruptible(py, || {
-        let backend = Backend::chosen(ctx.as_ref(), backend == "reference");
         mc::run_mc(
-            backend,
+            chosen.backend(),
             &s,
             &opts,
             &RunOptions::default(),

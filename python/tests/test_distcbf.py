@@ -200,3 +200,11 @@ def test_ctrl_c_stops_a_long_call_promptly(tmp_path, kind):
         assert 0 <= saved < 12
         b = distcbf.batch(s, runs=12, chunk=2, out=out)
         assert list(b["index"]) == list(range(12)) and b["status"] == ["ok"] * 12
+
+
+def test_the_backend_is_chosen_as_the_command_line_chooses_it():
+    with pytest.raises(ValueError, match=r"^argument backend: `tpu`: expected one of auto, gpu, cpu, reference$"):
+        distcbf.batch(short(horizon=1), runs=1, backend="tpu")
+    # `auto` runs wherever the command line's `auto` would: a hardware GPU, else the CPU path.
+    auto = distcbf.batch(short(horizon=1), runs=2, backend="auto")
+    assert list(auto["index"]) == [0, 1] and auto["status"] == ["ok", "ok"]
