@@ -10,7 +10,7 @@
 
 mod common;
 
-use common::{batch, bin, snapshot, stderr};
+use common::{assert_refused, batch, bin, snapshot, stderr};
 use std::path::{Path, PathBuf};
 use std::process::Child;
 use std::time::{Duration, Instant};
@@ -131,12 +131,7 @@ fn a_second_writer_of_a_batch_is_refused() {
         .map(Result::unwrap)
         .chain([batch(&w, &["--runs", "1"])])
     {
-        assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
-        assert!(
-            stderr(&o).contains("is being written by distcbf pid 1: "),
-            "{}",
-            stderr(&o)
-        );
+        assert_refused(&o, "is being written by distcbf pid 1: ");
     }
     assert!(!w.exists());
 }
@@ -160,12 +155,7 @@ fn a_merge_refuses_a_shard_being_written() {
         .arg("--allow-partial")
         .output()
         .unwrap();
-    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
-    assert!(
-        stderr(&o).contains("is being written by distcbf pid 1"),
-        "{}",
-        stderr(&o)
-    );
+    assert_refused(&o, "is being written by distcbf pid 1");
     assert!(!m.exists());
     drop(held);
     let o = bin()

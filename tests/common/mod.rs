@@ -114,6 +114,16 @@ pub fn batch(dir: &std::path::Path, extra: &[&str]) -> std::process::Output {
         .unwrap()
 }
 
+/// Asserts that `o` was refused: exit 2 with one `error:` line, which contains `says`.
+#[track_caller]
+pub fn assert_refused(o: &std::process::Output, says: &str) {
+    let err = stderr(o);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    let errors: Vec<&str> = err.lines().filter(|l| l.starts_with("error")).collect();
+    assert_eq!(errors.len(), 1, "one error line: {err}");
+    assert!(errors[0].contains(says), "`{says}` not in: {err}");
+}
+
 /// A command's standard error, as text.
 pub fn stderr(o: &std::process::Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
