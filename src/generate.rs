@@ -44,13 +44,13 @@ impl Shape {
 
 /// Agents beyond this are refused. A grid of 10,000 agents runs at about a second a step on two
 /// cores, its peak memory 68 MiB in `bench --scaling`. Generating 20,000 took 17 s for a grid
-/// (mostly the cold λ2 solve behind chi) and 39 s for a random tree, whose placement compares
-/// each new agent with every earlier one (O(N²)).
+/// (mostly the cold λ2 solve behind chi); a random tree's placement compares each candidate with
+/// the agents of the cells around it only.
 pub const MAX_AGENTS: usize = 20_000;
 
 /// Agents of a ring beyond this are refused. A ring's λ2 is repeated (λ2 = λ3) and small against
 /// λ_max — (2π/N)² of it — so the sparse solve does not converge within its iterations and falls
-/// back on the dense O(N³) decomposition: generating 1,000 agents took 10.6 s, 2,000 took 140 s.
+/// back on the dense O(N³) decomposition: generating 1,000 agents takes 4.2 s, 2,000 took 140 s.
 pub const MAX_RING_AGENTS: usize = 1_000;
 
 impl Shape {
@@ -88,6 +88,13 @@ fn start(shape: Shape, n: usize, d0: f64, rng: &mut ChaCha8Rng) -> Result<Vec<DV
                 .collect()
         }
         Shape::Random => {
+            // Agents placed so far by cell of a grid of side `apart`: a candidate is compared
+            // with the agents of its own and the eight cells around it only (the same test as
+            // against every agent, in O(1) rather than O(N)).
+            let apart = d0 + 0.02;
+            let cell = |p: DVec2| ((p.x / apart).floor() as i64, (p.y / apart).floor() as i64);
+            let mut cells: std::collections::HashMap<(i64, i64), Vec<usize>> =
+                std::collections::HashMap::from([(cell(DVec2::ZERO), vec![0])]);
             let mut x = vec![DVec2::ZERO];
             let mut tries = 0usize;
             while x.len() < n {
@@ -101,7 +108,14 @@ fn start(shape: Shape, n: usize, d0: f64, rng: &mut ChaCha8Rng) -> Result<Vec<DV
                 let parent = x[rng.random_range(0..x.len())];
                 let angle: f64 = rng.random_range(0.0..std::f64::consts::TAU);
                 let cand = parent + rng.random_range(0.35..0.6) * DVec2::from_angle(angle);
-                if x.iter().all(|p| p.distance(cand) >= d0 + 0.02) {
+                let (cx, cy) = cell(cand);
+                let clear = (cx - 1..=cx + 1)
+                    .flat_map(|i| (cy - 1..=cy + 1).map(move |j| (i, j)))
+                    .filter_map(|c| cells.get(&c))
+                    .flatten()
+                    .all(|&k| x[k].distance(cand) >= apart);
+                if clear {
+                    cells.entry((cx, cy)).or_default().push(x.len());
                     x.push(cand);
                 }
             }
@@ -189,11 +203,11 @@ pub fn generate(shape: Shape, n: usize, k: usize, seed: u64) -> Result<Scenario>
         }
     }
     s.obstacles = obstacles;
-    let model = Model::new(&s);
-    let lambda2 = Terms::evaluate(&model, &positions(&s)).lambda2();
-    s.params.chi = (0.5 * lambda2).min(0.1);
+    let terms = Terms::evaluate(&Model::new(&s), &positions(&s));
+    s.params.chi = (0.5 * terms.lambda2()).min(0.1);
     s.validate()?;
-    let violations = Model::new(&s).start_violations(&positions(&s));
+    // The terms (λ2 included) do not depend on chi: the start is checked on the same ones.
+    let violations = Model::new(&s).start_violations_with(&positions(&s), &terms);
     if let Some(v) = violations.first() {
         return Err(Error::InvalidStart {
             why: format!("the generated start fails its own check: {v}"),
@@ -244,6 +258,22 @@ mod tests {
                 let text = to_file_text(&s, shape, 7);
                 assert_eq!(Scenario::from_toml_str(&text, "g", &[]).unwrap(), s);
             }
+        }
+    }
+
+    #[test]
+    fn a_random_tree_keeps_every_pair_apart_by_its_cells() {
+        // The cell grid sees every agent within d0 + 0.02 of a candidate: no pair is closer, on
+        // trees large enough that most agents lie outside a candidate's cells.
+        for seed in 0..3 {
+            let s = generate(Shape::Random, 2000, 0, seed).unwrap();
+            let x = positions(&s);
+            let close = crate::model::neighbours::pairs_within(&x, s.params.d0 + 0.02);
+            assert!(
+                close.is_empty(),
+                "seed {seed}: {} pairs too close",
+                close.len()
+            );
         }
     }
 

@@ -106,6 +106,12 @@ impl Model {
     /// The conditions of a valid start that `positions` break: a pair closer than d0, an agent
     /// inside an obstacle, or h_c = λ2 − chi < 0. Empty for a valid start.
     pub fn start_violations(&self, positions: &[DVec2]) -> Vec<String> {
+        self.start_violations_with(positions, &terms::Terms::evaluate(self, positions))
+    }
+
+    /// [`Model::start_violations`] with the terms of `positions` already evaluated (their λ2 is
+    /// the costly part, and does not depend on chi).
+    pub fn start_violations_with(&self, positions: &[DVec2], terms: &terms::Terms) -> Vec<String> {
         let mut out = Vec::new();
         for (i, j) in neighbours::pairs_within(positions, self.d0) {
             let d = positions[i].distance(positions[j]);
@@ -127,7 +133,7 @@ impl Model {
                 }
             }
         }
-        let lambda2 = terms::Terms::evaluate(self, positions).lambda2();
+        let lambda2 = terms.lambda2();
         if lambda2 - self.chi < 0.0 {
             out.push(format!(
                 "λ2 = {lambda2:.6} of the weighted graph is below chi = {} (h_c < 0)",
