@@ -250,30 +250,22 @@ pub fn cell_count(axes: &[Axis], controllers: &[ControllerKind]) -> Result<usize
              split it into several sweeps"
         )));
     };
-    // The longest name takes the longest value of every axis.
-    let longest = Cell {
-        values: axes
-            .iter()
-            .map(|a| {
-                let v = a.values.iter().max_by_key(|v| {
-                    let c = Cell {
-                        values: vec![(a.key.clone(), v.to_string())],
-                        controller: ControllerKind::Distributed,
-                    };
-                    c.name(false).len()
-                });
-                (a.key.clone(), v.cloned().unwrap_or_default())
-            })
-            .collect(),
-        controller: ControllerKind::Centralized,
-    }
-    .name(controllers.len() > 1);
-    if longest.len() > MAX_CELL_NAME {
+    // The longest name takes the longest `KEY=VALUE` of every axis, joined by commas.
+    let part = |a: &Axis, v: &str| format!("{}={}", path_safe(&a.key), path_safe(&label(v))).len();
+    let longest = axes
+        .iter()
+        .map(|a| a.values.iter().map(|v| part(a, v)).max().unwrap_or(0) + 1)
+        .sum::<usize>()
+        .saturating_sub(1)
+        + if controllers.len() > 1 {
+            ",controller=centralized".len()
+        } else {
+            0
+        };
+    if longest > MAX_CELL_NAME {
         return Err(bad_grid(format!(
-            "a cell's directory name would be {} bytes ({}…), longer than the {MAX_CELL_NAME} \
-             a name may have; sweep fewer keys or shorter values",
-            longest.len(),
-            &longest[..40]
+            "a cell's directory name would be {longest} bytes, longer than the {MAX_CELL_NAME} \
+             a name may have; sweep fewer keys or shorter values"
         )));
     }
     Ok(count)
