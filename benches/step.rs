@@ -155,8 +155,8 @@ fn paper_state_clone(s: &Scenario, x: &[glam::DVec2]) -> Simulation {
 /// One whole slow step of eight paper scenarios (the t = 100 state, perturbed) on each backend
 /// with each local-QP solver, per scenario-step.
 fn backends(c: &mut Criterion) {
-    use distcbf::batch::{GpuRunner, lane_chunks};
     use distcbf::qp::QpSolver;
+    use distcbf::runner::{Backend, Runner};
     let (s, sim) = paper_state();
     let x = sim.positions().to_vec();
     const B: usize = 8;
@@ -178,23 +178,16 @@ fn backends(c: &mut Criterion) {
                 c
             })
             .collect();
-        let mut sims: Vec<Simulation> = batch
-            .iter()
-            .map(|c| Simulation::new(c.clone(), RunOptions::default()).unwrap())
-            .collect();
-        g.bench_function(format!("reference_{}", solver.name()), |b| {
-            b.iter(|| sims.iter_mut().for_each(|s| s.step().unwrap()))
-        });
-        let (mut chunks, failed) = lane_chunks(&batch, &RunOptions::default());
-        assert!(failed.is_empty() && chunks.len() == 1);
-        g.bench_function(format!("cpu_{}", solver.name()), |b| {
-            b.iter(|| chunks[0].step())
-        });
+        let mut backends = vec![("reference", Backend::Reference), ("cpu", Backend::Cpu)];
         if let Some(ctx) = &gpu {
-            let mut runner = GpuRunner::new(ctx, &batch, &RunOptions::default()).unwrap();
-            g.bench_function(format!("gpu_{}", solver.name()), |b| {
+            backends.push(("gpu", Backend::gpu(ctx)));
+        }
+        for (name, backend) in backends {
+            let mut runner = Runner::new(backend, &batch, &RunOptions::default()).unwrap();
+            g.bench_function(format!("{name}_{}", solver.name()), |b| {
                 b.iter(|| runner.advance(1).unwrap())
             });
+            assert!(runner.into_first_failure().is_none());
         }
     }
     g.finish();

@@ -3,9 +3,9 @@
 //! it chose what it chose. The command line, the Python package, `bench` and `check` all take
 //! their backend from here.
 
-use crate::batch::Backend;
 use crate::error::{Error, Result};
-use crate::gpu::GpuContext;
+use crate::gpu::{GpuContext, GpuOptions};
+use crate::runner::Backend;
 use crate::scenario::ControllerKind;
 
 /// A backend as asked for.
@@ -47,6 +47,9 @@ impl BackendKind {
 pub struct Chosen {
     /// The device, where the GPU path was chosen.
     pub ctx: Option<GpuContext>,
+    /// How the GPU path runs there (`--gpu-layout`, `--gpu-positions`; chosen by N and the
+    /// adapter where left as they are).
+    pub gpu: GpuOptions,
     /// Whether the CPU path is the per-scenario reference one.
     reference: bool,
     /// Why `auto` chose what it chose (a line for the user), where it had to choose.
@@ -56,13 +59,13 @@ pub struct Chosen {
 impl Chosen {
     /// The backend of the distributed controller's runs.
     pub fn backend(&self) -> Backend<'_> {
-        Backend::chosen(self.ctx.as_ref(), self.reference)
+        Backend::chosen(self.ctx.as_ref(), self.gpu, self.reference)
     }
 
     /// The backend of the centralized controller's runs (a sweep running both): always a CPU
     /// path.
     pub fn cpu_backend(&self) -> Backend<'_> {
-        Backend::chosen(None, self.reference)
+        Backend::chosen(None, self.gpu, self.reference)
     }
 }
 
@@ -76,6 +79,7 @@ pub fn choose(
 ) -> Result<Chosen> {
     let cpu = |why: Option<String>| Chosen {
         ctx: None,
+        gpu: GpuOptions::default(),
         reference: kind == BackendKind::Reference,
         why,
     };
@@ -92,6 +96,7 @@ pub fn choose(
             }
             Ok(Chosen {
                 ctx: Some(GpuContext::new(adapter)?),
+                gpu: GpuOptions::default(),
                 reference: false,
                 why: None,
             })
@@ -114,6 +119,7 @@ pub fn choose(
                     let why = format!("running on {} ({})", ctx.adapter.name, ctx.adapter.backend);
                     Chosen {
                         ctx: Some(ctx),
+                        gpu: GpuOptions::default(),
                         reference: false,
                         why: Some(why),
                     }

@@ -8,13 +8,13 @@
 //! overlap) for `seconds`, which add up to `sequential_wall_seconds`.
 
 use crate::backend::BackendKind;
-use crate::batch::{GpuRunner, NeighbourRunner, lane_chunks};
 use crate::error::{Error, Result};
 use crate::gpu::GpuContext;
-use crate::gpu::GpuLayout;
-use crate::gpu::batch::GpuBatch;
+use crate::gpu::dense::DenseKernels;
 use crate::gpu::laplacian::LaplacianGpu;
-use crate::gpu::layout::StepConstants;
+use crate::gpu::wgsl::StepConstants;
+use crate::gpu::{GpuLayout, GpuOptions};
+use crate::mc::{Sampler, draw_start, with_start};
 use crate::model::fast::FastState;
 use crate::model::lanes::{FastLanes, LANES};
 use crate::model::rows::LocalRows;
@@ -22,31 +22,16 @@ use crate::model::sparse_fast::SparseFast;
 use crate::model::sparse_spectrum::SparseSpectrum;
 use crate::model::terms::{Terms, weighted_laplacian};
 use crate::model::{Model, positions};
+use crate::phases::PhaseSeconds;
 use crate::qp::QpSolver;
+use crate::runner::gpu_dense::GpuDense;
+use crate::runner::{Backend, Failures, Runner};
 use crate::scenario::{RunPlan, Scenario};
-use crate::sim::{PhaseSeconds, RunOptions, Simulation};
+use crate::sim::{RunOptions, Simulation};
 use glam::DVec2;
-use rand::{RngExt, SeedableRng};
 use rayon::prelude::*;
 use serde::Serialize;
 use std::time::Instant;
-
-/// The phase seconds as `bench.json` reports them.
-#[derive(Debug, Clone, Copy, Serialize)]
-pub struct Phases {
-    /// Terms and rows.
-    pub terms: f64,
-    /// Fast substeps.
-    pub fast: f64,
-    /// Device readback.
-    pub readback: f64,
-    /// Local QPs.
-    pub qp: f64,
-    /// Device upload.
-    pub upload: f64,
-    /// Everything else: the plant step, the metrics and recording.
-    pub other: f64,
-}
 
 /// One line of `bench.json`.
 #[derive(Debug, Clone, Serialize)]
@@ -81,7 +66,7 @@ pub struct BenchResult {
     /// The fast phase's device-memory traffic per second, counted by [`fast_bytes`].
     pub fast_gbyte_per_s: f64,
     /// Seconds per phase.
-    pub seconds: Phases,
+    pub seconds: PhaseSeconds,
 }
 
 /// Floating-point operations of one fast substep of one scenario of `n` agents with `m` rows
@@ -101,7 +86,7 @@ pub fn fast_flops(n: usize, m: usize) -> f64 {
 /// zl, w: (N·M + N² + 4N) f32), and the rows, pair terms and agent terms read once.
 pub fn fast_bytes(n: usize, m: usize) -> f64 {
     let state = (n * m + n * n + 4 * n) * 4 * 2;
-    let frozen = n * m * 16 + n * n * 16 + n * size_of::<crate::gpu::layout::Agent>();
+    let frozen = n * m * 16 + n * n * 16 + n * size_of::<crate::gpu::wgsl::Agent>();
     (state + frozen) as f64
 }
 
@@ -165,7 +150,7 @@ impl BenchResult {
         n: usize,
         steps: usize,
         (wall, sequential_wall, fast_wall): (f64, f64, f64),
-        seconds: Phases,
+        seconds: PhaseSeconds,
         (flops, bytes): (f64, f64),
     ) -> BenchResult {
         let scenario_steps = (b * steps) as f64;
@@ -188,76 +173,44 @@ impl BenchResult {
     }
 }
 
-/// `b` copies of `s` with every agent moved uniformly within a disc of radius 0.01 (seeded;
-/// a draw that breaks the start conditions is redrawn), horizon `steps`·dt.
+/// `b` copies of `s` with every agent moved uniformly within a disc of radius 0.01, drawn as a
+/// Monte-Carlo batch draws its starts (run `idx` of `seed`, a draw that breaks the start
+/// conditions redrawn), horizon `steps`·dt.
 pub fn perturbed_copies(s: &Scenario, b: usize, steps: usize, seed: u64) -> Result<Vec<Scenario>> {
-    let model = Model::new(s);
-    let mut out = Vec::with_capacity(b);
-    for idx in 0..b {
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(
-            seed ^ (idx as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15),
-        );
-        let base = positions(s);
-        let mut found = None;
-        for _ in 0..1000 {
-            let x: Vec<DVec2> = base
-                .iter()
-                .map(|p| {
-                    let r = 0.01 * rng.random_range(0.0f64..1.0).sqrt();
-                    *p + r * DVec2::from_angle(rng.random_range(0.0..std::f64::consts::TAU))
-                })
-                .collect();
-            if model.start_violations(&x).is_empty() {
-                found = Some(x);
-                break;
-            }
-        }
-        let x = found.ok_or_else(|| Error::BadBatch("no valid perturbed start found".into()))?;
-        let mut c = s.clone();
-        c.name = format!("{}#{idx}", s.name);
-        c.sim.horizon = steps as f64 * s.sim.dt;
-        for (a, p) in c.agents.iter_mut().zip(&x) {
-            a.position = [p.x, p.y];
-        }
-        out.push(c);
-    }
-    Ok(out)
+    let sampler = Sampler::Perturb { radius: 0.01 };
+    (0..b)
+        .map(|idx| {
+            let draw = draw_start(s, sampler, seed, idx as u64)?;
+            let mut c = with_start(s, &draw.positions);
+            c.name = format!("{}#{idx}", s.name);
+            c.sim.horizon = steps as f64 * s.sim.dt;
+            Ok(c)
+        })
+        .collect()
 }
 
-/// Phase seconds summed over simulations (over worker threads), scaled to the wall time so
-/// that they add up to it.
-fn scaled_phases<'a>(sims: impl Iterator<Item = &'a Simulation>, wall: f64) -> Phases {
-    let sum: PhaseSeconds = sims.map(|s| s.seconds).sum();
-    let scale = wall / sum.total().max(1e-12);
-    Phases {
-        terms: sum.terms * scale,
-        fast: sum.fast * scale,
-        readback: 0.0,
-        qp: sum.qp * scale,
-        upload: 0.0,
-        other: sum.plant * scale,
+/// Phase seconds summed over worker threads, scaled to the wall time so that they add up to it.
+fn scaled_phases(sum: PhaseSeconds, wall: f64) -> PhaseSeconds {
+    sum.scaled(wall / sum.total().max(1e-12))
+}
+
+/// `steps` slow steps of every scenario of `runner`: its seconds, and per phase summed over the
+/// scenarios. A bench times runs that go to the end: the first scenario that fails fails it.
+fn timed(mut runner: Runner<'_>, steps: usize) -> Result<(f64, PhaseSeconds)> {
+    runner.advance(steps)?;
+    let (wall, phases) = (runner.wall(), runner.phases());
+    match runner.into_first_failure() {
+        Some((_, e)) => Err(e),
+        None => Ok((wall, phases)),
     }
 }
 
-/// The batch-major CPU path: the closed loop by [`LaneChunk`]s, and the fast phase alone in
-/// lanes of the start rows.
+/// The batch-major CPU path: the closed loop on the runner's lanes backend, and the fast phase
+/// alone in lanes of the start rows.
 fn lanes_result(scenarios: &[Scenario], steps: usize) -> Result<BenchResult> {
-    let (mut chunks, failed) = lane_chunks(scenarios, &RunOptions::default());
-    if let Some((_, e)) = failed.into_iter().next() {
-        return Err(e);
-    }
-    let start = Instant::now();
-    chunks
-        .par_iter_mut()
-        .for_each(|c| (0..steps).for_each(|_| c.step()));
-    let wall = start.elapsed().as_secs_f64();
-    if let Some((_, e)) = chunks.iter_mut().find_map(|c| c.failed.pop()) {
-        return Err(e);
-    }
-    let phases = scaled_phases(
-        chunks.iter().flat_map(|c| c.sims.iter().map(|(_, s)| s)),
-        wall,
-    );
+    let runner = Runner::new(Backend::Cpu, scenarios, &RunOptions::default())?;
+    let (wall, seconds) = timed(runner, steps)?;
+    let phases = scaled_phases(seconds, wall);
 
     let (model, plan, rows) = start_rows(scenarios);
     let (substeps, eta) = (plan.substeps, plan.eta);
@@ -306,16 +259,9 @@ fn start_rows(scenarios: &[Scenario]) -> (Model, RunPlan, Vec<LocalRows>) {
 /// The per-scenario reference path.
 fn cpu_result(scenarios: &[Scenario], steps: usize) -> Result<BenchResult> {
     let b = scenarios.len();
-    let opts = RunOptions::default();
-    let mut sims = scenarios
-        .iter()
-        .map(|s| Simulation::new(s.clone(), opts.clone()))
-        .collect::<Result<Vec<_>>>()?;
-    let start = Instant::now();
-    sims.par_iter_mut()
-        .try_for_each(|sim| (0..steps).try_for_each(|_| sim.step()))?;
-    let wall = start.elapsed().as_secs_f64();
-    let phases = scaled_phases(sims.iter(), wall);
+    let runner = Runner::new(Backend::Reference, scenarios, &RunOptions::default())?;
+    let (wall, seconds) = timed(runner, steps)?;
+    let phases = scaled_phases(seconds, wall);
 
     // The fast phase alone: every scenario's substeps at its start rows (the neighbour-sparse
     // model, as the reference path runs it), in parallel.
@@ -352,21 +298,16 @@ fn cpu_result(scenarios: &[Scenario], steps: usize) -> Result<BenchResult> {
     ))
 }
 
-/// The GPU's neighbour layout: the closed loop by [`NeighbourRunner`] (terms, λ2, QPs and metrics
+/// The GPU's neighbour layout: the closed loop on the runner (terms, λ2, QPs and metrics
 /// on the CPU), its fast phase the device's substeps with their upload and readback, timed
 /// within it; operations and bytes counted at the start's pairs.
 fn neighbour_result(ctx: &GpuContext, scenarios: &[Scenario], steps: usize) -> Result<BenchResult> {
-    let opts = RunOptions {
-        gpu_layout: Some(GpuLayout::Neighbours),
-        ..RunOptions::default()
+    let gpu = GpuOptions {
+        layout: Some(GpuLayout::Neighbours),
+        ..GpuOptions::default()
     };
-    let mut runner = NeighbourRunner::new(ctx, scenarios, &opts)?;
-    let start = Instant::now();
-    for _ in 0..steps {
-        runner.step()?;
-    }
-    let wall = start.elapsed().as_secs_f64();
-    let phases = runner.phases();
+    let runner = Runner::new(Backend::Gpu(ctx, gpu), scenarios, &RunOptions::default())?;
+    let (wall, phases) = timed(runner, steps)?;
     let s0 = &scenarios[0];
     let mut result = BenchResult::new(
         "gpu",
@@ -376,14 +317,7 @@ fn neighbour_result(ctx: &GpuContext, scenarios: &[Scenario], steps: usize) -> R
         s0.agents.len(),
         steps,
         (wall, wall, phases.fast),
-        Phases {
-            terms: phases.terms,
-            fast: phases.fast,
-            readback: 0.0,
-            qp: phases.qp,
-            upload: 0.0,
-            other: phases.plant,
-        },
+        phases,
         neighbour_step_cost(s0),
     );
     result.layout = Some(GpuLayout::Neighbours.name());
@@ -400,26 +334,25 @@ fn gpu_result(
         return neighbour_result(ctx, scenarios, steps);
     }
     let b = scenarios.len();
-    let opts = RunOptions {
-        gpu_layout: Some(layout),
-        ..RunOptions::default()
+    let opts = RunOptions::default();
+    let gpu = GpuOptions {
+        layout: Some(layout),
+        ..GpuOptions::default()
     };
-    let mut runner = GpuRunner::new(ctx, scenarios, &opts)?;
-    let start = Instant::now();
-    runner.advance(steps)?;
-    let wall = start.elapsed().as_secs_f64();
-    let mut split = GpuRunner::new(ctx, scenarios, &opts)?;
+    let (wall, _) = timed(
+        Runner::new(Backend::Gpu(ctx, gpu), scenarios, &opts)?,
+        steps,
+    )?;
+    let mut split = GpuDense::new(ctx, scenarios, &opts, layout, None)?;
     split.split_timing(true);
-    let start = Instant::now();
-    split.advance(steps)?;
-    let sequential_wall = start.elapsed().as_secs_f64();
-    let s = split.seconds;
+    let split = Runner::with(Box::new(split), Failures::new(b));
+    let (sequential_wall, split_phases) = timed(split, steps)?;
 
     let s0 = &scenarios[0];
     let plan = s0.plan();
     let substeps = plan.substeps;
     let models: Vec<Model> = scenarios.iter().map(Model::new).collect();
-    let batch = GpuBatch::new(
+    let batch = DenseKernels::new(
         &ctx.device,
         &ctx.queue,
         &models,
@@ -441,14 +374,7 @@ fn gpu_result(
         models[0].n,
         steps,
         (wall, sequential_wall, fast_wall),
-        Phases {
-            terms: s.terms,
-            fast: s.fast,
-            readback: s.readback,
-            qp: s.qp,
-            upload: s.upload,
-            other: s.plant,
-        },
+        split_phases,
         step_cost(&models[0], &plan),
     );
     result.layout = Some(layout.name());
@@ -461,7 +387,7 @@ fn gpu_result(
 pub fn bench(
     ctx: Option<&GpuContext>,
     scenario: &Scenario,
-    batches: &[usize],
+    sizes: &[usize],
     steps: usize,
     solvers: &[QpSolver],
     backends: &[BackendKind],
@@ -491,7 +417,7 @@ pub fn bench(
             why: "name at least one solver".into(),
         });
     }
-    if let Some(bad) = batches.iter().find(|b| **b == 0) {
+    if let Some(bad) = sizes.iter().find(|b| **b == 0) {
         return Err(Error::BadOption {
             option: "--batch".into(),
             why: format!("batch sizes must be at least 1, got {bad}"),
@@ -504,7 +430,7 @@ pub fn bench(
         });
     }
     let agents = scenario.agents.len() as u64;
-    for &b in batches {
+    for &b in sizes {
         crate::resources::ensure_fits(
             "--batch",
             "scenarios",
@@ -513,7 +439,7 @@ pub fn bench(
         )?;
     }
     let mut out = Vec::new();
-    for &b in batches {
+    for &b in sizes {
         for &qp in solvers {
             let mut scenarios = perturbed_copies(scenario, b, steps, 7)?;
             for s in &mut scenarios {
@@ -581,7 +507,7 @@ pub fn table(results: &[BenchResult]) -> String {
             r.seconds.readback,
             r.seconds.qp,
             r.seconds.upload,
-            r.seconds.other
+            r.seconds.plant
         );
     }
     s
@@ -599,7 +525,7 @@ pub struct ScalingRow {
     pub seconds_per_step: f64,
     /// Seconds per slow step by phase (`fast` the substeps, `qp` the local QPs, `other` the
     /// plant step and the metrics).
-    pub seconds: Phases,
+    pub seconds: PhaseSeconds,
     /// Pairs the neighbour-sparse model held at the end (closer than d_c, or remembered).
     pub remembered_pairs: usize,
     /// The process's peak resident memory after this size, in bytes (Linux; none elsewhere).
@@ -746,23 +672,17 @@ pub fn scaling(
         }
         let per = |v: f64| v / steps as f64;
         let after = sim.seconds;
-        let p = PhaseSeconds {
-            terms: after.terms - before.terms,
-            fast: after.fast - before.fast,
-            qp: after.qp - before.qp,
-            ..PhaseSeconds::default()
-        };
+        let p = after - before;
         rows.push(ScalingRow {
             n,
             steps,
             seconds_per_step: per(wall),
-            seconds: Phases {
+            seconds: PhaseSeconds {
                 terms: per(p.terms),
                 fast: per(p.fast),
-                readback: 0.0,
                 qp: per(p.qp),
-                upload: 0.0,
-                other: per(wall - p.terms - p.fast - p.qp),
+                plant: per(wall - p.terms - p.fast - p.qp),
+                ..PhaseSeconds::default()
             },
             remembered_pairs: sim.remembered_pairs().unwrap_or(0),
             peak_memory_bytes: peak_memory(),
@@ -806,7 +726,7 @@ pub fn scaling_table(rows: &[ScalingRow], exponent: Option<f64>) -> String {
             r.seconds.terms,
             r.seconds.fast,
             r.seconds.qp,
-            r.seconds.other,
+            r.seconds.plant,
             r.remembered_pairs,
             mib
         );
@@ -856,13 +776,9 @@ mod tests {
             n,
             steps: 1,
             seconds_per_step: t,
-            seconds: Phases {
-                terms: 0.0,
+            seconds: PhaseSeconds {
                 fast: t,
-                readback: 0.0,
-                qp: 0.0,
-                upload: 0.0,
-                other: 0.0,
+                ..PhaseSeconds::default()
             },
             remembered_pairs: 0,
             peak_memory_bytes: None,

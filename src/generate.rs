@@ -88,38 +88,15 @@ fn start(shape: Shape, n: usize, d0: f64, rng: &mut ChaCha8Rng) -> Result<Vec<DV
                 .collect()
         }
         Shape::Random => {
-            // Agents placed so far by cell of a grid of side `apart`: a candidate is compared
-            // with the agents of its own and the eight cells around it only (the same test as
-            // against every agent, in O(1) rather than O(N)).
             let apart = d0 + 0.02;
-            let cell = |p: DVec2| ((p.x / apart).floor() as i64, (p.y / apart).floor() as i64);
-            let mut cells: std::collections::HashMap<(i64, i64), Vec<usize>> =
-                std::collections::HashMap::from([(cell(DVec2::ZERO), vec![0])]);
-            let mut x = vec![DVec2::ZERO];
-            let mut tries = 0usize;
-            while x.len() < n {
-                tries += 1;
-                if tries > 1000 * n {
-                    return Err(bad(
+            crate::sample::random_tree(rng, n, DVec2::ZERO, 0.35..0.6, apart, 1000 * n).ok_or_else(
+                || {
+                    bad(
                         "--agents",
                         format!("could not place {n} agents as a random tree"),
-                    ));
-                }
-                let parent = x[rng.random_range(0..x.len())];
-                let angle: f64 = rng.random_range(0.0..std::f64::consts::TAU);
-                let cand = parent + rng.random_range(0.35..0.6) * DVec2::from_angle(angle);
-                let (cx, cy) = cell(cand);
-                let clear = (cx - 1..=cx + 1)
-                    .flat_map(|i| (cy - 1..=cy + 1).map(move |j| (i, j)))
-                    .filter_map(|c| cells.get(&c))
-                    .flatten()
-                    .all(|&k| x[k].distance(cand) >= apart);
-                if clear {
-                    cells.entry((cx, cy)).or_default().push(x.len());
-                    x.push(cand);
-                }
-            }
-            x
+                    )
+                },
+            )?
         }
     })
 }

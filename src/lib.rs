@@ -13,7 +13,6 @@
 //! - [`metrics`], [`output`], [`inspect`]: what a run reports.
 
 pub mod backend;
-pub mod batch;
 pub mod bench;
 pub mod cancel;
 pub mod check;
@@ -27,8 +26,10 @@ pub mod metrics;
 pub mod model;
 pub mod outdir;
 pub mod output;
+pub mod phases;
 pub mod qp;
 pub mod resources;
+pub mod runner;
 pub mod sample;
 pub mod scenario;
 pub mod sim;

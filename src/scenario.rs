@@ -4,9 +4,31 @@
 //! checks every value once and names the first bad field. Nothing downstream re-validates.
 
 use crate::error::{Error, Result};
-use crate::qp::QpSolver;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
+
+/// Which solver takes the local QPs (19). The centralized and joint QPs are always Clarabel's.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, serde::Deserialize, clap::ValueEnum,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum QpSolver {
+    /// Clarabel's interior-point method: the reference.
+    #[default]
+    Clarabel,
+    /// The exact two-dimensional solver (`qp::exact`): Seidel's method, exact infeasibility.
+    Exact,
+}
+
+impl QpSolver {
+    /// The lowercase name used in files and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            QpSolver::Clarabel => "clarabel",
+            QpSolver::Exact => "exact",
+        }
+    }
+}
 
 /// The paper's Section VI scenario with docs/maths.md §2 defaults, as shipped in `scenarios/paper.toml`.
 pub const PAPER_TOML: &str = include_str!("../scenarios/paper.toml");
@@ -482,6 +504,16 @@ impl Scenario {
     /// The start-state conditions are checked separately by [`crate::model::Model::start_violations`].
     pub fn validate(&self) -> Result<()> {
         validate_name(&self.name)?;
+        self.validate_finite()?;
+        self.validate_params()?;
+        self.validate_target()?;
+        self.validate_world()?;
+        self.validate_estimator()?;
+        self.validate_derived()
+    }
+
+    /// Every number of the file finite.
+    fn validate_finite(&self) -> Result<()> {
         let p = &self.params;
         let s = &self.sim;
         let mut floats: Vec<(String, f64)> = vec![
@@ -538,7 +570,12 @@ impl Scenario {
                 format!("must be a finite number, got {v}"),
             ));
         }
+        Ok(())
+    }
 
+    /// The parameters within their ranges, and the run plan they give within its limits.
+    fn validate_params(&self) -> Result<()> {
+        let (p, s) = (&self.params, &self.sim);
         let positive = [
             ("params.d_c", p.d_c),
             ("params.tau", p.tau),
@@ -622,7 +659,11 @@ impl Scenario {
         if plan.steps > 1_000_000_000 {
             return Err(Error::bad("sim.horizon", "horizon/dt exceeds 1e9 steps"));
         }
+        Ok(())
+    }
 
+    /// Σ of the target symmetric and positive definite.
+    fn validate_target(&self) -> Result<()> {
         let [[s00, s01], [s10, s11]] = self.target.sigma;
         let scale = s00
             .abs()
@@ -638,7 +679,12 @@ impl Scenario {
         if !(s00 > 0.0 && s00 * s11 - s01 * s10 > 0.0) {
             return Err(Error::bad("target.sigma", "must be positive definite"));
         }
+        Ok(())
+    }
 
+    /// At least two agents, a sampler box the right way round and not too wide, obstacles of
+    /// positive radius.
+    fn validate_world(&self) -> Result<()> {
         if self.agents.len() < 2 {
             return Err(Error::bad(
                 "agents",
@@ -676,8 +722,7 @@ impl Scenario {
                 ));
             }
         }
-        self.validate_estimator()?;
-        self.validate_derived()
+        Ok(())
     }
 
     /// The estimator's gains positive, its start of length N and not constant, and its stable
@@ -998,7 +1043,7 @@ mod tests {
         .unwrap();
         assert_eq!(s.params.gamma3, 0.1);
         assert_eq!(s.sim.controller, ControllerKind::Centralized);
-        assert_eq!(s.sim.qp, crate::qp::QpSolver::Exact);
+        assert_eq!(s.sim.qp, QpSolver::Exact);
         assert_eq!(s.plan().rho, 50.0);
         let e =
             Scenario::from_toml_str(PAPER_TOML, "paper", &["params.gamma9=1".into()]).unwrap_err();

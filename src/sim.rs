@@ -20,6 +20,7 @@ use crate::model::rows::{LocalRows, RowLayout};
 use crate::model::sparse_fast::SparseFast;
 use crate::model::terms::{Spectra, Terms};
 use crate::model::{Model, positions};
+use crate::phases::PhaseSeconds;
 use crate::qp::central::CentralQp;
 use crate::qp::local::{LocalQp, LocalSolution};
 use crate::qp::{QpSolver, QpStatus, failure_rows};
@@ -38,11 +39,6 @@ pub struct RunOptions {
     pub strict: bool,
     /// Run even if the start breaks a safety constraint or has h_c < 0.
     pub allow_invalid_start: bool,
-    /// The GPU path's layout of the fast substeps; `None` chooses by N.
-    pub gpu_layout: Option<crate::gpu::GpuLayout>,
-    /// How the GPU path keeps positions where it solves the QPs and steps the plant itself
-    /// (`--qp exact`); `None`: f64 where the adapter has it.
-    pub gpu_positions: Option<crate::gpu::GpuPositions>,
     /// Write the recorded agent states to this file (as `trajectory.csv`) while the run goes,
     /// keeping only a bounded copy in memory ([`crate::metrics::KEPT_SAMPLES`]); `None` keeps
     /// them all in memory.
@@ -56,48 +52,8 @@ impl Default for RunOptions {
             gap: false,
             strict: false,
             allow_invalid_start: false,
-            gpu_layout: None,
-            gpu_positions: None,
             trajectory_file: None,
         }
-    }
-}
-
-/// Seconds spent in each phase of a closed loop (the phases a backend does not have stay 0).
-#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
-pub struct PhaseSeconds {
-    /// Writing positions to the device.
-    pub upload: f64,
-    /// Terms and rows at the frozen state.
-    pub terms: f64,
-    /// The fast substeps (on the GPU: the fast step and the QP rows).
-    pub fast: f64,
-    /// Mapping and copying results back from the device.
-    pub readback: f64,
-    /// The local (or centralized) QPs.
-    pub qp: f64,
-    /// Plant step and metrics.
-    pub plant: f64,
-}
-
-impl std::iter::Sum for PhaseSeconds {
-    /// Phase by phase, over several runs.
-    fn sum<I: Iterator<Item = PhaseSeconds>>(iter: I) -> PhaseSeconds {
-        iter.fold(PhaseSeconds::default(), |a, b| PhaseSeconds {
-            upload: a.upload + b.upload,
-            terms: a.terms + b.terms,
-            fast: a.fast + b.fast,
-            readback: a.readback + b.readback,
-            qp: a.qp + b.qp,
-            plant: a.plant + b.plant,
-        })
-    }
-}
-
-impl PhaseSeconds {
-    /// The sum of the phases.
-    pub fn total(&self) -> f64 {
-        self.upload + self.terms + self.fast + self.readback + self.qp + self.plant
     }
 }
 
@@ -116,7 +72,7 @@ pub struct RunResult {
     pub invalid_start: Vec<String>,
     /// Final positions.
     pub final_positions: Vec<DVec2>,
-    /// Where it ran, as files name it ([`crate::batch::Backend::name`]): `reference`, `cpu` (the
+    /// Where it ran, as files name it ([`crate::runner::Backend::name`]): `reference`, `cpu` (the
     /// batch-major lanes) or `gpu`.
     pub backend: &'static str,
     /// The GPU adapter, on the GPU path.
@@ -483,7 +439,7 @@ impl Simulation {
                         (sols, f.w.clone())
                     }
                     Fast::Sparse(f) => {
-                        let sols = solve_spread(local, spread, &|qp| f.solve(qp.agent(), qp));
+                        let sols = solve_spread(local, spread, &|qp| qp.solve_sparse(f));
                         (sols, f.w.clone())
                     }
                 };
@@ -651,22 +607,6 @@ impl Simulation {
             self.x,
         )
     }
-
-    /// Runs to the horizon and returns the metrics and series. Called outside rayon's pool, the
-    /// run moves onto one of its threads, so that its agents' QPs can be spread over the others
-    /// ([`solve_spread`]).
-    pub fn run(mut self) -> Result<RunResult> {
-        if rayon::current_thread_index().is_none() {
-            return rayon::scope(|_| self.run());
-        }
-        let start = Instant::now();
-        while self.k < self.plan.steps {
-            crate::cancel::check()?;
-            self.step()?;
-        }
-        let wall = start.elapsed().as_secs_f64();
-        Ok(self.finish(wall))
-    }
 }
 
 /// Every agent's local QP solved with `solve`, in agent order. The QPs are independent (each
@@ -703,10 +643,8 @@ mod tests {
     #[test]
     fn spread_qps_give_the_sequential_run_bit_for_bit() {
         let s = Scenario::load("paper", &["sim.horizon=20".into()]).unwrap();
-        let spread = Simulation::new(s.clone(), RunOptions::default())
-            .unwrap()
-            .run()
-            .unwrap();
+        let reference = crate::runner::Backend::Reference;
+        let spread = crate::runner::run_one(reference, &s, &RunOptions::default()).unwrap();
         assert!(
             rayon::current_thread_index().is_none(),
             "a test thread is not rayon's"
@@ -732,10 +670,12 @@ mod tests {
             s.sim.horizon = 20.0;
             s.sim.qp = QpSolver::Exact;
             s.sim.eigensolver = solver;
-            Simulation::new(s, RunOptions::default())
-                .unwrap()
-                .run()
-                .unwrap()
+            crate::runner::run_one(
+                crate::runner::Backend::Reference,
+                &s,
+                &RunOptions::default(),
+            )
+            .unwrap()
         };
         let (dense, sparse) = (run(Eigensolver::Dense), run(Eigensolver::Sparse));
         assert_eq!(dense.metrics.edge_events, sparse.metrics.edge_events);

@@ -10,10 +10,11 @@
 //! comparisons — wherever the swept keys leave the start valid (a key that moves d0 or the
 //! obstacles can reject a draw in one cell and not in another, which then redraws).
 
-use crate::batch::Backend;
 use crate::error::{Error, Result};
-use crate::mc::{self, BatchOptions, Progress, Summary};
+use crate::mc::{self, CampaignOptions, Progress, Summary, first_difference};
+
 use crate::output::{csv_bytes, write_atomic};
+use crate::runner::Backend;
 use crate::scenario::{ControllerKind, Scenario};
 use crate::sim::RunOptions;
 use serde::{Deserialize, Serialize};
@@ -321,8 +322,6 @@ pub struct SweepSpec {
 impl SweepSpec {
     /// The first field in which `other` is another sweep than this one (the shard aside).
     fn difference(&self, other: &SweepSpec) -> Option<String> {
-        let differ =
-            |field: &str, a: String, b: String| (a != b).then(|| format!("{field} ({a} vs {b})"));
         let grid = |s: &SweepSpec| {
             s.axes
                 .iter()
@@ -337,11 +336,13 @@ impl SweepSpec {
                 .collect::<Vec<_>>()
                 .join(",")
         };
-        differ("schema", self.schema.to_string(), other.schema.to_string())
-            .or_else(|| differ("grid", grid(self), grid(other)))
-            .or_else(|| differ("controllers", controllers(self), controllers(other)))
-            .or_else(|| differ("runs", self.runs.to_string(), other.runs.to_string()))
-            .or_else(|| differ("seed", self.seed.to_string(), other.seed.to_string()))
+        first_difference([
+            ("schema", self.schema.to_string(), other.schema.to_string()),
+            ("grid", grid(self), grid(other)),
+            ("controllers", controllers(self), controllers(other)),
+            ("runs", self.runs.to_string(), other.runs.to_string()),
+            ("seed", self.seed.to_string(), other.seed.to_string()),
+        ])
     }
 
     fn write(&self, dir: &Path) -> Result<()> {
@@ -361,7 +362,7 @@ pub struct Sweep {
     /// One controller, or both.
     pub controllers: Vec<ControllerKind>,
     /// The batch of every cell (runs, seed, sampler, shard, chunk).
-    pub batch: BatchOptions,
+    pub batch: CampaignOptions,
     /// Run options of every run (`--gap`).
     pub run: RunOptions,
 }

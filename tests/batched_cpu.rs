@@ -7,8 +7,8 @@
 //! Tolerance: 1e-9 as the contract states; the lanes do the reference's arithmetic in its order,
 //! so the difference measured is 0.
 
-use distcbf::batch::{Backend, run_batch};
 use distcbf::qp::QpSolver;
+use distcbf::runner::{self, Backend};
 use distcbf::scenario::PAPER_TOML;
 use distcbf::{RunOptions, RunResult, Scenario};
 
@@ -46,8 +46,8 @@ fn compare(overrides: &[&str], qp: QpSolver) -> Vec<RunResult> {
         record_every: 50,
         ..RunOptions::default()
     };
-    let lanes = run_batch(Backend::Cpu, &batch, &opts).unwrap();
-    let reference = run_batch(Backend::Reference, &batch, &opts).unwrap();
+    let lanes = runner::run(Backend::Cpu, &batch, &opts).unwrap();
+    let reference = runner::run(Backend::Reference, &batch, &opts).unwrap();
     let gap = max_position_gap(&lanes, &reference);
     assert!(gap <= 1e-9, "positions differ by {gap}");
     eprintln!("{overrides:?} {qp:?}: positions within {gap:e}");
@@ -88,8 +88,8 @@ fn scenarios_of_different_sizes_share_a_batch() {
         allow_invalid_start: true,
         ..RunOptions::default()
     };
-    let lanes = run_batch(Backend::Cpu, &batch, &opts).unwrap();
-    let reference = run_batch(Backend::Reference, &batch, &opts).unwrap();
+    let lanes = runner::run(Backend::Cpu, &batch, &opts).unwrap();
+    let reference = runner::run(Backend::Reference, &batch, &opts).unwrap();
     assert_eq!(lanes[1].final_positions.len(), 4);
     assert_eq!(max_position_gap(&lanes, &reference), 0.0);
 }

@@ -3,13 +3,11 @@
 //! `--allow-invalid-start` runs anyway and records why in metrics.json; `run` writes the files
 //! README describes with the columns it lists; `inspect` prints every quantity it promises.
 
+mod common;
+use common::bin;
 use distcbf::scenario::PAPER_TOML;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
-
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_distcbf"))
-}
+use std::process::Output;
 
 fn tmp() -> tempfile::TempDir {
     tempfile::tempdir().unwrap()

@@ -11,7 +11,7 @@
 
 use distcbf::qp::QpSolver;
 use distcbf::scenario::PAPER_TOML;
-use distcbf::{RunOptions, RunResult, Scenario, Simulation};
+use distcbf::{RunOptions, RunResult, Scenario};
 
 fn run(solver: QpSolver, overrides: &[&str]) -> RunResult {
     let overrides: Vec<String> = overrides.iter().map(|s| s.to_string()).collect();
@@ -21,7 +21,7 @@ fn run(solver: QpSolver, overrides: &[&str]) -> RunResult {
         record_every: 20,
         ..RunOptions::default()
     };
-    Simulation::new(s, opts).unwrap().run().unwrap()
+    distcbf::runner::run_one(distcbf::runner::Backend::Reference, &s, &opts).unwrap()
 }
 
 fn assert_same_run(a: &RunResult, b: &RunResult) {

@@ -161,10 +161,12 @@ fn an_unstable_fast_step_is_reported_as_divergence() {
         &["sim.eta=3.0".into()],
     )
     .unwrap();
-    let err = Simulation::new(s, RunOptions::default())
-        .unwrap()
-        .run()
-        .unwrap_err();
+    let err = distcbf::runner::run_one(
+        distcbf::runner::Backend::Reference,
+        &s,
+        &RunOptions::default(),
+    )
+    .unwrap_err();
     let distcbf::Error::FastDiverged {
         scenario,
         t,

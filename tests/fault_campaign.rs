@@ -16,6 +16,8 @@
 //! figure, hand edits of a finished batch before it is resumed, and two writers started together
 //! into one directory or one inside the other.
 
+mod common;
+use common::bin;
 use proptest::prelude::*;
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
@@ -49,15 +51,6 @@ const EXTREMES: &[&str] = &[
     "true",
     "{}",
 ];
-
-fn bin() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_distcbf"));
-    c.env_remove("SLURM_ARRAY_TASK_ID")
-        .env_remove("SLURM_ARRAY_TASK_COUNT")
-        .env_remove("SLURM_ARRAY_TASK_MIN")
-        .env("XDG_RUNTIME_DIR", std::env::temp_dir());
-    c
-}
 
 /// One change to the paper scenario's text.
 #[derive(Debug, Clone)]

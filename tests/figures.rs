@@ -3,12 +3,9 @@
 //! every PNG decodes, has the stated size and is not blank, and every SVG carries its title text
 //! (drawn with the bundled font, so it reads the same on a machine without fonts).
 
+mod common;
+use common::bin;
 use std::path::Path;
-use std::process::Command;
-
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_distcbf"))
-}
 
 /// Decodes a PNG and checks it is a real picture: more than 2% of pixels off-white and more
 /// than 20 distinct colours (a blank or one-colour image fails both).

@@ -2,11 +2,8 @@
 //! chi below its λ2), refuses sizes it cannot make naming the option, and a swarm's figure keeps
 //! one legend entry for all agents.
 
-use std::process::Command;
-
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_distcbf"))
-}
+mod common;
+use common::bin;
 
 #[test]
 fn a_generated_swarm_runs_and_its_figure_stays_readable() {

@@ -5,23 +5,11 @@
 //!
 //! Tests that need an adapter say why and pass without one, unless `DISTCBF_REQUIRE_GPU=1`.
 
-use std::process::Command;
-
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_distcbf"))
-}
+mod common;
+use common::bin;
 
 fn have_gpu() -> bool {
-    match distcbf::gpu::GpuContext::new(None) {
-        Ok(_) => true,
-        Err(e) if std::env::var("DISTCBF_REQUIRE_GPU").as_deref() == Ok("1") => {
-            panic!("DISTCBF_REQUIRE_GPU=1 but {e}")
-        }
-        Err(e) => {
-            eprintln!("skipping GPU test: {e}");
-            false
-        }
-    }
+    common::gpu_or_skip(distcbf::gpu::GpuContext::new(None)).is_some()
 }
 
 /// The standard output of a command that must have succeeded (its output shown if not).

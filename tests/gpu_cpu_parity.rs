@@ -8,25 +8,17 @@
 //! Without an adapter these tests say why and pass; with `DISTCBF_REQUIRE_GPU=1` (as in CI, on
 //! Mesa's software Vulkan driver) a missing adapter fails them.
 
-use distcbf::batch::{Backend, run_batch};
+mod common;
 use distcbf::check::check;
 use distcbf::gpu::GpuContext;
-use distcbf::gpu::layout::StepConstants;
+use distcbf::gpu::wgsl::StepConstants;
 use distcbf::gpu::{GpuLayout, GpuPositions};
+use distcbf::runner::{self, Backend};
 use distcbf::scenario::PAPER_TOML;
 use distcbf::{RunOptions, Scenario};
 
 fn gpu() -> Option<GpuContext> {
-    match GpuContext::new(None) {
-        Ok(ctx) => Some(ctx),
-        Err(e) if std::env::var("DISTCBF_REQUIRE_GPU").as_deref() == Ok("1") => {
-            panic!("DISTCBF_REQUIRE_GPU=1 but {e}")
-        }
-        Err(e) => {
-            eprintln!("skipping GPU test: {e}");
-            None
-        }
-    }
+    common::gpu_or_skip(GpuContext::new(None))
 }
 
 fn assert_check_passes(ctx: &GpuContext, s: &Scenario, states: usize, steps: usize, seed: u64) {
@@ -123,11 +115,11 @@ fn paper_scenario_batched_on_the_gpu_matches_the_cpu_path() {
         record_every: 1000,
         ..RunOptions::default()
     };
-    let gpu_runs = run_batch(Backend::Gpu(&ctx), &batch, &opts).unwrap();
-    let cpu_runs = run_batch(Backend::Cpu, std::slice::from_ref(&s), &opts)
+    let gpu_runs = runner::run(Backend::gpu(&ctx), &batch, &opts).unwrap();
+    let cpu_runs = runner::run(Backend::Cpu, std::slice::from_ref(&s), &opts)
         .unwrap()
         .into_iter()
-        .chain(run_batch(Backend::Cpu, &perturbed, &opts).unwrap())
+        .chain(runner::run(Backend::Cpu, &perturbed, &opts).unwrap())
         .collect::<Vec<_>>();
     for (b, g) in gpu_runs.iter().enumerate() {
         let c = if b < 16 {
@@ -184,8 +176,8 @@ fn one_gpu_batch_holds_different_scenarios_of_one_size() {
     c.params.xi = 0.2;
     let batch = vec![a, b, c];
     let opts = RunOptions::default();
-    let gpu_runs = run_batch(Backend::Gpu(&ctx), &batch, &opts).unwrap();
-    let cpu_runs = run_batch(Backend::Cpu, &batch, &opts).unwrap();
+    let gpu_runs = runner::run(Backend::gpu(&ctx), &batch, &opts).unwrap();
+    let cpu_runs = runner::run(Backend::Cpu, &batch, &opts).unwrap();
     for (g, c) in gpu_runs.iter().zip(&cpu_runs) {
         // f32 kernels: positions agree to ~1e-8 over 400 steps (see distcbf::check).
         for (p, q) in g.final_positions.iter().zip(&c.final_positions) {
@@ -232,7 +224,7 @@ fn folded_dispatches_give_the_same_buffers() {
     let (models, x) = shifted_paper_batch(B, glam::DVec2::new(2e-4, 0.0));
     let consts = vec![constants(); B];
     let run = |limit: Option<u32>, layout, plant| {
-        let mut batch = distcbf::gpu::batch::GpuBatch::new(
+        let mut batch = distcbf::gpu::dense::DenseKernels::new(
             &ctx.device,
             &ctx.queue,
             &models,
@@ -280,7 +272,7 @@ fn scenario_and_agent_layouts_agree() {
     const B: usize = 70;
     let (models, x) = shifted_paper_batch(B, glam::DVec2::new(3e-3, -1e-3));
     let run = |layout| {
-        let batch = distcbf::gpu::batch::GpuBatch::new(
+        let batch = distcbf::gpu::dense::DenseKernels::new(
             &ctx.device,
             &ctx.queue,
             &models,
@@ -322,18 +314,15 @@ fn scenario_and_agent_layouts_agree() {
 #[test]
 fn batches_past_the_storage_binding_limit_are_refused() {
     let limit = 64 * 1024;
-    let ctx = match GpuContext::with_limits(None, |l| l.max_storage_buffer_binding_size = limit) {
-        Ok(ctx) => ctx,
-        Err(e) if std::env::var("DISTCBF_REQUIRE_GPU").as_deref() == Ok("1") => {
-            panic!("DISTCBF_REQUIRE_GPU=1 but {e}")
-        }
-        Err(e) => return eprintln!("skipping GPU test: {e}"),
+    let made = GpuContext::with_limits(None, |l| l.max_storage_buffer_binding_size = limit);
+    let Some(ctx) = common::gpu_or_skip(made) else {
+        return;
     };
     assert_eq!(ctx.device.limits().max_storage_buffer_binding_size, limit);
     let model = distcbf::model::Model::new(&Scenario::paper());
     let build = |b: usize| {
         let models = vec![model.clone(); b];
-        distcbf::gpu::batch::GpuBatch::new(
+        distcbf::gpu::dense::DenseKernels::new(
             &ctx.device,
             &ctx.queue,
             &models,
@@ -372,11 +361,11 @@ fn gpu_run(
     opts: &RunOptions,
     kind: GpuPositions,
 ) -> distcbf::RunResult {
-    let opts = RunOptions {
-        gpu_positions: Some(kind),
-        ..opts.clone()
+    let gpu = distcbf::gpu::GpuOptions {
+        positions: Some(kind),
+        ..Default::default()
     };
-    run_batch(Backend::Gpu(ctx), std::slice::from_ref(s), &opts)
+    runner::run(Backend::Gpu(ctx, gpu), std::slice::from_ref(s), opts)
         .unwrap()
         .remove(0)
 }
@@ -408,7 +397,7 @@ fn exact_qps_and_the_plant_step_on_the_gpu_follow_the_cpu_path() {
         record_every: 1000,
         ..RunOptions::default()
     };
-    let cpu = &run_batch(Backend::Reference, std::slice::from_ref(&s), &opts).unwrap()[0];
+    let cpu = &runner::run(Backend::Reference, std::slice::from_ref(&s), &opts).unwrap()[0];
     let mut runs = Vec::new();
     for kind in position_kinds(&ctx) {
         let g = gpu_run(&ctx, &s, &opts, kind);
@@ -453,7 +442,7 @@ fn qps_infeasible_on_the_gpu_are_handed_to_the_cpu_and_counted() {
         record_every: 1000,
         ..RunOptions::default()
     };
-    let cpu = &run_batch(Backend::Reference, std::slice::from_ref(&s), &opts).unwrap()[0];
+    let cpu = &runner::run(Backend::Reference, std::slice::from_ref(&s), &opts).unwrap()[0];
     let cm = &cpu.metrics;
     eprintln!(
         "cpu: clf {} safety {} failed {}",
@@ -485,8 +474,8 @@ fn qps_infeasible_on_the_gpu_are_handed_to_the_cpu_and_counted() {
         ..opts.clone()
     };
     let one = std::slice::from_ref(&s);
-    let cpu_err = run_batch(Backend::Reference, one, &strict).unwrap_err();
-    let gpu_err = run_batch(Backend::Gpu(&ctx), one, &strict).unwrap_err();
+    let cpu_err = runner::run(Backend::Reference, one, &strict).unwrap_err();
+    let gpu_err = runner::run(Backend::gpu(&ctx), one, &strict).unwrap_err();
     assert!(cpu_err.to_string().contains("failing rows"), "{cpu_err}");
     assert_eq!(gpu_err.to_string(), cpu_err.to_string());
 }
@@ -566,8 +555,8 @@ fn exact_gpu_runs_give_the_cpu_paths_metrics() {
     .unwrap();
     tilted.sim.qp = distcbf::qp::QpSolver::Exact;
     for (name, scenarios) in [("paper", batch), ("tilted", vec![tilted])] {
-        let gpu_runs = run_batch(Backend::Gpu(&ctx), &scenarios, &opts).unwrap();
-        let cpu_runs = run_batch(Backend::Cpu, &scenarios, &opts).unwrap();
+        let gpu_runs = runner::run(Backend::gpu(&ctx), &scenarios, &opts).unwrap();
+        let cpu_runs = runner::run(Backend::Cpu, &scenarios, &opts).unwrap();
         for (b, (g, c)) in gpu_runs.iter().zip(&cpu_runs).enumerate() {
             assert_eq!(g.gpu_plant.map(|p| p.1), Some(0), "nothing handed over");
             assert_metrics_match(&format!("{name} {b}"), g, c);
@@ -596,8 +585,8 @@ fn the_agents_own_lambda2_estimate_runs_on_the_gpu() {
             Scenario::from_toml_str(PAPER_TOML, "paper", &["sim.horizon=100".into()]).unwrap();
         s.sim.lambda2 = distcbf::scenario::Lambda2Source::Estimated;
         s.sim.qp = qp;
-        let cpu = &run_batch(Backend::Reference, std::slice::from_ref(&s), &opts).unwrap()[0];
-        let g = &run_batch(Backend::Gpu(&ctx), std::slice::from_ref(&s), &opts).unwrap()[0];
+        let cpu = &runner::run(Backend::Reference, std::slice::from_ref(&s), &opts).unwrap()[0];
+        let g = &runner::run(Backend::gpu(&ctx), std::slice::from_ref(&s), &opts).unwrap()[0];
         let (gm, cm) = (&g.metrics, &cpu.metrics);
         let pairs = [
             (gm.max_lambda2_estimate_error, cm.max_lambda2_estimate_error),
@@ -640,11 +629,8 @@ fn a_thousand_agent_grid_runs_on_the_neighbour_layout() {
     s.sim.horizon = 3.0 * s.sim.dt;
     assert_eq!(GpuLayout::chosen(1000), GpuLayout::Neighbours);
     let opts = RunOptions::default();
-    let g = &run_batch(Backend::Gpu(&ctx), std::slice::from_ref(&s), &opts).unwrap()[0];
-    let c = distcbf::Simulation::new(s.clone(), opts)
-        .unwrap()
-        .run()
-        .unwrap();
+    let g = &runner::run(Backend::gpu(&ctx), std::slice::from_ref(&s), &opts).unwrap()[0];
+    let c = distcbf::runner::run_one(distcbf::runner::Backend::Reference, &s, &opts).unwrap();
     assert_eq!(g.backend, "gpu");
     assert_eq!(g.final_positions.len(), 1000);
     let gap = largest_gap(g, &c);

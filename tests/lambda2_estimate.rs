@@ -6,6 +6,8 @@
 //! edge events and reports the estimate errors; bad estimator settings are refused naming the
 //! field. (The GPU path's estimator kernels: `tests/gpu_cpu_parity.rs`.)
 
+mod common;
+use common::bin;
 use distcbf::Scenario;
 use distcbf::model::estimator::Estimator;
 use distcbf::model::terms::Terms;
@@ -13,7 +15,6 @@ use distcbf::model::{Model, positions};
 use distcbf::scenario::AgentSpec;
 use glam::DVec2;
 use rand::SeedableRng;
-use std::process::Command;
 
 /// The paper scenario estimating λ2, with its agents at `x`.
 fn estimated(x: &[DVec2]) -> Scenario {
@@ -101,10 +102,6 @@ fn on_a_regular_polygon_lambda2_converges_and_the_gradient_is_not_unique() {
     let (el, _, gap) = errors(&x, 2000.0);
     assert!(gap < 1e-12, "λ2 is repeated: gap {gap:e}");
     assert!(el < 1e-4, "λ2 relative error {el:e}");
-}
-
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_distcbf"))
 }
 
 #[test]

@@ -4,12 +4,10 @@
 //! with the same directory, ends equal to an uninterrupted one; shards merged equal the unsharded
 //! batch row for row, and merge refuses shards of different batches or overlapping runs.
 
+mod common;
+use common::bin;
 use std::path::Path;
-use std::process::{Command, Output};
-
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_distcbf"))
-}
+use std::process::Output;
 
 fn batch(dir: &Path, extra: &[&str]) -> Output {
     let o = bin()

@@ -11,7 +11,7 @@
 //! below it); "λ2 reaches chi" means within 1e-3 of it.
 
 use distcbf::scenario::PAPER_TOML;
-use distcbf::{ControllerKind, Metrics, RunOptions, RunResult, Scenario, Simulation};
+use distcbf::{ControllerKind, Metrics, RunOptions, RunResult, Scenario};
 
 fn run(controller: ControllerKind, overrides: &[&str]) -> RunResult {
     let overrides: Vec<String> = overrides.iter().map(|s| s.to_string()).collect();
@@ -21,7 +21,7 @@ fn run(controller: ControllerKind, overrides: &[&str]) -> RunResult {
         record_every: 100,
         ..RunOptions::default()
     };
-    Simulation::new(s, opts).unwrap().run().unwrap()
+    distcbf::runner::run_one(distcbf::runner::Backend::Reference, &s, &opts).unwrap()
 }
 
 fn assert_within(got: f64, want: f64, rel: f64, what: &str) {

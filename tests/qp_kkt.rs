@@ -16,7 +16,7 @@ use distcbf::model::terms::Terms;
 use distcbf::qp::central::CentralQp;
 use distcbf::qp::local::LocalQp;
 use distcbf::qp::{QpSolver, QpStatus};
-use distcbf::{Error, RunOptions, Scenario, Simulation};
+use distcbf::{Error, RunOptions, Scenario};
 use glam::DVec2;
 use rand::RngExt;
 
@@ -320,7 +320,7 @@ fn strict_run_stops_at_the_first_infeasible_qp_naming_it() {
         strict: true,
         ..RunOptions::default()
     };
-    let err = Simulation::new(s, opts).unwrap().run().unwrap_err();
+    let err = distcbf::runner::run_one(distcbf::runner::Backend::Reference, &s, &opts).unwrap_err();
     let Error::Infeasible {
         scenario,
         t,

@@ -8,8 +8,9 @@
 //! failure of the run itself.
 
 use distcbf::backend::BackendKind;
-use distcbf::mc::{self, BatchOptions, Sampler};
-use distcbf::{Error, RunOptions, Scenario, Simulation};
+use distcbf::mc::{self, CampaignOptions, Sampler};
+use distcbf::runner::Backend;
+use distcbf::{Error, RunOptions, Scenario};
 use numpy::{PyArray1, PyArrayMethods};
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
@@ -149,7 +150,7 @@ fn run<'py>(
         ..RunOptions::default()
     };
     let (result, metrics) = interruptible(py, || {
-        let result = Simulation::new(s.clone(), opts.clone())?.run()?;
+        let result = distcbf::runner::run_one(Backend::Reference, &s, &opts)?;
         let metrics = distcbf::output::metrics_json(&s, &opts, &result);
         Ok((result, metrics))
     })?;
@@ -252,7 +253,7 @@ fn batch<'py>(
     };
     let kind = BackendKind::parse(backend, "backend").map_err(py_err)?;
     let chosen = distcbf::backend::choose(kind, None, s.sim.controller).map_err(py_err)?;
-    let opts = BatchOptions {
+    let opts = CampaignOptions {
         runs,
         seed,
         sampler,

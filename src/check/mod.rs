@@ -41,13 +41,12 @@
 
 pub mod qp;
 
-use crate::batch::{GpuRunner, NeighbourRunner};
 use crate::error::{Error, Result};
-use crate::gpu::batch::{FullData, GpuBatch};
+use crate::gpu::dense::{DenseKernels, FullData};
 use crate::gpu::laplacian::LaplacianGpu;
-use crate::gpu::layout::{GPU_REPEAT_TOL, StepConstants};
 use crate::gpu::neighbours::NeighbourGpu;
-use crate::gpu::{GpuContext, GpuLayout, GpuPositions};
+use crate::gpu::wgsl::{GPU_REPEAT_TOL, StepConstants};
+use crate::gpu::{GpuContext, GpuLayout, GpuOptions, GpuPositions};
 use crate::model::estimator::Estimator;
 use crate::model::fast::FastState;
 use crate::model::rows::{LocalRows, QpRow, RowKind, decide};
@@ -57,6 +56,7 @@ use crate::model::terms::Terms;
 use crate::model::{Model, positions};
 use crate::qp::QpSolver;
 use crate::qp::local::LocalQp;
+use crate::runner::{Backend, Runner};
 use crate::scenario::Scenario;
 use crate::sim::{RunOptions, Simulation};
 use glam::DVec2;
@@ -289,7 +289,7 @@ pub fn check(
 ) -> Result<CheckReport> {
     let model = Model::new(scenario);
     let n = model.n;
-    if let Err(why) = crate::gpu::batch::dense_limits(n, model.k()) {
+    if let Err(why) = crate::gpu::footprint::dense_limits(n, model.k()) {
         if n_states.is_some() {
             return Err(Error::BadOption {
                 option: "--states".into(),
@@ -320,10 +320,7 @@ pub fn check(
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let mut states: Vec<(String, Vec<DVec2>)> = Vec::new();
     for s in 0..n_states {
-        let x =
-            crate::sample::random_valid_state(&mut rng, &model, n, 10_000).ok_or_else(|| {
-                Error::BadBatch("no valid random state found for this scenario".into())
-            })?;
+        let x = crate::sample::checked_random_state(&mut rng, &model, n)?;
         states.push((format!("random state {s}"), x));
     }
     let base = states
@@ -337,8 +334,8 @@ pub fn check(
     let models = vec![model.clone(); b];
     let x_all: Vec<DVec2> = states.iter().flat_map(|s| s.1.iter().copied()).collect();
     // Every kernel of the agent layout, and the fast substeps of the scenario layout too.
-    let evaluate = |layout| -> Result<(GpuBatch, FullData)> {
-        let batch = GpuBatch::new(
+    let evaluate = |layout| -> Result<(DenseKernels, FullData)> {
+        let batch = DenseKernels::new(
             &ctx.device,
             &ctx.queue,
             &models,
@@ -355,9 +352,6 @@ pub fn check(
     let (_, gpu_scenario) = evaluate(GpuLayout::Scenario)?;
     let m = batch.m;
     let mnb = batch.m_nonbox();
-    let rho = plan.rho;
-
-    let mut t = Table::default();
     let cpu: Vec<(Terms, LocalRows, FastState)> = states
         .iter()
         .map(|(_, x)| {
@@ -368,7 +362,80 @@ pub fn check(
             (terms, rows, fast)
         })
         .collect();
-    let name = |s: usize| &states[s].0;
+    let e = Evaluated {
+        ctx,
+        scenario,
+        model,
+        steps,
+        states,
+        cpu,
+        gpu,
+        gpu_scenario,
+        m,
+        mnb,
+        base,
+        x_all,
+    };
+    let mut t = Table::default();
+    compare_pair_terms(&e, &mut t)?;
+    compare_spectrum(&e, &mut t)?;
+    compare_agent_terms(&e, &mut t)?;
+    compare_rows(&e, &mut t)?;
+    compare_fast(&e, &mut t)?;
+    compare_qps(&e, &mut t)?;
+    compare_estimator(&e, &mut t)?;
+    compare_closed_loop(&e, &mut t)?;
+    let swarm = crate::generate::generate(
+        crate::generate::Shape::Random,
+        NEIGHBOUR_CHECK_AGENTS,
+        10,
+        seed,
+    )?;
+    check_neighbours(ctx, &mut t, &swarm, steps)?;
+
+    Ok(CheckReport {
+        adapter: ctx.adapter.name.clone(),
+        states: b,
+        steps,
+        rows: t.rows,
+    })
+}
+
+/// The states of a check of the dense layouts, evaluated on the CPU (f64) and on the device
+/// (the agent layout's every kernel, the scenario layout's fast substeps).
+struct Evaluated<'a> {
+    ctx: &'a GpuContext,
+    scenario: &'a Scenario,
+    model: Model,
+    steps: usize,
+    /// (name, positions) of every state.
+    states: Vec<(String, Vec<DVec2>)>,
+    /// Every state's terms, rows and fast variables after S substeps.
+    cpu: Vec<(Terms, LocalRows, FastState)>,
+    gpu: FullData,
+    gpu_scenario: FullData,
+    m: usize,
+    mnb: usize,
+    /// The first state (where the special states are built around).
+    base: Vec<DVec2>,
+    /// Every state's positions, one after the other.
+    x_all: Vec<DVec2>,
+}
+
+impl Evaluated<'_> {
+    /// State `s`'s name.
+    fn name(&self, s: usize) -> &String {
+        &self.states[s].0
+    }
+}
+
+/// h_ij, a_ij and ∂a_ij/∂x_i of every pair.
+fn compare_pair_terms(e: &Evaluated<'_>, t: &mut Table) -> Result<()> {
+    let Evaluated {
+        model, cpu, gpu, ..
+    } = e;
+    let n = model.n;
+    let name = |s: usize| e.name(s);
     let pairs = |f: &dyn Fn(&Terms) -> Vec<f64>, g: &dyn Fn(&[f32; 4]) -> f64| {
         let mut v = Vec::new();
         for (s, (terms, _, _)) in cpu.iter().enumerate() {
@@ -403,13 +470,23 @@ pub fn check(
         v.extend(pairs(&|tm| grad(tm, 1), &|p| p[3] as f64));
         v
     });
+    Ok(())
+}
+
+/// λ2 and its nearly-repeated flag, a regular polygon's repeated λ2 among them.
+fn compare_spectrum(e: &Evaluated<'_>, t: &mut Table) -> Result<()> {
+    let Evaluated {
+        model, cpu, gpu, ..
+    } = e;
+    let name = |s: usize| e.name(s);
+    let (ctx, scenario, steps, base) = (e.ctx, e.scenario, e.steps, &e.base);
     // A regular polygon has a repeated λ2 (its Laplacian is circulant): evaluated on its own,
     // for the spectrum only, since its ∂λ2/∂x (and all that follows from it) is not unique.
-    let ring = regular_polygon(&model, base[0]);
-    let ring_batch = GpuBatch::new(
+    let ring = regular_polygon(model, base[0]);
+    let ring_batch = DenseKernels::new(
         &ctx.device,
         &ctx.queue,
-        std::slice::from_ref(&model),
+        std::slice::from_ref(model),
         steps,
         &[StepConstants::of(scenario)],
         GpuLayout::Agent,
@@ -417,7 +494,7 @@ pub fn check(
     )?;
     ring_batch.reset_fast();
     let ring_gpu = ring_batch.evaluate(&ring, steps)?;
-    let ring_terms = Terms::evaluate(&model, &ring);
+    let ring_terms = Terms::evaluate(model, &ring);
     let ring_name = "regular polygon (repeated λ2)".to_string();
     let mut l2: Vec<(f64, f64, String)> = cpu
         .iter()
@@ -462,8 +539,18 @@ pub fn check(
         ring_name,
     ));
     t.compare("lambda2 repeated flag", 0.0, 0.0, flags);
+    Ok(())
+}
+
+/// ∂λ2/∂x_i (where λ2 is not repeated), V, h_V and its gradient of every agent.
+fn compare_agent_terms(e: &Evaluated<'_>, t: &mut Table) -> Result<()> {
+    let Evaluated {
+        model, cpu, gpu, ..
+    } = e;
+    let n = model.n;
+    let name = |s: usize| e.name(s);
     let agents = |f: &dyn Fn(&Terms, usize) -> f64,
-                  g: &dyn Fn(&crate::gpu::layout::Agent) -> f64,
+                  g: &dyn Fn(&crate::gpu::wgsl::Agent) -> f64,
                   skip_repeated: bool| {
         let mut v = Vec::new();
         for (s, (terms, _, _)) in cpu.iter().enumerate() {
@@ -514,6 +601,16 @@ pub fn check(
         ));
         v
     });
+    Ok(())
+}
+
+/// Ψ and φ of every local row.
+fn compare_rows(e: &Evaluated<'_>, t: &mut Table) -> Result<()> {
+    let Evaluated {
+        model, cpu, gpu, m, ..
+    } = e;
+    let (n, m) = (model.n, *m);
+    let name = |s: usize| e.name(s);
     let mut psi = Vec::new();
     let mut psi_conn = Vec::new();
     let mut phi = Vec::new();
@@ -538,6 +635,17 @@ pub fn check(
     // The connectivity row's Ψ is ±∂λ2/∂x_i itself: its tolerance.
     t.compare("rows Psi, connectivity", 1e-4, 1e-3, psi_conn);
     t.compare("rows phi", 1e-4, 1e-4, phi);
+    Ok(())
+}
+
+/// w, z and y after S substeps, in the agent and the scenario layouts.
+fn compare_fast(e: &Evaluated<'_>, t: &mut Table) -> Result<()> {
+    let Evaluated {
+        model, cpu, gpu, m, ..
+    } = e;
+    let (n, m) = (model.n, *m);
+    let name = |s: usize| e.name(s);
+    let (steps, gpu_scenario) = (e.steps, &e.gpu_scenario);
     let zlen = n * n + 2 * n;
     for (layout, gpu) in [
         (GpuLayout::Agent, &gpu),
@@ -587,7 +695,18 @@ pub fn check(
         t.compare(&format!("fast z ({steps} substeps, {l})"), 1e-3, 1e-3, fz);
         t.compare(&format!("fast y ({steps} substeps, {l})"), 1e-3, 1e-3, fy);
     }
+    Ok(())
+}
 
+/// The normalised QP rows as the solver takes them, and the local controls from them.
+fn compare_qps(e: &Evaluated<'_>, t: &mut Table) -> Result<()> {
+    let Evaluated {
+        model, cpu, gpu, m, ..
+    } = e;
+    let (n, m) = (model.n, *m);
+    let name = |s: usize| e.name(s);
+    let (scenario, mnb) = (e.scenario, e.mnb);
+    let rho = e.scenario.plan().rho;
     let mut qd = Vec::new();
     let mut qu = Vec::new();
     for (s, (_, rows, fast)) in cpu.iter().enumerate() {
@@ -660,7 +779,18 @@ pub fn check(
     }
     t.compare_scaled("QP rows (dir, rhs)", 1e-4, 1e-3, qd);
     t.compare("local controls", CONTROL_TOL, 0.0, qu);
+    Ok(())
+}
 
+/// The agents' λ2 estimator from y(0): the estimates its first substep takes and its state
+/// after S substeps.
+fn compare_estimator(e: &Evaluated<'_>, t: &mut Table) -> Result<()> {
+    let Evaluated { model, cpu, .. } = e;
+    let n = model.n;
+    let name = |s: usize| e.name(s);
+    let (ctx, scenario, steps, b, x_all) = (e.ctx, e.scenario, e.steps, e.states.len(), &e.x_all);
+    let models = vec![model.clone(); b];
+    let eta = scenario.plan().eta;
     // The closed loop: the scenario's own solver (Clarabel: QPs and plant step on the CPU), then
     // the exact QPs and the plant step on the GPU with each way of keeping positions it has.
     // The agents' λ2 estimator (docs/maths.md §10) from y(0) at each state's weights: the
@@ -670,7 +800,7 @@ pub fn check(
         estimator: Some(est_plan.clone()),
         ..StepConstants::of(scenario)
     };
-    let est_batch = GpuBatch::new(
+    let est_batch = DenseKernels::new(
         &ctx.device,
         &ctx.queue,
         &models,
@@ -684,7 +814,7 @@ pub fn check(
     for s in 0..b {
         est_batch.write_estimator(s * n, &start.state());
     }
-    let est_gpu = est_batch.evaluate(&x_all, steps)?;
+    let est_gpu = est_batch.evaluate(x_all, steps)?;
     let (mut est_out, mut est_state) = (Vec::new(), Vec::new());
     for (s, (terms, _, _)) in cpu.iter().enumerate() {
         let mut e = start.clone();
@@ -697,7 +827,7 @@ pub fn check(
             est_out.push((g.y, cg.y, place));
         }
         e.advance(terms, &est_plan, eta, steps);
-        let got = GpuBatch::decode_estimator(&est_gpu.est[3 * s * n..3 * (s + 1) * n]);
+        let got = DenseKernels::decode_estimator(&est_gpu.est[3 * s * n..3 * (s + 1) * n]);
         for (i, (v, g)) in e.state().iter().zip(got).enumerate() {
             for (k, (g, c)) in g.iter().zip(v).enumerate() {
                 let what = ["y", "m1", "q1", "m2", "q2"][k];
@@ -712,25 +842,27 @@ pub fn check(
         1e-3,
         est_state,
     );
+    Ok(())
+}
 
+/// Positions after S plant steps: the scenario's own solver, then the QPs and the plant step on
+/// the device with each way of keeping positions it has.
+fn compare_closed_loop(e: &Evaluated<'_>, t: &mut Table) -> Result<()> {
+    let (ctx, scenario, steps) = (e.ctx, e.scenario, e.steps);
     let closed_loop = |qp: QpSolver, positions: Option<GpuPositions>| -> Result<_> {
         let mut s1 = scenario.clone();
         s1.sim.horizon = steps as f64 * s1.sim.dt;
         s1.sim.qp = qp;
-        let opts = RunOptions {
-            gpu_positions: positions,
-            ..RunOptions::default()
+        let opts = RunOptions::default();
+        let on_device = GpuOptions {
+            positions,
+            ..GpuOptions::default()
         };
-        let mut cpu_sim = Simulation::new(s1.clone(), opts.clone())?;
-        let mut gpu_sim = GpuRunner::new(ctx, &[s1], &opts)?;
-        for _ in 0..steps {
-            cpu_sim.step()?;
-        }
-        gpu_sim.advance(steps)?;
-        let pos: Vec<(f64, f64, String)> = cpu_sim
-            .positions()
+        let cpu = positions_after(Backend::Reference, &s1, &opts, steps)?;
+        let gpu = positions_after(Backend::Gpu(ctx, on_device), &s1, &opts, steps)?;
+        let pos: Vec<(f64, f64, String)> = cpu
             .iter()
-            .zip(gpu_sim.positions())
+            .zip(&gpu)
             .enumerate()
             .flat_map(|(i, (c, g))| {
                 [
@@ -763,21 +895,7 @@ pub fn check(
             closed_loop(QpSolver::Exact, Some(p))?,
         );
     }
-
-    let swarm = crate::generate::generate(
-        crate::generate::Shape::Random,
-        NEIGHBOUR_CHECK_AGENTS,
-        10,
-        seed,
-    )?;
-    check_neighbours(ctx, &mut t, &swarm, steps)?;
-
-    Ok(CheckReport {
-        adapter: ctx.adapter.name.clone(),
-        states: b,
-        steps,
-        rows: t.rows,
-    })
+    Ok(())
 }
 
 /// Tolerance of a local control computed from the GPU's fast variables (abs): a QP's solution is
@@ -889,7 +1007,7 @@ fn check_neighbours(
     let mut controls = Vec::new();
     for i in 0..agents {
         let mut qp = LocalQp::with_pairs(0, model.k(), i, model.c, rho, QpSolver::Exact);
-        let (g, c) = (gpu.solve(i, &mut qp)?.u, cpu.solve(i, &mut qp)?.u);
+        let (g, c) = (qp.solve_sparse(&gpu)?.u, qp.solve_sparse(&cpu)?.u);
         controls.extend([(g.x, c.x, place("agent", i)), (g.y, c.y, place("agent", i))]);
     }
     t.compare(
@@ -899,18 +1017,15 @@ fn check_neighbours(
         controls,
     );
 
-    let mut cpu_sim = Simulation::new(s.clone(), opts.clone())?;
-    for _ in 0..steps {
-        cpu_sim.step()?;
-    }
-    let mut runner = NeighbourRunner::new(ctx, std::slice::from_ref(&s), &opts)?;
-    for _ in 0..steps {
-        runner.step()?;
-    }
-    let pos: Vec<(f64, f64, String)> = runner
-        .positions(0)
+    let cpu = positions_after(Backend::Reference, &s, &opts, steps)?;
+    let neighbours = GpuOptions {
+        layout: Some(GpuLayout::Neighbours),
+        ..GpuOptions::default()
+    };
+    let gpu = positions_after(Backend::Gpu(ctx, neighbours), &s, &opts, steps)?;
+    let pos: Vec<(f64, f64, String)> = gpu
         .iter()
-        .zip(cpu_sim.positions())
+        .zip(&cpu)
         .enumerate()
         .flat_map(|(i, (g, c))| [(g.x, c.x, place("agent", i)), (g.y, c.y, place("agent", i))])
         .collect();
@@ -922,4 +1037,21 @@ fn check_neighbours(
         pos,
     );
     Ok(())
+}
+
+/// The positions of scenario `s` after `steps` slow steps on `backend`, through the runner; a
+/// scenario that fails on the way fails the check with its error.
+fn positions_after(
+    backend: Backend<'_>,
+    s: &Scenario,
+    opts: &RunOptions,
+    steps: usize,
+) -> Result<Vec<DVec2>> {
+    let mut runner = Runner::new(backend, std::slice::from_ref(s), opts)?;
+    runner.advance(steps)?;
+    let x = runner.positions(0).to_vec();
+    match runner.into_first_failure() {
+        Some((_, e)) => Err(e),
+        None => Ok(x),
+    }
 }

@@ -27,8 +27,9 @@
 
 use super::{CheckRow, Table, rows_table};
 use crate::error::{Error, Result};
-use crate::gpu::batch::{qp_row, solve_exact};
-use crate::gpu::layout::GPU_FEASIBILITY_MARGIN;
+use crate::gpu::dense::qp_row;
+use crate::gpu::exact::solve_exact;
+use crate::gpu::wgsl::GPU_FEASIBILITY_MARGIN;
 use crate::model::Model;
 use crate::model::fast::FastState;
 use crate::model::rows::{LocalRows, Mismatch, QpRow, RowLayout, decide, normalise};
@@ -389,8 +390,7 @@ fn state_case(
     out: &mut Vec<Case>,
 ) -> Result<()> {
     let n = model.n;
-    let x = crate::sample::random_valid_state(rng, model, n, 10_000)
-        .ok_or_else(|| Error::BadBatch("no valid random state found for this scenario".into()))?;
+    let x = crate::sample::checked_random_state(rng, model, n)?;
     let terms = Terms::evaluate(model, &x);
     let rows = LocalRows::build(model, &terms, &x);
     let z = match case % 5 {

@@ -341,7 +341,7 @@ mod tests {
         for spec in ALL {
             // A sized kernel at the smallest, the paper's and the largest sizes of the dense
             // layouts (N = 16 with M = 64 rows).
-            use crate::gpu::layout::{MAX_M, MAX_N};
+            use crate::gpu::wgsl::{MAX_M, MAX_N};
             let sizes: &[(usize, usize)] = if spec.specialise.is_some() {
                 &[(1, 0), (5, 7), (MAX_N, MAX_M - (MAX_N - 1) - 6)]
             } else {

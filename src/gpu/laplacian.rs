@@ -10,11 +10,11 @@
 //! [`SparseSpectrum::solve_with`]: crate::model::sparse_spectrum::SparseSpectrum::solve_with
 
 use super::GpuContext;
-use super::batch::{fold, map_read, storage};
+use super::buffers::{fold, map_read, storage};
 use super::kernels::{self, Kernel};
 use crate::error::{Error, Result};
 use crate::model::sparse_spectrum::{SparseLaplacian, SparseSpectrum};
-use crate::model::terms::Spectrum;
+use crate::model::spectrum::Spectrum;
 use ndarray::{Array2, ArrayView2};
 use std::cell::RefCell;
 

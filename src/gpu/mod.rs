@@ -2,14 +2,17 @@
 //! runs them for B scenarios at once.
 //!
 //! Device setup is kept apart from the work: [`GpuContext::new`] finds an adapter and a device;
-//! [`batch::GpuBatch`] takes `&Device, &Queue` from it, so tests and benches bring their own.
+//! [`batch::DenseKernels`] takes `&Device, &Queue` from it, so tests and benches bring their own.
 
-pub mod batch;
+pub mod buffers;
+pub mod dense;
+pub mod exact;
+pub mod footprint;
 pub mod kernels;
 pub mod laplacian;
-pub mod layout;
 pub mod neighbours;
 pub mod unrolled;
+pub mod wgsl;
 
 use crate::error::{Error, Result};
 
@@ -17,7 +20,6 @@ use crate::error::{Error, Result};
 pub const SOFTWARE_ADAPTER_HINT: &str =
     "install Mesa's software Vulkan driver: apt-get install mesa-vulkan-drivers libvulkan1";
 
-/// One adapter as `distcbf adapters` lists it.
 /// How the fast substeps are laid out on the device (`--gpu-layout`).
 #[derive(
     Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum,
@@ -40,7 +42,7 @@ pub enum GpuLayout {
 impl GpuLayout {
     /// The layout for scenarios of `n` agents when none is asked for: the scenario layout up to
     /// [`SCENARIO_LAYOUT_UP_TO`] agents, the neighbour layout past them (where the dense
-    /// kernels' [`layout::MAX_N`] ends).
+    /// kernels' [`wgsl::MAX_N`] ends).
     pub fn chosen(n: usize) -> GpuLayout {
         if n <= SCENARIO_LAYOUT_UP_TO {
             GpuLayout::Scenario
@@ -95,6 +97,25 @@ impl GpuPositions {
     }
 }
 
+/// How the GPU path runs, beyond the adapter (`--gpu-layout`, `--gpu-positions`); what is not
+/// given is chosen by N and by the adapter.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct GpuOptions {
+    /// The layout of the fast substeps; `None` chooses by N ([`GpuLayout::chosen`]).
+    pub layout: Option<GpuLayout>,
+    /// How the device keeps positions where it solves the QPs and steps the plant itself
+    /// (`--qp exact`); `None`: f64 where the adapter has it ([`GpuPositions::chosen`]).
+    pub positions: Option<GpuPositions>,
+}
+
+impl GpuOptions {
+    /// The layout for scenarios of `n` agents.
+    pub fn layout_for(&self, n: usize) -> GpuLayout {
+        self.layout.unwrap_or_else(|| GpuLayout::chosen(n))
+    }
+}
+
+/// One adapter as `distcbf adapters` lists it.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct AdapterSummary {
     /// Position in the enumeration (what `--adapter INDEX` takes).

@@ -11,9 +11,9 @@
 //! [`GpuLayout::Neighbours`]: super::GpuLayout::Neighbours
 
 use super::GpuContext;
-use super::batch::{fold, map_read, storage};
+use super::buffers::{fold, map_read, storage};
 use super::kernels::{self, Kernel};
-use super::layout::NeighbourGlobals;
+use super::wgsl::NeighbourGlobals;
 use crate::error::{Error, Result};
 use crate::model::sparse_fast::SparseFast;
 use glam::DVec2;

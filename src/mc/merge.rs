@@ -1,6 +1,6 @@
 //! Merging the shards of one batch into one directory.
 
-use super::store::{BatchSpec, Rows, read_spec};
+use super::store::{CampaignSpec, Rows, read_spec};
 use super::summary::{describe_indices, write_summary};
 use super::write_figures;
 use crate::error::{Error, Result};
@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 
 /// Refuses a merge into one of its inputs, or into a directory that holds another batch (or the
 /// same batch's shard) — merging there would overwrite its rows.
-fn refuse_merge_target(dirs: &[PathBuf], out: &Path, spec: &BatchSpec) -> Result<()> {
+fn refuse_merge_target(dirs: &[PathBuf], out: &Path, spec: &CampaignSpec) -> Result<()> {
     let refuse = |why: String| Error::BadOption {
         option: "--out".into(),
         why,
@@ -50,7 +50,11 @@ pub fn merge(dirs: &[PathBuf], out: &Path, allow_partial: bool) -> Result<Rows> 
 
 /// Everything of a merge but the writing: the inputs validated against each other and `out`,
 /// and their rows combined under the merged batch's identity.
-pub fn merged_rows(dirs: &[PathBuf], out: &Path, allow_partial: bool) -> Result<(BatchSpec, Rows)> {
+pub fn merged_rows(
+    dirs: &[PathBuf],
+    out: &Path,
+    allow_partial: bool,
+) -> Result<(CampaignSpec, Rows)> {
     let first = dirs.first().ok_or_else(|| Error::BadOption {
         option: "merge".into(),
         why: "give at least one directory".into(),
@@ -61,7 +65,7 @@ pub fn merged_rows(dirs: &[PathBuf], out: &Path, allow_partial: bool) -> Result<
         .map(|d| crate::outdir::ReadLock::take(d, "merge"))
         .collect::<Result<Vec<_>>>()?;
     let spec0 = read_spec(&first.join("batch.json"))?;
-    let merged_spec = BatchSpec {
+    let merged_spec = CampaignSpec {
         shard: None,
         ..spec0.clone()
     };
@@ -130,7 +134,7 @@ pub fn merged_rows(dirs: &[PathBuf], out: &Path, allow_partial: bool) -> Result<
 }
 
 /// Writes a merged batch into `out`: `batch.json`, the rows, the summary and the figures.
-pub fn write_merged(out: &Path, spec: &BatchSpec, merged: &Rows) -> Result<()> {
+pub fn write_merged(out: &Path, spec: &CampaignSpec, merged: &Rows) -> Result<()> {
     std::fs::create_dir_all(out).map_err(|e| Error::Write {
         path: out.to_path_buf(),
         why: e.to_string(),

@@ -21,14 +21,15 @@ pub use sampler::{Draw, MAX_REDRAWS, Sampler, draw_start, with_start};
 pub use slurm::shard_from;
 use store::read_spec;
 pub use store::{
-    BatchSpec, Kind, METRIC_COLUMNS, Rows, failed_row, failure_status, header, kind_of, row,
+    CampaignSpec, Kind, METRIC_COLUMNS, Rows, failed_row, failure_status, first_difference, header,
+    kind_of, row,
 };
 pub use summary::{Quantiles, Summary, quantile, wilson95, write_summary};
 
-use crate::batch::{Backend, run_batch_each};
 use crate::error::{Error, Result};
 use crate::model::Model;
 use crate::output::write_atomic;
+use crate::runner::{self, Backend};
 use crate::scenario::Scenario;
 use crate::sim::RunOptions;
 use std::collections::BTreeMap;
@@ -36,7 +37,7 @@ use std::path::Path;
 
 /// How to run a batch.
 #[derive(Debug, Clone)]
-pub struct BatchOptions {
+pub struct CampaignOptions {
     /// Runs of the whole batch.
     pub runs: usize,
     /// Seed.
@@ -66,8 +67,8 @@ pub fn default_chunk(gpu: bool) -> usize {
 pub type Progress<'a> = dyn FnMut(usize, usize) + 'a;
 
 /// The identity of the batch that `opts` run of `scenario` on `backend`.
-pub fn spec_of(backend: Backend<'_>, scenario: &Scenario, opts: &BatchOptions) -> BatchSpec {
-    BatchSpec {
+pub fn spec_of(backend: Backend<'_>, scenario: &Scenario, opts: &CampaignOptions) -> CampaignSpec {
+    CampaignSpec {
         scenario: scenario.name.clone(),
         scenario_toml: scenario.to_toml(),
         runs: opts.runs,
@@ -100,7 +101,7 @@ fn batch_files() -> impl Iterator<Item = String> {
 /// The rows of `dir` for the batch `spec` of `n` agents: none where the directory is new, its
 /// rows where it holds this batch, checked cell by cell; refused where it holds another batch,
 /// or a batch's files without the `batch.json` that says which batch they are. Writes nothing.
-pub fn open_dir(dir: &Path, spec: &BatchSpec, n: usize) -> Result<Rows> {
+pub fn open_dir(dir: &Path, spec: &CampaignSpec, n: usize) -> Result<Rows> {
     let spec_path = dir.join("batch.json");
     if spec_path.exists() {
         let old = read_spec(&spec_path)?;
@@ -136,7 +137,7 @@ pub fn open_dir(dir: &Path, spec: &BatchSpec, n: usize) -> Result<Rows> {
 pub fn run_mc(
     backend: Backend<'_>,
     scenario: &Scenario,
-    opts: &BatchOptions,
+    opts: &CampaignOptions,
     run_opts: &RunOptions,
     dir: &Path,
     progress: &mut Progress<'_>,
@@ -218,7 +219,7 @@ pub fn run_mc(
             .collect();
         // A run that fails (diverging fast variables, a strict stop, a GPU scenario masked out)
         // becomes a row with its status; the others go on.
-        let results = run_batch_each(backend, &scenarios, &run_opts)?;
+        let results = runner::run_each(backend, &scenarios, &run_opts)?;
         // A stop requested during the chunk: its runs are not recorded, the saved ones stay.
         crate::cancel::check()?;
         for ((i, d), r) in chunk.iter().zip(&draws).zip(&results) {

@@ -1,7 +1,7 @@
 //! Seeded start samplers: run i's start from (seed, i) and the sampler options alone.
 
 use crate::error::{Error, Result};
-use crate::model::{Model, positions};
+use crate::model::{Model, StartFault, positions};
 use crate::scenario::Scenario;
 use glam::DVec2;
 use rand::{RngExt, SeedableRng};
@@ -19,14 +19,6 @@ pub enum Sampler {
     },
     /// Every agent uniformly in the scenario's `[sampler]` box.
     Box,
-}
-
-/// Why a drawn start was rejected.
-#[derive(Debug, Clone, Copy)]
-enum StartFault {
-    Pair,
-    Obstacle,
-    Connectivity,
 }
 
 /// Rejected draws by reason.
@@ -52,23 +44,6 @@ impl StartFaults {
             self.pair, self.obstacle, self.connectivity
         )
     }
-}
-
-/// The first start condition a draw breaks among the cheap ones (pairs, obstacles), if any.
-fn cheap_start_fault(model: &Model, x: &[DVec2]) -> Option<StartFault> {
-    for i in 0..x.len() {
-        if x[i + 1..].iter().any(|p| x[i].distance(*p) < model.d0) {
-            return Some(StartFault::Pair);
-        }
-    }
-    x.iter()
-        .any(|p| {
-            model
-                .obstacles
-                .iter()
-                .any(|o| p.distance(o.center) < o.radius)
-        })
-        .then_some(StartFault::Obstacle)
 }
 
 /// Redraws allowed for one run before the sampler is declared unable to produce a valid start.
@@ -127,7 +102,7 @@ pub fn draw_start(scenario: &Scenario, sampler: Sampler, seed: u64, index: u64) 
             .collect();
         // The cheap conditions first: the spectrum costs O(N³), and a draw that fails them is
         // not worth it.
-        let fault = if let Some(f) = cheap_start_fault(&model, &x) {
+        let fault = if let Some(f) = model.cheap_start_fault(&x) {
             f
         } else if spectral_checks >= spectral_budget {
             return Err(Error::BadOption {

@@ -12,7 +12,7 @@ use std::path::Path;
 
 /// What identifies a batch; shards of one batch agree on everything but `shard`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct BatchSpec {
+pub struct CampaignSpec {
     /// Scenario name.
     pub scenario: String,
     /// The scenario as run (after `--set` and `--controller`), as TOML.
@@ -42,7 +42,7 @@ pub struct BatchSpec {
     pub commit: Option<String>,
 }
 
-impl BatchSpec {
+impl CampaignSpec {
     /// Whether `index` belongs to this directory.
     pub fn owns(&self, index: usize) -> bool {
         self.shard.is_none_or(|(k, n)| index % n == k)
@@ -50,11 +50,9 @@ impl BatchSpec {
 
     /// The first field in which `other` is another batch than this one (the shard aside), as
     /// "FIELD (THIS vs OTHER)"; `None` when they are shards of one batch.
-    pub(super) fn batch_difference(&self, other: &BatchSpec) -> Option<String> {
-        let differ =
-            |field: &str, a: String, b: String| (a != b).then(|| format!("{field} ({a} vs {b})"));
+    pub(super) fn batch_difference(&self, other: &CampaignSpec) -> Option<String> {
         if self.schema != other.schema {
-            let who = |s: &BatchSpec| {
+            let who = |s: &CampaignSpec| {
                 if s.distcbf.is_empty() {
                     "an earlier distcbf".to_string()
                 } else {
@@ -75,33 +73,40 @@ impl BatchSpec {
                 self.scenario, other.scenario
             ));
         }
-        differ("runs", self.runs.to_string(), other.runs.to_string())
-            .or_else(|| differ("seed", self.seed.to_string(), other.seed.to_string()))
-            .or_else(|| {
-                differ(
-                    "sampler",
-                    format!("{:?}", self.sampler),
-                    format!("{:?}", other.sampler),
-                )
-            })
-            .or_else(|| differ("backend", self.backend.clone(), other.backend.clone()))
-            .or_else(|| differ("qp", self.qp.clone(), other.qp.clone()))
+        first_difference([
+            ("runs", self.runs.to_string(), other.runs.to_string()),
+            ("seed", self.seed.to_string(), other.seed.to_string()),
+            (
+                "sampler",
+                format!("{:?}", self.sampler),
+                format!("{:?}", other.sampler),
+            ),
+            ("backend", self.backend.clone(), other.backend.clone()),
+            ("qp", self.qp.clone(), other.qp.clone()),
+        ])
     }
 
     /// The first field in which `other` differs from this one, the shard included.
-    pub(super) fn difference(&self, other: &BatchSpec) -> Option<String> {
-        let shard = |s: &BatchSpec| match s.shard {
+    pub(super) fn difference(&self, other: &CampaignSpec) -> Option<String> {
+        let shard = |s: &CampaignSpec| match s.shard {
             Some((k, n)) => format!("{k}/{n}"),
             None => "none".into(),
         };
-        self.batch_difference(other).or_else(|| {
-            (self.shard != other.shard)
-                .then(|| format!("shard ({} vs {})", shard(self), shard(other)))
-        })
+        self.batch_difference(other)
+            .or_else(|| first_difference([("shard", shard(self), shard(other))]))
     }
 }
 
-pub(super) fn read_spec(path: &Path) -> Result<BatchSpec> {
+/// `field (ours vs theirs)` of the first of `fields` (name, ours, theirs) whose two values
+/// differ: how a resume says what changed in a directory's identity.
+pub fn first_difference<const N: usize>(fields: [(&str, String, String); N]) -> Option<String> {
+    fields
+        .into_iter()
+        .find(|(_, a, b)| a != b)
+        .map(|(field, a, b)| format!("{field} ({a} vs {b})"))
+}
+
+pub(super) fn read_spec(path: &Path) -> Result<CampaignSpec> {
     crate::output::read_json(path)
 }
 
@@ -525,7 +530,7 @@ impl Rows {
         &self,
         path: &Path,
         expected: &[String],
-        spec: &BatchSpec,
+        spec: &CampaignSpec,
     ) -> Result<()> {
         let bad = |why: String| {
             Err(Error::BadInput {

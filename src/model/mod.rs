@@ -14,6 +14,7 @@ pub mod neighbours;
 pub mod rows;
 pub mod sparse_fast;
 pub mod sparse_spectrum;
+pub mod spectrum;
 pub mod terms;
 
 use crate::scenario::{Eigensolver, Scenario};
@@ -109,6 +110,28 @@ impl Model {
         self.start_violations_with(positions, &terms::Terms::evaluate(self, positions))
     }
 
+    /// The first start condition among the cheap ones (a pair closer than d0, then an agent
+    /// inside an obstacle) that `positions` break, if any: what a sampler checks before the
+    /// O(N³) spectrum. The same conditions as [`Model::start_violations`].
+    pub fn cheap_start_fault(&self, positions: &[DVec2]) -> Option<StartFault> {
+        if !neighbours::pairs_within(positions, self.d0).is_empty() {
+            return Some(StartFault::Pair);
+        }
+        positions
+            .iter()
+            .any(|x| self.obstacles_containing(*x).next().is_some())
+            .then_some(StartFault::Obstacle)
+    }
+
+    /// (index, distance from its centre) of every obstacle `x` is inside.
+    fn obstacles_containing(&self, x: DVec2) -> impl Iterator<Item = (usize, f64)> + '_ {
+        self.obstacles
+            .iter()
+            .enumerate()
+            .map(move |(k, o)| (k, x.distance(o.center)))
+            .filter(|&(k, d)| d < self.obstacles[k].radius)
+    }
+
     /// [`Model::start_violations`] with the terms of `positions` already evaluated (their λ2 is
     /// the costly part, and does not depend on chi).
     pub fn start_violations_with(&self, positions: &[DVec2], terms: &terms::Terms) -> Vec<String> {
@@ -122,15 +145,12 @@ impl Model {
             ));
         }
         for (i, x) in positions.iter().enumerate() {
-            for (k, o) in self.obstacles.iter().enumerate() {
-                let d = x.distance(o.center);
-                if d < o.radius {
-                    out.push(format!(
-                        "agent {i} is inside obstacle {k} (distance {} < radius {})",
-                        below(d, o.radius),
-                        o.radius
-                    ));
-                }
+            for (k, d) in self.obstacles_containing(*x) {
+                let r = self.obstacles[k].radius;
+                out.push(format!(
+                    "agent {i} is inside obstacle {k} (distance {} < radius {r})",
+                    below(d, r),
+                ));
             }
         }
         let lambda2 = terms.lambda2();
@@ -142,6 +162,17 @@ impl Model {
         }
         out
     }
+}
+
+/// A condition of a valid start, as a sampler counts its rejected draws.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StartFault {
+    /// A pair closer than d0.
+    Pair,
+    /// An agent inside an obstacle.
+    Obstacle,
+    /// λ2 of the weighted graph below chi (h_c < 0).
+    Connectivity,
 }
 
 /// Agent positions of a scenario as vectors.

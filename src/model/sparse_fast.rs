@@ -21,8 +21,6 @@ use super::rows::{
     Mismatch, QpRow, RowLayout, agent_rows, connectivity_row, normalise, pair_qp_row, pair_row,
 };
 use super::terms::Terms;
-use crate::error::Result;
-use crate::qp::local::{LocalQp, LocalSolution};
 use glam::DVec2;
 use rayon::prelude::*;
 
@@ -524,46 +522,46 @@ impl SparseFast {
         self.nb.degree(i)
     }
 
-    /// Solves agent `i`'s local QP (19) with `qp` at the current rows and mismatch variables:
-    /// its pair rows for its partners in increasing order, then obstacles, connectivity and CLF.
-    pub fn solve(&self, i: usize, qp: &mut LocalQp) -> Result<LocalSolution> {
+    /// Row `r` of agent `i`'s local QP (19) at the current rows and mismatch variables, with its
+    /// natural scale: its pair rows for its partners in increasing order, then (for a solver of
+    /// `m_nonbox` non-box rows) constant rows up to the obstacles, connectivity and CLF rows.
+    pub fn qp_row(&self, i: usize, r: usize, m_nonbox: usize) -> (QpRow, f64) {
         let slots = self.nb.slots(i);
         let degree = slots.len();
-        qp.reserve_pairs(degree);
-        let room = qp.m_nonbox() - (self.own - 4);
-        let q = i * self.own;
-        qp.solve_rows(
-            |r| {
-                if r < degree {
-                    let s = slots.start + r;
-                    let dz = self.z[s] - self.z[self.nb.mirror[s]];
-                    let row = pair_qp_row(
-                        self.h[s],
-                        self.diff[s],
-                        self.pair_const[s],
-                        dz,
-                        self.psi[s],
-                        self.phi[s] + self.h[s] * dz,
-                    );
-                    // Pair rows' natural units are the CBF row without the factor h_ij.
-                    (row, self.h[s])
-                } else if r < room {
-                    (QpRow::Constant { value: 0.0 }, 1.0)
-                } else {
-                    let o = r - room;
-                    let theta = match o {
-                        o if o == self.layout.k => self.theta_conn(i),
-                        o if o == self.layout.k + 1 => self.theta_clf(i),
-                        _ => 0.0,
-                    };
-                    (
-                        normalise(self.psi_own[q + o], self.phi_own[q + o] + theta),
-                        1.0,
-                    )
-                }
-            },
-            |r| self.nb.partner[slots.start + r],
-        )
+        let room = m_nonbox - (self.own - 4);
+        if r < degree {
+            let s = slots.start + r;
+            let dz = self.z[s] - self.z[self.nb.mirror[s]];
+            let row = pair_qp_row(
+                self.h[s],
+                self.diff[s],
+                self.pair_const[s],
+                dz,
+                self.psi[s],
+                self.phi[s] + self.h[s] * dz,
+            );
+            // Pair rows' natural units are the CBF row without the factor h_ij.
+            (row, self.h[s])
+        } else if r < room {
+            (QpRow::Constant { value: 0.0 }, 1.0)
+        } else {
+            let o = r - room;
+            let theta = match o {
+                o if o == self.layout.k => self.theta_conn(i),
+                o if o == self.layout.k + 1 => self.theta_clf(i),
+                _ => 0.0,
+            };
+            let q = i * self.own;
+            (
+                normalise(self.psi_own[q + o], self.phi_own[q + o] + theta),
+                1.0,
+            )
+        }
+    }
+
+    /// Agent `i`'s `r`-th partner (its pair rows' order).
+    pub fn partner(&self, i: usize, r: usize) -> usize {
+        self.nb.partner[self.nb.slots(i).start + r]
     }
 
     /// The first fast variable that is non-finite or past [`DIVERGENCE_BOUND`], as (agent,

@@ -10,7 +10,7 @@
 //! always the accurate one; [`SparseSpectrum::fallbacks`] counts them.
 
 use super::neighbours::Partners;
-use super::terms::{LAMBDA2_REPEAT_TOL, Spectrum, dense_spectrum};
+use super::spectrum::{LAMBDA2_REPEAT_TOL, Spectrum, dense_spectrum, sign_fiedler};
 use linfa_linalg::Order;
 use linfa_linalg::lobpcg::lobpcg;
 use ndarray::{Array2, ArrayView2};
@@ -255,18 +255,6 @@ fn is_fiedler_pair(lap: &SparseLaplacian, lambda: f64, v: &[f64]) -> bool {
         && (norm - 1.0).abs() < 1e-9
         && along_one < 1e-9
         && residual < 10.0 * f64::from(RESIDUAL_TOL)
-}
-
-/// Signs a unit eigenvector so that its largest-magnitude entry is positive (ties within 1e-12
-/// go to the first), the one convention of both paths.
-pub(crate) fn sign_fiedler(v: &mut [f64]) {
-    let big = v
-        .iter()
-        .copied()
-        .fold(0.0f64, |m, x| if x.abs() > m.abs() + 1e-12 { x } else { m });
-    if big < 0.0 {
-        v.iter_mut().for_each(|x| *x = -*x);
-    }
 }
 
 #[cfg(test)]

@@ -3,6 +3,7 @@
 use super::{PolicySolver, QpSolver, QpStatus, RowSet, RowState};
 use crate::error::Result;
 use crate::model::rows::{LocalRows, Mismatch, QpRow, RowKind, RowLayout, decide};
+use crate::model::sparse_fast::SparseFast;
 use glam::DVec2;
 
 /// The solution of one local QP.
@@ -86,6 +87,15 @@ impl LocalQp {
     /// Solves (19) for mismatch variables `z` at the rows of the current state.
     pub fn solve(&mut self, rows: &LocalRows, z: &Mismatch) -> Result<LocalSolution> {
         self.solve_holding(rows, z, |_| false)
+    }
+
+    /// Solves (19) at the neighbour-sparse model's current rows and mismatch variables
+    /// ([`SparseFast::qp_row`]), its pair rows those of the agent's partners in increasing order.
+    pub fn solve_sparse(&mut self, fast: &SparseFast) -> Result<LocalSolution> {
+        let i = self.agent;
+        self.reserve_pairs(fast.degree(i));
+        let m = self.m_nonbox();
+        self.solve_rows(|r| fast.qp_row(i, r, m), |r| fast.partner(i, r))
     }
 
     /// Solves (19) as [`Self::solve`] does with the rows r where `held(r)` taken as held

@@ -66,28 +66,7 @@ pub fn settings() -> DefaultSettings<f64> {
         .expect("the QP settings are valid")
 }
 
-/// Which solver takes the local QPs (19). The centralized and joint QPs are always Clarabel's.
-#[derive(
-    Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, serde::Deserialize, clap::ValueEnum,
-)]
-#[serde(rename_all = "lowercase")]
-pub enum QpSolver {
-    /// Clarabel's interior-point method: the reference.
-    #[default]
-    Clarabel,
-    /// The exact two-dimensional solver (`qp::exact`): Seidel's method, exact infeasibility.
-    Exact,
-}
-
-impl QpSolver {
-    /// The lowercase name used in files and on the command line.
-    pub fn name(self) -> &'static str {
-        match self {
-            QpSolver::Clarabel => "clarabel",
-            QpSolver::Exact => "exact",
-        }
-    }
-}
+pub use crate::scenario::QpSolver;
 
 /// How a QP ended, after the infeasibility policy.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]

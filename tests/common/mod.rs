@@ -1,4 +1,5 @@
-//! Helpers shared by the integration tests: seeded random states and one float comparison.
+//! Helpers shared by the integration tests: seeded random states, one float comparison, the
+//! binary, and the one rule for tests that need a GPU adapter.
 #![allow(dead_code)]
 
 use distcbf::Scenario;
@@ -150,4 +151,20 @@ pub fn snapshot(dir: &std::path::Path) -> Vec<(std::path::PathBuf, Vec<u8>)> {
     }
     out.sort();
     out
+}
+
+/// What `made` made, where a GPU adapter could be had; without one the test says why and is
+/// skipped (`None`), unless `DISTCBF_REQUIRE_GPU=1` (as in CI, on Mesa's software adapter),
+/// where a missing adapter fails it.
+pub fn gpu_or_skip<T>(made: distcbf::Result<T>) -> Option<T> {
+    match made {
+        Ok(ctx) => Some(ctx),
+        Err(e) if std::env::var("DISTCBF_REQUIRE_GPU").as_deref() == Ok("1") => {
+            panic!("DISTCBF_REQUIRE_GPU=1 but {e}")
+        }
+        Err(e) => {
+            eprintln!("skipping GPU test: {e}");
+            None
+        }
+    }
 }

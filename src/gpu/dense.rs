@@ -17,15 +17,17 @@
 //! 7. `plant_f64` or `plant_df32` (B·N): x_i ← x_i + dt·u_i for the agents whose QP it solved;
 //!
 //! and what is read back is small: the controls with their outcomes, w, the new positions and
-//! the spectrum. The rows of a QP handed to the CPU are read on request ([`GpuBatch::read_rows`]).
+//! the spectrum. The rows of a QP handed to the CPU are read on request ([`DenseKernels::read_rows`]).
 
+use super::buffers::{fold, gpu_error, map_read, storage};
+use super::footprint::{Footprint, dense_limits};
 use super::kernels::{self, Kernel};
-use super::layout::{Agent, Control, Globals, MAX_M, MAX_N, Params, StepConstants};
+use super::wgsl::{Agent, Control, Globals, Params, StepConstants};
 use super::{GpuLayout, GpuPositions};
 use crate::error::{Error, Result};
 use crate::model::Model;
 use crate::model::rows::QpRow;
-use bytemuck::Zeroable;
+use crate::phases::PhaseSeconds;
 use glam::DVec2;
 use std::time::Instant;
 use wgpu::util::DeviceExt;
@@ -88,102 +90,10 @@ pub struct FullData {
     /// y at `(b·N + i)·M + r`.
     pub y: Vec<f32>,
     /// The λ2 estimator's state, three vec4 per agent from `3(b·N + i)` (see
-    /// [`GpuBatch::decode_estimator`]; zero unless the agents estimate λ2).
+    /// [`DenseKernels::decode_estimator`]; zero unless the agents estimate λ2).
     pub est: Vec<[f32; 4]>,
     /// The step data.
     pub step: StepData,
-}
-
-/// `groups` workgroups as (x, y) with x ≤ `per_row`: past the adapter's limit per dimension the
-/// groups are folded into rows, and every kernel numbers its group as x + y·(groups per row) and
-/// skips those past the batch.
-pub(crate) fn fold(groups: u32, per_row: u32) -> (u32, u32) {
-    let x = groups.min(per_row).max(1);
-    (x, groups.div_ceil(x))
-}
-
-/// Solves QPs given as their normalised non-box rows (`mnb` per QP, laid out as `qp_rows` writes
-/// them) with `qp_exact` alone, QP q with actuator bound `c[q]` and CLF slack weight `rho[q]`, the
-/// last non-box row being the CLF row (for `check` and the tests: any rows, not only a state's).
-pub fn solve_exact(
-    device: &wgpu::Device,
-    queue: &wgpu::Queue,
-    rows: &[[f32; 4]],
-    mnb: usize,
-    c: &[f64],
-    rho: &[f64],
-) -> Result<Vec<Control>> {
-    let count = c.len();
-    if mnb == 0 || rows.len() != count * mnb || rho.len() != count || count == 0 {
-        return Err(Error::BadBatch(format!(
-            "{} rows for {count} QPs of {mnb} rows each",
-            rows.len()
-        )));
-    }
-    let limit = device.limits().max_storage_buffer_binding_size;
-    if (rows.len() * 16) as u64 > limit {
-        return Err(Error::BadBatch(format!(
-            "{count} QPs of {mnb} rows exceed this adapter's storage binding limit of {limit} bytes"
-        )));
-    }
-    let params: Vec<Params> = c
-        .iter()
-        .zip(rho)
-        .map(|(&c, &rho)| Params {
-            c: c as f32,
-            rho: rho as f32,
-            ..Params::zeroed()
-        })
-        .collect();
-    let init = |label, contents: &[u8], usage| {
-        device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-            label: Some(label),
-            contents,
-            usage,
-        })
-    };
-    let globals = init(
-        "globals",
-        bytemuck::bytes_of(&Globals::new(count, 1, 0, mnb + 4, 0)),
-        wgpu::BufferUsages::UNIFORM,
-    );
-    let params = init(
-        "params",
-        bytemuck::cast_slice(&params),
-        wgpu::BufferUsages::STORAGE,
-    );
-    let qp = init(
-        "qp",
-        bytemuck::cast_slice(rows),
-        wgpu::BufferUsages::STORAGE,
-    );
-    let bytes = (count * size_of::<Control>()) as u64;
-    let control = storage(device, "control", bytes as usize);
-    let staging = device.create_buffer(&wgpu::BufferDescriptor {
-        label: Some("staging"),
-        size: bytes,
-        usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-        mapped_at_creation: false,
-    });
-    let kernel = Kernel::new(device, kernels::QP_EXACT);
-    let group = kernel.bind(device, &[&globals, &params, &qp, &control]);
-    let groups = (count as u32).div_ceil(kernel.workgroup_size);
-    let (x, y) = fold(
-        groups,
-        device.limits().max_compute_workgroups_per_dimension.max(1),
-    );
-    let mut enc = device.create_command_encoder(&Default::default());
-    {
-        let mut pass = enc.begin_compute_pass(&Default::default());
-        pass.set_pipeline(&kernel.pipeline);
-        pass.set_bind_group(0, &group, &[]);
-        pass.dispatch_workgroups(x, y, 1);
-    }
-    enc.copy_buffer_to_buffer(&control, 0, &staging, 0, bytes);
-    queue.submit([enc.finish()]);
-    Ok(bytemuck::pod_collect_to_vec(&map_read(
-        device, &staging, bytes,
-    )?))
 }
 
 /// Loop iterations one invocation may run, counted over the loops its kernel writes: Mesa's
@@ -228,8 +138,9 @@ impl Chunked {
     }
 }
 
-/// The GPU state of a batch.
-pub struct GpuBatch {
+/// The dense layouts on the device for B scenarios of one size: their buffers, kernels and bind
+/// groups, created once.
+pub struct DenseKernels {
     device: wgpu::Device,
     queue: wgpu::Queue,
     /// Scenarios B.
@@ -240,20 +151,7 @@ pub struct GpuBatch {
     pub k: usize,
     /// Rows per agent M.
     pub m: usize,
-    globals: wgpu::Buffer,
-    pos: wgpu::Buffer,
-    pairs: wgpu::Buffer,
-    agents: wgpu::Buffer,
-    spectrum: wgpu::Buffer,
-    rows: wgpu::Buffer,
-    fast_w: wgpu::Buffer,
-    fast_z: wgpu::Buffer,
-    fast_y: wgpu::Buffer,
-    qp: wgpu::Buffer,
-    control: wgpu::Buffer,
-    state: wgpu::Buffer,
-    est: wgpu::Buffer,
-    staging: wgpu::Buffer,
+    buf: Buffers,
     kernels: Vec<(Kernel, wgpu::BindGroup)>,
     /// For each kernel whose loops grow with the substeps, how its substeps are split into
     /// dispatches ([`Chunked`]); aligned with `kernels`.
@@ -274,221 +172,83 @@ pub struct GpuBatch {
     pending: Option<std::sync::mpsc::Receiver<std::result::Result<(), wgpu::BufferAsyncError>>>,
 }
 
-/// Seconds of one GPU step by phase.
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
-pub struct StepTiming {
-    /// Writing the positions.
-    pub upload: f64,
-    /// weights, lambda2, rows (0 unless timing is split).
-    pub terms: f64,
-    /// fast_step and qp_rows (everything on the GPU unless timing is split).
-    pub fast: f64,
-    /// Mapping and copying back.
-    pub readback: f64,
-}
-
-/// A fault of the device during the work (exit 1), as opposed to [`Error::NoAdapter`] before it.
-fn gpu_error(what: &str, e: impl std::fmt::Display) -> Error {
-    Error::GpuFault(format!("{what}: {e}"))
-}
-
-/// Maps the first `bytes` of `buffer` (MAP_READ), waiting for the device, and copies them out.
-pub(crate) fn map_read(
+/// N, K and M of a batch of `models`, refused unless every scenario has the same N, K and λ2
+/// source, within the dense layouts' limits, with positions the adapter can keep.
+fn checked_shape(
     device: &wgpu::Device,
-    buffer: &wgpu::Buffer,
-    bytes: u64,
-) -> Result<Vec<u8>> {
-    let slice = buffer.slice(..bytes);
-    let (tx, rx) = std::sync::mpsc::channel();
-    slice.map_async(wgpu::MapMode::Read, move |r| {
-        let _ = tx.send(r);
-    });
-    device
-        .poll(wgpu::PollType::wait_indefinitely())
-        .map_err(|e| gpu_error("device lost while waiting", e))?;
-    rx.recv()
-        .map_err(|e| gpu_error("readback failed", e))?
-        .map_err(|e| gpu_error("readback failed", e))?;
-    let out = slice
-        .get_mapped_range()
-        .map_err(|e| gpu_error("readback failed", e))?
-        .to_vec();
-    buffer.unmap();
-    Ok(out)
-}
-
-/// Bytes per scenario of every buffer of a batch, the one table that the limit check, the
-/// allocations and the readback read.
-#[derive(Debug, Clone, Copy)]
-struct Footprint {
-    params: usize,
-    obstacles: usize,
-    pos: usize,
-    pairs: usize,
-    agents: usize,
-    spectrum: usize,
-    rows: usize,
-    fast_w: usize,
-    fast_z: usize,
-    fast_y: usize,
-    /// The QP rows read back: M − 4 per agent (the box stays on the CPU).
-    qp: usize,
-    /// `qp_exact`'s controls.
-    control: usize,
-    /// The positions of the plant step on the device (f64 or two f32 per coordinate).
-    state: usize,
-    /// The λ2 estimator's state.
-    est: usize,
-}
-
-impl Footprint {
-    fn new(n: usize, k: usize, m: usize) -> Footprint {
-        let f = size_of::<f32>();
-        Footprint {
-            params: size_of::<Params>(),
-            obstacles: k * 4 * f,
-            pos: n * 2 * f,
-            pairs: n * n * 4 * f,
-            agents: n * size_of::<Agent>(),
-            spectrum: 4 * f,
-            rows: n * m * 4 * f,
-            fast_w: n * 2 * f,
-            fast_z: (n * n + 2 * n) * f,
-            fast_y: n * m * f,
-            qp: n * (m - 4) * 4 * f,
-            control: n * size_of::<Control>(),
-            state: n * 4 * f,
-            est: n * 12 * f,
-        }
+    models: &[Model],
+    consts: &[StepConstants],
+    layout: GpuLayout,
+    plant: Option<GpuPositions>,
+) -> Result<(usize, usize, usize)> {
+    let first = models
+        .first()
+        .ok_or_else(|| Error::BadBatch("the batch is empty".into()))?;
+    let (n, k) = (first.n, first.k());
+    if layout == GpuLayout::Neighbours {
+        return Err(Error::BadBatch(
+            "the neighbour layout runs the neighbour-sparse model (gpu::neighbours), not the \
+             dense kernels of a DenseKernels"
+                .into(),
+        ));
     }
-
-    /// The largest readback of a step, in any mode (what the staging buffer holds; see
-    /// [`GpuBatch::readback_buffers`]).
-    fn readback(&self) -> usize {
-        self.qp.max(self.control + self.state) + self.fast_w + self.spectrum + self.agents
-    }
-
-    /// Refuses `b` scenarios if one of their buffers exceeds the device's limits (one storage
-    /// binding's size; any buffer's size for the staging buffer, which is never bound), naming
-    /// the largest such buffer and the largest batch within every limit. wgpu would otherwise
-    /// fail validation, a panic in its default error handler.
-    fn check(&self, limits: &wgpu::Limits, b: usize) -> Result<()> {
-        let binding = limits
-            .max_storage_buffer_binding_size
-            .min(limits.max_buffer_size);
-        let buffers = [
-            ("params", self.params, binding),
-            ("obstacles", self.obstacles, binding),
-            ("pos", self.pos, binding),
-            ("pairs", self.pairs, binding),
-            ("agents", self.agents, binding),
-            ("spectrum", self.spectrum, binding),
-            ("rows", self.rows, binding),
-            ("fast_w", self.fast_w, binding),
-            ("fast_z", self.fast_z, binding),
-            ("fast_y", self.fast_y, binding),
-            ("qp", self.qp, binding),
-            ("control", self.control, binding),
-            ("state", self.state, binding),
-            ("est", self.est, binding),
-            ("staging", self.readback(), limits.max_buffer_size),
-        ];
-        let Some(worst) = buffers
-            .iter()
-            .filter(|(_, per, limit)| (per * b) as u64 > *limit)
-            .max_by_key(|(_, per, _)| *per)
-        else {
-            return Ok(());
-        };
-        let most = buffers
-            .iter()
-            .map(|(_, per, limit)| limit / (*per).max(1) as u64)
-            .min()
-            .unwrap_or(0);
-        Err(Error::BadBatch(format!(
-            "{b} scenarios need a `{}` buffer of {} bytes, past this adapter's limit of {} bytes; \
-             at most {most} scenarios of this size fit in one GPU batch",
-            worst.0,
-            worst.1 * b,
-            worst.2
-        )))
-    }
-}
-
-/// A storage buffer of `bytes` (within the limits its caller checked).
-pub(crate) fn storage(device: &wgpu::Device, label: &str, bytes: usize) -> wgpu::Buffer {
-    device.create_buffer(&wgpu::BufferDescriptor {
-        label: Some(label),
-        size: bytes.max(16) as u64,
-        usage: wgpu::BufferUsages::STORAGE
-            | wgpu::BufferUsages::COPY_SRC
-            | wgpu::BufferUsages::COPY_DST,
-        mapped_at_creation: false,
-    })
-}
-
-/// The local rows per agent M = (N − 1) + K + 6 of scenarios of `n` agents and `k` obstacles,
-/// refused past the dense layouts' limits ([`MAX_N`] agents, [`MAX_M`] rows) with the layout
-/// that takes them named.
-pub fn dense_limits(n: usize, k: usize) -> Result<usize> {
-    if n > MAX_N {
+    let m = dense_limits(n, k)?;
+    if let Some(bad) = models.iter().position(|m| m.n != n || m.k() != k) {
         return Err(Error::BadBatch(format!(
-            "the dense GPU layouts (--gpu-layout scenario|agent) support up to {MAX_N} agents, \
-             got {n}; --gpu-layout neighbours takes any number"
+            "scenario {bad} has {} agents and {} obstacles, scenario 0 has {n} and {k}",
+            models[bad].n,
+            models[bad].k()
         )));
     }
-    let m = n.saturating_sub(1) + k + 6;
-    if m > MAX_M {
+    if plant == Some(GpuPositions::F64) && !device.features().contains(wgpu::Features::SHADER_F64) {
+        return Err(Error::BadBatch(
+            "this adapter has no SHADER_F64 for f64 positions; use --gpu-positions df32".into(),
+        ));
+    }
+    let estimated = consts[0].estimator.is_some();
+    if let Some(bad) = consts
+        .iter()
+        .position(|c| c.estimator.is_some() != estimated)
+    {
         return Err(Error::BadBatch(format!(
-            "the dense GPU layouts (--gpu-layout scenario|agent) support up to {MAX_M} local \
-             rows per agent ((N−1) + K + 6), got {m}; --gpu-layout neighbours takes any number"
+            "scenario {bad} and scenario 0 differ in sim.lambda2; a GPU batch takes one"
         )));
     }
-    Ok(m)
+    Ok((n, k, m))
 }
 
-impl GpuBatch {
-    /// Buffers and pipelines for the scenarios of `models` (all with the same N and K), each
-    /// advancing `substeps` fast substeps of size `consts[b].eta` per slow step; with `plant`,
-    /// the QPs and the plant step run on the device too, the positions kept as it says.
-    pub fn new(
+/// Every buffer of a batch, sized by its [`Footprint`].
+struct Buffers {
+    globals: wgpu::Buffer,
+    params: wgpu::Buffer,
+    obstacles: wgpu::Buffer,
+    pos: wgpu::Buffer,
+    pairs: wgpu::Buffer,
+    agents: wgpu::Buffer,
+    spectrum: wgpu::Buffer,
+    rows: wgpu::Buffer,
+    fast_w: wgpu::Buffer,
+    fast_z: wgpu::Buffer,
+    fast_y: wgpu::Buffer,
+    qp: wgpu::Buffer,
+    control: wgpu::Buffer,
+    state: wgpu::Buffer,
+    est: wgpu::Buffer,
+    staging: wgpu::Buffer,
+}
+
+impl Buffers {
+    /// The buffers of the scenarios of `models`: their parameters and obstacles written, the
+    /// rest zero.
+    fn new(
         device: &wgpu::Device,
-        queue: &wgpu::Queue,
         models: &[Model],
-        substeps: usize,
         consts: &[StepConstants],
-        layout: GpuLayout,
-        plant: Option<GpuPositions>,
-    ) -> Result<GpuBatch> {
+        (fp, m): (&Footprint, usize),
+        substeps: usize,
+    ) -> Buffers {
         let b = models.len();
-        let first = models
-            .first()
-            .ok_or_else(|| Error::BadBatch("the batch is empty".into()))?;
-        let (n, k) = (first.n, first.k());
-        if layout == GpuLayout::Neighbours {
-            return Err(Error::BadBatch(
-                "the neighbour layout runs the neighbour-sparse model (gpu::neighbours), not \
-                 the dense kernels of a GpuBatch"
-                    .into(),
-            ));
-        }
-        let m = dense_limits(n, k)?;
-        if let Some(bad) = models.iter().position(|m| m.n != n || m.k() != k) {
-            return Err(Error::BadBatch(format!(
-                "scenario {bad} has {} agents and {} obstacles, scenario 0 has {n} and {k}",
-                models[bad].n,
-                models[bad].k()
-            )));
-        }
-        if plant == Some(GpuPositions::F64)
-            && !device.features().contains(wgpu::Features::SHADER_F64)
-        {
-            return Err(Error::BadBatch(
-                "this adapter has no SHADER_F64 for f64 positions; use --gpu-positions df32".into(),
-            ));
-        }
-        let fp = Footprint::new(n, k, m);
-        fp.check(&device.limits(), b)?;
+        let (n, k) = (models[0].n, models[0].k());
         let params: Vec<Params> = models
             .iter()
             .zip(consts)
@@ -502,162 +262,210 @@ impl GpuBatch {
                     .map(|o| [o.center.x as f32, o.center.y as f32, o.radius as f32, 0.0])
             })
             .collect();
-        let globals = device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-            label: Some("globals"),
-            contents: bytemuck::bytes_of(&Globals::new(b, n, k, m, substeps)),
-            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
-        });
-        let params_buf = device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-            label: Some("params"),
-            contents: bytemuck::cast_slice(&params),
-            usage: wgpu::BufferUsages::STORAGE,
-        });
-        let obstacles_buf = if obstacles.is_empty() {
-            storage(device, "obstacles", 16)
-        } else {
+        let init = |label, contents: &[u8], usage| {
             device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                label: Some("obstacles"),
-                contents: bytemuck::cast_slice(&obstacles),
-                usage: wgpu::BufferUsages::STORAGE,
+                label: Some(label),
+                contents,
+                usage,
             })
         };
-        let pos = storage(device, "pos", b * fp.pos);
-        let pairs = storage(device, "pairs", b * fp.pairs);
-        let agents = storage(device, "agents", b * fp.agents);
-        let spectrum = storage(device, "spectrum", b * fp.spectrum);
-        let rows = storage(device, "rows", b * fp.rows);
-        let fast_w = storage(device, "fast_w", b * fp.fast_w);
-        let fast_z = storage(device, "fast_z", b * fp.fast_z);
-        let fast_y = storage(device, "fast_y", b * fp.fast_y);
-        let qp = storage(device, "qp", b * fp.qp);
-        let control = storage(device, "control", b * fp.control);
-        let state = storage(device, "state", b * fp.state);
-        let est = storage(device, "est", b * fp.est);
-        let estimated = consts[0].estimator.is_some();
-        if let Some(bad) = consts
-            .iter()
-            .position(|c| c.estimator.is_some() != estimated)
-        {
-            return Err(Error::BadBatch(format!(
-                "scenario {bad} and scenario 0 differ in sim.lambda2; a GPU batch takes one"
-            )));
-        }
-        let staging = device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("staging"),
-            size: (b * fp.readback()) as u64,
-            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-            mapped_at_creation: false,
-        });
-        let est_sub = consts[0].estimator.as_ref().map_or(0, |e| e.sub);
-        let bind = |spec: kernels::KernelSpec, buffers: &[&wgpu::Buffer]| {
-            let kernel = Kernel::sized(device, spec, n, k);
-            let Some((per_substep, fixed)) = loop_cost(spec.name, n, m, est_sub) else {
-                let group = kernel.bind(device, buffers);
-                return (kernel, group, None);
-            };
-            // Split into dispatches of whole substeps: two uniforms, the chunk's and the last
-            // dispatch's substep counts, each with its bind group.
-            let uniform = |label| {
-                device.create_buffer(&wgpu::BufferDescriptor {
-                    label: Some(label),
-                    size: size_of::<Globals>() as u64,
-                    usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
-                    mapped_at_creation: false,
-                })
-            };
-            let (chunk, rest) = (uniform("globals, chunk"), uniform("globals, last chunk"));
-            let mut with = buffers.to_vec();
-            with[0] = &chunk;
-            let group = kernel.bind(device, &with);
-            with[0] = &rest;
-            let rest_group = kernel.bind(device, &with);
-            let chunked = Chunked {
-                per_substep,
-                fixed,
-                chunk,
-                rest,
-                rest_group,
-            };
-            (kernel, group, Some(chunked))
+        let globals = init(
+            "globals",
+            bytemuck::bytes_of(&Globals::new(b, n, k, m, substeps)),
+            wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+        );
+        let params = init(
+            "params",
+            bytemuck::cast_slice(&params),
+            wgpu::BufferUsages::STORAGE,
+        );
+        let obstacles = if obstacles.is_empty() {
+            storage(device, "obstacles", 16)
+        } else {
+            init(
+                "obstacles",
+                bytemuck::cast_slice(&obstacles),
+                wgpu::BufferUsages::STORAGE,
+            )
         };
-        let mut kernels = vec![
-            bind(
-                kernels::WEIGHTS,
-                &[&globals, &params_buf, &pos, &pairs, &agents],
-            ),
-            bind(kernels::LAMBDA2, &[&globals, &pairs, &agents, &spectrum]),
-        ];
-        if estimated {
-            kernels.push(bind(
-                kernels::ESTIMATE,
-                &[&globals, &params_buf, &pairs, &est, &agents],
-            ));
-            kernels.push(bind(
-                kernels::ESTIMATOR,
-                &[&globals, &params_buf, &pairs, &est],
-            ));
+        Buffers {
+            globals,
+            params,
+            obstacles,
+            pos: storage(device, "pos", b * fp.pos),
+            pairs: storage(device, "pairs", b * fp.pairs),
+            agents: storage(device, "agents", b * fp.agents),
+            spectrum: storage(device, "spectrum", b * fp.spectrum),
+            rows: storage(device, "rows", b * fp.rows),
+            fast_w: storage(device, "fast_w", b * fp.fast_w),
+            fast_z: storage(device, "fast_z", b * fp.fast_z),
+            fast_y: storage(device, "fast_y", b * fp.fast_y),
+            qp: storage(device, "qp", b * fp.qp),
+            control: storage(device, "control", b * fp.control),
+            state: storage(device, "state", b * fp.state),
+            est: storage(device, "est", b * fp.est),
+            staging: device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("staging"),
+                size: (b * fp.readback()) as u64,
+                usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            }),
         }
-        kernels.extend([
-            bind(
-                kernels::ROWS,
-                &[
-                    &globals,
-                    &params_buf,
-                    &obstacles_buf,
-                    &pos,
-                    &pairs,
-                    &agents,
-                    &rows,
-                ],
-            ),
-            bind(
-                match layout {
-                    GpuLayout::Scenario => kernels::FAST_SCENARIO,
-                    // (The neighbour layout was refused above.)
-                    GpuLayout::Agent | GpuLayout::Neighbours => kernels::FAST_STEP,
-                },
-                &[
-                    &globals,
-                    &params_buf,
-                    &rows,
-                    &pairs,
-                    &agents,
-                    &fast_w,
-                    &fast_z,
-                    &fast_y,
-                ],
-            ),
-            bind(
-                kernels::QP_ROWS,
-                &[
-                    &globals,
-                    &params_buf,
-                    &pos,
-                    &pairs,
-                    &agents,
-                    &rows,
-                    &fast_z,
-                    &qp,
-                ],
-            ),
-        ]);
-        let fast_at = kernels.len() - 2;
-        if let Some(storage) = plant {
-            kernels.push(bind(
-                kernels::QP_EXACT,
-                &[&globals, &params_buf, &qp, &control],
-            ));
-            kernels.push(bind(
-                match storage {
-                    GpuPositions::F64 => kernels::PLANT_F64,
-                    GpuPositions::Df32 => kernels::PLANT_DF32,
-                },
-                &[&globals, &params_buf, &control, &state, &pos],
-            ));
-        }
-        let (kernels, chunks): (Vec<_>, Vec<_>) =
-            kernels.into_iter().map(|(k, g, c)| ((k, g), c)).unzip();
-        let batch = GpuBatch {
+    }
+}
+
+/// A kernel with its bind group, and how its substeps are split where its loops grow with them.
+type Bound = (Kernel, wgpu::BindGroup, Option<Chunked>);
+
+/// Kernel `spec` built for N, K, bound to `buffers` (the first being the uniform); a kernel
+/// whose loops grow with the substeps is bound twice, to the uniforms of its chunks' substep
+/// counts ([`Chunked`]).
+fn bind(
+    device: &wgpu::Device,
+    spec: kernels::KernelSpec,
+    (n, k, m): (usize, usize, usize),
+    est_sub: usize,
+    buffers: &[&wgpu::Buffer],
+) -> Bound {
+    let kernel = Kernel::sized(device, spec, n, k);
+    let Some((per_substep, fixed)) = loop_cost(spec.name, n, m, est_sub) else {
+        let group = kernel.bind(device, buffers);
+        return (kernel, group, None);
+    };
+    let uniform = |label| {
+        device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some(label),
+            size: size_of::<Globals>() as u64,
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        })
+    };
+    let (chunk, rest) = (uniform("globals, chunk"), uniform("globals, last chunk"));
+    let mut with = buffers.to_vec();
+    with[0] = &chunk;
+    let group = kernel.bind(device, &with);
+    with[0] = &rest;
+    let rest_group = kernel.bind(device, &with);
+    let chunked = Chunked {
+        per_substep,
+        fixed,
+        chunk,
+        rest,
+        rest_group,
+    };
+    (kernel, group, Some(chunked))
+}
+
+/// The kernels of a step in dispatch order (terms, the estimator where the agents estimate λ2 —
+/// `estimator` its steps a substep —, rows, the fast substeps of `layout`, QP rows, and with
+/// `plant` the exact QPs and the plant step), their chunks, and where the fast kernel is among
+/// them.
+#[allow(clippy::type_complexity)]
+fn bind_kernels(
+    device: &wgpu::Device,
+    buf: &Buffers,
+    shape: (usize, usize, usize),
+    layout: GpuLayout,
+    plant: Option<GpuPositions>,
+    estimator: Option<usize>,
+) -> (Vec<(Kernel, wgpu::BindGroup)>, Vec<Option<Chunked>>, usize) {
+    let est_sub = estimator.unwrap_or(0);
+    let bind = |spec, buffers: &[&wgpu::Buffer]| bind(device, spec, shape, est_sub, buffers);
+    let b = buf;
+    let mut kernels = vec![
+        bind(
+            kernels::WEIGHTS,
+            &[&b.globals, &b.params, &b.pos, &b.pairs, &b.agents],
+        ),
+        bind(
+            kernels::LAMBDA2,
+            &[&b.globals, &b.pairs, &b.agents, &b.spectrum],
+        ),
+    ];
+    if estimator.is_some() {
+        kernels.push(bind(
+            kernels::ESTIMATE,
+            &[&b.globals, &b.params, &b.pairs, &b.est, &b.agents],
+        ));
+        kernels.push(bind(
+            kernels::ESTIMATOR,
+            &[&b.globals, &b.params, &b.pairs, &b.est],
+        ));
+    }
+    let fast = match layout {
+        GpuLayout::Scenario => kernels::FAST_SCENARIO,
+        // (The neighbour layout is refused by `checked_shape`.)
+        GpuLayout::Agent | GpuLayout::Neighbours => kernels::FAST_STEP,
+    };
+    kernels.extend([
+        bind(
+            kernels::ROWS,
+            &[
+                &b.globals,
+                &b.params,
+                &b.obstacles,
+                &b.pos,
+                &b.pairs,
+                &b.agents,
+                &b.rows,
+            ],
+        ),
+        bind(
+            fast,
+            &[
+                &b.globals, &b.params, &b.rows, &b.pairs, &b.agents, &b.fast_w, &b.fast_z,
+                &b.fast_y,
+            ],
+        ),
+        bind(
+            kernels::QP_ROWS,
+            &[
+                &b.globals, &b.params, &b.pos, &b.pairs, &b.agents, &b.rows, &b.fast_z, &b.qp,
+            ],
+        ),
+    ]);
+    let fast_at = kernels.len() - 2;
+    if let Some(storage) = plant {
+        kernels.push(bind(
+            kernels::QP_EXACT,
+            &[&b.globals, &b.params, &b.qp, &b.control],
+        ));
+        let plant = match storage {
+            GpuPositions::F64 => kernels::PLANT_F64,
+            GpuPositions::Df32 => kernels::PLANT_DF32,
+        };
+        kernels.push(bind(
+            plant,
+            &[&b.globals, &b.params, &b.control, &b.state, &b.pos],
+        ));
+    }
+    let (kernels, chunks) = kernels.into_iter().map(|(k, g, c)| ((k, g), c)).unzip();
+    (kernels, chunks, fast_at)
+}
+
+impl DenseKernels {
+    /// Buffers and pipelines for the scenarios of `models` (all with the same N and K), each
+    /// advancing `substeps` fast substeps of size `consts[b].eta` per slow step; with `plant`,
+    /// the QPs and the plant step run on the device too, the positions kept as it says.
+    pub fn new(
+        device: &wgpu::Device,
+        queue: &wgpu::Queue,
+        models: &[Model],
+        substeps: usize,
+        consts: &[StepConstants],
+        layout: GpuLayout,
+        plant: Option<GpuPositions>,
+    ) -> Result<DenseKernels> {
+        let (n, k, m) = checked_shape(device, models, consts, layout, plant)?;
+        let b = models.len();
+        let fp = Footprint::new(n, k, m);
+        fp.check(&device.limits(), b)?;
+        let buf = Buffers::new(device, models, consts, (&fp, m), substeps);
+        let estimator = consts[0].estimator.as_ref().map(|e| e.sub);
+        let estimated = estimator.is_some();
+        let (kernels, chunks, fast_at) =
+            bind_kernels(device, &buf, (n, k, m), layout, plant, estimator);
+        let batch = DenseKernels {
             max_groups_x: device.limits().max_compute_workgroups_per_dimension.max(1),
             device: device.clone(),
             queue: queue.clone(),
@@ -665,20 +473,7 @@ impl GpuBatch {
             n,
             k,
             m,
-            globals,
-            pos,
-            pairs,
-            agents,
-            spectrum,
-            rows,
-            fast_w,
-            fast_z,
-            fast_y,
-            qp,
-            control,
-            state,
-            est,
-            staging,
+            buf,
             kernels,
             plant,
             estimated,
@@ -701,7 +496,7 @@ impl GpuBatch {
     /// Sets every fast variable to zero (the start of a run).
     pub fn reset_fast(&self) {
         let mut enc = self.device.create_command_encoder(&Default::default());
-        for buf in [&self.fast_w, &self.fast_z, &self.fast_y] {
+        for buf in [&self.buf.fast_w, &self.buf.fast_z, &self.buf.fast_y] {
             enc.clear_buffer(buf, 0, None);
         }
         self.queue.submit([enc.finish()]);
@@ -710,7 +505,7 @@ impl GpuBatch {
     fn set_substeps(&self, substeps: usize) {
         let g = |s| Globals::new(self.b, self.n, self.k, self.m, s);
         self.queue
-            .write_buffer(&self.globals, 0, bytemuck::bytes_of(&g(substeps)));
+            .write_buffer(&self.buf.globals, 0, bytemuck::bytes_of(&g(substeps)));
         for c in self.chunks.iter().flatten() {
             let (_, chunk, rest) = c.split(substeps);
             self.queue
@@ -728,13 +523,13 @@ impl GpuBatch {
         let p: Vec<[f32; 2]> = x.iter().map(|v| [v.x as f32, v.y as f32]).collect();
         let f = size_of::<[f32; 2]>() as u64;
         self.queue
-            .write_buffer(&self.pos, first as u64 * f, bytemuck::cast_slice(&p));
+            .write_buffer(&self.buf.pos, first as u64 * f, bytemuck::cast_slice(&p));
         let at = first as u64 * 16;
         match self.plant {
             Some(GpuPositions::F64) => {
                 let s: Vec<[f64; 2]> = x.iter().map(|v| [v.x, v.y]).collect();
                 self.queue
-                    .write_buffer(&self.state, at, bytemuck::cast_slice(&s));
+                    .write_buffer(&self.buf.state, at, bytemuck::cast_slice(&s));
             }
             Some(GpuPositions::Df32) => {
                 let s: Vec<[f32; 4]> = x
@@ -746,7 +541,7 @@ impl GpuBatch {
                     })
                     .collect();
                 self.queue
-                    .write_buffer(&self.state, at, bytemuck::cast_slice(&s));
+                    .write_buffer(&self.buf.state, at, bytemuck::cast_slice(&s));
             }
             None => {}
         }
@@ -769,7 +564,7 @@ impl GpuBatch {
         });
         let mut enc = self.device.create_command_encoder(&Default::default());
         for (k, &a) in agents.iter().enumerate() {
-            enc.copy_buffer_to_buffer(&self.qp, a as u64 * per, &tmp, k as u64 * per, per);
+            enc.copy_buffer_to_buffer(&self.buf.qp, a as u64 * per, &tmp, k as u64 * per, per);
         }
         self.queue.submit([enc.finish()]);
         let bytes = map_read(&self.device, &tmp, per * agents.len() as u64)?;
@@ -824,7 +619,7 @@ impl GpuBatch {
 
     /// Starts one slow step at positions `x` (`None`: where the device left them) without
     /// waiting: every kernel and the copy to the staging buffer in one submission, whose mapping
-    /// [`GpuBatch::collect`] waits for. Lets the CPU work on another batch meanwhile.
+    /// [`DenseKernels::collect`] waits for. Lets the CPU work on another batch meanwhile.
     pub fn submit(&mut self, x: Option<&[DVec2]>) {
         if let Some(x) = x {
             self.write_positions(0, x);
@@ -834,7 +629,8 @@ impl GpuBatch {
         self.encode_readback(&mut enc);
         self.queue.submit([enc.finish()]);
         let (tx, rx) = std::sync::mpsc::channel();
-        self.staging
+        self.buf
+            .staging
             .slice(..self.readback_bytes())
             .map_async(wgpu::MapMode::Read, move |r| {
                 let _ = tx.send(r);
@@ -847,7 +643,7 @@ impl GpuBatch {
         self.pending.is_none()
     }
 
-    /// Waits for the step started by [`GpuBatch::submit`] and reads it back; returns the data,
+    /// Waits for the step started by [`DenseKernels::submit`] and reads it back; returns the data,
     /// the seconds spent waiting for the device and the seconds spent copying.
     pub fn collect(&mut self) -> Result<(StepData, f64, f64)> {
         let rx = self
@@ -862,12 +658,13 @@ impl GpuBatch {
         let wait = t0.elapsed().as_secs_f64();
         let t1 = Instant::now();
         let bytes = self
+            .buf
             .staging
             .slice(..self.readback_bytes())
             .get_mapped_range()
             .map_err(|e| gpu_error("readback failed", e))?
             .to_vec();
-        self.staging.unmap();
+        self.buf.staging.unmap();
         Ok((self.decode(&bytes), wait, t1.elapsed().as_secs_f64()))
     }
 
@@ -882,10 +679,10 @@ impl GpuBatch {
         self.wait()
     }
 
-    /// [`GpuBatch::step`] with the seconds spent in each phase. With `split_timing` the terms
+    /// [`DenseKernels::step`] with the seconds spent in each phase. With `split_timing` the terms
     /// kernels are submitted and waited for apart from the fast kernels, so their times separate;
     /// otherwise all GPU time is counted as `fast`.
-    pub fn step_timed(&self, x: Option<&[DVec2]>) -> Result<(StepData, StepTiming)> {
+    pub fn step_timed(&self, x: Option<&[DVec2]>) -> Result<(StepData, PhaseSeconds)> {
         let t0 = Instant::now();
         if let Some(x) = x {
             self.write_positions(0, x);
@@ -910,14 +707,15 @@ impl GpuBatch {
         let t3 = Instant::now();
         let data = self.decode(&map_read(
             &self.device,
-            &self.staging,
+            &self.buf.staging,
             self.readback_bytes(),
         )?);
-        let timing = StepTiming {
+        let timing = PhaseSeconds {
             upload: (t1 - t0).as_secs_f64(),
             terms,
             fast: (t3 - t2).as_secs_f64(),
             readback: t3.elapsed().as_secs_f64(),
+            ..PhaseSeconds::default()
         };
         Ok((data, timing))
     }
@@ -937,20 +735,20 @@ impl GpuBatch {
         let fp = Footprint::new(self.n, self.k, self.m);
         let mut parts = if self.plant.is_some() {
             vec![
-                (&self.control, fp.control),
-                (&self.fast_w, fp.fast_w),
-                (&self.state, fp.state),
-                (&self.spectrum, fp.spectrum),
+                (&self.buf.control, fp.control),
+                (&self.buf.fast_w, fp.fast_w),
+                (&self.buf.state, fp.state),
+                (&self.buf.spectrum, fp.spectrum),
             ]
         } else {
             vec![
-                (&self.qp, fp.qp),
-                (&self.fast_w, fp.fast_w),
-                (&self.spectrum, fp.spectrum),
+                (&self.buf.qp, fp.qp),
+                (&self.buf.fast_w, fp.fast_w),
+                (&self.buf.spectrum, fp.spectrum),
             ]
         };
         if self.estimated {
-            parts.push((&self.agents, fp.agents));
+            parts.push((&self.buf.agents, fp.agents));
         }
         parts
             .into_iter()
@@ -962,7 +760,7 @@ impl GpuBatch {
     fn encode_readback(&self, enc: &mut wgpu::CommandEncoder) {
         let mut at = 0;
         for (buffer, bytes) in self.readback_buffers() {
-            enc.copy_buffer_to_buffer(buffer, 0, &self.staging, at, bytes);
+            enc.copy_buffer_to_buffer(buffer, 0, &self.buf.staging, at, bytes);
             at += bytes;
         }
     }
@@ -1042,7 +840,7 @@ impl GpuBatch {
             })
             .collect();
         self.queue
-            .write_buffer(&self.est, first as u64 * 48, bytemuck::cast_slice(&s));
+            .write_buffer(&self.buf.est, first as u64 * 48, bytemuck::cast_slice(&s));
     }
 
     /// The λ2 estimator's state of every agent (y, m1, q1, m2, q2) from the kernel's f32 pairs.
@@ -1062,7 +860,7 @@ impl GpuBatch {
     }
 
     /// Every intermediate buffer after one slow step with `substeps` fast substeps from the
-    /// current fast state (for the parity checks; slower than [`GpuBatch::step`]).
+    /// current fast state (for the parity checks; slower than [`DenseKernels::step`]).
     pub fn evaluate(&self, x: &[DVec2], substeps: usize) -> Result<FullData> {
         self.set_substeps(substeps);
         let step = self.step(Some(x));
@@ -1085,16 +883,19 @@ impl GpuBatch {
         let (b, n, m) = (self.b, self.n, self.m);
         let take = |v: Vec<u8>, len: usize| -> Vec<u8> { v[..len].to_vec() };
         Ok(FullData {
-            pairs: bytemuck::pod_collect_to_vec(&take(read(&self.pairs)?, b * n * n * 16)),
+            pairs: bytemuck::pod_collect_to_vec(&take(read(&self.buf.pairs)?, b * n * n * 16)),
             agents: bytemuck::pod_collect_to_vec(&take(
-                read(&self.agents)?,
+                read(&self.buf.agents)?,
                 b * n * size_of::<Agent>(),
             )),
-            rows: bytemuck::pod_collect_to_vec(&take(read(&self.rows)?, b * n * m * 16)),
-            w: bytemuck::pod_collect_to_vec(&take(read(&self.fast_w)?, b * n * 8)),
-            z: bytemuck::pod_collect_to_vec(&take(read(&self.fast_z)?, b * (n * n + 2 * n) * 4)),
-            y: bytemuck::pod_collect_to_vec(&take(read(&self.fast_y)?, b * n * m * 4)),
-            est: bytemuck::pod_collect_to_vec(&take(read(&self.est)?, b * n * 48)),
+            rows: bytemuck::pod_collect_to_vec(&take(read(&self.buf.rows)?, b * n * m * 16)),
+            w: bytemuck::pod_collect_to_vec(&take(read(&self.buf.fast_w)?, b * n * 8)),
+            z: bytemuck::pod_collect_to_vec(&take(
+                read(&self.buf.fast_z)?,
+                b * (n * n + 2 * n) * 4,
+            )),
+            y: bytemuck::pod_collect_to_vec(&take(read(&self.buf.fast_y)?, b * n * m * 4)),
+            est: bytemuck::pod_collect_to_vec(&take(read(&self.buf.est)?, b * n * 48)),
             step,
         })
     }

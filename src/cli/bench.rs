@@ -1,0 +1,122 @@
+//! `distcbf bench`: the throughput table of every backend for several batch sizes, or the time
+//! per slow step of growing swarms; written to DIR/bench.json.
+
+use super::{gpu_context, load_scenario};
+use distcbf::Error;
+use distcbf::backend::BackendKind;
+use distcbf::gpu::{GpuContext, GpuLayout};
+use distcbf::output;
+use distcbf::qp::QpSolver;
+use std::path::{Path, PathBuf};
+
+/// The arguments of `distcbf bench`.
+#[derive(clap::Args)]
+pub struct BenchArgs {
+    /// `paper` (built in) or a scenario TOML file.
+    #[arg(long, default_value = "paper")]
+    scenario: String,
+    /// Output directory.
+    #[arg(long, default_value = "out/bench")]
+    out: PathBuf,
+    /// Batch sizes (scenarios advanced together), comma-separated.
+    #[arg(long = "batch", default_value = "1,64,1024", value_delimiter = ',')]
+    sizes: Vec<usize>,
+    /// Slow steps timed per batch size.
+    #[arg(long, default_value_t = 20)]
+    steps: usize,
+    /// GPU adapter, by index or part of its name.
+    #[arg(long)]
+    adapter: Option<String>,
+    /// Only the CPU backends (drops `gpu` from --backend).
+    #[arg(long)]
+    cpu_only: bool,
+    /// Backends, comma-separated: a row per (backend, solver, B).
+    #[arg(
+        long,
+        value_enum,
+        default_value = "reference,cpu,gpu",
+        value_delimiter = ','
+    )]
+    backend: Vec<BackendKind>,
+    /// Local-QP solvers, comma-separated: a row per (backend, solver, B).
+    #[arg(long, value_enum, default_value = "clarabel", value_delimiter = ',')]
+    qp: Vec<QpSolver>,
+    /// GPU layouts of the fast substeps, comma-separated: a GPU row per layout (default the
+    /// one chosen by N).
+    #[arg(long, value_enum, value_delimiter = ',')]
+    gpu_layout: Vec<GpuLayout>,
+    /// Instead of the batch table: time per slow step of generated grids of these sizes
+    /// (comma-separated agent counts; reference path, exact QPs, --steps each) and the
+    /// exponent of time ∝ N^x.
+    #[arg(long, value_delimiter = ',')]
+    scaling: Option<Vec<usize>>,
+    /// With --scaling: also time each step's weighted λ2 solve with its products L·X on the
+    /// GPU (--adapter; f64 adapters only) against the CPU's, on the same Laplacians.
+    #[arg(long, requires = "scaling")]
+    gpu_lambda2: bool,
+}
+
+pub fn bench(args: BenchArgs) -> Result<(), Error> {
+    // Where bench.json goes is checked before anything is timed.
+    distcbf::outdir::resolve(&args.out, "--out")?;
+    if let Some(sizes) = &args.scaling {
+        let ctx = if args.gpu_lambda2 {
+            Some(GpuContext::new(args.adapter.as_deref())?)
+        } else {
+            None
+        };
+        let (rows, exponent) = distcbf::bench::scaling(sizes, args.steps, ctx.as_ref())?;
+        print!("{}", distcbf::bench::scaling_table(&rows, exponent));
+        let json = serde_json::json!({
+            "provenance": output::provenance(),
+            "scaling": rows,
+            "exponent": exponent,
+        });
+        return write_bench(&args.out, &json);
+    }
+    let s = load_scenario(&args.scenario, &[])?;
+    let backend: Vec<_> = args
+        .backend
+        .iter()
+        .copied()
+        .filter(|b| !(args.cpu_only && *b == BackendKind::Gpu))
+        .collect();
+    let ctx = if args.cpu_only || !backend.contains(&BackendKind::Gpu) {
+        None
+    } else {
+        Some(gpu_context(args.adapter.as_deref())?)
+    };
+    let results = distcbf::bench::bench(
+        ctx.as_ref(),
+        &s,
+        &args.sizes,
+        args.steps,
+        &args.qp,
+        &backend,
+        &args.gpu_layout,
+    )?;
+    print!("{}", distcbf::bench::table(&results));
+    let limits = ctx.as_ref().map(distcbf::bench::adapter_limits);
+    if let Some(l) = &limits {
+        println!("device limits: {l}");
+    }
+    let json = serde_json::json!({
+        "provenance": output::provenance(),
+        "results": results,
+        "device_limits": limits,
+    });
+    write_bench(&args.out, &json)
+}
+
+/// Writes `json` as `out/bench.json` (atomically) and says so.
+fn write_bench(out: &Path, json: &serde_json::Value) -> Result<(), Error> {
+    let resolved = distcbf::outdir::resolve(out, "--out")?;
+    std::fs::create_dir_all(&resolved).map_err(|e| Error::Write {
+        path: out.to_path_buf(),
+        why: e.to_string(),
+    })?;
+    let text = serde_json::to_string_pretty(json).expect("json serializes");
+    output::write_atomic(&resolved.join("bench.json"), (text + "\n").as_bytes())?;
+    println!("wrote {}", out.join("bench.json").display());
+    Ok(())
+}

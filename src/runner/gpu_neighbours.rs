@@ -1,0 +1,110 @@
+//! The GPU's neighbour layout as a backend of the runner: distributed-controller scenarios of
+//! any size in lockstep, their fast substeps on the device ([`NeighbourGpu`]); every scenario's
+//! own [`Simulation`] of the neighbour-sparse model does stages 1–2 and 4–5 (terms and λ2, rows,
+//! QPs, metrics) on the CPU, and one submission a step runs the substeps of all of them.
+
+use super::{Failures, Lockstep};
+use crate::error::Result;
+use crate::gpu::GpuContext;
+use crate::gpu::neighbours::NeighbourGpu;
+use crate::phases::PhaseSeconds;
+use crate::scenario::Scenario;
+use crate::sim::{RunOptions, RunResult, Simulation};
+use glam::DVec2;
+use std::time::Instant;
+
+/// Every scenario's own simulation, its substeps on the device.
+pub struct GpuNeighbours<'a> {
+    sims: Vec<Simulation>,
+    gpu: NeighbourGpu<'a>,
+    adapter: String,
+    steps: usize,
+}
+
+impl<'a> GpuNeighbours<'a> {
+    /// Sets up the batch, checked as every GPU batch is.
+    pub fn new(
+        ctx: &'a GpuContext,
+        scenarios: &[Scenario],
+        opts: &RunOptions,
+    ) -> Result<GpuNeighbours<'a>> {
+        let sims = super::gpu_simulations(scenarios, opts, false)?;
+        Ok(GpuNeighbours {
+            steps: scenarios[0].plan().steps,
+            sims,
+            gpu: NeighbourGpu::new(ctx),
+            adapter: ctx.adapter.name.clone(),
+        })
+    }
+}
+
+impl Lockstep for GpuNeighbours<'_> {
+    fn name(&self) -> &'static str {
+        "gpu"
+    }
+
+    fn steps(&self) -> usize {
+        self.steps
+    }
+
+    fn step(&mut self, failed: &mut Failures) -> Result<()> {
+        let live: Vec<usize> = (0..self.sims.len())
+            .filter(|&b| failed.is_live(b))
+            .collect();
+        let mut stages = Vec::with_capacity(live.len());
+        for &b in &live {
+            stages.push(self.sims[b].begin_step());
+        }
+        let t0 = Instant::now();
+        let (mut fast, mut eta, mut xi, mut count) = (Vec::new(), Vec::new(), Vec::new(), 0);
+        for (b, sim) in self.sims.iter_mut().enumerate() {
+            if !failed.is_live(b) {
+                continue;
+            }
+            let (f, substeps, e, x) = sim.sparse_fast_mut().expect("a neighbour-sparse run");
+            f.prepare(x, e, substeps);
+            count = substeps;
+            fast.push(f);
+            eta.push(e);
+            xi.push(x);
+        }
+        self.gpu.advance(&mut fast, &eta, &xi, count)?;
+        for f in fast {
+            f.commit();
+        }
+        let share = t0.elapsed().as_secs_f64() / live.len().max(1) as f64;
+        for (b, stage) in live.into_iter().zip(stages) {
+            let sim = &mut self.sims[b];
+            sim.seconds.fast += share;
+            if let Err(e) = sim.finish_step(stage) {
+                failed.fail(b, e);
+            }
+        }
+        Ok(())
+    }
+
+    fn positions(&self, b: usize) -> &[DVec2] {
+        self.sims[b].positions()
+    }
+
+    /// `fast` is the device's substeps, with their upload and readback.
+    fn phases(&self) -> PhaseSeconds {
+        self.sims.iter().map(|s| s.seconds).sum()
+    }
+
+    fn finish(self: Box<Self>, failed: &Failures, wall: f64) -> Vec<Option<RunResult>> {
+        let adapter = self.adapter;
+        self.sims
+            .into_iter()
+            .enumerate()
+            .map(|(b, sim)| {
+                failed.is_live(b).then(|| {
+                    let mut r = sim.finish(wall);
+                    r.backend = "gpu";
+                    r.adapter = Some(adapter.clone());
+                    r
+                })
+            })
+            .collect()
+    }
+}

@@ -1,0 +1,191 @@
+//! The batch-major CPU backend of the runner: scenarios that share a row layout, a substep count
+//! and a step count are put [`LANES`] to a chunk, and every chunk advances its fast substeps in
+//! one [`FastLanes`] (equal to the reference bit for bit) and everything else in each scenario's
+//! own [`Simulation`] of the dense layout (stages 1–2 and 4–5, the one closed-loop tail). The
+//! chunks of a step run in parallel over the cores.
+
+use super::{Failures, Lockstep};
+use crate::error::Result;
+use crate::model::lanes::{FastLanes, LANES};
+use crate::model::rows::RowLayout;
+use crate::phases::PhaseSeconds;
+use crate::scenario::Scenario;
+use crate::sim::{RunOptions, RunResult, Simulation};
+use glam::DVec2;
+use rayon::prelude::*;
+use std::time::Instant;
+
+/// Up to [`LANES`] simulations that advance in lockstep, their fast substeps in one
+/// [`FastLanes`] (a centralized scenario has a chunk of its own and no lanes).
+struct Chunk {
+    /// (index in the batch, simulation).
+    sims: Vec<(usize, Simulation)>,
+    lanes: Option<(FastLanes, usize)>,
+    /// Seconds the chunk's steps took, which its results report as their wall time.
+    seconds: f64,
+}
+
+impl Chunk {
+    /// One slow step of every simulation `failed` leaves running; the outcome of each, by
+    /// position in the chunk (`None`: not stepped).
+    fn step(&mut self, failed: &Failures) -> Vec<Option<Result<()>>> {
+        let t0 = Instant::now();
+        let live: Vec<bool> = self
+            .sims
+            .iter()
+            .map(|(b, s)| failed.is_live(*b) && s.progress().0 < s.progress().1)
+            .collect();
+        let outcomes = match &mut self.lanes {
+            None => self
+                .sims
+                .iter_mut()
+                .zip(&live)
+                .map(|((_, sim), live)| live.then(|| sim.step()))
+                .collect(),
+            Some((lanes, substeps)) => {
+                let mut stages: Vec<_> = self
+                    .sims
+                    .iter_mut()
+                    .zip(&live)
+                    .map(|((_, s), live)| live.then(|| s.begin_step()))
+                    .collect();
+                let t1 = Instant::now();
+                // A lane whose scenario no longer runs keeps its last values; its result is not
+                // read.
+                for (l, ((_, sim), stage)) in self.sims.iter_mut().zip(&stages).enumerate() {
+                    let Some(stage) = stage else { continue };
+                    let xi = sim.model().xi;
+                    let (fast, _, eta) = sim.fast_mut().expect("lanes hold distributed runs");
+                    let rows = stage.rows.as_ref().expect("a distributed step has rows");
+                    lanes.load(l, rows, fast, xi, eta);
+                }
+                lanes.advance(*substeps);
+                let stepped = live.iter().filter(|l| **l).count().max(1);
+                let share = t1.elapsed().as_secs_f64() / stepped as f64;
+                for (l, ((_, sim), stage)) in self.sims.iter_mut().zip(&stages).enumerate() {
+                    if stage.is_some() {
+                        lanes.store(l, sim.fast_mut().expect("lanes hold distributed runs").0);
+                        sim.seconds.fast += share;
+                    }
+                }
+                self.sims
+                    .iter_mut()
+                    .zip(&mut stages)
+                    .map(|((_, sim), stage)| stage.take().map(|stage| sim.finish_step(stage)))
+                    .collect()
+            }
+        };
+        self.seconds += t0.elapsed().as_secs_f64();
+        outcomes
+    }
+}
+
+/// The batch's scenarios in [`Chunk`]s.
+pub struct Lanes {
+    chunks: Vec<Chunk>,
+    /// Where each scenario is: (chunk, position in it); `None` where it could not start.
+    place: Vec<Option<(usize, usize)>>,
+    steps: usize,
+}
+
+impl Lanes {
+    /// The scenarios set up and grouped into chunks: distributed scenarios with the same row
+    /// layout, substep count and step count share chunks, in order of first appearance. A
+    /// scenario that cannot start goes into `failed`.
+    pub fn new(scenarios: &[Scenario], opts: &RunOptions, failed: &mut Failures) -> Lanes {
+        type Key = Option<(RowLayout, usize, usize)>;
+        let mut groups: Vec<(Key, Vec<Chunk>)> = Vec::new();
+        let mut steps = 0;
+        for (b, s) in scenarios.iter().enumerate() {
+            let mut sim = match Simulation::with_dense_layout(s.clone(), opts.clone()) {
+                Ok(sim) => sim,
+                Err(e) => {
+                    failed.fail(b, e);
+                    continue;
+                }
+            };
+            let horizon = sim.progress().1;
+            steps = steps.max(horizon);
+            let key = sim
+                .fast_mut()
+                .map(|(f, substeps, _)| (f.layout, substeps, horizon));
+            let chunk = |sim| Chunk {
+                lanes: key.map(|(layout, substeps, _)| (FastLanes::new(layout), substeps)),
+                sims: vec![(b, sim)],
+                seconds: 0.0,
+            };
+            match groups.iter_mut().find(|(k, _)| key.is_some() && *k == key) {
+                Some((_, chunks)) => match chunks.last_mut() {
+                    Some(c) if c.sims.len() < LANES => c.sims.push((b, sim)),
+                    _ => chunks.push(chunk(sim)),
+                },
+                None => groups.push((key, vec![chunk(sim)])),
+            }
+        }
+        let chunks: Vec<Chunk> = groups.into_iter().flat_map(|(_, c)| c).collect();
+        let mut place = vec![None; scenarios.len()];
+        for (c, chunk) in chunks.iter().enumerate() {
+            for (l, (b, _)) in chunk.sims.iter().enumerate() {
+                place[*b] = Some((c, l));
+            }
+        }
+        Lanes {
+            chunks,
+            place,
+            steps,
+        }
+    }
+}
+
+impl Lockstep for Lanes {
+    fn name(&self) -> &'static str {
+        "cpu"
+    }
+
+    fn steps(&self) -> usize {
+        self.steps
+    }
+
+    fn step(&mut self, failed: &mut Failures) -> Result<()> {
+        let outcomes: Vec<Vec<Option<Result<()>>>> = {
+            let failed = &*failed;
+            self.chunks
+                .par_iter_mut()
+                .map(|chunk| chunk.step(failed))
+                .collect()
+        };
+        for (chunk, outcomes) in self.chunks.iter().zip(outcomes) {
+            for ((b, _), outcome) in chunk.sims.iter().zip(outcomes) {
+                if let Some(Err(e)) = outcome {
+                    failed.fail(*b, e);
+                }
+            }
+        }
+        Ok(())
+    }
+
+    fn positions(&self, b: usize) -> &[DVec2] {
+        self.place[b].map_or(&[], |(c, l)| self.chunks[c].sims[l].1.positions())
+    }
+
+    fn phases(&self) -> PhaseSeconds {
+        self.chunks
+            .iter()
+            .flat_map(|c| c.sims.iter().map(|(_, s)| s.seconds))
+            .sum()
+    }
+
+    fn finish(self: Box<Self>, failed: &Failures, _wall: f64) -> Vec<Option<RunResult>> {
+        let mut out: Vec<Option<RunResult>> = (0..self.place.len()).map(|_| None).collect();
+        for chunk in self.chunks {
+            for (b, sim) in chunk.sims {
+                if failed.is_live(b) {
+                    let mut r = sim.finish(chunk.seconds);
+                    r.backend = "cpu";
+                    out[b] = Some(r);
+                }
+            }
+        }
+        out
+    }
+}
