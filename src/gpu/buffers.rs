@@ -2,10 +2,25 @@
 //! a dispatch's workgroups into rows, and the error of a device fault.
 
 use crate::error::{Error, Result};
+use wgpu::util::DeviceExt;
 
 /// A fault of the device during the work (exit 1), as opposed to [`Error::NoAdapter`] before it.
 pub(crate) fn gpu_error(what: &str, e: impl std::fmt::Display) -> Error {
     Error::GpuFault(format!("{what}: {e}"))
+}
+
+/// A buffer holding `contents`, for `usage`.
+pub(crate) fn filled(
+    device: &wgpu::Device,
+    label: &str,
+    contents: &[u8],
+    usage: wgpu::BufferUsages,
+) -> wgpu::Buffer {
+    device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+        label: Some(label),
+        contents,
+        usage,
+    })
 }
 
 /// A storage buffer of `bytes` (within the limits its caller checked).

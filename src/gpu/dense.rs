@@ -19,7 +19,7 @@
 //! and what is read back is small: the controls with their outcomes, w, the new positions and
 //! the spectrum. The rows of a QP handed to the CPU are read on request ([`DenseKernels::read_rows`]).
 
-use super::buffers::{fold, gpu_error, map_read, storage};
+use super::buffers::{filled, fold, gpu_error, map_read, storage};
 use super::footprint::{Footprint, dense_limits};
 use super::kernels::{self, Kernel};
 use super::wgsl::{Agent, Control, Globals, Params, StepConstants};
@@ -30,7 +30,6 @@ use crate::model::rows::QpRow;
 use crate::phases::PhaseSeconds;
 use glam::DVec2;
 use std::time::Instant;
-use wgpu::util::DeviceExt;
 
 /// What one slow step reads back.
 #[derive(Debug, Clone, PartialEq)]
@@ -262,13 +261,7 @@ impl Buffers {
                     .map(|o| [o.center.x as f32, o.center.y as f32, o.radius as f32, 0.0])
             })
             .collect();
-        let init = |label, contents: &[u8], usage| {
-            device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                label: Some(label),
-                contents,
-                usage,
-            })
-        };
+        let init = |label, contents: &[u8], usage| filled(device, label, contents, usage);
         let globals = init(
             "globals",
             bytemuck::bytes_of(&Globals::new(b, n, k, m, substeps)),

@@ -1,12 +1,11 @@
 //! `qp_exact` alone on any normalised QP rows (for `check` and the tests): its own dispatch,
 //! built on the shared buffer helpers.
 
-use super::buffers::{fold, map_read, storage};
+use super::buffers::{filled, fold, map_read, storage};
 use super::kernels::{self, Kernel};
 use super::wgsl::{Control, Globals, Params};
 use crate::error::{Error, Result};
 use bytemuck::Zeroable;
-use wgpu::util::DeviceExt;
 
 /// Solves QPs given as their normalised non-box rows (`mnb` per QP, laid out as `qp_rows` writes
 /// them) with `qp_exact` alone, QP q with actuator bound `c[q]` and CLF slack weight `rho[q]`, the
@@ -41,13 +40,7 @@ pub fn solve_exact(
             ..Params::zeroed()
         })
         .collect();
-    let init = |label, contents: &[u8], usage| {
-        device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-            label: Some(label),
-            contents,
-            usage,
-        })
-    };
+    let init = |label, contents: &[u8], usage| filled(device, label, contents, usage);
     let globals = init(
         "globals",
         bytemuck::bytes_of(&Globals::new(count, 1, 0, mnb + 4, 0)),
