@@ -972,7 +972,9 @@ fn check_neighbours(
     }
     check_device_lambda2(ctx, t, &Model::new(&s), sim.positions())?;
     let _stage = sim.begin_step();
-    let (f, substeps, eta, xi) = sim.sparse_fast_mut().expect("a neighbour-sparse run");
+    let stage = sim.fast().expect("a distributed run");
+    let (substeps, eta, xi) = (stage.substeps, stage.eta, stage.xi);
+    let f = stage.model.sparse().expect("a neighbour-sparse run");
     let mut cpu = f.clone();
     cpu.advance(xi, eta, substeps);
     let mut gpu = f.clone();

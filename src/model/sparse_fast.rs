@@ -517,6 +517,11 @@ impl SparseFast {
         theta(&self.nb, &self.wgt, &self.zl, i)
     }
 
+    /// N and K (the pair rows are per partner, not the dense layout's N − 1).
+    pub fn layout(&self) -> RowLayout {
+        self.layout
+    }
+
     /// Agent i's number of pair rows this step (its partners closer than d_c).
     pub fn degree(&self, i: usize) -> usize {
         self.nb.degree(i)

@@ -34,7 +34,7 @@ use crate::phases::PhaseSeconds;
 use crate::qp::QpSolver;
 use crate::qp::local::LocalSolution;
 use crate::scenario::Scenario;
-use crate::sim::{RunOptions, RunResult, Simulation};
+use crate::sim::{RunOptions, RunResult, Simulation, StepEnd};
 use glam::DVec2;
 use rayon::prelude::*;
 use std::time::Instant;
@@ -49,7 +49,7 @@ struct Half {
 /// B distributed-controller scenarios of one size advanced in lockstep on the GPU.
 pub struct GpuDense {
     /// Every scenario's own simulation: its local-QP solvers, recorder and the closed-loop
-    /// tail ([`Simulation::close_distributed`]); its fast variables stay unused (the GPU has
+    /// tail ([`Simulation::finish_step`]); its fast variables stay unused (the GPU has
     /// them).
     sims: Vec<Simulation>,
     /// One batch, or two halves that take turns: while the CPU solves one half's QPs the GPU
@@ -287,7 +287,7 @@ impl GpuDense {
 
     /// Closes the step of every scenario of the half starting at `first` that has its local
     /// solutions (`None`: masked out, it stays where it failed), each in its own
-    /// [`Simulation::close_distributed`] and in parallel (the scenarios are independent); `next`
+    /// [`Simulation::finish_step`] and in parallel (the scenarios are independent); `next`
     /// holds the positions after the step where the device took it.
     fn close(
         &mut self,
@@ -310,14 +310,16 @@ impl GpuDense {
                     .iter()
                     .map(|w| DVec2::new(w[0] as f64, w[1] as f64))
                     .collect();
-                // Where the agents estimate λ2, the exact terms their estimates are held against
-                // also serve the sample.
-                let terms = data
-                    .estimates
-                    .get(span.clone())
-                    .and_then(|est| sim.record_estimates(est));
+                let estimates = data.estimates.get(span.clone());
                 let next = next.map(|x| &x[span]);
-                Some(sols.and_then(|sols| sim.close_distributed(sols, &w, terms.as_ref(), next)))
+                Some(sols.and_then(|sols| {
+                    sim.finish_step(StepEnd::Solved {
+                        sols,
+                        w: &w,
+                        estimates,
+                        next,
+                    })
+                }))
             })
             .collect();
         for (lb, result) in results.into_iter().enumerate() {

@@ -9,7 +9,7 @@ use crate::gpu::GpuContext;
 use crate::gpu::neighbours::NeighbourGpu;
 use crate::phases::PhaseSeconds;
 use crate::scenario::Scenario;
-use crate::sim::{RunOptions, RunResult, Simulation};
+use crate::sim::{RunOptions, RunResult, Simulation, StepEnd};
 use glam::DVec2;
 use std::time::Instant;
 
@@ -61,7 +61,9 @@ impl Lockstep for GpuNeighbours<'_> {
             if !failed.is_live(b) {
                 continue;
             }
-            let (f, substeps, e, x) = sim.sparse_fast_mut().expect("a neighbour-sparse run");
+            let stage = sim.fast().expect("a distributed run");
+            let (substeps, e, x) = (stage.substeps, stage.eta, stage.xi);
+            let f = stage.model.sparse().expect("a neighbour-sparse run");
             f.prepare(x, e, substeps);
             count = substeps;
             fast.push(f);
@@ -76,7 +78,7 @@ impl Lockstep for GpuNeighbours<'_> {
         for (b, stage) in live.into_iter().zip(stages) {
             let sim = &mut self.sims[b];
             sim.seconds.fast += share;
-            if let Err(e) = sim.finish_step(stage) {
+            if let Err(e) = sim.finish_step(StepEnd::Fast(stage)) {
                 failed.fail(b, e);
             }
         }

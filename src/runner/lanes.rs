@@ -10,7 +10,8 @@ use crate::model::lanes::{FastLanes, LANES};
 use crate::model::rows::RowLayout;
 use crate::phases::PhaseSeconds;
 use crate::scenario::Scenario;
-use crate::sim::{RunOptions, RunResult, Simulation};
+use crate::sim::fast::DenseFast;
+use crate::sim::{RunOptions, RunResult, Simulation, StepEnd};
 use glam::DVec2;
 use rayon::prelude::*;
 use std::time::Instant;
@@ -53,31 +54,46 @@ impl Chunk {
                 // A lane whose scenario no longer runs keeps its last values; its result is not
                 // read.
                 for (l, ((_, sim), stage)) in self.sims.iter_mut().zip(&stages).enumerate() {
-                    let Some(stage) = stage else { continue };
-                    let xi = sim.model().xi;
-                    let (fast, _, eta) = sim.fast_mut().expect("lanes hold distributed runs");
-                    let rows = stage.rows.as_ref().expect("a distributed step has rows");
-                    lanes.load(l, rows, fast, xi, eta);
+                    if stage.is_some() {
+                        let (dense, xi, eta) = dense(sim);
+                        let rows = dense.rows.as_ref().expect("begin_step loads the rows");
+                        lanes.load(l, rows, &dense.state, xi, eta);
+                    }
                 }
                 lanes.advance(*substeps);
                 let stepped = live.iter().filter(|l| **l).count().max(1);
                 let share = t1.elapsed().as_secs_f64() / stepped as f64;
                 for (l, ((_, sim), stage)) in self.sims.iter_mut().zip(&stages).enumerate() {
                     if stage.is_some() {
-                        lanes.store(l, sim.fast_mut().expect("lanes hold distributed runs").0);
+                        lanes.store(l, &mut dense(sim).0.state);
                         sim.seconds.fast += share;
                     }
                 }
                 self.sims
                     .iter_mut()
                     .zip(&mut stages)
-                    .map(|((_, sim), stage)| stage.take().map(|stage| sim.finish_step(stage)))
+                    .map(|((_, sim), stage)| {
+                        stage
+                            .take()
+                            .map(|stage| sim.finish_step(StepEnd::Fast(stage)))
+                    })
                     .collect()
             }
         };
         self.seconds += t0.elapsed().as_secs_f64();
         outcomes
     }
+}
+
+/// A lane simulation's dense fast model, with its xi and substep eta.
+fn dense(sim: &mut Simulation) -> (&mut DenseFast, f64, f64) {
+    let f = sim.fast().expect("lanes hold distributed runs");
+    let (xi, eta) = (f.xi, f.eta);
+    (
+        f.model.dense().expect("lanes hold the dense layout"),
+        xi,
+        eta,
+    )
 }
 
 /// The batch's scenarios in [`Chunk`]s.
@@ -106,9 +122,10 @@ impl Lanes {
             };
             let horizon = sim.progress().1;
             steps = steps.max(horizon);
-            let key = sim
-                .fast_mut()
-                .map(|(f, substeps, _)| (f.layout, substeps, horizon));
+            let key = sim.fast().map(|f| {
+                let layout = f.model.dense().expect("the dense layout").state.layout;
+                (layout, f.substeps, horizon)
+            });
             let chunk = |sim| Chunk {
                 lanes: key.map(|(layout, substeps, _)| (FastLanes::new(layout), substeps)),
                 sims: vec![(b, sim)],

@@ -11,12 +11,13 @@
 //!
 //! The centralized controller replaces 2–4 by one solve of (16).
 
+pub mod fast;
+
 use crate::error::{Error, Result};
 pub use crate::metrics::TrajectorySample;
 use crate::metrics::{EdgeEvent, GraphSample, Metrics, Recorder, max_abs_gap};
 use crate::model::estimator::Estimator;
-use crate::model::fast::FastState;
-use crate::model::rows::{LocalRows, RowLayout};
+use crate::model::rows::RowLayout;
 use crate::model::sparse_fast::SparseFast;
 use crate::model::terms::{Spectra, Terms};
 use crate::model::{Model, positions};
@@ -25,6 +26,7 @@ use crate::qp::central::CentralQp;
 use crate::qp::local::{LocalQp, LocalSolution};
 use crate::qp::{QpSolver, QpStatus, failure_rows};
 use crate::scenario::{ControllerKind, EstimatorPlan, Lambda2Source, RunPlan, Scenario};
+use fast::{DenseFast, FastModel};
 use glam::DVec2;
 use std::time::Instant;
 
@@ -114,19 +116,10 @@ impl RunResult {
     }
 }
 
-/// The fast variables of a distributed run, in the model that runs them.
-enum Fast {
-    /// The neighbour-sparse model: every run of the reference path.
-    Sparse(Box<SparseFast>),
-    /// The dense layout, for a backend that runs the substeps on its own copy of it (the
-    /// batch-major lanes, the GPU): [`Simulation::with_dense_layout`].
-    Dense(FastState),
-}
-
 /// The per-step controller state.
 enum Controller {
     Distributed {
-        fast: Fast,
+        fast: Box<dyn FastModel>,
         local: Vec<LocalQp>,
         /// With `sim.lambda2 = "estimated"`: the agents' λ2 estimator and its plan.
         estimator: Option<Box<(Estimator, EstimatorPlan)>>,
@@ -138,13 +131,46 @@ enum Controller {
     },
 }
 
-/// A slow step between its stages: the terms at the frozen state and, for the distributed
-/// controller, the local rows.
+/// A slow step between its stages: the terms at the frozen state (the distributed controller's
+/// rows are in its fast model).
 pub struct StepStage {
     /// Terms at the frozen state.
     pub terms: Terms,
-    /// Local rows (distributed controller).
-    pub rows: Option<LocalRows>,
+}
+
+/// Where a slow step stands when [`Simulation::finish_step`] takes it on.
+// Made once a step and taken at once: boxing the larger variant would only add an allocation.
+#[allow(clippy::large_enum_variant)]
+pub enum StepEnd<'a> {
+    /// Begun by [`Simulation::begin_step`], its fast substeps done on this simulation's fast
+    /// model: the QPs are solved here.
+    Fast(StepStage),
+    /// A backend solved the local QPs itself (the GPU's dense layouts, from the device's fast
+    /// variables).
+    Solved {
+        /// Each agent's local solution.
+        sols: Vec<LocalSolution>,
+        /// Each agent's fast primal w_i.
+        w: &'a [DVec2],
+        /// The agents' own λ2 estimates their connectivity rows took, where they estimate λ2 and
+        /// the backend ran the estimator.
+        estimates: Option<&'a [(f64, DVec2)]>,
+        /// The positions after the step where the backend took the plant step itself.
+        next: Option<&'a [DVec2]>,
+    },
+}
+
+/// The fast stage of a distributed run's step, for a backend that runs the substeps itself:
+/// the fast model and its substep count, step eta and xi.
+pub struct FastStage<'a> {
+    /// The fast model, its rows loaded by [`Simulation::begin_step`].
+    pub model: &'a mut dyn FastModel,
+    /// Substeps per slow step.
+    pub substeps: usize,
+    /// The substep eta actually used.
+    pub eta: f64,
+    /// The mismatch decay xi.
+    pub xi: f64,
 }
 
 /// A scenario being simulated on the CPU reference path.
@@ -216,27 +242,24 @@ impl Simulation {
             Box::new((e, ep))
         });
         let controller = match scenario.sim.controller {
-            ControllerKind::Distributed => Controller::Distributed {
-                estimator,
-                fast: if dense {
-                    Fast::Dense(FastState::zeros(layout))
+            ControllerKind::Distributed => {
+                let fast: Box<dyn FastModel> = if dense {
+                    Box::new(DenseFast::zeros(layout))
                 } else {
-                    Fast::Sparse(Box::new(SparseFast::zeros(model.n, model.k())))
-                },
-                local: (0..model.n)
-                    .map(|i| {
-                        let qp = scenario.sim.qp;
-                        if dense {
-                            LocalQp::new(layout, i, model.c, rho, qp)
-                        } else {
-                            LocalQp::with_pairs(0, model.k(), i, model.c, rho, qp)
-                        }
-                    })
-                    .collect(),
-                central: opts
-                    .gap
-                    .then(|| CentralQp::new(model.n, model.k(), model.c, rho)),
-            },
+                    Box::new(SparseFast::zeros(model.n, model.k()))
+                };
+                let local = (0..model.n)
+                    .map(|i| fast.local_qp(i, model.c, rho, scenario.sim.qp))
+                    .collect();
+                Controller::Distributed {
+                    estimator,
+                    fast,
+                    local,
+                    central: opts
+                        .gap
+                        .then(|| CentralQp::new(model.n, model.k(), model.c, rho)),
+                }
+            }
             ControllerKind::Centralized => Controller::Centralized {
                 central: CentralQp::new(model.n, model.k(), model.c, rho),
             },
@@ -302,99 +325,53 @@ impl Simulation {
     pub fn step(&mut self) -> Result<()> {
         let stage = self.begin_step();
         let t0 = Instant::now();
-        let (xi, eta, count) = (self.model.xi, self.plan.eta, self.plan.substeps);
-        match (&stage.rows, &mut self.controller) {
-            (
-                Some(rows),
-                Controller::Distributed {
-                    fast: Fast::Dense(f),
-                    ..
-                },
-            ) => f.advance(rows, xi, eta, count),
-            (
-                _,
-                Controller::Distributed {
-                    fast: Fast::Sparse(f),
-                    ..
-                },
-            ) => f.advance(xi, eta, count),
-            _ => {}
+        if let Some(f) = self.fast() {
+            f.model.advance(f.xi, f.eta, f.substeps);
         }
         self.seconds.fast += t0.elapsed().as_secs_f64();
-        self.finish_step(stage)
+        self.finish_step(StepEnd::Fast(stage))
     }
 
     /// Stages 1–2 of a slow step: the terms at the frozen state and, for the distributed
-    /// controller, the local rows (in the stage for the dense layout, in the model's own state
-    /// for the neighbour-sparse one). Stage 3 (the fast substeps) is the caller's: [`Self::step`]
-    /// runs them on this simulation's [`FastState`], a batched backend on its own lanes (see
-    /// [`Self::fast_mut`]); [`Self::finish_step`] then does the rest.
+    /// controller, the local rows, loaded into its fast model. Stage 3 (the fast substeps) is the
+    /// caller's: [`Self::step`] runs them on this simulation's fast model, a batched backend on
+    /// its own lanes or on the device (see [`Self::fast`]); [`Self::finish_step`] then does the
+    /// rest.
     pub fn begin_step(&mut self) -> StepStage {
         let t0 = Instant::now();
         let terms = Terms::evaluate_with(&self.model, &self.x, &mut self.spectrum);
-        let rows = match &mut self.controller {
-            Controller::Distributed {
-                estimator, fast, ..
-            } => {
-                // Each agent's connectivity row from its own estimate at the start of the step;
-                // then the estimator runs this step's substeps at its weights.
-                let est = estimator.as_mut().map(|boxed| {
-                    let (e, ep) = &mut **boxed;
-                    let est: Vec<(f64, DVec2)> = (0..self.model.n)
-                        .map(|i| (e.lambda2(ep, i), e.grad(i, &terms)))
-                        .collect();
-                    self.recorder.observer.estimates(&terms, &est, ep);
-                    e.advance(&terms, ep, self.plan.eta, self.plan.substeps);
-                    est
-                });
-                let estimates = est.iter().flat_map(|e| e.iter().enumerate());
-                match fast {
-                    Fast::Dense(_) => {
-                        let mut rows = LocalRows::build(&self.model, &terms, &self.x);
-                        for (i, (l2, g)) in estimates {
-                            rows.set_connectivity(&self.model, i, *l2, *g);
-                        }
-                        Some(rows)
-                    }
-                    Fast::Sparse(f) => {
-                        f.load(&self.model, &terms, &self.x);
-                        for (i, (l2, g)) in estimates {
-                            f.set_connectivity(&self.model, i, *l2, *g);
-                        }
-                        None
-                    }
-                }
-            }
-            Controller::Centralized { .. } => None,
-        };
-        self.seconds.terms += t0.elapsed().as_secs_f64();
-        StepStage { terms, rows }
-    }
-
-    /// The fast variables of a distributed run of the dense layout with its substep count and
-    /// step eta, for a backend that runs stage 3 itself; `None` for the centralized controller
-    /// and the neighbour-sparse model.
-    pub fn fast_mut(&mut self) -> Option<(&mut FastState, usize, f64)> {
-        match &mut self.controller {
-            Controller::Distributed {
-                fast: Fast::Dense(fast),
-                ..
-            } => Some((fast, self.plan.substeps, self.plan.eta)),
-            _ => None,
+        if let Controller::Distributed {
+            estimator, fast, ..
+        } = &mut self.controller
+        {
+            // Each agent's connectivity row from its own estimate at the start of the step;
+            // then the estimator runs this step's substeps at its weights.
+            let est = estimator.as_mut().map(|boxed| {
+                let (e, ep) = &mut **boxed;
+                let est: Vec<(f64, DVec2)> = (0..self.model.n)
+                    .map(|i| (e.lambda2(ep, i), e.grad(i, &terms)))
+                    .collect();
+                self.recorder.observer.estimates(&terms, &est, ep);
+                e.advance(&terms, ep, self.plan.eta, self.plan.substeps);
+                est
+            });
+            fast.load(&self.model, &terms, &self.x, est.as_deref());
         }
+        self.seconds.terms += t0.elapsed().as_secs_f64();
+        StepStage { terms }
     }
 
-    /// The neighbour-sparse model's fast variables with the substep count, step eta and xi, for
-    /// a backend that runs stage 3 itself (between [`SparseFast::prepare`] and
-    /// [`SparseFast::commit`]); `None` for the dense layout and the centralized controller.
-    pub fn sparse_fast_mut(&mut self) -> Option<(&mut SparseFast, usize, f64, f64)> {
-        let xi = self.model.xi;
+    /// The fast stage of a distributed run (`None` for the centralized controller), for a
+    /// backend that runs the substeps itself.
+    pub fn fast(&mut self) -> Option<FastStage<'_>> {
         match &mut self.controller {
-            Controller::Distributed {
-                fast: Fast::Sparse(f),
-                ..
-            } => Some((f, self.plan.substeps, self.plan.eta, xi)),
-            _ => None,
+            Controller::Distributed { fast, .. } => Some(FastStage {
+                model: fast.as_mut(),
+                substeps: self.plan.substeps,
+                eta: self.plan.eta,
+                xi: self.model.xi,
+            }),
+            Controller::Centralized { .. } => None,
         }
     }
 
@@ -402,27 +379,35 @@ impl Simulation {
     /// `None` for the dense layout and the centralized controller.
     pub fn remembered_pairs(&self) -> Option<usize> {
         match &self.controller {
-            Controller::Distributed {
-                fast: Fast::Sparse(f),
-                ..
-            } => Some(f.remembered()),
-            _ => None,
+            Controller::Distributed { fast, .. } => fast.remembered(),
+            Controller::Centralized { .. } => None,
         }
     }
 
-    /// Stages 4–5 of a slow step begun with [`Self::begin_step`], its fast substeps done: the
-    /// divergence check, the QPs through the infeasibility policy, the outcome counts, the
-    /// strict stop, tracking error and gap, the sample, and the plant step.
-    pub fn finish_step(&mut self, stage: StepStage) -> Result<()> {
+    /// Stages 4–5 of a slow step, from where `end` says it stands: after
+    /// [`Self::begin_step`] and the fast substeps, the divergence check and the QPs through the
+    /// infeasibility policy; then, on every backend, the one closed-loop tail: the outcome
+    /// counts, the tracking error, the gap, the strict stop, the sample and the plant step.
+    pub fn finish_step(&mut self, end: StepEnd<'_>) -> Result<()> {
+        let stage = match end {
+            StepEnd::Fast(stage) => stage,
+            StepEnd::Solved {
+                sols,
+                w,
+                estimates,
+                next,
+            } => {
+                // Where the agents estimate λ2, the exact terms their estimates are held against
+                // also serve the sample.
+                let terms = estimates.and_then(|est| self.record_estimates(est));
+                return self.close_distributed(sols, w, terms.as_ref(), next);
+            }
+        };
         let t0 = Instant::now();
         let strict = self.opts.strict;
         match &mut self.controller {
             Controller::Distributed { fast, local, .. } => {
-                let diverged = match fast {
-                    Fast::Dense(f) => f.divergence(),
-                    Fast::Sparse(f) => f.divergence(),
-                };
-                if let Some((agent, variable, value)) = diverged {
+                if let Some((agent, variable, value)) = fast.divergence() {
                     return Err(Error::FastDiverged {
                         scenario: self.scenario.name.clone(),
                         t: self.time(),
@@ -432,17 +417,9 @@ impl Simulation {
                     });
                 }
                 let spread = self.scenario.sim.qp == QpSolver::Clarabel;
-                let (sols, w) = match fast {
-                    Fast::Dense(f) => {
-                        let rows = stage.rows.as_ref().expect("a dense step has rows");
-                        let sols = solve_spread(local, spread, &|qp| qp.solve(rows, &f.z));
-                        (sols, f.w.clone())
-                    }
-                    Fast::Sparse(f) => {
-                        let sols = solve_spread(local, spread, &|qp| qp.solve_sparse(f));
-                        (sols, f.w.clone())
-                    }
-                };
+                let fast: &dyn FastModel = fast.as_ref();
+                let sols = solve_spread(local, spread, &|qp| fast.solve(qp));
+                let w = fast.w().to_vec();
                 let sols = sols.into_iter().collect::<Result<Vec<_>>>()?;
                 self.seconds.qp += t0.elapsed().as_secs_f64();
                 self.close_distributed(sols, &w, Some(&stage.terms), None)
@@ -468,7 +445,7 @@ impl Simulation {
     /// the sample evaluates what it needs from the positions. `next` are the positions after the
     /// step where the backend took the plant step itself (x + dt·u on the device); without them
     /// the plant step is taken here.
-    pub fn close_distributed(
+    fn close_distributed(
         &mut self,
         sols: Vec<LocalSolution>,
         w: &[DVec2],
@@ -550,7 +527,7 @@ impl Simulation {
     /// connectivity rows took, where a backend ran the estimator itself: the same accounting
     /// against the exact terms at the current positions as [`Self::begin_step`] does. Returns
     /// those terms, for [`Self::close_distributed`] to sample the state with.
-    pub fn record_estimates(&mut self, est: &[(f64, DVec2)]) -> Option<Terms> {
+    fn record_estimates(&mut self, est: &[(f64, DVec2)]) -> Option<Terms> {
         let Controller::Distributed {
             estimator: Some(boxed),
             ..
@@ -588,8 +565,8 @@ impl Simulation {
         self.result(wall_seconds)
     }
 
-    /// Like [`Self::finish`], the final state sampled from the positions alone (as
-    /// [`Self::close_distributed`] does without terms).
+    /// Like [`Self::finish`], the final state sampled from the positions alone (as a step ended
+    /// by [`StepEnd::Solved`] without estimates samples its state).
     pub fn finish_from_positions(mut self, wall_seconds: f64) -> RunResult {
         let t = self.time();
         self.recorder

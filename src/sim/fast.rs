@@ -1,0 +1,155 @@
+//! The fast stage of a distributed run behind one trait: the rows of a step's frozen state, the
+//! mismatch variables and duals of (20) advanced on them, and each agent's local QP (19) at them.
+//! Two models implement it: the neighbour-sparse one ([`SparseFast`], every reference run) and
+//! the dense layout ([`DenseFast`], for the backends that run the substeps on their own copies).
+
+use crate::error::Result;
+use crate::model::Model;
+use crate::model::fast::FastState;
+use crate::model::rows::{LocalRows, RowLayout};
+use crate::model::sparse_fast::SparseFast;
+use crate::model::terms::Terms;
+use crate::qp::QpSolver;
+use crate::qp::local::{LocalQp, LocalSolution};
+use glam::DVec2;
+
+/// A distributed run's fast model.
+pub trait FastModel: Send + Sync {
+    /// Sets the rows of the frozen state `x` with its `terms`, each agent's connectivity row
+    /// from its own λ2 estimate (λ̂2_i, ∂λ̂2/∂x_i) where the agents estimate λ2.
+    fn load(&mut self, model: &Model, terms: &Terms, x: &[DVec2], estimates: Option<&[Estimate]>);
+
+    /// `count` forward–backward substeps of (20) at the loaded rows.
+    fn advance(&mut self, xi: f64, eta: f64, count: usize);
+
+    /// The first fast variable that is non-finite or past the divergence bound, as (agent,
+    /// variable name, value).
+    fn divergence(&self) -> Option<(usize, String, f64)>;
+
+    /// Agent `qp.agent()`'s local QP at the loaded rows and the current mismatch variables.
+    fn solve(&self, qp: &mut LocalQp) -> Result<LocalSolution>;
+
+    /// Every agent's fast primal w_i.
+    fn w(&self) -> &[DVec2];
+
+    /// A local-QP solver for `agent` whose rows this model lays out.
+    fn local_qp(&self, agent: usize, c: f64, rho: f64, solver: QpSolver) -> LocalQp;
+
+    /// The dense layout, for a backend that runs its substeps on its own lanes.
+    fn dense(&mut self) -> Option<&mut DenseFast> {
+        None
+    }
+
+    /// The neighbour-sparse model, for a backend that runs its substeps on the device.
+    fn sparse(&mut self) -> Option<&mut SparseFast> {
+        None
+    }
+
+    /// Pairs the model remembers (in range, or away with a nonzero variable), where it keeps
+    /// them by pair.
+    fn remembered(&self) -> Option<usize> {
+        None
+    }
+}
+
+/// An agent's own λ2 estimate and its gradient, as its connectivity row takes them.
+pub type Estimate = (f64, DVec2);
+
+/// The dense layout: a row, a mismatch variable and a dual for every other agent.
+pub struct DenseFast {
+    /// The rows of the step's frozen state (none before the first step).
+    pub rows: Option<LocalRows>,
+    /// The fast variables.
+    pub state: FastState,
+}
+
+impl DenseFast {
+    /// Zero fast variables of `layout`, no rows yet.
+    pub fn zeros(layout: RowLayout) -> DenseFast {
+        DenseFast {
+            rows: None,
+            state: FastState::zeros(layout),
+        }
+    }
+
+    fn rows(&self) -> &LocalRows {
+        self.rows
+            .as_ref()
+            .expect("a step's rows are loaded before its fast stage")
+    }
+}
+
+impl FastModel for DenseFast {
+    fn load(&mut self, model: &Model, terms: &Terms, x: &[DVec2], estimates: Option<&[Estimate]>) {
+        let mut rows = LocalRows::build(model, terms, x);
+        for (i, (l2, g)) in estimates.into_iter().flatten().enumerate() {
+            rows.set_connectivity(model, i, *l2, *g);
+        }
+        self.rows = Some(rows);
+    }
+
+    fn advance(&mut self, xi: f64, eta: f64, count: usize) {
+        let rows = self
+            .rows
+            .as_ref()
+            .expect("a step's rows are loaded before its substeps");
+        self.state.advance(rows, xi, eta, count);
+    }
+
+    fn divergence(&self) -> Option<(usize, String, f64)> {
+        self.state.divergence()
+    }
+
+    fn solve(&self, qp: &mut LocalQp) -> Result<LocalSolution> {
+        qp.solve(self.rows(), &self.state.z)
+    }
+
+    fn w(&self) -> &[DVec2] {
+        &self.state.w
+    }
+
+    fn local_qp(&self, agent: usize, c: f64, rho: f64, solver: QpSolver) -> LocalQp {
+        LocalQp::new(self.state.layout, agent, c, rho, solver)
+    }
+
+    fn dense(&mut self) -> Option<&mut DenseFast> {
+        Some(self)
+    }
+}
+
+impl FastModel for SparseFast {
+    fn load(&mut self, model: &Model, terms: &Terms, x: &[DVec2], estimates: Option<&[Estimate]>) {
+        SparseFast::load(self, model, terms, x);
+        for (i, (l2, g)) in estimates.into_iter().flatten().enumerate() {
+            self.set_connectivity(model, i, *l2, *g);
+        }
+    }
+
+    fn advance(&mut self, xi: f64, eta: f64, count: usize) {
+        SparseFast::advance(self, xi, eta, count);
+    }
+
+    fn divergence(&self) -> Option<(usize, String, f64)> {
+        SparseFast::divergence(self)
+    }
+
+    fn solve(&self, qp: &mut LocalQp) -> Result<LocalSolution> {
+        qp.solve_sparse(self)
+    }
+
+    fn w(&self) -> &[DVec2] {
+        &self.w
+    }
+
+    fn local_qp(&self, agent: usize, c: f64, rho: f64, solver: QpSolver) -> LocalQp {
+        LocalQp::with_pairs(0, self.layout().k, agent, c, rho, solver)
+    }
+
+    fn sparse(&mut self) -> Option<&mut SparseFast> {
+        Some(self)
+    }
+
+    fn remembered(&self) -> Option<usize> {
+        Some(SparseFast::remembered(self))
+    }
+}
