@@ -77,7 +77,7 @@ pub enum Error {
     GpuFault(String),
     /// The scenarios of one GPU batch do not fit together or exceed the GPU path's limits.
     #[error("GPU batch: {0}")]
-    BadBatch(String),
+    GpuBatch(String),
     /// `distcbf check` found quantities past their tolerances.
     #[error("GPU/CPU parity check failed for: {0}")]
     CheckFailed(String),
@@ -130,7 +130,7 @@ impl Error {
                 | Error::Read { .. }
                 | Error::BadInput { .. }
                 | Error::NoAdapter { .. }
-                | Error::BadBatch(_)
+                | Error::GpuBatch(_)
         )
     }
 

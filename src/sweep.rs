@@ -1,7 +1,7 @@
 //! Parameter sweeps: a grid over scenario keys, every cell a Monte-Carlo batch of the same runs.
 //!
 //! A sweep directory holds `sweep.csv` (one row per cell), its figures, and `cells/NAME/`, one
-//! batch directory per cell written by [`crate::mc::run_mc`] — the batch store, with its
+//! batch directory per cell written by [`crate::mc::run_campaign`] — the batch store, with its
 //! resume, shard and merge rules. A cell's name is its grid values (`params.xi=0.3,params.tau=0.002`,
 //! and `,controller=centralized` when the sweep runs both controllers), so a sweep re-run with
 //! a value added finds every earlier cell complete and runs only the new ones.
@@ -480,7 +480,7 @@ impl Sweep {
                 gap: self.run.gap && scenario.sim.controller == ControllerKind::Distributed,
                 ..self.run.clone()
             };
-            let result = mc::run_mc(
+            let result = mc::run_campaign(
                 backend(&scenario),
                 &scenario,
                 &self.batch,

@@ -262,7 +262,7 @@ fn batch<'py>(
         path_every: 100,
     };
     let rows = interruptible(py, || {
-        mc::run_mc(
+        mc::run_campaign(
             chosen.backend(),
             &s,
             &opts,

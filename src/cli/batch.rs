@@ -107,7 +107,7 @@ pub fn batch(args: BatchArgs) -> Result<(), Error> {
         .clone()
         .unwrap_or_else(|| PathBuf::from("out").join(format!("{}-batch", s.name)));
     let mut report = progress_reporter();
-    let rows = distcbf::mc::run_mc(
+    let rows = distcbf::mc::run_campaign(
         chosen.backend(),
         &s,
         &opts,

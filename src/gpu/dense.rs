@@ -182,10 +182,10 @@ fn checked_shape(
 ) -> Result<(usize, usize, usize)> {
     let first = models
         .first()
-        .ok_or_else(|| Error::BadBatch("the batch is empty".into()))?;
+        .ok_or_else(|| Error::GpuBatch("the batch is empty".into()))?;
     let (n, k) = (first.n, first.k());
     if layout == GpuLayout::Neighbours {
-        return Err(Error::BadBatch(
+        return Err(Error::GpuBatch(
             "the neighbour layout runs the neighbour-sparse model (gpu::neighbours), not the \
              dense kernels of a DenseKernels"
                 .into(),
@@ -193,14 +193,14 @@ fn checked_shape(
     }
     let m = dense_limits(n, k)?;
     if let Some(bad) = models.iter().position(|m| m.n != n || m.k() != k) {
-        return Err(Error::BadBatch(format!(
+        return Err(Error::GpuBatch(format!(
             "scenario {bad} has {} agents and {} obstacles, scenario 0 has {n} and {k}",
             models[bad].n,
             models[bad].k()
         )));
     }
     if plant == Some(GpuPositions::F64) && !device.features().contains(wgpu::Features::SHADER_F64) {
-        return Err(Error::BadBatch(
+        return Err(Error::GpuBatch(
             "this adapter has no SHADER_F64 for f64 positions; use --gpu-positions df32".into(),
         ));
     }
@@ -209,7 +209,7 @@ fn checked_shape(
         .iter()
         .position(|c| c.estimator.is_some() != estimated)
     {
-        return Err(Error::BadBatch(format!(
+        return Err(Error::GpuBatch(format!(
             "scenario {bad} and scenario 0 differ in sim.lambda2; a GPU batch takes one"
         )));
     }

@@ -20,14 +20,14 @@ pub fn solve_exact(
 ) -> Result<Vec<Control>> {
     let count = c.len();
     if mnb == 0 || rows.len() != count * mnb || rho.len() != count || count == 0 {
-        return Err(Error::BadBatch(format!(
+        return Err(Error::GpuBatch(format!(
             "{} rows for {count} QPs of {mnb} rows each",
             rows.len()
         )));
     }
     let limit = device.limits().max_storage_buffer_binding_size;
     if (rows.len() * 16) as u64 > limit {
-        return Err(Error::BadBatch(format!(
+        return Err(Error::GpuBatch(format!(
             "{count} QPs of {mnb} rows exceed this adapter's storage binding limit of {limit} bytes"
         )));
     }

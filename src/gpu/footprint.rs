@@ -93,7 +93,7 @@ impl Footprint {
             .map(|(_, per, limit)| limit / (*per).max(1) as u64)
             .min()
             .unwrap_or(0);
-        Err(Error::BadBatch(format!(
+        Err(Error::GpuBatch(format!(
             "{b} scenarios need a `{}` buffer of {} bytes, past this adapter's limit of {} bytes; \
              at most {most} scenarios of this size fit in one GPU batch",
             worst.0,
@@ -108,14 +108,14 @@ impl Footprint {
 /// that takes them named.
 pub fn dense_limits(n: usize, k: usize) -> Result<usize> {
     if n > MAX_N {
-        return Err(Error::BadBatch(format!(
+        return Err(Error::GpuBatch(format!(
             "the dense GPU layouts (--gpu-layout scenario|agent) support up to {MAX_N} agents, \
              got {n}; --gpu-layout neighbours takes any number"
         )));
     }
     let m = n.saturating_sub(1) + k + 6;
     if m > MAX_M {
-        return Err(Error::BadBatch(format!(
+        return Err(Error::GpuBatch(format!(
             "the dense GPU layouts (--gpu-layout scenario|agent) support up to {MAX_M} local \
              rows per agent ((N−1) + K + 6), got {m}; --gpu-layout neighbours takes any number"
         )));

@@ -82,7 +82,7 @@ impl<'a> LaplacianGpu<'a> {
             .min(limits.max_buffer_size);
         let sizes = [("weights", 8 * weights.len()), ("x", 8 * n * MAX_COLUMNS)];
         if let Some((label, bytes)) = sizes.into_iter().find(|&(_, b)| b as u64 > most) {
-            return Err(Error::BadBatch(format!(
+            return Err(Error::GpuBatch(format!(
                 "a graph of {n} agents needs a `{label}` buffer of {bytes} bytes, past this \
                  adapter's limit of {most} bytes"
             )));

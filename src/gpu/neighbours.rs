@@ -99,7 +99,7 @@ impl<'a> NeighbourGpu<'a> {
             ("agent_state", 16 * agents),
         ]);
         if let Some((label, bytes)) = sizes.into_iter().find(|&(_, b)| b as u64 > most) {
-            return Err(Error::BadBatch(format!(
+            return Err(Error::GpuBatch(format!(
                 "{agents} agents with {slots} partner slots need a `{label}` buffer of {bytes} \
                  bytes, past this adapter's limit of {most} bytes"
             )));
@@ -107,7 +107,7 @@ impl<'a> NeighbourGpu<'a> {
         let groups = agents.div_ceil(WORKGROUP as usize) as u64;
         let per_dim = u64::from(limits.max_compute_workgroups_per_dimension);
         if groups > per_dim * per_dim {
-            return Err(Error::BadBatch(format!(
+            return Err(Error::GpuBatch(format!(
                 "{agents} agents need {groups} workgroups, past this adapter's {per_dim}² per dispatch"
             )));
         }
@@ -188,7 +188,7 @@ impl<'a> NeighbourGpu<'a> {
     ) -> Result<()> {
         let own = fast.first().map_or(6, |f| f.own);
         if let Some(b) = fast.iter().position(|f| f.own != own) {
-            return Err(Error::BadBatch(format!(
+            return Err(Error::GpuBatch(format!(
                 "scenario {b} has {} obstacles, scenario 0 {}; a GPU batch of the neighbour \
                  layout has one obstacle count",
                 fast[b].own - 6,

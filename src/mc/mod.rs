@@ -134,7 +134,7 @@ pub fn open_dir(dir: &Path, spec: &CampaignSpec, n: usize) -> Result<Rows> {
 
 /// Runs (or resumes) a batch into `dir`; returns its rows. The directory's lock is held
 /// throughout (see [`crate::outdir`]), and everything in it is checked before anything is written.
-pub fn run_mc(
+pub fn run_campaign(
     backend: Backend<'_>,
     scenario: &Scenario,
     opts: &CampaignOptions,

@@ -308,24 +308,24 @@ fn gpu_simulations(
 ) -> Result<Vec<Simulation>> {
     let first = scenarios
         .first()
-        .ok_or_else(|| Error::BadBatch("the batch is empty".into()))?;
+        .ok_or_else(|| Error::GpuBatch("the batch is empty".into()))?;
     let plan0 = first.plan();
     for (b, s) in scenarios.iter().enumerate() {
         if s.sim.lambda2 != first.sim.lambda2 {
-            return Err(Error::BadBatch(format!(
+            return Err(Error::GpuBatch(format!(
                 "scenario {b} ({}) differs from scenario 0 in sim.lambda2; a GPU batch takes \
                      one",
                 s.name
             )));
         }
         if s.sim.controller != ControllerKind::Distributed {
-            return Err(Error::BadBatch(format!(
+            return Err(Error::GpuBatch(format!(
                 "scenario {b} ({}) uses the centralized controller; the GPU path runs the distributed one",
                 s.name
             )));
         }
         if s.sim.qp != first.sim.qp {
-            return Err(Error::BadBatch(format!(
+            return Err(Error::GpuBatch(format!(
                 "scenario {b} ({}) solves its QPs with {}, scenario 0 with {}; a GPU batch \
                      uses one solver",
                 s.name,
@@ -336,7 +336,7 @@ fn gpu_simulations(
         let plan = s.plan();
         if s.sim.dt != first.sim.dt || plan.steps != plan0.steps || plan.substeps != plan0.substeps
         {
-            return Err(Error::BadBatch(format!(
+            return Err(Error::GpuBatch(format!(
                 "scenario {b} ({}) differs from scenario 0 in dt, horizon or fast substeps; a batch advances in lockstep",
                 s.name
             )));
