@@ -435,7 +435,6 @@ impl Lockstep for GpuDense {
         runs.map(|(b, ((sim, repeated), handed))| {
             failed.is_live(b).then(|| {
                 let mut r = sim.finish_from_positions(wall);
-                r.backend = "gpu";
                 r.adapter = Some(adapter.clone());
                 r.gpu_lambda2_repeated = Some(repeated);
                 r.gpu_plant = plant.map(|p| (p, handed));

@@ -102,7 +102,6 @@ impl Lockstep for GpuNeighbours<'_> {
             .map(|(b, sim)| {
                 failed.is_live(b).then(|| {
                     let mut r = sim.finish(wall);
-                    r.backend = "gpu";
                     r.adapter = Some(adapter.clone());
                     r
                 })

@@ -34,7 +34,10 @@ impl Chunk {
         let live: Vec<bool> = self
             .sims
             .iter()
-            .map(|(b, s)| failed.is_live(*b) && s.progress().0 < s.progress().1)
+            .map(|(b, s)| {
+                let (k, steps) = s.progress();
+                failed.is_live(*b) && k < steps
+            })
             .collect();
         let outcomes = match &mut self.lanes {
             None => self
@@ -197,9 +200,7 @@ impl Lockstep for Lanes {
         for chunk in self.chunks {
             for (b, sim) in chunk.sims {
                 if failed.is_live(b) {
-                    let mut r = sim.finish(chunk.seconds);
-                    r.backend = "cpu";
-                    out[b] = Some(r);
+                    out[b] = Some(sim.finish(chunk.seconds));
                 }
             }
         }

@@ -88,11 +88,6 @@ impl Failures {
         self.0[b].get_or_insert(error);
     }
 
-    /// Scenario `b`'s error, once it failed.
-    pub fn get(&self, b: usize) -> Option<&Error> {
-        self.0[b].as_ref()
-    }
-
     /// Whether any scenario still runs.
     pub fn any_live(&self) -> bool {
         self.0.iter().any(Option::is_none)
@@ -174,11 +169,6 @@ impl<'a> Runner<'a> {
         }
     }
 
-    /// `reference`, `cpu` or `gpu`, as files record it.
-    pub fn name(&self) -> &'static str {
-        self.backend.name()
-    }
-
     /// Whether every scenario has reached its horizon or failed.
     pub fn done(&self) -> bool {
         self.k >= self.backend.steps() || !self.failed.any_live()
@@ -221,11 +211,6 @@ impl<'a> Runner<'a> {
         self.backend.phases()
     }
 
-    /// The failures so far, by scenario.
-    pub fn failures(&self) -> &Failures {
-        &self.failed
-    }
-
     /// The error of the first scenario (by index) that failed, if any, the runner given up.
     pub fn into_first_failure(self) -> Option<(usize, Error)> {
         self.failed
@@ -250,12 +235,17 @@ impl<'a> Runner<'a> {
             wall,
             ..
         } = self;
+        // Every result names where it ran with the backend's one name.
+        let name = backend.name();
         let results = backend.finish(&failed, wall);
         Ok(results
             .into_iter()
             .enumerate()
             .map(|(b, r)| match r {
-                Some(r) => Ok(r),
+                Some(mut r) => {
+                    r.backend = name;
+                    Ok(r)
+                }
                 None => Err(failed.0[b]
                     .take()
                     .expect("a scenario without a result failed")),
