@@ -113,7 +113,7 @@ fn neighbour_step_cost(s: &Scenario) -> (f64, f64) {
 
 /// [`fast_flops`] of all of a slow step's substeps, and its [`fast_bytes`].
 fn step_cost(model: &Model, plan: &RunPlan) -> (f64, f64) {
-    let m = crate::model::rows::RowLayout {
+    let m = crate::model::rows::RowIndex {
         n: model.n,
         k: model.k(),
     }

@@ -33,7 +33,7 @@ fn schedule(away: usize) -> (f64, f64) {
         DVec2::new(-3.0, 1.6),
     ];
     let far = [near[0], DVec2::new(-1.8, 2.0), near[2]];
-    let mut dense = FastState::zeros(distcbf::model::rows::RowLayout { n: 3, k: 1 });
+    let mut dense = FastState::zeros(distcbf::model::rows::RowIndex { n: 3, k: 1 });
     let mut sparse = SparseFast::zeros(3, 1);
     let qp = |i| LocalQp::with_pairs(0, 1, i, model.c, plan.rho, QpSolver::Exact);
     let mut qps: Vec<LocalQp> = (0..3).map(qp).collect();

@@ -32,7 +32,7 @@ use crate::gpu::exact::solve_exact;
 use crate::gpu::wgsl::GPU_FEASIBILITY_MARGIN;
 use crate::model::Model;
 use crate::model::fast::FastState;
-use crate::model::rows::{LocalRows, Mismatch, QpRow, RowLayout, decide, normalise};
+use crate::model::rows::{LocalRows, Mismatch, QpRow, RowIndex, decide, normalise};
 use crate::model::terms::Terms;
 use crate::qp::exact::{self, FEASIBILITY_MARGIN, HalfPlane};
 use crate::qp::local::{LocalQp, LocalSolution};
@@ -118,7 +118,7 @@ fn cases(scenario: &Scenario, count: usize, seed: u64) -> Result<(Vec<Case>, usi
     let n = model.n;
     // Each QP is kept with both answers and its rows until the report: about 2 kB.
     crate::resources::ensure_fits("--qps", "local QPs", count, 2_000)?;
-    let layout = RowLayout { n, k: model.k() };
+    let layout = RowIndex { n, k: model.k() };
     let eta = scenario.plan().eta;
     // Each state gives n QPs; a synthetic case gives SYNTHETIC_PER_CASE. Two thirds from states.
     const SYNTHETIC_PER_CASE: usize = 16;
@@ -161,7 +161,7 @@ fn cases(scenario: &Scenario, count: usize, seed: u64) -> Result<(Vec<Case>, usi
 /// and compares them.
 pub fn compare_solvers(scenario: &Scenario, count: usize, seed: u64) -> Result<QpReport> {
     let model = Model::new(scenario);
-    let layout = RowLayout {
+    let layout = RowIndex {
         n: model.n,
         k: model.k(),
     };
@@ -235,7 +235,7 @@ pub fn compare_gpu(
 ) -> Result<QpReport> {
     let model = Model::new(scenario);
     let c = model.c;
-    let layout = RowLayout {
+    let layout = RowIndex {
         n: model.n,
         k: model.k(),
     };
@@ -424,7 +424,7 @@ fn state_case(
 
 /// A synthetic QP of the layout's shape: random rows (the rest satisfied constants) with one of
 /// the stress patterns of the module documentation.
-fn synthetic_rows(layout: RowLayout, c: f64, rng: &mut ChaCha8Rng) -> Vec<QpRow> {
+fn synthetic_rows(layout: RowIndex, c: f64, rng: &mut ChaCha8Rng) -> Vec<QpRow> {
     let m = layout.m_nonbox();
     let clf = layout.clf();
     let unit =

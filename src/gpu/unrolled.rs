@@ -9,7 +9,7 @@
 
 use std::fmt::Write;
 
-use crate::model::rows::{RowKind, RowLayout};
+use crate::model::rows::{RowIndex, RowKind};
 
 /// The line of `fast_scenario.wgsl` that one substep replaces.
 const SUBSTEP: &str = "        // SUBSTEP\n";
@@ -17,7 +17,7 @@ const SUBSTEP: &str = "        // SUBSTEP\n";
 /// The source of `fast_scenario` for N = `n` ≥ 1 agents and K = `k` obstacles: the constants,
 /// then `template` (the common declarations and `fast_scenario.wgsl`) with its substep.
 pub fn fast_scenario(template: &str, n: usize, k: usize) -> String {
-    let rl = RowLayout { n, k };
+    let rl = RowIndex { n, k };
     let (head, tail) = template
         .split_once(SUBSTEP)
         .expect("fast_scenario.wgsl holds the line `// SUBSTEP`");
@@ -34,7 +34,7 @@ pub fn fast_scenario(template: &str, n: usize, k: usize) -> String {
 
 /// w_i, Z_ij, zc_i and zl_i of every agent from the duals of the previous substep. Agent i writes
 /// only its own variables and reads only y, so the agents' order does not matter.
-fn primal(src: &mut String, rl: RowLayout) {
+fn primal(src: &mut String, rl: RowIndex) {
     let (n, m) = (rl.n, rl.m());
     let (conn, clf) = (rl.connectivity(), rl.clf());
     for i in 0..n {
@@ -79,7 +79,7 @@ fn primal(src: &mut String, rl: RowLayout) {
 }
 
 /// Every agent's duals at the new primal: y_i = max(0, y_i + eta g_i), g_i = Ψ_i w_i + φ_i + Θ_i z.
-fn duals(src: &mut String, rl: RowLayout) {
+fn duals(src: &mut String, rl: RowIndex) {
     let (n, m) = (rl.n, rl.m());
     for i in 0..n {
         let _ = writeln!(src, "        {{ // agent {i}, duals");

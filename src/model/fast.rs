@@ -6,7 +6,7 @@
 //!   all with the duals of the previous substep;
 //! - dual, at the new primal: `y_i = max(0, y_i + eta·g_i(w_i; z, x))`.
 
-use super::rows::{LocalRows, Mismatch, RowLayout};
+use super::rows::{LocalRows, Mismatch, RowIndex};
 use glam::DVec2;
 
 /// A fast variable past this magnitude is reported as divergence (docs/maths.md §5).
@@ -70,11 +70,11 @@ unsafe fn with_avx2<R>(f: impl FnOnce() -> R) -> R {
 }
 
 /// All fast variables: w_i (the primal estimate of u_i), the mismatch variables z, and the duals
-/// y_i of every local row (row-major N×M, row order of [`RowLayout`]).
+/// y_i of every local row (row-major N×M, row order of [`RowIndex`]).
 #[derive(Debug, Clone, PartialEq)]
 pub struct FastState {
     /// Row layout.
-    pub layout: RowLayout,
+    pub layout: RowIndex,
     /// w_i.
     pub w: Vec<DVec2>,
     /// Mismatch variables.
@@ -85,7 +85,7 @@ pub struct FastState {
 
 impl FastState {
     /// Every variable zero (the start of a run).
-    pub fn zeros(layout: RowLayout) -> FastState {
+    pub fn zeros(layout: RowIndex) -> FastState {
         FastState {
             layout,
             w: vec![DVec2::ZERO; layout.n],
@@ -253,7 +253,7 @@ struct AgentMajor {
 
 impl AgentMajor {
     /// The working row of agent i's layout row r.
-    fn row(layout: RowLayout, i: usize, r: usize) -> usize {
+    fn row(layout: RowIndex, i: usize, r: usize) -> usize {
         if r + 1 < layout.n {
             if r < i { r } else { r + 1 }
         } else {

@@ -8,7 +8,7 @@
 //! substep.
 
 use super::fast::{FastState, dual_projection, flush_subnormal, sum_start, widest};
-use super::rows::{LocalRows, RowLayout};
+use super::rows::{LocalRows, RowIndex};
 
 /// Scenarios advanced together: 8 f64 lanes fill one AVX-512 register, two AVX2 registers or
 /// four SSE2 registers.
@@ -16,10 +16,10 @@ pub const LANES: usize = 8;
 
 type Lane = [f64; LANES];
 
-/// Fast variables and frozen rows of up to [`LANES`] scenarios with the same [`RowLayout`].
+/// Fast variables and frozen rows of up to [`LANES`] scenarios with the same [`RowIndex`].
 #[derive(Debug, Clone)]
 pub struct FastLanes {
-    layout: RowLayout,
+    layout: RowIndex,
     /// Ψ rows (x and y) and φ at `i·m + r`.
     psi_x: Vec<Lane>,
     psi_y: Vec<Lane>,
@@ -44,7 +44,7 @@ pub struct FastLanes {
 
 impl FastLanes {
     /// All lanes empty (zero rows and variables) for scenarios of `layout`.
-    pub fn new(layout: RowLayout) -> FastLanes {
+    pub fn new(layout: RowIndex) -> FastLanes {
         let (n, m) = (layout.n, layout.m());
         let zeros = |len: usize| vec![[0.0; LANES]; len];
         let pair_rows = (0..n)
@@ -75,7 +75,7 @@ impl FastLanes {
     }
 
     /// The layout every lane has.
-    pub fn layout(&self) -> RowLayout {
+    pub fn layout(&self) -> RowIndex {
         self.layout
     }
 
@@ -258,7 +258,7 @@ mod tests {
     fn lanes_equal_the_reference_bit_for_bit() {
         let model = Model::new(&Scenario::paper());
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
-        let layout = RowLayout { n: 5, k: model.k() };
+        let layout = RowIndex { n: 5, k: model.k() };
         let mut lanes = FastLanes::new(layout);
         let mut reference = Vec::new();
         for l in 0..LANES - 1 {

@@ -48,14 +48,14 @@ impl fmt::Display for RowKind {
 
 /// Index arithmetic of the local rows of N agents and K obstacles.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct RowLayout {
+pub struct RowIndex {
     /// Agents N.
     pub n: usize,
     /// Obstacles K.
     pub k: usize,
 }
 
-impl RowLayout {
+impl RowIndex {
     /// Rows per agent, M = (N−1) + K + 2 + 4.
     pub fn m(&self) -> usize {
         self.n - 1 + self.k + 6
@@ -258,7 +258,7 @@ pub fn pair_qp_row(
 #[derive(Debug, Clone)]
 pub struct LocalRows {
     /// Row layout.
-    pub layout: RowLayout,
+    pub layout: RowIndex,
     /// Ψ_i rows at `i * m + r`.
     pub psi: Vec<DVec2>,
     /// φ_i at `i * m + r`.
@@ -277,7 +277,7 @@ impl LocalRows {
     /// Builds Ψ_i and φ_i of every agent (docs/maths.md §5 table).
     pub fn build(model: &Model, terms: &Terms, positions: &[DVec2]) -> LocalRows {
         let n = terms.n;
-        let layout = RowLayout { n, k: model.k() };
+        let layout = RowIndex { n, k: model.k() };
         let m = layout.m();
         let mut psi = vec![DVec2::ZERO; n * m];
         let mut phi = vec![0.0; n * m];

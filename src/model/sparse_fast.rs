@@ -18,7 +18,7 @@ use super::Model;
 use super::fast::{DIVERGENCE_BOUND, FastState, dual_projection, flush_subnormal};
 use super::neighbours::Partners;
 use super::rows::{
-    Mismatch, QpRow, RowLayout, agent_rows, connectivity_row, normalise, pair_qp_row, pair_row,
+    Mismatch, QpRow, RowIndex, agent_rows, connectivity_row, normalise, pair_qp_row, pair_row,
 };
 use super::terms::Terms;
 use glam::DVec2;
@@ -214,7 +214,7 @@ impl Remembered {
 pub struct SparseFast {
     n: usize,
     /// The dense layout, for names of variables that match the dense model's.
-    layout: RowLayout,
+    layout: RowIndex,
     /// Rows per agent besides its pair rows: K + 6.
     pub(crate) own: usize,
     /// w_i.
@@ -250,7 +250,7 @@ impl SparseFast {
         let own = k + 6;
         SparseFast {
             n,
-            layout: RowLayout { n, k },
+            layout: RowIndex { n, k },
             own,
             w: vec![DVec2::ZERO; n],
             zc: vec![0.0; n],
@@ -518,7 +518,7 @@ impl SparseFast {
     }
 
     /// N and K (the pair rows are per partner, not the dense layout's N − 1).
-    pub fn layout(&self) -> RowLayout {
+    pub fn layout(&self) -> RowIndex {
         self.layout
     }
 

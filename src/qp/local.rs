@@ -2,7 +2,7 @@
 
 use super::{PolicySolver, QpSolver, QpStatus, RowSet, RowState};
 use crate::error::Result;
-use crate::model::rows::{LocalRows, Mismatch, QpRow, RowKind, RowLayout, decide};
+use crate::model::rows::{LocalRows, Mismatch, QpRow, RowIndex, RowKind, decide};
 use crate::model::sparse_fast::SparseFast;
 use glam::DVec2;
 
@@ -22,7 +22,7 @@ pub struct LocalSolution {
 /// One agent's local QP solver, built once and reused across steps.
 ///
 /// Its non-box rows are `pairs` pair rows, then the K obstacle rows, connectivity and CLF, in
-/// the order of [`RowLayout`]. The dense layout has a pair row for every other agent (slot s
+/// the order of [`RowIndex`]. The dense layout has a pair row for every other agent (slot s
 /// for partner s, or s + 1 from the agent on); the neighbour-sparse model one for each partner
 /// closer than d_c, in increasing order, with room kept for the most it has had (the rest held,
 /// and so left out of the solve).
@@ -39,7 +39,7 @@ pub struct LocalQp {
 impl LocalQp {
     /// The solver of agent `agent` of the dense layout, with actuator bound `c` and CLF slack
     /// weight `rho`, solving with `solver`.
-    pub fn new(layout: RowLayout, agent: usize, c: f64, rho: f64, solver: QpSolver) -> LocalQp {
+    pub fn new(layout: RowIndex, agent: usize, c: f64, rho: f64, solver: QpSolver) -> LocalQp {
         LocalQp::with_pairs(layout.n - 1, layout.k, agent, c, rho, solver)
     }
 

@@ -29,7 +29,7 @@ use crate::gpu::wgsl::{self, Control, StepConstants};
 use crate::gpu::{GpuContext, GpuLayout, GpuPositions};
 use crate::metrics::step_time;
 use crate::model::Model;
-use crate::model::rows::{RowKind, RowLayout};
+use crate::model::rows::{RowIndex, RowKind};
 use crate::phases::PhaseSeconds;
 use crate::qp::QpSolver;
 use crate::qp::local::LocalSolution;
@@ -372,9 +372,9 @@ impl GpuDense {
         }
         self.seconds.qp += t1.elapsed().as_secs_f64();
         let t2 = Instant::now();
-        // Every scenario of a batch has the same row layout.
+        // Every scenario of a batch has the same row index (N, K).
         let model = self.sims[first].model();
-        let layout = RowLayout {
+        let layout = RowIndex {
             n: model.n,
             k: model.k(),
         };

@@ -1,4 +1,4 @@
-//! The batch-major CPU backend of the runner: scenarios that share a row layout, a substep count
+//! The batch-major CPU backend of the runner: scenarios that share a row index (N, K), a substep count
 //! and a step count are put [`LANES`] to a chunk, and every chunk advances its fast substeps in
 //! one [`FastLanes`] (equal to the reference bit for bit) and everything else in each scenario's
 //! own [`Simulation`] of the dense layout (stages 1–2 and 4–5, the one closed-loop tail). The
@@ -7,7 +7,7 @@
 use super::{Failures, Lockstep};
 use crate::error::Result;
 use crate::model::lanes::{FastLanes, LANES};
-use crate::model::rows::RowLayout;
+use crate::model::rows::RowIndex;
 use crate::phases::PhaseSeconds;
 use crate::scenario::Scenario;
 use crate::sim::fast::DenseFast;
@@ -112,7 +112,7 @@ impl Lanes {
     /// layout, substep count and step count share chunks, in order of first appearance. A
     /// scenario that cannot start goes into `failed`.
     pub fn new(scenarios: &[Scenario], opts: &RunOptions, failed: &mut Failures) -> Lanes {
-        type Key = Option<(RowLayout, usize, usize)>;
+        type Key = Option<(RowIndex, usize, usize)>;
         let mut groups: Vec<(Key, Vec<Chunk>)> = Vec::new();
         let mut steps = 0;
         for (b, s) in scenarios.iter().enumerate() {

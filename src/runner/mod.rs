@@ -8,7 +8,7 @@
 //! file of its own:
 //! - [`reference::Reference`]: one [`Simulation`] per scenario, of the neighbour-sparse model,
 //!   stepped in parallel over the cores;
-//! - [`lanes::Lanes`]: the batch-major CPU path, scenarios of one row layout in SIMD lanes;
+//! - [`lanes::Lanes`]: the batch-major CPU path, scenarios of one row index (N, K) in SIMD lanes;
 //! - [`gpu_dense::GpuDense`]: the GPU's dense layouts (the agent and scenario layouts), with
 //!   `--qp exact` the QPs and the plant step on the device;
 //! - [`gpu_neighbours::GpuNeighbours`]: the GPU's neighbour layout, for scenarios of any size.

@@ -6,7 +6,7 @@
 use crate::error::Result;
 use crate::model::Model;
 use crate::model::fast::FastState;
-use crate::model::rows::{LocalRows, RowLayout};
+use crate::model::rows::{LocalRows, RowIndex};
 use crate::model::sparse_fast::SparseFast;
 use crate::model::terms::Terms;
 use crate::qp::QpSolver;
@@ -65,7 +65,7 @@ pub struct DenseFast {
 
 impl DenseFast {
     /// Zero fast variables of `layout`, no rows yet.
-    pub fn zeros(layout: RowLayout) -> DenseFast {
+    pub fn zeros(layout: RowIndex) -> DenseFast {
         DenseFast {
             rows: None,
             state: FastState::zeros(layout),

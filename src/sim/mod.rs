@@ -17,7 +17,7 @@ use crate::error::{Error, Result};
 pub use crate::metrics::TrajectorySample;
 use crate::metrics::{EdgeEvent, GraphSample, Metrics, Recorder, max_abs_gap};
 use crate::model::estimator::Estimator;
-use crate::model::rows::RowLayout;
+use crate::model::rows::RowIndex;
 use crate::model::sparse_fast::SparseFast;
 use crate::model::terms::{Spectra, Terms};
 use crate::model::{Model, positions};
@@ -228,7 +228,7 @@ impl Simulation {
         }
         let plan = scenario.plan();
         let rho = plan.rho;
-        let layout = RowLayout {
+        let layout = RowIndex {
             n: model.n,
             k: model.k(),
         };
