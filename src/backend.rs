@@ -86,12 +86,14 @@ pub fn choose(
     match kind {
         BackendKind::Cpu | BackendKind::Reference => Ok(cpu(None)),
         BackendKind::Gpu => {
-            if controller == ControllerKind::Centralized {
+            if controller != ControllerKind::Distributed {
                 return Err(Error::BadOption {
                     option: "--backend gpu".into(),
-                    why: "the GPU path runs the distributed controller; use --backend cpu for \
-                          the centralized one"
-                        .into(),
+                    why: format!(
+                        "the GPU path runs the distributed controller; use --backend cpu for \
+                         the {} one",
+                        controller.name()
+                    ),
                 });
             }
             Ok(Chosen {
@@ -102,7 +104,7 @@ pub fn choose(
             })
         }
         BackendKind::Auto => {
-            if controller == ControllerKind::Centralized {
+            if controller != ControllerKind::Distributed {
                 return Ok(cpu(None));
             }
             Ok(match GpuContext::new(adapter) {

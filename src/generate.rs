@@ -33,7 +33,8 @@ pub enum Shape {
 }
 
 impl Shape {
-    fn name(self) -> &'static str {
+    /// The shape's name, as `generate` and `--scenario SHAPE:N` take it.
+    pub fn name(self) -> &'static str {
         match self {
             Shape::Grid => "grid",
             Shape::Ring => "ring",

@@ -33,6 +33,7 @@ pub mod runner;
 pub mod sample;
 pub mod scenario;
 pub mod sim;
+pub mod source;
 pub mod sweep;
 
 pub use error::{Error, Result};

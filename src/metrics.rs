@@ -2,6 +2,7 @@
 //! time series written next to them.
 
 use crate::model::Model;
+use crate::model::clamp::{RelaxCause, RelaxCauses};
 use crate::model::terms::Terms;
 use crate::qp::QpStatus;
 use crate::scenario::EstimatorPlan;
@@ -11,6 +12,14 @@ use serde::Serialize;
 /// Slack allowed on the safety flags: `safe` holds when the closest pair is at least d0 − 1e-6
 /// and every clearance at least −1e-6 (docs/maths.md §7).
 pub const SAFETY_TOLERANCE: f64 = 1e-6;
+
+/// The span of time over which an agent outside Ω must make progress (docs/maths.md §7).
+pub const DEADLOCK_WINDOW: f64 = 20.0;
+
+/// The least fall of V_i over [`DEADLOCK_WINDOW`] that counts as progress. Near Ω the CLF's pull
+/// fades by design (h_i·V_i → 0): on the paper run an agent at the edge of Ω with V = eps = 0.5
+/// still falls by about gamma3·h(0.5)·0.5·20 = 0.0135 per window, 13 times this.
+pub const DEADLOCK_PROGRESS: f64 = 1e-3;
 
 /// The time of step k, k·dt rounded to 1e-9 so that reports read `51.55`, not
 /// `51.550000000000004` (the rounding is far below any step size in use).
@@ -45,6 +54,16 @@ pub struct Metrics {
     pub clf_relaxed: usize,
     /// QPs solved with safety rows relaxed (possible violation).
     pub safety_relaxed: usize,
+    /// The safety-relaxed QPs by what made them infeasible (docs/maths.md §6); null where the
+    /// backend does not attribute them (the GPU's dense layouts).
+    pub safety_relaxed_causes: Option<RelaxCauses>,
+    /// QPs solved with the CLF and connectivity rows relaxed, pair and obstacle rows hard (the
+    /// `clamp` policy).
+    pub connectivity_relaxed: usize,
+    /// The `clamp` policy's cascades (null under `relax`).
+    pub clamp: Option<ClampStats>,
+    /// Sampled states whose weighted λ2 was below chi.
+    pub lambda2_below_chi: usize,
     /// QPs whose solver failed other than by infeasibility.
     pub qp_failed: usize,
     /// Max over steps of max_i ‖w_i − ū_i‖ (distributed only).
@@ -63,6 +82,18 @@ pub struct Metrics {
     /// Estimated runs: steps where k1 or k3 was not above k2·λ2 (a convergence condition of the
     /// estimator failed).
     pub estimator_condition_failures: Option<usize>,
+    /// Fraction of agents that never came within d0 − 1e-6 of another agent nor closer than
+    /// −1e-6 to an obstacle's boundary.
+    pub agents_safe: f64,
+    /// Fraction of agents in Ω from some time on to the end.
+    pub agents_reached: f64,
+    /// Fraction of agents both safe and reached.
+    pub agents_succeeded: f64,
+    /// Agents that were ever deadlocked: outside Ω with V_i fallen by less than
+    /// [`DEADLOCK_PROGRESS`] over the last [`DEADLOCK_WINDOW`] time units.
+    pub deadlocked_agents: usize,
+    /// The first time an agent was deadlocked; null if none was.
+    pub first_deadlock_time: Option<f64>,
     /// min_pair_distance ≥ d0 − 1e-6 and min_obstacle_clearance ≥ −1e-6.
     pub safe: bool,
     /// min_lambda2_binary > 0.
@@ -75,6 +106,21 @@ pub struct Metrics {
     pub final_time: f64,
     /// Wall-clock seconds of the simulation loop.
     pub wall_seconds: f64,
+}
+
+/// What the `clamp` policy's cascades did over a run.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct ClampStats {
+    /// Slow steps in which a cascade clamped something.
+    pub steps: usize,
+    /// The most rounds (exchanges between neighbours) one step's cascade took.
+    pub rounds_max: usize,
+    /// Rounds per step that clamped, on average (0 where none did).
+    pub rounds_mean: f64,
+    /// Pairs clamped, summed over the steps.
+    pub clamped_pairs: usize,
+    #[serde(skip)]
+    rounds_total: usize,
 }
 
 /// One change of the binary graph.
@@ -123,12 +169,88 @@ pub struct Observer {
     pub events: Vec<EdgeEvent>,
     clf_relaxed: usize,
     safety_relaxed: usize,
+    causes: Option<RelaxCauses>,
+    connectivity_relaxed: usize,
+    clamp: Option<ClampStats>,
+    below_chi: usize,
     qp_failed: usize,
     max_tracking: Option<f64>,
     max_gap: Option<f64>,
     repeated: usize,
     estimate: Option<EstimateStats>,
     pending_estimate: Option<(f64, f64)>,
+    agents: AgentStats,
+}
+
+/// Each agent's safety, reach and progress over the samples (docs/maths.md §7).
+#[derive(Debug, Clone, Default)]
+struct AgentStats {
+    unsafe_: Vec<bool>,
+    last_outside: Vec<Option<usize>>,
+    /// V_i of the last `window` + 1 samples, ring-buffered by sample index.
+    history: Vec<f64>,
+    /// [`DEADLOCK_WINDOW`] in samples (0: progress not tracked).
+    window: usize,
+    deadlocked: Vec<bool>,
+    first_deadlock: Option<f64>,
+}
+
+impl AgentStats {
+    fn observe(&mut self, model: &Model, positions: &[DVec2], terms: &Terms, k: usize, t: f64) {
+        let n = positions.len();
+        if self.unsafe_.len() != n {
+            self.unsafe_ = vec![false; n];
+            self.last_outside = vec![None; n];
+            self.deadlocked = vec![false; n];
+            self.history = vec![0.0; n * (self.window + 1)];
+        }
+        let floor = model.d0 - SAFETY_TOLERANCE;
+        for p in terms.pairs.iter().filter(|p| p.dist < floor) {
+            self.unsafe_[p.i] = true;
+            self.unsafe_[p.j] = true;
+        }
+        for (i, x) in positions.iter().enumerate() {
+            if model
+                .obstacles
+                .iter()
+                .any(|o| x.distance(o.center) - o.radius < -SAFETY_TOLERANCE)
+            {
+                self.unsafe_[i] = true;
+            }
+            if !model.in_target(*x) {
+                self.last_outside[i] = Some(k);
+            }
+        }
+        if self.window == 0 {
+            return;
+        }
+        let slot = |k: usize| (k % (self.window + 1)) * n;
+        let (now, then) = (slot(k), slot(k + 1));
+        self.history[now..now + n].copy_from_slice(&terms.v);
+        if k < self.window {
+            return;
+        }
+        // `then` holds sample k − window: the ring has window + 1 slots.
+        for i in 0..n {
+            let outside = self.last_outside[i] == Some(k);
+            if outside && self.history[then + i] - terms.v[i] < DEADLOCK_PROGRESS {
+                self.deadlocked[i] = true;
+                self.first_deadlock.get_or_insert(t);
+            }
+        }
+    }
+
+    /// (safe, reached, succeeded) as fractions of the agents, the final sample being `final_k`.
+    fn fractions(&self, final_k: usize) -> (f64, f64, f64) {
+        let n = self.unsafe_.len().max(1) as f64;
+        let reached = |i: usize| self.last_outside[i].is_none_or(|k| k < final_k);
+        let count = |f: &dyn Fn(usize) -> bool| (0..self.unsafe_.len()).filter(|&i| f(i)).count();
+        (
+            count(&|i| !self.unsafe_[i]) as f64 / n,
+            count(&|i| reached(i)) as f64 / n,
+            count(&|i| !self.unsafe_[i] && reached(i)) as f64 / n,
+        )
+    }
 }
 
 /// What an estimated run's λ2 estimates did (docs/maths.md §10).
@@ -156,13 +278,24 @@ impl Observer {
             events: Vec::new(),
             clf_relaxed: 0,
             safety_relaxed: 0,
+            causes: Some(RelaxCauses::default()),
+            connectivity_relaxed: 0,
+            clamp: None,
+            below_chi: 0,
             qp_failed: 0,
             max_tracking: None,
             max_gap: None,
             repeated: 0,
             estimate: None,
             pending_estimate: None,
+            agents: AgentStats::default(),
         }
+    }
+
+    /// Tracks each agent's progress over [`DEADLOCK_WINDOW`] at slow step `dt` (every step is
+    /// sampled).
+    pub fn track_progress(&mut self, dt: f64) {
+        self.agents.window = (DEADLOCK_WINDOW / dt).round() as usize;
     }
 
     /// Takes in the agents' estimates `est` (λ̂2_i, ∂λ̂2/∂x_i) that a step starting at `terms`
@@ -218,11 +351,15 @@ impl Observer {
         if positions.iter().any(|x| !model.in_target(*x)) {
             self.last_outside = Some(k);
         }
+        self.agents.observe(model, positions, terms, k, t);
         let l2b = terms.lambda2_binary;
         let spectrum = &terms.spectrum;
         let l2w = spectrum.lambda2;
         self.min_l2_bin = self.min_l2_bin.min(l2b);
         self.min_l2_w = self.min_l2_w.min(l2w);
+        if l2w < self.chi {
+            self.below_chi += 1;
+        }
         if spectrum.repeated {
             self.repeated += 1;
         }
@@ -262,14 +399,41 @@ impl Observer {
         }
     }
 
-    /// Counts the outcome of one QP.
-    pub fn count(&mut self, status: QpStatus) {
+    /// Counts the outcome of one QP, and the cause of a safety-relaxed one (`None`: not
+    /// attributed, which leaves the run's causes null).
+    pub fn count(&mut self, status: QpStatus, cause: Option<RelaxCause>) {
         match status {
             QpStatus::Solved => {}
             QpStatus::ClfRelaxed => self.clf_relaxed += 1,
-            QpStatus::SafetyRelaxed => self.safety_relaxed += 1,
+            QpStatus::ConnectivityRelaxed => self.connectivity_relaxed += 1,
+            QpStatus::SafetyRelaxed => {
+                self.safety_relaxed += 1;
+                match cause {
+                    Some(c) => {
+                        if let Some(causes) = &mut self.causes {
+                            causes.count(c);
+                        }
+                    }
+                    None => self.causes = None,
+                }
+            }
             QpStatus::Failed => self.qp_failed += 1,
         }
+    }
+
+    /// Reports the `clamp` policy's cascades (zero until one runs).
+    pub fn expect_clamp(&mut self) {
+        self.clamp = Some(ClampStats::default());
+    }
+
+    /// Records one step's cascade: its rounds and the pairs it clamped.
+    pub fn clamp(&mut self, rounds: usize, pairs: usize) {
+        let c = self.clamp.get_or_insert_with(ClampStats::default);
+        c.steps += 1;
+        c.rounds_max = c.rounds_max.max(rounds);
+        c.rounds_total += rounds;
+        c.rounds_mean = c.rounds_total as f64 / c.steps as f64;
+        c.clamped_pairs += pairs;
     }
 
     /// Records one step's tracking error max_i ‖w_i − ū_i‖.
@@ -292,6 +456,7 @@ impl Observer {
         };
         let safe = self.min_pair >= self.d0 - SAFETY_TOLERANCE
             && self.min_clearance.is_none_or(|c| c >= -SAFETY_TOLERANCE);
+        let (agents_safe, agents_reached, agents_succeeded) = self.agents.fractions(final_k);
         Metrics {
             min_pair_distance: self.min_pair,
             min_obstacle_clearance: self.min_clearance,
@@ -301,6 +466,10 @@ impl Observer {
             edge_events: self.events.len(),
             clf_relaxed: self.clf_relaxed,
             safety_relaxed: self.safety_relaxed,
+            safety_relaxed_causes: self.causes,
+            connectivity_relaxed: self.connectivity_relaxed,
+            clamp: self.clamp,
+            lambda2_below_chi: self.below_chi,
             qp_failed: self.qp_failed,
             max_tracking_error: self.max_tracking,
             max_gap_to_centralized: self.max_gap,
@@ -309,6 +478,11 @@ impl Observer {
             max_grad_lambda2_estimate_error: self.estimate.as_ref().map(|e| e.max_grad_error),
             lambda2_estimate_false_safe: self.estimate.as_ref().map(|e| e.false_safe),
             estimator_condition_failures: self.estimate.as_ref().map(|e| e.condition_failures),
+            agents_safe,
+            agents_reached,
+            agents_succeeded,
+            deadlocked_agents: self.agents.deadlocked.iter().filter(|d| **d).count(),
+            first_deadlock_time: self.agents.first_deadlock,
             safe,
             connected: self.min_l2_bin > 0.0,
             reached: reach_time.is_some(),

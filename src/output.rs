@@ -221,7 +221,9 @@ pub fn write_run(
 /// summary.json, bench.json). Resuming or merging a batch written under another one is refused.
 /// 2: runs.csv gained `status` and `error`, batch.json `backend`, `qp` and this field.
 /// 3: runs.csv and metrics.json gained the λ2 estimator's four metrics.
-pub const SCHEMA_VERSION: u32 = 3;
+/// 4: runs.csv and metrics.json gained the causes of safety-relaxed QPs, the connectivity-relaxed
+/// count, the states with λ2 below chi and the `clamp` policy's cascades.
+pub const SCHEMA_VERSION: u32 = 4;
 
 /// Where a result comes from: the schema, the crate version, the git commit when built from a
 /// checkout, and the CPU features the build and this machine offer (the batch-major lanes use

@@ -41,6 +41,9 @@ pub enum ControllerKind {
     Distributed,
     /// One QP (16) over all agents' controls.
     Centralized,
+    /// Local QPs (19) with no mismatch variables: each agent takes half of each pair constraint
+    /// and 1/N of the connectivity constraint (shared-responsibility barrier certificates).
+    Decentralized,
 }
 
 impl ControllerKind {
@@ -49,6 +52,7 @@ impl ControllerKind {
         match self {
             ControllerKind::Distributed => "distributed",
             ControllerKind::Centralized => "centralized",
+            ControllerKind::Decentralized => "decentralized",
         }
     }
 }
@@ -110,6 +114,37 @@ pub struct SimSettings {
     /// How the exact λ2 and its Fiedler vector are computed; default by N.
     #[serde(default, skip_serializing_if = "Eigensolver::is_auto")]
     pub eigensolver: Eigensolver,
+    /// What a local QP infeasible with its CLF row relaxed gives up (docs/maths.md §6); default
+    /// `relax`.
+    #[serde(default, skip_serializing_if = "Infeasible::is_relax")]
+    pub infeasible: Infeasible,
+}
+
+/// The infeasibility policy of the local QPs (docs/maths.md §6).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Infeasible {
+    /// Every non-box row gets a slack (§6 step 3): a safety row may be given up.
+    #[default]
+    Relax,
+    /// The mismatch terms of the agent's rows are clamped to their budgets, and its partners'
+    /// of the same pairs, until every local QP is feasible with its pair and obstacle rows hard
+    /// (§6, the clamp).
+    Clamp,
+}
+
+impl Infeasible {
+    fn is_relax(&self) -> bool {
+        *self == Infeasible::Relax
+    }
+
+    /// The lowercase name used in files.
+    pub fn name(self) -> &'static str {
+        match self {
+            Infeasible::Relax => "relax",
+            Infeasible::Clamp => "clamp",
+        }
+    }
 }
 
 /// How the exact λ2, its Fiedler vector and ∂λ2/∂x are computed (docs/maths.md §3).
@@ -592,6 +627,23 @@ impl Scenario {
         for (field, v) in positive {
             if v <= 0.0 {
                 return Err(Error::bad(field, format!("must be positive, got {v}")));
+            }
+        }
+        if s.infeasible == Infeasible::Clamp {
+            // The clamp's guarantee through the plant step (docs/maths.md §6) needs each
+            // barrier's decay within one step: gamma·dt ≤ 1.
+            for (field, g) in [("params.gamma1", p.gamma1), ("params.gamma2", p.gamma2)] {
+                if g * s.dt > 1.0 {
+                    return Err(Error::bad(
+                        field,
+                        format!(
+                            "times sim.dt must be at most 1 with sim.infeasible = \"clamp\", got \
+                             {g} × {} = {}",
+                            s.dt,
+                            g * s.dt
+                        ),
+                    ));
+                }
             }
         }
         if let Some(w) = p.weight_scale.filter(|w| *w <= 0.0) {

@@ -355,6 +355,24 @@ impl SweepSpec {
     }
 }
 
+/// The axis that sweeps the swarm size: its values are N for a generator scenario (`grid`,
+/// `grid:10:5`, …), whose own N it replaces.
+pub const AGENTS: &str = "agents";
+
+/// The scenario of generator `source` with `n` agents (a cell of an `agents` axis).
+pub fn agents_scenario(source: &str, n: &str, overrides: &[String]) -> Result<Scenario> {
+    let generator = crate::source::Generator::parse(source, true).ok_or_else(|| {
+        bad_grid(format!(
+            "the `{AGENTS}` axis sweeps a generated swarm: --scenario grid, ring or random (or \
+             SHAPE:N:K:SEED), not `{source}`"
+        ))
+    })??;
+    let n: usize = n
+        .parse()
+        .map_err(|_| bad_grid(format!("{AGENTS}={n} is not a whole number of agents")))?;
+    generator.with_agents(n).load(overrides)
+}
+
 /// A sweep: its grid, controllers and the batch every cell runs.
 pub struct Sweep {
     /// The axes.
@@ -372,15 +390,28 @@ impl Sweep {
     /// controller, validated; an error of the cell's values is blamed on `--grid`, naming them.
     pub fn scenario(&self, cell: &Cell, source: &str, set: &[String]) -> Result<Scenario> {
         let mut overrides = set.to_vec();
-        overrides.extend(cell.overrides());
-        let mut s = Scenario::load(source, &overrides).map_err(|e| {
+        let mut agents = None;
+        for (k, v) in &cell.values {
+            match k.as_str() {
+                AGENTS => agents = Some(v.as_str()),
+                _ => overrides.push(format!("{k}={v}")),
+            }
+        }
+        let loaded = match agents {
+            None => crate::source::load(source, &overrides),
+            Some(n) => agents_scenario(source, n, &overrides),
+        };
+        let mut s = loaded.map_err(|e| {
             if e.is_input_error() {
                 bad_grid(format!("{}: {e}", cell.describe()))
             } else {
                 e
             }
         })?;
-        s.sim.controller = cell.controller;
+        // A grid over `sim.controller` names each cell's controller itself.
+        if !cell.values.iter().any(|(k, _)| k == "sim.controller") {
+            s.sim.controller = cell.controller;
+        }
         Ok(s)
     }
 
@@ -420,7 +451,9 @@ impl Sweep {
     ) -> Result<Vec<(Cell, Summary)>> {
         let count = self.count()?;
         let both = self.controllers.len() > 1;
-        Scenario::load(source, set)?;
+        if !self.axes.iter().any(|a| a.key == AGENTS) {
+            crate::source::load(source, set)?;
+        }
         let dir = &crate::outdir::resolve(dir, "--out")?;
         let _lock = crate::outdir::DirLock::take(dir, "--out")?;
         let spec = self.spec();

@@ -77,7 +77,7 @@ fn interruptible<T: Send>(
 }
 
 fn load(source: &str, overrides: &[String]) -> PyResult<Scenario> {
-    Scenario::load(source, overrides).map_err(py_err)
+    distcbf::source::load(source, overrides).map_err(py_err)
 }
 
 /// A TOML value as the Python value it reads as.

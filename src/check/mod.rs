@@ -1009,7 +1009,10 @@ fn check_neighbours(
     let mut controls = Vec::new();
     for i in 0..agents {
         let mut qp = LocalQp::with_pairs(0, model.k(), i, model.c, rho, QpSolver::Exact);
-        let (g, c) = (qp.solve_sparse(&gpu)?.u, qp.solve_sparse(&cpu)?.u);
+        let (g, c) = (
+            qp.solve_sparse(&gpu, None)?.u,
+            qp.solve_sparse(&cpu, None)?.u,
+        );
         controls.extend([(g.x, c.x, place("agent", i)), (g.y, c.y, place("agent", i))]);
     }
     t.compare(

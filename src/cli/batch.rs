@@ -6,6 +6,7 @@ use clap::ValueEnum;
 use distcbf::backend::Chosen;
 use distcbf::mc::{CampaignOptions, Summary};
 use distcbf::qp::QpSolver;
+use distcbf::source::Generator;
 use distcbf::sweep::{Axis, Sweep};
 use distcbf::{ControllerKind, Error, RunOptions, Scenario};
 use std::path::PathBuf;
@@ -127,6 +128,8 @@ pub enum SweepController {
     Distributed,
     /// One QP (16) over all agents' controls.
     Centralized,
+    /// Local QPs without mismatch variables (shared-responsibility barrier certificates).
+    Decentralized,
     /// Every cell with each controller, on the same starts.
     Both,
 }
@@ -156,11 +159,22 @@ pub fn sweep(args: SweepArgs) -> Result<(), Error> {
         .map(|g| Axis::parse(g))
         .collect::<Result<Vec<_>, _>>()?;
     let set = c.overrides();
-    let base = load_scenario(&c.scenario, &set)?;
+    // With an `agents` axis the scenario is a generator, its first size standing for the rest.
+    let agents = axes.iter().find(|a| a.key == distcbf::sweep::AGENTS);
+    let mut base = match agents {
+        Some(a) => distcbf::sweep::agents_scenario(&c.scenario, &a.values[0], &set)?,
+        None => load_scenario(&c.scenario, &set)?,
+    };
+    if agents.is_some()
+        && let Some(Ok(g)) = distcbf::source::Generator::parse(&c.scenario, true)
+    {
+        base.name = Generator { agents: None, ..g }.name();
+    }
     let controllers = match args.controller {
         None => vec![base.sim.controller],
         Some(SweepController::Distributed) => vec![ControllerKind::Distributed],
         Some(SweepController::Centralized) => vec![ControllerKind::Centralized],
+        Some(SweepController::Decentralized) => vec![ControllerKind::Decentralized],
         Some(SweepController::Both) => {
             vec![ControllerKind::Distributed, ControllerKind::Centralized]
         }
@@ -216,7 +230,7 @@ pub fn sweep(args: SweepArgs) -> Result<(), Error> {
     };
     let backend = |s: &Scenario| match s.sim.controller {
         ControllerKind::Distributed => chosen.backend(),
-        ControllerKind::Centralized => chosen.cpu_backend(),
+        ControllerKind::Centralized | ControllerKind::Decentralized => chosen.cpu_backend(),
     };
     let results = sweep.run(&c.scenario, &set, &backend, &dir, &mut progress)?;
     let both = sweep.controllers.len() > 1;

@@ -71,7 +71,7 @@ pub fn load_scenario(name: &str, set: &[String]) -> Result<Scenario, Error> {
     if name == "paper" && std::path::Path::new("paper").is_file() {
         eprintln!("note: --scenario paper is the built-in scenario; write ./paper for the file");
     }
-    Scenario::load(name, set)
+    distcbf::source::load(name, set)
 }
 
 /// Progress of a batch: a bar on a terminal, a line per saved chunk otherwise.

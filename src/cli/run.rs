@@ -184,6 +184,33 @@ fn print_summary(s: &Scenario, r: &RunResult, dir: &Path) {
         "  relaxed QPs: clf {}, safety {}, failed {}",
         m.clf_relaxed, m.safety_relaxed, m.qp_failed
     );
+    if let Some(c) = m.safety_relaxed_causes.filter(|_| m.safety_relaxed > 0) {
+        println!(
+            "  safety-relaxed because of: pair mismatch {}, connectivity mismatch {}, unsafe state {}",
+            c.pair_mismatch, c.connectivity_mismatch, c.unsafe_state
+        );
+    }
+    if m.connectivity_relaxed > 0 {
+        println!(
+            "  connectivity relaxed (pair and obstacle rows hard) {}",
+            m.connectivity_relaxed
+        );
+    }
+    if let Some(c) = m.clamp {
+        println!(
+            "  clamp: {} steps, rounds max {} (mean {:.2}), {} pairs clamped",
+            c.steps, c.rounds_max, c.rounds_mean, c.clamped_pairs
+        );
+    }
+    println!(
+        "  agents safe {:.1}%, reached {:.1}%, succeeded {:.1}%; deadlocked {}{}",
+        100.0 * m.agents_safe,
+        100.0 * m.agents_reached,
+        100.0 * m.agents_succeeded,
+        m.deadlocked_agents,
+        m.first_deadlock_time
+            .map_or(String::new(), |t| format!(" (first at t = {t})"))
+    );
     if let Some(e) = m.max_tracking_error {
         println!("  max tracking error ‖w − ū‖ {e:.3e}");
     }

@@ -127,7 +127,7 @@ pub enum Kind {
 
 /// The metric columns of `runs.csv`, in order, after `index`, `seed`, `redraws` and the start,
 /// each with what it holds.
-pub const METRIC_COLUMNS: [(&str, Kind); 20] = [
+pub const METRIC_COLUMNS: [(&str, Kind); 34] = [
     ("min_pair_distance", Kind::Number),
     ("min_obstacle_clearance", Kind::OptNumber),
     ("min_lambda2_binary", Kind::Number),
@@ -148,6 +148,20 @@ pub const METRIC_COLUMNS: [(&str, Kind); 20] = [
     ("max_grad_lambda2_estimate_error", Kind::OptNumber),
     ("lambda2_estimate_false_safe", Kind::OptCount),
     ("estimator_condition_failures", Kind::OptCount),
+    ("safety_relaxed_pair_mismatch", Kind::OptCount),
+    ("safety_relaxed_connectivity_mismatch", Kind::OptCount),
+    ("safety_relaxed_unsafe_state", Kind::OptCount),
+    ("connectivity_relaxed", Kind::Count),
+    ("lambda2_below_chi", Kind::Count),
+    ("clamp_steps", Kind::OptCount),
+    ("clamp_rounds_max", Kind::OptCount),
+    ("clamp_rounds_mean", Kind::OptNumber),
+    ("clamped_pairs", Kind::OptCount),
+    ("agents_safe", Kind::Number),
+    ("agents_reached", Kind::Number),
+    ("agents_succeeded", Kind::Number),
+    ("deadlocked_agents", Kind::Count),
+    ("first_deadlock_time", Kind::OptNumber),
 ];
 
 /// The `status` of a row: a finished run, or how it failed.
@@ -191,9 +205,14 @@ fn opt(v: Option<f64>) -> String {
     v.map_or(String::new(), |x| format!("{x}"))
 }
 
+fn count(v: Option<usize>) -> String {
+    v.map(|c| c.to_string()).unwrap_or_default()
+}
+
 /// One row of `runs.csv`.
 pub fn row(index: usize, seed: u64, draw: &Draw, m: &Metrics) -> Vec<String> {
     let mut r = start_cells(index, seed, draw);
+    let causes = m.safety_relaxed_causes;
     r.extend([
         format!("{}", m.min_pair_distance),
         opt(m.min_obstacle_clearance),
@@ -213,12 +232,22 @@ pub fn row(index: usize, seed: u64, draw: &Draw, m: &Metrics) -> Vec<String> {
         m.steps.to_string(),
         opt(m.max_lambda2_estimate_error),
         opt(m.max_grad_lambda2_estimate_error),
-        m.lambda2_estimate_false_safe
-            .map(|c| c.to_string())
-            .unwrap_or_default(),
-        m.estimator_condition_failures
-            .map(|c| c.to_string())
-            .unwrap_or_default(),
+        count(m.lambda2_estimate_false_safe),
+        count(m.estimator_condition_failures),
+        count(causes.map(|c| c.pair_mismatch)),
+        count(causes.map(|c| c.connectivity_mismatch)),
+        count(causes.map(|c| c.unsafe_state)),
+        m.connectivity_relaxed.to_string(),
+        m.lambda2_below_chi.to_string(),
+        count(m.clamp.map(|c| c.steps)),
+        count(m.clamp.map(|c| c.rounds_max)),
+        opt(m.clamp.map(|c| c.rounds_mean)),
+        count(m.clamp.map(|c| c.clamped_pairs)),
+        format!("{}", m.agents_safe),
+        format!("{}", m.agents_reached),
+        format!("{}", m.agents_succeeded),
+        m.deadlocked_agents.to_string(),
+        opt(m.first_deadlock_time),
         "ok".to_string(),
         String::new(),
     ]);

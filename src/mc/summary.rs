@@ -74,6 +74,67 @@ impl Quantiles {
     }
 }
 
+/// The per-agent metrics of a batch, aggregated two ways.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct AgentSummary {
+    /// How `pooled` aggregates.
+    pub aggregation: &'static str,
+    /// Fraction of all agents of all finished runs that were safe, reached, succeeded.
+    pub pooled: Option<AgentFractions>,
+    /// The per-run fractions' distribution.
+    pub per_run_safe: Quantiles,
+    /// The per-run fractions of agents that reached Ω.
+    pub per_run_reached: Quantiles,
+    /// The per-run fractions of agents that succeeded (safe and reached).
+    pub per_run_succeeded: Quantiles,
+}
+
+/// Fractions of agents.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct AgentFractions {
+    /// Never within d0 of another agent nor inside an obstacle.
+    pub safe: f64,
+    /// In Ω from some time on to the end.
+    pub reached: f64,
+    /// Both.
+    pub succeeded: f64,
+}
+
+impl AgentSummary {
+    fn of(rows: &Rows) -> AgentSummary {
+        let column = |name: &str| -> Vec<f64> {
+            rows.column(name)
+                .iter()
+                .filter_map(|s| s.parse().ok())
+                .collect()
+        };
+        // Every run of a batch has the same N, so the fraction of all agents over all runs is
+        // the mean of the runs' fractions.
+        let mean = |v: &[f64]| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
+        let (safe, reached, succeeded) = (
+            column("agents_safe"),
+            column("agents_reached"),
+            column("agents_succeeded"),
+        );
+        let pooled = match (mean(&safe), mean(&reached), mean(&succeeded)) {
+            (Some(safe), Some(reached), Some(succeeded)) => Some(AgentFractions {
+                safe,
+                reached,
+                succeeded,
+            }),
+            _ => None,
+        };
+        AgentSummary {
+            aggregation: "pooled: per agent over all finished runs; per_run_*: the distribution \
+                          of each run's fraction of its agents",
+            pooled,
+            per_run_safe: Quantiles::of(&rows.column("agents_safe")),
+            per_run_reached: Quantiles::of(&rows.column("agents_reached")),
+            per_run_succeeded: Quantiles::of(&rows.column("agents_succeeded")),
+        }
+    }
+}
+
 /// `summary.json`.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Summary {
@@ -115,6 +176,12 @@ pub struct Summary {
     pub max_lambda2_estimate_error: Quantiles,
     /// Runs with a step where an agent's estimate held its connectivity barrier while λ2 < chi.
     pub lambda2_estimate_false_safe_runs: usize,
+    /// The per-agent metrics (safe, reached, succeeded), per agent over all runs and per run.
+    pub agents: AgentSummary,
+    /// Runs in which some agent was deadlocked, and the deadlocked agents over all runs.
+    pub deadlocked_runs: usize,
+    /// Deadlocked agents summed over the runs.
+    pub deadlocked_agents: usize,
     /// Rejected draws over all runs.
     pub redraws: usize,
     /// Whether every run of the batch is in (false after `merge --allow-partial` with runs
@@ -188,6 +255,12 @@ impl Summary {
                 .iter()
                 .filter(|c| **c > 0)
                 .count(),
+            agents: AgentSummary::of(rows),
+            deadlocked_runs: count("deadlocked_agents")
+                .iter()
+                .filter(|c| **c > 0)
+                .count(),
+            deadlocked_agents: count("deadlocked_agents").iter().sum(),
             redraws: count("redraws").iter().sum(),
             complete: rows.missing.is_empty(),
             missing_runs: rows.missing.clone(),

@@ -6,7 +6,9 @@
 //! - [`rows`]: the constraints built from them: the centralized QP (16) and each agent's local
 //!   rows g_i = Ψ_i u_i + Θ_i z + φ_i of (19).
 //! - [`fast`]: the fast mismatch/dual dynamics (20) with the forward–backward discretization.
+//! - [`clamp`]: the mismatch terms' budgets and their clamp, and why a QP gave up a safety row.
 
+pub mod clamp;
 pub mod estimator;
 pub mod fast;
 pub mod lanes;

@@ -5,6 +5,7 @@
 //! pairs j ≠ i in increasing j, obstacles k, connectivity, CLF, box rows +u_x, +u_y, −u_x, −u_y.
 
 use super::Model;
+use super::clamp::{Clamp, RelaxCause, relax_cause};
 use super::terms::Terms;
 use glam::DVec2;
 use std::fmt;
@@ -358,25 +359,79 @@ impl LocalRows {
     /// without forming h_ij·D_ij, so a tiny h_ij loses no precision; a row with h_ij = 0 is
     /// `Constant { value: 0 }`.
     pub fn qp_row(&self, i: usize, r: usize, z: &Mismatch) -> QpRow {
+        self.qp_row_with(i, r, z, None)
+    }
+
+    /// [`Self::qp_row`] with the pair and connectivity terms `clamp` has clamped.
+    pub fn qp_row_with(&self, i: usize, r: usize, z: &Mismatch, clamp: Option<&Clamp>) -> QpRow {
         let n = self.layout.n;
         let m = self.m();
-        if let RowKind::Pair(j) = self.layout.kind(i, r) {
-            let ij = i * n + j;
-            let dz = z.zz[ij] - z.zz[j * n + i];
-            let (psi, phi) = (self.psi[i * m + r], self.phi[i * m + r]);
-            return pair_qp_row(
-                self.h[ij],
-                self.diff[ij],
-                self.pair_const[ij],
-                dz,
-                psi,
-                phi + self.theta_z(i, r, z),
-            );
+        let (psi, phi) = (self.psi[i * m + r], self.phi[i * m + r]);
+        match self.layout.kind(i, r) {
+            RowKind::Pair(j) => {
+                let ij = i * n + j;
+                let dz = self.pair_term(i, j, z, clamp);
+                pair_qp_row(
+                    self.h[ij],
+                    self.diff[ij],
+                    self.pair_const[ij],
+                    dz,
+                    psi,
+                    phi + self.h[ij] * dz,
+                )
+            }
+            RowKind::Connectivity => normalise(psi, phi + self.conn_term(i, &z.zc, clamp)),
+            _ => normalise(psi, phi + self.theta_z(i, r, z)),
         }
-        normalise(
-            self.psi[i * m + r],
-            self.phi[i * m + r] + self.theta_z(i, r, z),
+    }
+
+    /// Pair {i, j}'s mismatch term Z[i][j] − Z[j][i] as agent i's row takes it.
+    fn pair_term(&self, i: usize, j: usize, z: &Mismatch, clamp: Option<&Clamp>) -> f64 {
+        let (n, ij) = (self.layout.n, i * self.layout.n + j);
+        let dz = z.zz[ij] - z.zz[j * n + i];
+        clamp.map_or(dz, |c| c.pair_term(i, j, dz, self.pair_const[ij]))
+    }
+
+    /// Agent i's connectivity z term as its row takes it: [`Self::theta_conn`], each edge's
+    /// share clamped where `clamp` says.
+    fn conn_term(&self, i: usize, zc: &[f64], clamp: Option<&Clamp>) -> f64 {
+        let n = self.layout.n;
+        match clamp {
+            None => self.theta_conn(i, zc),
+            Some(c) => (0..n)
+                .map(|j| c.edge_term(i, j, self.h[i * n + j] * (zc[i] - zc[j])))
+                .sum(),
+        }
+    }
+
+    /// Agent i's partners: the agents j with h_ij > 0.
+    pub fn partners(&self, i: usize) -> impl Iterator<Item = usize> + '_ {
+        let n = self.layout.n;
+        (0..n).filter(move |&j| j != i && self.h[i * n + j] > 0.0)
+    }
+
+    /// Nothing clamped yet, with every agent's degree and connectivity budget.
+    pub fn clamp(&self) -> Clamp {
+        let (n, m) = (self.layout.n, self.m());
+        let conn = self.layout.connectivity();
+        Clamp::new(
+            (0..n).map(|i| self.partners(i).count()).collect(),
+            (0..n).map(|i| -self.phi[i * m + conn]).collect(),
         )
+    }
+
+    /// Why agent i's QP needed its safety rows relaxed (see [`relax_cause`]), its terms as its
+    /// rows took them.
+    pub fn relax_cause(&self, i: usize, z: &Mismatch, clamp: Option<&Clamp>) -> RelaxCause {
+        let (n, m) = (self.layout.n, self.m());
+        let pairs = self
+            .partners(i)
+            .map(|j| (self.pair_term(i, j, z, clamp), self.pair_const[i * n + j]));
+        let conn = (
+            self.conn_term(i, &z.zc, clamp),
+            -self.phi[i * m + self.layout.connectivity()],
+        );
+        relax_cause(pairs, conn)
     }
 }
 

@@ -15,6 +15,7 @@
 //! pairs ever closer than d_c (and, of those, the ones with a nonzero variable).
 
 use super::Model;
+use super::clamp::{Clamp, RelaxCause, relax_cause};
 use super::fast::{DIVERGENCE_BOUND, FastState, dual_projection, flush_subnormal};
 use super::neighbours::Partners;
 use super::rows::{
@@ -531,12 +532,23 @@ impl SparseFast {
     /// natural scale: its pair rows for its partners in increasing order, then (for a solver of
     /// `m_nonbox` non-box rows) constant rows up to the obstacles, connectivity and CLF rows.
     pub fn qp_row(&self, i: usize, r: usize, m_nonbox: usize) -> (QpRow, f64) {
+        self.qp_row_with(i, r, m_nonbox, None)
+    }
+
+    /// [`Self::qp_row`] with the pair and connectivity terms `clamp` has clamped.
+    pub fn qp_row_with(
+        &self,
+        i: usize,
+        r: usize,
+        m_nonbox: usize,
+        clamp: Option<&Clamp>,
+    ) -> (QpRow, f64) {
         let slots = self.nb.slots(i);
         let degree = slots.len();
         let room = m_nonbox - (self.own - 4);
         if r < degree {
             let s = slots.start + r;
-            let dz = self.z[s] - self.z[self.nb.mirror[s]];
+            let dz = self.pair_term(i, s, clamp);
             let row = pair_qp_row(
                 self.h[s],
                 self.diff[s],
@@ -552,7 +564,7 @@ impl SparseFast {
         } else {
             let o = r - room;
             let theta = match o {
-                o if o == self.layout.k => self.theta_conn(i),
+                o if o == self.layout.k => self.conn_term(i, clamp),
                 o if o == self.layout.k + 1 => self.theta_clf(i),
                 _ => 0.0,
             };
@@ -562,6 +574,60 @@ impl SparseFast {
                 1.0,
             )
         }
+    }
+
+    /// The mismatch term Z[i][j] − Z[j][i] of agent i's pair row in slot `s`, as its row takes it.
+    fn pair_term(&self, i: usize, s: usize, clamp: Option<&Clamp>) -> f64 {
+        let dz = self.z[s] - self.z[self.nb.mirror[s]];
+        clamp.map_or(dz, |c| {
+            c.pair_term(i, self.nb.partner[s], dz, self.pair_const[s])
+        })
+    }
+
+    /// Agent i's connectivity z term as its row takes it, each edge's share clamped where
+    /// `clamp` says.
+    fn conn_term(&self, i: usize, clamp: Option<&Clamp>) -> f64 {
+        match clamp {
+            None => self.theta_conn(i),
+            Some(c) => self.nb.slots(i).fold(0.0, |t, s| {
+                let j = self.nb.partner[s];
+                t + c.edge_term(i, j, self.h[s] * (self.zc[i] - self.zc[j]))
+            }),
+        }
+    }
+
+    /// Agent i's partners with h_ij > 0.
+    pub fn partners(&self, i: usize) -> impl Iterator<Item = usize> + '_ {
+        self.nb
+            .slots(i)
+            .filter(|&s| self.h[s] > 0.0)
+            .map(|s| self.nb.partner[s])
+    }
+
+    /// Nothing clamped yet, with every agent's degree and connectivity budget.
+    pub fn clamp(&self) -> Clamp {
+        let conn = self.layout.k;
+        Clamp::new(
+            (0..self.n).map(|i| self.partners(i).count()).collect(),
+            (0..self.n)
+                .map(|i| -self.phi_own[i * self.own + conn])
+                .collect(),
+        )
+    }
+
+    /// Why agent i's QP needed its safety rows relaxed (see [`relax_cause`]), its terms as its
+    /// rows took them.
+    pub fn relax_cause(&self, i: usize, clamp: Option<&Clamp>) -> RelaxCause {
+        let pairs = self
+            .nb
+            .slots(i)
+            .filter(|&s| self.h[s] > 0.0)
+            .map(|s| (self.pair_term(i, s, clamp), self.pair_const[s]));
+        let conn = (
+            self.conn_term(i, clamp),
+            -self.phi_own[i * self.own + self.layout.k],
+        );
+        relax_cause(pairs, conn)
     }
 
     /// Agent `i`'s `r`-th partner (its pair rows' order).

@@ -5,6 +5,7 @@ use crate::error::Result;
 use crate::model::Model;
 use crate::model::rows::{CentralKind, central_rows};
 use crate::model::terms::Terms;
+use crate::scenario::Infeasible;
 use glam::DVec2;
 
 /// The solution of the centralized QP.
@@ -36,6 +37,8 @@ pub struct CentralQp {
     pairs: Vec<(usize, usize)>,
     kinds: Vec<CentralKind>,
     policy: PolicySolver,
+    /// What a QP infeasible with its CLF row relaxed gives up.
+    infeasible: Infeasible,
 }
 
 impl CentralQp {
@@ -49,9 +52,20 @@ impl CentralQp {
             pairs: Vec::new(),
             kinds: Vec::new(),
             policy: PolicySolver::new(RowSet::new(2 * n, c, Vec::new(), None), rho),
+            infeasible: Infeasible::Relax,
         };
         qp.rows_for(Vec::new());
         qp
+    }
+
+    /// The solver with the infeasibility policy `infeasible` (default `relax`): under `clamp`
+    /// the connectivity row is relaxed with the CLF row before the pair and obstacle rows are,
+    /// and a solver failure holds every agent.
+    pub fn with_policy(mut self, infeasible: Infeasible) -> CentralQp {
+        self.infeasible = infeasible;
+        let pairs = std::mem::take(&mut self.pairs);
+        self.rows_for(pairs);
+        self
     }
 
     /// Rows for the pairs `pairs` (increasing (i, j)) and every other row, a new solver for them.
@@ -77,6 +91,7 @@ impl CentralQp {
         self.pairs = pairs;
         self.kinds = kinds;
         self.policy = PolicySolver::new(RowSet::new(2 * n, self.c, cols, Some(clf)), self.rho);
+        self.policy.clamp_connectivity = (self.infeasible == Infeasible::Clamp).then_some(clf - 1);
     }
 
     fn slot(&self, kind: CentralKind) -> usize {

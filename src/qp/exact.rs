@@ -229,6 +229,17 @@ pub fn min_relaxed(hard: &[HalfPlane], soft: HalfPlane, kappa: f64, margin: f64)
     };
     match (inside, outside) {
         (Some(i), Some(o)) => Some(if cost(i) <= cost(o) { i } else { o }),
+        (None, None) => {
+            // Both sides lost to rounding: the change of variables adds kappa·b/s to one
+            // coordinate, and where that is large (a soft row violated by 1e5 at kappa 1e4) a
+            // feasible set much smaller than its rounding (the single point u = 0 of rows that
+            // all pass through it, as clamped mismatch terms leave them) looks empty. The hard
+            // rows' own answer is then as good as any point in that set.
+            match min_norm(hard, margin) {
+                MinNorm::Solved { u, .. } => Some(u),
+                MinNorm::Infeasible { .. } => None,
+            }
+        }
         (one, other) => one.or(other),
     }
 }
@@ -424,6 +435,38 @@ pub fn infeasibility_depth(rows: &[HalfPlane]) -> f64 {
 
 #[cfg(test)]
 mod tests {
+
+    /// Hard rows that all pass through the origin leave it the only feasible point; a soft row
+    /// violated by 2e5 there at kappa 1.3e4 moves the change of variables by 3e7, whose
+    /// rounding hides that point from both sides: the answer is the origin, not "infeasible".
+    #[test]
+    fn a_point_feasible_set_survives_a_far_soft_row() {
+        // The rows of a clamped agent of a 30-agent swarm (its pair rows at their budgets).
+        let mut hard = box_rows(1.0).to_vec();
+        for (x, y, rhs) in [
+            (0.8103376351066927, -0.5859632387186867, 0.0),
+            (-0.3080445767548824, -0.9513719245026654, 0.0),
+            (0.3730644928405466, -0.9278054128865738, 0.19290710849225368),
+            (-0.13076366647459742, -0.9914135683609138, 0.0),
+            (0.9467747606768793, 0.3218968041861213, 0.0),
+            (0.4098967457610394, 0.9121319300487785, 0.0),
+            (-0.997386729924154, 0.07224756723380256, 0.0),
+            (
+                -0.5365434780747187,
+                -0.8438726776803974,
+                0.060825641985170126,
+            ),
+        ] {
+            hard.push(HalfPlane::unit(DVec2::new(x, y), rhs));
+        }
+        let soft = HalfPlane::unit(
+            DVec2::new(-0.9964669029370868, 0.08398637598426574),
+            -238321.63430967307,
+        );
+        let kappa = 1000.0 * 3.5583336784529167f64.powi(2);
+        let u = min_relaxed(&hard, soft, kappa, FEASIBILITY_MARGIN).expect("u = 0 is feasible");
+        assert!(u.length() <= 1e-9, "{u}");
+    }
     use super::*;
     use rand::{RngExt, SeedableRng};
     use rand_chacha::ChaCha8Rng;

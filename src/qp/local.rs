@@ -2,8 +2,10 @@
 
 use super::{PolicySolver, QpSolver, QpStatus, RowSet, RowState};
 use crate::error::Result;
+use crate::model::clamp::{Clamp, RelaxCause};
 use crate::model::rows::{LocalRows, Mismatch, QpRow, RowIndex, RowKind, decide};
 use crate::model::sparse_fast::SparseFast;
+use crate::scenario::Infeasible;
 use glam::DVec2;
 
 /// The solution of one local QP.
@@ -17,6 +19,9 @@ pub struct LocalSolution {
     pub duals: Option<Vec<f64>>,
     /// Rows behind an infeasibility (empty when solved).
     pub failing: Vec<RowKind>,
+    /// Why the QP gave up a safety row (set by the caller that knows the terms; only with
+    /// [`QpStatus::SafetyRelaxed`]).
+    pub cause: Option<RelaxCause>,
 }
 
 /// One agent's local QP solver, built once and reused across steps.
@@ -34,6 +39,8 @@ pub struct LocalQp {
     k: usize,
     policy: PolicySolver,
     solver: QpSolver,
+    /// What a QP infeasible with its CLF row relaxed gives up.
+    infeasible: Infeasible,
 }
 
 impl LocalQp {
@@ -58,7 +65,14 @@ impl LocalQp {
             k,
             policy: PolicySolver::new(Self::row_set(pairs, k, c), rho),
             solver,
+            infeasible: Infeasible::Relax,
         }
+    }
+
+    /// The solver with the infeasibility policy `infeasible` (default `relax`).
+    pub fn with_policy(mut self, infeasible: Infeasible) -> LocalQp {
+        self.infeasible = infeasible;
+        self
     }
 
     fn row_set(pairs: usize, k: usize, c: f64) -> RowSet {
@@ -86,16 +100,31 @@ impl LocalQp {
 
     /// Solves (19) for mismatch variables `z` at the rows of the current state.
     pub fn solve(&mut self, rows: &LocalRows, z: &Mismatch) -> Result<LocalSolution> {
-        self.solve_holding(rows, z, |_| false)
+        self.solve_clamped(rows, z, None)
+    }
+
+    /// [`Self::solve`] with the terms `clamp` has clamped.
+    pub fn solve_clamped(
+        &mut self,
+        rows: &LocalRows,
+        z: &Mismatch,
+        clamp: Option<&Clamp>,
+    ) -> Result<LocalSolution> {
+        self.solve_dense(rows, z, clamp, |_| false)
     }
 
     /// Solves (19) at the neighbour-sparse model's current rows and mismatch variables
-    /// ([`SparseFast::qp_row`]), its pair rows those of the agent's partners in increasing order.
-    pub fn solve_sparse(&mut self, fast: &SparseFast) -> Result<LocalSolution> {
+    /// ([`SparseFast::qp_row`]), its pair rows those of the agent's partners in increasing order,
+    /// with the terms `clamp` has clamped.
+    pub fn solve_sparse(
+        &mut self,
+        fast: &SparseFast,
+        clamp: Option<&Clamp>,
+    ) -> Result<LocalSolution> {
         let i = self.agent;
         self.reserve_pairs(fast.degree(i));
         let m = self.m_nonbox();
-        self.solve_rows(|r| fast.qp_row(i, r, m), |r| fast.partner(i, r))
+        self.solve_rows(|r| fast.qp_row_with(i, r, m, clamp), |r| fast.partner(i, r))
     }
 
     /// Solves (19) as [`Self::solve`] does with the rows r where `held(r)` taken as held
@@ -104,6 +133,16 @@ impl LocalQp {
         &mut self,
         rows: &LocalRows,
         z: &Mismatch,
+        held: impl Fn(usize) -> bool,
+    ) -> Result<LocalSolution> {
+        self.solve_dense(rows, z, None, held)
+    }
+
+    fn solve_dense(
+        &mut self,
+        rows: &LocalRows,
+        z: &Mismatch,
+        clamp: Option<&Clamp>,
         held: impl Fn(usize) -> bool,
     ) -> Result<LocalSolution> {
         let i = self.agent;
@@ -118,7 +157,7 @@ impl LocalQp {
             let row = if held(r) {
                 QpRow::Constant { value: 0.0 }
             } else {
-                rows.qp_row(i, r, z)
+                rows.qp_row_with(i, r, z, clamp)
             };
             (row, natural)
         })
@@ -164,6 +203,8 @@ impl LocalQp {
                 }
             }
         }
+        self.policy.clamp_connectivity =
+            (self.infeasible == Infeasible::Clamp).then_some(self.pairs + self.k);
         let out = self.policy.solve(self.solver)?;
         // Outcome rows are the non-box rows, then the box rows +x, +y, −x, −y: the layout order.
         let (pairs, k) = (self.pairs, self.k);
@@ -183,6 +224,7 @@ impl LocalQp {
             status: out.status,
             duals: out.duals,
             failing,
+            cause: None,
         })
     }
 }

@@ -76,6 +76,9 @@ pub enum QpStatus {
     Solved,
     /// Infeasible as stated; solved with the CLF row relaxed.
     ClfRelaxed,
+    /// Infeasible with the CLF row relaxed; solved with the CLF and connectivity rows relaxed,
+    /// every pair and obstacle row hard (the `clamp` policy only).
+    ConnectivityRelaxed,
     /// Infeasible even with the CLF row relaxed; solved with every non-box row relaxed.
     SafetyRelaxed,
     /// The solver failed for a reason other than infeasibility.
@@ -88,6 +91,7 @@ impl QpStatus {
         match self {
             QpStatus::Solved => "solved",
             QpStatus::ClfRelaxed => "clf_relaxed",
+            QpStatus::ConnectivityRelaxed => "connectivity_relaxed",
             QpStatus::SafetyRelaxed => "safety_relaxed",
             QpStatus::Failed => "failed",
         }
@@ -276,9 +280,24 @@ enum Stated {
     Failed,
 }
 
+/// Which non-box rows a relaxed problem gives a slack.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Relax {
+    /// The CLF row (§6 step 2).
+    Clf,
+    /// The CLF and connectivity rows, pair and obstacle rows hard (the `clamp` policy's stage).
+    ClfAndConnectivity,
+    /// Every non-box row that is not satisfied (§6 step 3).
+    All,
+}
+
 /// Solves the QPs of one [`RowSet`] shape through the policy of docs/maths.md §6.
 pub(crate) struct PolicySolver {
     pub rows: RowSet,
+    /// Under the `clamp` policy, the connectivity row: relaxed with the CLF row in a stage
+    /// before every row is, and a solver failure holds the agent (u = 0) rather than apply the
+    /// fully relaxed control.
+    pub clamp_connectivity: Option<usize>,
     cached: Vec<Option<StructuredQp>>,
     rho: f64,
     /// The exact solver's half-planes and their row indices, reused from solve to solve.
@@ -290,6 +309,7 @@ impl PolicySolver {
     pub fn new(rows: RowSet, rho: f64) -> Self {
         PolicySolver {
             rows,
+            clamp_connectivity: None,
             cached: Vec::new(),
             rho,
             planes: Vec::new(),
@@ -405,9 +425,8 @@ impl PolicySolver {
         }
     }
 
-    /// Solves the relaxed problem: slacks on the CLF row only (`all = false`) or on every
-    /// non-box row that is not satisfied (`all = true`). Returns the status and u.
-    fn solve_relaxed(&self, all: bool) -> Result<(SolverStatus, Vec<f64>)> {
+    /// Solves the relaxed problem, slacks on the rows `relax` names. Returns the status and u.
+    fn solve_relaxed(&self, relax: Relax) -> Result<(SolverStatus, Vec<f64>)> {
         let rs = &self.rows;
         let n = rs.n_vars;
         let mut p_diag = vec![1.0; n];
@@ -416,7 +435,13 @@ impl PolicySolver {
         let mut b = Vec::new();
         let mut slack_rows = Vec::new();
         for r in 0..rs.m() {
-            let relaxed = all || rs.clf_row == Some(r);
+            let relaxed = match relax {
+                Relax::Clf => rs.clf_row == Some(r),
+                Relax::ClfAndConnectivity => {
+                    rs.clf_row == Some(r) || self.clamp_connectivity == Some(r)
+                }
+                Relax::All => true,
+            };
             let weight = self.slack_weight(r);
             match rs.state[r] {
                 RowState::Satisfied => {}
@@ -490,7 +515,7 @@ impl PolicySolver {
         };
         if self.rows.clf_row.is_some() {
             let relaxed = match solver {
-                QpSolver::Clarabel => self.solve_relaxed(false)?,
+                QpSolver::Clarabel => self.solve_relaxed(Relax::Clf)?,
                 QpSolver::Exact => match self.clf_relaxed_exact() {
                     Some(x) => (SolverStatus::Solved, x),
                     None => (SolverStatus::PrimalInfeasible, vec![0.0; self.rows.n_vars]),
@@ -509,13 +534,29 @@ impl PolicySolver {
                 return self.fallback_failed();
             }
         }
+        if let Some(conn) = self.clamp_connectivity
+            && self.hard_rows_feasible(conn)
+        {
+            // Rare (λ2 below chi, or before the clamp's cascade reaches the agent): Clarabel
+            // solves it for both solvers, once the exact method has found the pair and obstacle
+            // rows feasible together. An answer it cannot give goes on to the next stage.
+            let (status, x) = self.solve_relaxed(Relax::ClfAndConnectivity)?;
+            if is_solved(status) {
+                return Ok(Outcome {
+                    x,
+                    status: QpStatus::ConnectivityRelaxed,
+                    duals: None,
+                    failing,
+                });
+            }
+        }
         let exact = match solver {
             QpSolver::Exact => self.all_relaxed_exact(),
             QpSolver::Clarabel => None,
         };
         let (status, x) = match exact {
             Some(x) => (SolverStatus::Solved, x),
-            None => self.solve_relaxed(true)?,
+            None => self.solve_relaxed(Relax::All)?,
         };
         if is_solved(status) {
             return Ok(Outcome {
@@ -526,6 +567,27 @@ impl PolicySolver {
             });
         }
         self.fallback_failed()
+    }
+
+    /// Whether the rows other than the CLF row and row `conn` (the connectivity row) are
+    /// feasible together with the box, decided by the exact method (two variables only: a QP
+    /// over more is taken as feasible, and Clarabel decides).
+    fn hard_rows_feasible(&mut self, conn: usize) -> bool {
+        let rs = &self.rows;
+        if rs.n_vars != 2 {
+            return true;
+        }
+        let violated = (0..rs.m()).any(|r| {
+            Some(r) != rs.clf_row && r != conn && matches!(rs.state[r], RowState::Violated { .. })
+        });
+        if violated {
+            return false;
+        }
+        self.half_planes([rs.clf_row, Some(conn)]);
+        matches!(
+            exact::min_norm(&self.planes, exact::FEASIBILITY_MARGIN),
+            exact::MinNorm::Solved { .. }
+        )
     }
 
     /// The stated problem with Clarabel.
@@ -558,8 +620,8 @@ impl PolicySolver {
 
     /// The active rows as half-planes, the box first (for [`exact::min_norm`]), with each
     /// half-plane's row index in the outcome's numbering (non-box rows, then `m + k` for box k).
-    /// The CLF row is left out when `without_clf`.
-    fn half_planes(&mut self, without_clf: bool) {
+    /// The rows `without` names are left out.
+    fn half_planes(&mut self, without: [Option<usize>; 2]) {
         let rs = &self.rows;
         debug_assert_eq!(rs.n_vars, 2, "the exact solver takes two-variable QPs");
         let m = rs.m();
@@ -569,7 +631,7 @@ impl PolicySolver {
         planes.extend(exact::box_rows(rs.bound));
         index.extend(m..m + 4);
         for r in 0..m {
-            if without_clf && rs.clf_row == Some(r) {
+            if without.contains(&Some(r)) {
                 continue;
             }
             if let RowState::Active { .. } = rs.state[r] {
@@ -584,7 +646,7 @@ impl PolicySolver {
 
     /// The stated problem with the exact solver (no violated constant row).
     fn stated_exact(&mut self) -> Stated {
-        self.half_planes(false);
+        self.half_planes([None, None]);
         let (planes, index) = (&self.planes, &self.index);
         match exact::min_norm(planes, exact::FEASIBILITY_MARGIN) {
             exact::MinNorm::Solved { u, active } => {
@@ -622,7 +684,7 @@ impl PolicySolver {
         if others_violated {
             return None;
         }
-        self.half_planes(true);
+        self.half_planes([Some(clf), None]);
         let (rs, hard) = (&self.rows, &self.planes);
         let u = match rs.state[clf] {
             RowState::Active { slack, .. } => {
@@ -646,7 +708,7 @@ impl PolicySolver {
     }
 
     /// The all-rows-relaxed problem with the exact solver: min ½‖u‖² + Σ ½·(weight/slack²)·
-    /// [coef·u − rhs]₊² over the box, the slacks of `solve_relaxed(true)` eliminated (a violated
+    /// [coef·u − rhs]₊² over the box, the slacks of `solve_relaxed(Relax::All)` eliminated (a violated
     /// constant row only adds a constant). `None` where [`exact::min_penalised`] gives no answer;
     /// the caller then asks Clarabel.
     fn all_relaxed_exact(&self) -> Option<Vec<f64>> {
@@ -670,9 +732,13 @@ impl PolicySolver {
         Some(vec![u.x, u.y])
     }
 
-    /// A solver failure: the fully relaxed control if that solves, else zero (hold position).
+    /// A solver failure: the fully relaxed control if that solves, else zero (hold position);
+    /// under the `clamp` policy always zero, which meets every row that holds at zero.
     fn fallback_failed(&self) -> Result<Outcome> {
-        let (status, x) = self.solve_relaxed(true)?;
+        let (status, x) = match self.clamp_connectivity {
+            Some(_) => (SolverStatus::Unsolved, Vec::new()),
+            None => self.solve_relaxed(Relax::All)?,
+        };
         let x = if is_solved(status) {
             x
         } else {

@@ -33,7 +33,7 @@ use crate::model::rows::{RowIndex, RowKind};
 use crate::phases::PhaseSeconds;
 use crate::qp::QpSolver;
 use crate::qp::local::LocalSolution;
-use crate::scenario::Scenario;
+use crate::scenario::{Infeasible, Scenario};
 use crate::sim::{RunOptions, RunResult, Simulation, StepEnd};
 use glam::DVec2;
 use rayon::prelude::*;
@@ -93,6 +93,19 @@ impl GpuDense {
     ) -> Result<GpuDense> {
         let sims = super::gpu_simulations(scenarios, opts, true)?;
         let first = &scenarios[0];
+        if let Some((b, s)) = scenarios
+            .iter()
+            .enumerate()
+            .find(|(_, s)| s.sim.infeasible != Infeasible::Relax)
+        {
+            return Err(Error::GpuBatch(format!(
+                "scenario {b} ({}) sets sim.infeasible = \"{}\", which the GPU's dense layouts \
+                 do not run yet; the neighbour layout (--gpu-layout neighbours) and the CPU \
+                 backends do",
+                s.name,
+                s.sim.infeasible.name()
+            )));
+        }
         let plan0 = first.plan();
         let models: Vec<Model> = sims.iter().map(|s| s.model().clone()).collect();
         let x: Vec<DVec2> = sims.iter().flat_map(|s| s.positions().to_vec()).collect();
@@ -453,5 +466,6 @@ fn device_solution(c: &Control, kind: impl Fn(usize) -> RowKind) -> LocalSolutio
         status: c.outcome(),
         duals: None,
         failing: c.certificate().into_iter().map(kind).collect(),
+        cause: None,
     }
 }

@@ -310,8 +310,9 @@ fn gpu_simulations(
         }
         if s.sim.controller != ControllerKind::Distributed {
             return Err(Error::GpuBatch(format!(
-                "scenario {b} ({}) uses the centralized controller; the GPU path runs the distributed one",
-                s.name
+                "scenario {b} ({}) uses the {} controller; the GPU path runs the distributed one",
+                s.name,
+                s.sim.controller.name()
             )));
         }
         if s.sim.qp != first.sim.qp {

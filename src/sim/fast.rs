@@ -5,6 +5,7 @@
 
 use crate::error::Result;
 use crate::model::Model;
+use crate::model::clamp::{Clamp, RelaxCause};
 use crate::model::fast::FastState;
 use crate::model::rows::{LocalRows, RowIndex};
 use crate::model::sparse_fast::SparseFast;
@@ -26,8 +27,19 @@ pub trait FastModel: Send + Sync {
     /// variable name, value).
     fn divergence(&self) -> Option<(usize, String, f64)>;
 
-    /// Agent `qp.agent()`'s local QP at the loaded rows and the current mismatch variables.
-    fn solve(&self, qp: &mut LocalQp) -> Result<LocalSolution>;
+    /// Agent `qp.agent()`'s local QP at the loaded rows and the current mismatch variables,
+    /// with the terms `clamp` has clamped.
+    fn solve(&self, qp: &mut LocalQp, clamp: Option<&Clamp>) -> Result<LocalSolution>;
+
+    /// Nothing clamped yet, with what the loaded rows' edge budgets need.
+    fn clamp(&self) -> Clamp;
+
+    /// Agent `i`'s partners at the loaded rows (h_ij > 0), whose rows share its pair and edge
+    /// terms.
+    fn partners(&self, i: usize) -> Vec<usize>;
+
+    /// Why agent `i`'s QP needed its safety rows relaxed, its terms as its rows took them.
+    fn relax_cause(&self, i: usize, clamp: Option<&Clamp>) -> RelaxCause;
 
     /// Every agent's fast primal w_i.
     fn w(&self) -> &[DVec2];
@@ -100,8 +112,20 @@ impl FastModel for DenseFast {
         self.state.divergence()
     }
 
-    fn solve(&self, qp: &mut LocalQp) -> Result<LocalSolution> {
-        qp.solve(self.rows(), &self.state.z)
+    fn solve(&self, qp: &mut LocalQp, clamp: Option<&Clamp>) -> Result<LocalSolution> {
+        qp.solve_clamped(self.rows(), &self.state.z, clamp)
+    }
+
+    fn clamp(&self) -> Clamp {
+        self.rows().clamp()
+    }
+
+    fn partners(&self, i: usize) -> Vec<usize> {
+        self.rows().partners(i).collect()
+    }
+
+    fn relax_cause(&self, i: usize, clamp: Option<&Clamp>) -> RelaxCause {
+        self.rows().relax_cause(i, &self.state.z, clamp)
     }
 
     fn w(&self) -> &[DVec2] {
@@ -133,8 +157,20 @@ impl FastModel for SparseFast {
         SparseFast::divergence(self)
     }
 
-    fn solve(&self, qp: &mut LocalQp) -> Result<LocalSolution> {
-        qp.solve_sparse(self)
+    fn solve(&self, qp: &mut LocalQp, clamp: Option<&Clamp>) -> Result<LocalSolution> {
+        qp.solve_sparse(self, clamp)
+    }
+
+    fn clamp(&self) -> Clamp {
+        SparseFast::clamp(self)
+    }
+
+    fn partners(&self, i: usize) -> Vec<usize> {
+        SparseFast::partners(self, i).collect()
+    }
+
+    fn relax_cause(&self, i: usize, clamp: Option<&Clamp>) -> RelaxCause {
+        SparseFast::relax_cause(self, i, clamp)
     }
 
     fn w(&self) -> &[DVec2] {

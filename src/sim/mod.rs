@@ -9,13 +9,15 @@
 //! 4. **Local QPs**: every agent solves (19) with the current z through the policy of docs/maths.md §6.
 //! 5. **Plant step**: x_i ← x_i + dt·ū_i.
 //!
-//! The centralized controller replaces 2–4 by one solve of (16).
+//! The decentralized controller has no fast substeps (its mismatch variables stay 0); the
+//! centralized controller replaces 2–4 by one solve of (16).
 
 pub mod fast;
 
 use crate::error::{Error, Result};
 pub use crate::metrics::TrajectorySample;
 use crate::metrics::{EdgeEvent, GraphSample, Metrics, Recorder, max_abs_gap};
+use crate::model::clamp::{Clamp, RelaxCause};
 use crate::model::estimator::Estimator;
 use crate::model::rows::RowIndex;
 use crate::model::sparse_fast::SparseFast;
@@ -25,7 +27,9 @@ use crate::phases::PhaseSeconds;
 use crate::qp::central::CentralQp;
 use crate::qp::local::{LocalQp, LocalSolution};
 use crate::qp::{QpSolver, QpStatus, failure_rows};
-use crate::scenario::{ControllerKind, EstimatorPlan, Lambda2Source, RunPlan, Scenario};
+use crate::scenario::{
+    ControllerKind, EstimatorPlan, Infeasible, Lambda2Source, RunPlan, Scenario,
+};
 use fast::{DenseFast, FastModel};
 use glam::DVec2;
 use std::time::Instant;
@@ -118,8 +122,11 @@ impl RunResult {
 
 /// The per-step controller state.
 enum Controller {
-    Distributed {
+    /// Each agent solves its local QP (19): the distributed controller, and the decentralized
+    /// one (`mismatch` false: its fast model holds the rows, and its variables stay 0).
+    Local {
         fast: Box<dyn FastModel>,
+        mismatch: bool,
         local: Vec<LocalQp>,
         /// With `sim.lambda2 = "estimated"`: the agents' λ2 estimator and its plan.
         estimator: Option<Box<(Estimator, EstimatorPlan)>>,
@@ -242,18 +249,22 @@ impl Simulation {
             Box::new((e, ep))
         });
         let controller = match scenario.sim.controller {
-            ControllerKind::Distributed => {
+            ControllerKind::Distributed | ControllerKind::Decentralized => {
                 let fast: Box<dyn FastModel> = if dense {
                     Box::new(DenseFast::zeros(layout))
                 } else {
                     Box::new(SparseFast::zeros(model.n, model.k()))
                 };
                 let local = (0..model.n)
-                    .map(|i| fast.local_qp(i, model.c, rho, scenario.sim.qp))
+                    .map(|i| {
+                        fast.local_qp(i, model.c, rho, scenario.sim.qp)
+                            .with_policy(scenario.sim.infeasible)
+                    })
                     .collect();
-                Controller::Distributed {
+                Controller::Local {
                     estimator,
                     fast,
+                    mismatch: scenario.sim.controller == ControllerKind::Distributed,
                     local,
                     central: opts
                         .gap
@@ -261,10 +272,11 @@ impl Simulation {
                 }
             }
             ControllerKind::Centralized => Controller::Centralized {
-                central: CentralQp::new(model.n, model.k(), model.c, rho),
+                central: CentralQp::new(model.n, model.k(), model.c, rho)
+                    .with_policy(scenario.sim.infeasible),
             },
         };
-        let recorder = match &opts.trajectory_file {
+        let mut recorder = match &opts.trajectory_file {
             Some(path) => Recorder::streaming(
                 &model,
                 opts.record_every,
@@ -274,6 +286,10 @@ impl Simulation {
             )?,
             None => Recorder::new(&model, opts.record_every),
         };
+        if scenario.sim.infeasible == Infeasible::Clamp {
+            recorder.observer.expect_clamp();
+        }
+        recorder.observer.track_progress(scenario.sim.dt);
         Ok(Simulation {
             scenario,
             model,
@@ -340,7 +356,7 @@ impl Simulation {
     pub fn begin_step(&mut self) -> StepStage {
         let t0 = Instant::now();
         let terms = Terms::evaluate_with(&self.model, &self.x, &mut self.spectrum);
-        if let Controller::Distributed {
+        if let Controller::Local {
             estimator, fast, ..
         } = &mut self.controller
         {
@@ -361,17 +377,21 @@ impl Simulation {
         StepStage { terms }
     }
 
-    /// The fast stage of a distributed run (`None` for the centralized controller), for a
-    /// backend that runs the substeps itself.
+    /// The fast stage of a distributed run (`None` for the decentralized and centralized
+    /// controllers), for a backend that runs the substeps itself.
     pub fn fast(&mut self) -> Option<FastStage<'_>> {
         match &mut self.controller {
-            Controller::Distributed { fast, .. } => Some(FastStage {
+            Controller::Local {
+                fast,
+                mismatch: true,
+                ..
+            } => Some(FastStage {
                 model: fast.as_mut(),
                 substeps: self.plan.substeps,
                 eta: self.plan.eta,
                 xi: self.model.xi,
             }),
-            Controller::Centralized { .. } => None,
+            _ => None,
         }
     }
 
@@ -379,7 +399,7 @@ impl Simulation {
     /// `None` for the dense layout and the centralized controller.
     pub fn remembered_pairs(&self) -> Option<usize> {
         match &self.controller {
-            Controller::Distributed { fast, .. } => fast.remembered(),
+            Controller::Local { fast, .. } => fast.remembered(),
             Controller::Centralized { .. } => None,
         }
     }
@@ -400,13 +420,19 @@ impl Simulation {
                 // Where the agents estimate λ2, the exact terms their estimates are held against
                 // also serve the sample.
                 let terms = estimates.and_then(|est| self.record_estimates(est));
-                return self.close_distributed(sols, w, terms.as_ref(), next);
+                return self.close_local(sols, Some(w), terms.as_ref(), next);
             }
         };
         let t0 = Instant::now();
         let strict = self.opts.strict;
+        let policy = self.scenario.sim.infeasible;
         match &mut self.controller {
-            Controller::Distributed { fast, local, .. } => {
+            Controller::Local {
+                fast,
+                local,
+                mismatch,
+                ..
+            } => {
                 if let Some((agent, variable, value)) = fast.divergence() {
                     return Err(Error::FastDiverged {
                         scenario: self.scenario.name.clone(),
@@ -418,16 +444,22 @@ impl Simulation {
                 }
                 let spread = self.scenario.sim.qp == QpSolver::Clarabel;
                 let fast: &dyn FastModel = fast.as_ref();
-                let sols = solve_spread(local, spread, &|qp| fast.solve(qp));
-                let w = fast.w().to_vec();
-                let sols = sols.into_iter().collect::<Result<Vec<_>>>()?;
+                let (sols, cascade) = solve_local_qps(fast, local, policy, spread)?;
+                if let Some(c) = &cascade {
+                    self.recorder.observer.clamp(c.rounds, c.pairs);
+                }
+                let w = mismatch.then(|| fast.w().to_vec());
                 self.seconds.qp += t0.elapsed().as_secs_f64();
-                self.close_distributed(sols, &w, Some(&stage.terms), None)
+                self.close_local(sols, w.as_deref(), Some(&stage.terms), None)
             }
             Controller::Centralized { central } => {
                 let sol = central.solve(&self.model, &stage.terms, &self.x)?;
                 self.seconds.qp += t0.elapsed().as_secs_f64();
-                self.recorder.observer.count(sol.status);
+                // The centralized QP has no mismatch terms: only an unsafe state makes it give
+                // up a safety row.
+                let cause =
+                    (sol.status == QpStatus::SafetyRelaxed).then_some(RelaxCause::UnsafeState);
+                self.recorder.observer.count(sol.status, cause);
                 if strict && sol.status != QpStatus::Solved {
                     let rows = failure_rows(sol.status, &sol.failing);
                     return Err(self.infeasible("centralized".into(), rows));
@@ -438,17 +470,17 @@ impl Simulation {
         }
     }
 
-    /// The tail of a distributed slow step, the same on every backend, from each agent's local
-    /// solution and fast primal w_i: the outcome counts, the tracking error, the gap (with
-    /// `--gap`), the strict stop at the first QP not solved as stated, then the sample and the
-    /// plant step. `terms` are the step's terms where the backend has them in f64; without them
-    /// the sample evaluates what it needs from the positions. `next` are the positions after the
-    /// step where the backend took the plant step itself (x + dt·u on the device); without them
-    /// the plant step is taken here.
-    fn close_distributed(
+    /// The tail of a step of local QPs, the same on every backend, from each agent's local
+    /// solution and (where the controller has fast variables) fast primal w_i: the outcome
+    /// counts, the tracking error, the gap (with `--gap`), the strict stop at the first QP not
+    /// solved as stated, then the sample and the plant step. `terms` are the step's terms where
+    /// the backend has them in f64; without them the sample evaluates what it needs from the
+    /// positions. `next` are the positions after the step where the backend took the plant step
+    /// itself (x + dt·u on the device); without them the plant step is taken here.
+    fn close_local(
         &mut self,
         sols: Vec<LocalSolution>,
-        w: &[DVec2],
+        w: Option<&[DVec2]>,
         terms: Option<&Terms>,
         next: Option<&[DVec2]>,
     ) -> Result<()> {
@@ -456,15 +488,19 @@ impl Simulation {
         let mut tracking = 0.0f64;
         let mut first_bad = None;
         for (i, sol) in sols.into_iter().enumerate() {
-            self.recorder.observer.count(sol.status);
+            self.recorder.observer.count(sol.status, sol.cause);
             if sol.status != QpStatus::Solved && first_bad.is_none() {
                 first_bad = Some((i, failure_rows(sol.status, &sol.failing)));
             }
-            tracking = tracking.max(w[i].distance(sol.u));
+            if let Some(w) = w {
+                tracking = tracking.max(w[i].distance(sol.u));
+            }
             u.push(sol.u);
         }
-        self.recorder.observer.tracking(tracking);
-        if let Controller::Distributed {
+        if w.is_some() {
+            self.recorder.observer.tracking(tracking);
+        }
+        if let Controller::Local {
             central: Some(central),
             ..
         } = &mut self.controller
@@ -515,7 +551,7 @@ impl Simulation {
     /// λ2, for a backend that runs the estimator itself.
     pub fn estimator_state(&self) -> Option<Vec<[f64; 5]>> {
         match &self.controller {
-            Controller::Distributed {
+            Controller::Local {
                 estimator: Some(boxed),
                 ..
             } => Some(boxed.0.state()),
@@ -526,9 +562,9 @@ impl Simulation {
     /// Records the agents' own λ2 estimates `est` (λ̂2_i, ∂λ̂2/∂x_i) that the current step's
     /// connectivity rows took, where a backend ran the estimator itself: the same accounting
     /// against the exact terms at the current positions as [`Self::begin_step`] does. Returns
-    /// those terms, for [`Self::close_distributed`] to sample the state with.
+    /// those terms, for [`Self::close_local`] to sample the state with.
     fn record_estimates(&mut self, est: &[(f64, DVec2)]) -> Option<Terms> {
-        let Controller::Distributed {
+        let Controller::Local {
             estimator: Some(boxed),
             ..
         } = &self.controller
@@ -543,7 +579,7 @@ impl Simulation {
     /// Each agent's local-QP solver, for a backend that builds the QP rows itself.
     pub fn local_qps_mut(&mut self) -> &mut [LocalQp] {
         match &mut self.controller {
-            Controller::Distributed { local, .. } => local,
+            Controller::Local { local, .. } => local,
             Controller::Centralized { .. } => &mut [],
         }
     }
@@ -584,6 +620,107 @@ impl Simulation {
             self.x,
         )
     }
+}
+
+/// What the clamp's cascade did in one step.
+pub struct Cascade {
+    /// The terms it clamped.
+    pub clamp: Clamp,
+    /// Rounds of clamps, each a round of messages in a real swarm.
+    pub rounds: usize,
+    /// Pairs whose terms are clamped.
+    pub pairs: usize,
+}
+
+/// Every agent's local QP at the fast model's rows and mismatch variables through the
+/// infeasibility policy `policy` (docs/maths.md §6): the solutions in agent order, each
+/// safety-relaxed one with its cause, and the clamp's cascade where one ran. With `spread` the
+/// first solves are spread over rayon's pool (see [`solve_spread`]).
+pub fn solve_local_qps(
+    fast: &dyn FastModel,
+    local: &mut [LocalQp],
+    policy: Infeasible,
+    spread: bool,
+) -> Result<(Vec<LocalSolution>, Option<Cascade>)> {
+    let sols = solve_spread(local, spread, &|qp| fast.solve(qp, None));
+    let mut sols = sols.into_iter().collect::<Result<Vec<_>>>()?;
+    let cascade = match policy {
+        Infeasible::Clamp => clamp_cascade(fast, local, &mut sols)?,
+        Infeasible::Relax => None,
+    };
+    for (i, sol) in sols.iter_mut().enumerate() {
+        if sol.status == QpStatus::SafetyRelaxed {
+            sol.cause = Some(fast.relax_cause(i, cascade.as_ref().map(|c| &c.clamp)));
+        }
+    }
+    Ok((sols, cascade))
+}
+
+/// The clamp's cascade (docs/maths.md §6): while some agent's QP, solved with its CLF row
+/// relaxed, is still infeasible (at a λ2 that meets chi as the agent knows it), needed its pair
+/// or obstacle rows relaxed, or failed, that agent's pair and connectivity-edge terms are clamped (at
+/// its partners too) and it and its partners solve again. Clamps are only added, one agent at
+/// least each round, so it ends within N rounds; with every term clamped, u_i = 0 meets every
+/// pair and obstacle row at a safe state. `None` where no QP needed it.
+fn clamp_cascade(
+    fast: &dyn FastModel,
+    local: &mut [LocalQp],
+    sols: &mut [LocalSolution],
+) -> Result<Option<Cascade>> {
+    let mut clamp: Option<Clamp> = None;
+    let mut rounds = 0;
+    loop {
+        let wants = |i: usize, sol: &LocalSolution, c: &Clamp| {
+            !c.is_marked(i)
+                && match sol.status {
+                    // A failed solve holds the agent (u = 0), which its rows' clamped terms let
+                    // meet them.
+                    QpStatus::SafetyRelaxed | QpStatus::Failed => true,
+                    QpStatus::ConnectivityRelaxed => c.budget(i) >= 0.0,
+                    _ => false,
+                }
+        };
+        if !sols.iter().any(|s| {
+            matches!(
+                s.status,
+                QpStatus::SafetyRelaxed | QpStatus::ConnectivityRelaxed | QpStatus::Failed
+            )
+        }) {
+            break;
+        }
+        let c = clamp.get_or_insert_with(|| fast.clamp());
+        let newly: Vec<usize> = (0..sols.len()).filter(|&i| wants(i, &sols[i], c)).collect();
+        if newly.is_empty() {
+            break;
+        }
+        rounds += 1;
+        let mut affected = vec![false; sols.len()];
+        for &i in &newly {
+            c.mark(i);
+            affected[i] = true;
+            for j in fast.partners(i) {
+                affected[j] = true;
+            }
+        }
+        for (i, qp) in local.iter_mut().enumerate().filter(|(i, _)| affected[*i]) {
+            sols[i] = fast.solve(qp, Some(c))?;
+        }
+    }
+    Ok(clamp.filter(|_| rounds > 0).map(|clamp| {
+        let pairs = (0..sols.len())
+            .map(|i| {
+                fast.partners(i)
+                    .into_iter()
+                    .filter(|&j| j > i && clamp.pair(i, j))
+                    .count()
+            })
+            .sum();
+        Cascade {
+            clamp,
+            rounds,
+            pairs,
+        }
+    }))
 }
 
 /// Every agent's local QP solved with `solve`, in agent order. The QPs are independent (each

@@ -1,0 +1,191 @@
+//! The mismatch terms' budgets, their clamp, and why a local QP gave up a safety row
+//! (docs/maths.md §6).
+//!
+//! At a safe state the control u_i = 0 meets agent i's pair row with j whenever its mismatch
+//! term Z_ij − Z_ji is at most the pair's budget ½·gamma1·max(‖D_ij‖² − d0², 0), and its
+//! connectivity row whenever Σ_j h_ij (zc_i − zc_j) is at most (gamma4/N)·max(λ2 − chi, 0). The
+//! clamp bounds the terms by those budgets; it is odd in each term and symmetric in the pair, so
+//! the two agents of a pair (or an edge) compute it alike from what they already exchange and
+//! their shares still sum to the centralized constraint.
+
+use serde::Serialize;
+
+/// Which terms a step's cascade has clamped: every pair and connectivity-edge term of a marked
+/// agent, at both ends (so the partner's row of the pair is clamped too), with what the edge
+/// budgets need: each agent's degree (partners with h_ij > 0) and connectivity budget.
+#[derive(Debug, Clone)]
+pub struct Clamp {
+    marked: Vec<bool>,
+    degree: Vec<usize>,
+    budget: Vec<f64>,
+}
+
+impl Clamp {
+    /// Nothing clamped yet, for agents of these degrees and connectivity budgets
+    /// (gamma4/N)(λ2_i − chi), λ2_i as agent i knows it.
+    pub fn new(degree: Vec<usize>, budget: Vec<f64>) -> Clamp {
+        Clamp {
+            marked: vec![false; degree.len()],
+            degree,
+            budget,
+        }
+    }
+
+    /// Marks agent `i`'s terms as clamped; whether they were not yet.
+    pub fn mark(&mut self, i: usize) -> bool {
+        !std::mem::replace(&mut self.marked[i], true)
+    }
+
+    /// Whether agent `i`'s own terms are clamped.
+    pub fn is_marked(&self, i: usize) -> bool {
+        self.marked[i]
+    }
+
+    /// Whether the terms of pair (or edge) {i, j} are clamped.
+    pub fn pair(&self, i: usize, j: usize) -> bool {
+        self.marked[i] || self.marked[j]
+    }
+
+    /// Agent `i`'s connectivity budget (gamma4/N)(λ2_i − chi), negative where λ2_i < chi.
+    pub fn budget(&self, i: usize) -> f64 {
+        self.budget[i]
+    }
+
+    /// Agents marked.
+    pub fn marked(&self) -> usize {
+        self.marked.iter().filter(|m| **m).count()
+    }
+
+    /// The budget of edge {i, j}'s connectivity term: the smaller of the two agents' budgets,
+    /// shared over the larger degree, so that an agent's clamped edges sum to at most its own
+    /// budget.
+    pub fn edge_budget(&self, i: usize, j: usize) -> f64 {
+        let b = self.budget[i].min(self.budget[j]).max(0.0);
+        b / self.degree[i].max(self.degree[j]).max(1) as f64
+    }
+
+    /// Edge {i, j}'s term h_ij (zc_i − zc_j) as agent i's connectivity row takes it.
+    pub fn edge_term(&self, i: usize, j: usize, term: f64) -> f64 {
+        if self.pair(i, j) {
+            let b = self.edge_budget(i, j);
+            term.clamp(-b, b)
+        } else {
+            term
+        }
+    }
+
+    /// Pair {i, j}'s term Z_ij − Z_ji as agent i's pair row takes it, `pair_const` =
+    /// ½·gamma1·(‖D_ij‖² − d0²).
+    pub fn pair_term(&self, i: usize, j: usize, dz: f64, pair_const: f64) -> f64 {
+        if self.pair(i, j) {
+            clamp_pair(dz, pair_const)
+        } else {
+            dz
+        }
+    }
+}
+
+/// A pair's mismatch term Z_ij − Z_ji within its budget ½·gamma1·max(‖D_ij‖² − d0², 0).
+pub fn clamp_pair(dz: f64, pair_const: f64) -> f64 {
+    let b = pair_const.max(0.0);
+    dz.clamp(-b, b)
+}
+
+/// What made a safety-relaxed local QP infeasible, attributed in this order of checks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RelaxCause {
+    /// A pair row whose mismatch term exceeds its budget.
+    PairMismatch,
+    /// Else the connectivity row's mismatch term exceeds its budget.
+    ConnectivityMismatch,
+    /// Else: every term within its budget, so a row is infeasible at zero mismatch and the state
+    /// is already unsafe (a pair within d0, an agent in an obstacle, or λ2 below chi). At a safe
+    /// state with every term in budget u_i = 0 meets every row, so the box is never the cause.
+    UnsafeState,
+}
+
+/// The cause from an agent's pair terms and its connectivity term, each as (term, the row's
+/// constant without the term): a term over max(constant, 0) is over its budget.
+pub fn relax_cause(
+    pairs: impl IntoIterator<Item = (f64, f64)>,
+    connectivity: (f64, f64),
+) -> RelaxCause {
+    let over = |(term, budget): (f64, f64)| term > budget.max(0.0);
+    if pairs.into_iter().any(over) {
+        RelaxCause::PairMismatch
+    } else if over(connectivity) {
+        RelaxCause::ConnectivityMismatch
+    } else {
+        RelaxCause::UnsafeState
+    }
+}
+
+/// Safety-relaxed QPs counted by cause.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct RelaxCauses {
+    /// A pair row's mismatch term over its budget.
+    pub pair_mismatch: usize,
+    /// The connectivity row's mismatch term over its budget.
+    pub connectivity_mismatch: usize,
+    /// Every term within budget: the state was unsafe.
+    pub unsafe_state: usize,
+}
+
+impl RelaxCauses {
+    /// Counts one.
+    pub fn count(&mut self, cause: RelaxCause) {
+        match cause {
+            RelaxCause::PairMismatch => self.pair_mismatch += 1,
+            RelaxCause::ConnectivityMismatch => self.connectivity_mismatch += 1,
+            RelaxCause::UnsafeState => self.unsafe_state += 1,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The clamp is odd in the term and the same at both ends, so a pair's two shares of the
+    /// term still cancel; a term within budget passes unchanged.
+    #[test]
+    fn clamped_terms_stay_antisymmetric_and_within_budget() {
+        let mut c = Clamp::new(vec![2, 1, 1], vec![0.3, 0.6, -0.1]);
+        assert_eq!(c.pair_term(0, 1, 5.0, 0.25), 5.0);
+        assert!(c.mark(0) && !c.mark(0));
+        assert_eq!(c.pair_term(0, 1, 5.0, 0.25), 0.25);
+        assert_eq!(c.pair_term(1, 0, -5.0, 0.25), -0.25);
+        assert_eq!(c.pair_term(0, 1, 0.1, 0.25), 0.1);
+        // Within d0: no budget at all.
+        assert_eq!(c.pair_term(0, 1, 0.1, -0.2), 0.0);
+        // Edge {0, 1}: min(0.3, 0.6) shared over max(2, 1).
+        assert_eq!(c.edge_budget(0, 1), 0.15);
+        assert_eq!(c.edge_term(0, 1, 1.0), 0.15);
+        assert_eq!(c.edge_term(1, 0, -1.0), -0.15);
+        // λ2 below chi at agent 2: the edge has no budget.
+        assert_eq!(c.edge_term(0, 2, 1.0), 0.0);
+        assert_eq!(c.edge_term(1, 2, 1.0), 1.0, "neither end marked");
+        assert_eq!(c.marked(), 1);
+    }
+
+    #[test]
+    fn causes_are_checked_pairs_first() {
+        let pair_over = [(0.2, 0.1), (0.0, 0.5)];
+        assert_eq!(relax_cause(pair_over, (9.0, 0.0)), RelaxCause::PairMismatch);
+        assert_eq!(
+            relax_cause([(0.1, 0.1)], (0.2, 0.1)),
+            RelaxCause::ConnectivityMismatch
+        );
+        // A pair within d0 (negative constant) with no term: the state is the cause.
+        assert_eq!(
+            relax_cause([(0.0, -0.3)], (0.0, 0.1)),
+            RelaxCause::UnsafeState
+        );
+        // Within d0 a positive term is over the pair's zero budget.
+        assert_eq!(
+            relax_cause([(1e-3, -0.3)], (0.0, 0.1)),
+            RelaxCause::PairMismatch
+        );
+    }
+}

@@ -1,0 +1,154 @@
+//! The `clamp` infeasibility policy (docs/maths.md §6) at safe states with mismatch variables
+//! of any size: it ends with no safety row relaxed, and the controls meet the centralized
+//! controller's pair, obstacle and connectivity constraints (§4), which the local rows sum to.
+
+use distcbf::generate::{Shape, generate};
+use distcbf::model::clamp::RelaxCause;
+use distcbf::model::rows::{CentralKind, central_rows};
+use distcbf::model::terms::Terms;
+use distcbf::model::{Model, positions};
+use distcbf::qp::local::{LocalQp, LocalSolution};
+use distcbf::qp::{QpSolver, QpStatus};
+use distcbf::scenario::Infeasible;
+use distcbf::sim::fast::{DenseFast, FastModel};
+use distcbf::sim::{Cascade, solve_local_qps};
+use proptest::prelude::*;
+
+/// A generated start (connected, pairs at least d0 apart, clear of every obstacle, chi below its
+/// λ2: a safe state) with its model and terms.
+fn safe_state(n: usize, k: usize, seed: u64) -> Option<(Model, Terms, Vec<glam::DVec2>)> {
+    let s = generate(Shape::Random, n, k, seed).ok()?;
+    let model = Model::new(&s);
+    let x = positions(&s);
+    assert!(
+        model.start_violations(&x).is_empty(),
+        "a generated start is safe"
+    );
+    let terms = Terms::evaluate(&model, &x);
+    Some((model, terms, x))
+}
+
+/// Every agent's local QP through `policy` at mismatch variables `z` (Z row-major, then zc, zl).
+fn solve(
+    model: &Model,
+    terms: &Terms,
+    x: &[glam::DVec2],
+    z: &[f64],
+    policy: Infeasible,
+) -> (Vec<LocalSolution>, Option<Cascade>) {
+    let n = model.n;
+    let layout = distcbf::model::rows::RowIndex { n, k: model.k() };
+    let mut fast = DenseFast::zeros(layout);
+    fast.load(model, terms, x, None);
+    let m = &mut fast.state.z;
+    m.zz.copy_from_slice(&z[..n * n]);
+    m.zc.copy_from_slice(&z[n * n..n * n + n]);
+    m.zl.copy_from_slice(&z[n * n + n..]);
+    let mut local: Vec<LocalQp> = (0..n)
+        .map(|i| LocalQp::new(layout, i, model.c, 1000.0, QpSolver::Exact).with_policy(policy))
+        .collect();
+    solve_local_qps(&fast, &mut local, policy, false).unwrap()
+}
+
+/// A mismatch value of any size up to the divergence bound: ±10^e, e uniform in [−6, 12].
+fn value() -> impl Strategy<Value = f64> {
+    (any::<bool>(), -6.0f64..12.0).prop_map(|(neg, e)| if neg { -1.0 } else { 1.0 } * 10f64.powf(e))
+}
+
+fn config() -> ProptestConfig {
+    let mut c = ProptestConfig::with_cases(256);
+    if std::env::var_os("PROPTEST_RNG_SEED").is_none() {
+        c.rng_seed = proptest::test_runner::RngSeed::Fixed(20_261_217);
+    }
+    c
+}
+
+proptest! {
+    #![proptest_config(config())]
+
+    #[test]
+    fn clamp_keeps_every_safety_row_at_a_safe_state(
+        n in 2usize..=60,
+        k in 0usize..=3,
+        seed in any::<u64>(),
+        draws in proptest::collection::vec(value(), 60 * 60 + 120),
+        zero in proptest::collection::vec(any::<bool>(), 60 * 60 + 120),
+    ) {
+        let Some((model, terms, x)) = safe_state(n, k, seed) else {
+            return Err(TestCaseError::reject("no start for these sizes"));
+        };
+        // About half the variables zero, so that unclamped and clamped terms meet.
+        let z: Vec<f64> = (0..n * n + 2 * n)
+            .map(|v| if zero[v] { 0.0 } else { draws[v] })
+            .collect();
+        let (sols, _) = solve(&model, &terms, &x, &z, Infeasible::Clamp);
+        for (i, s) in sols.iter().enumerate() {
+            prop_assert!(
+                matches!(s.status, QpStatus::Solved | QpStatus::ClfRelaxed),
+                "agent {i} of {n} ended {:?} ({:?})", s.status, s.failing
+            );
+        }
+        let u: Vec<glam::DVec2> = sols.iter().map(|s| s.u).collect();
+        // The sum of the local rows' z terms is zero in exact arithmetic; in f64 the
+        // connectivity terms of unclamped edges cancel to within a few ulps of their sizes.
+        let h = terms.h_matrix();
+        let edge_sizes: f64 = (0..n)
+            .flat_map(|i| (0..n).map(move |j| (i, j)))
+            .map(|(i, j)| (h[i * n + j] * (z[n * n + i] - z[n * n + j])).abs())
+            .sum();
+        for row in central_rows(&model, &terms, &x) {
+            let scale: f64 = row.coeffs.iter().map(|(_, c)| c.length()).sum::<f64>() + row.rhs.abs();
+            // Each local row holds to the exact solver's margin 1e-9 in its normalised units;
+            // summed over at most N rows of scale `scale`, 1e-8·scale bounds that.
+            let tol = match row.kind {
+                CentralKind::Clf => continue,
+                CentralKind::Connectivity => 1e-8 * scale + 8.0 * f64::EPSILON * edge_sizes,
+                _ => 1e-8 * scale,
+            };
+            // The local pair rows carry the factor h_ij: they sum to h_ij times the pair's
+            // constraint, and a pair whose h_ij underflows to 0 just inside d_c (d_c − d below
+            // about 1/745) has no row. Such a pair is too far apart to close to d0 in a step.
+            if let CentralKind::Pair(i, j) = row.kind
+                && h[i * n + j] == 0.0
+            {
+                continue;
+            }
+            let v = row.value(&u);
+            prop_assert!(v <= tol, "{} broken by {v:e} (tolerance {tol:e})", row.kind);
+        }
+    }
+}
+
+/// A pair term far over its budget: `relax` gives up the pair rows and says why; `clamp`
+/// clamps the pair in one round and keeps every safety row.
+#[test]
+fn a_pair_term_over_budget_is_the_cause_and_the_clamp_cures_it() {
+    let (model, terms, x) = safe_state(6, 1, 3).unwrap();
+    let n = model.n;
+    let h = terms.h_matrix();
+    let (i, j) = (0..n)
+        .flat_map(|i| (0..n).map(move |j| (i, j)))
+        .filter(|&(i, j)| i != j)
+        .max_by(|a, b| h[a.0 * n + a.1].total_cmp(&h[b.0 * n + b.1]))
+        .expect("a pair");
+    let mut z = vec![0.0; n * n + 2 * n];
+    z[i * n + j] = 1e3;
+    let (relaxed, none) = solve(&model, &terms, &x, &z, Infeasible::Relax);
+    assert!(none.is_none());
+    assert_eq!(relaxed[i].status, QpStatus::SafetyRelaxed);
+    assert_eq!(relaxed[i].cause, Some(RelaxCause::PairMismatch));
+    let (clamped, cascade) = solve(&model, &terms, &x, &z, Infeasible::Clamp);
+    let cascade = cascade.expect("the clamp ran");
+    assert_eq!(cascade.rounds, 1);
+    assert!(cascade.clamp.is_marked(i) && cascade.clamp.pair(j, i));
+    assert!(cascade.pairs >= 1);
+    for s in &clamped {
+        assert!(matches!(s.status, QpStatus::Solved | QpStatus::ClfRelaxed));
+    }
+    // Zero mismatch: the two policies solve the same QPs.
+    let z0 = vec![0.0; z.len()];
+    let (a, _) = solve(&model, &terms, &x, &z0, Infeasible::Relax);
+    let (b, c) = solve(&model, &terms, &x, &z0, Infeasible::Clamp);
+    assert!(c.is_none());
+    assert!(a.iter().zip(&b).all(|(p, q)| p.u == q.u));
+}

@@ -1,0 +1,244 @@
+//! The infeasibility policies and the controllers beside the distributed one, on closed-loop
+//! runs (docs/maths.md §5, §6): the causes of safety-relaxed QPs, the `clamp` policy on the
+//! paper scenario (no clamp fires) and on the 10-agent grid (safe where `relax` is not), and the
+//! decentralized baseline.
+
+mod common;
+
+use distcbf::generate::{Shape, generate};
+use distcbf::gpu::GpuContext;
+use distcbf::qp::QpSolver;
+use distcbf::runner::{self, Backend};
+use distcbf::scenario::{ControllerKind, Infeasible};
+use distcbf::{Error, RunOptions, Scenario};
+
+/// The grid `distcbf generate grid --agents 10` writes, with `policy` and `controller`.
+fn grid10(policy: Infeasible, controller: ControllerKind) -> Scenario {
+    let mut s = generate(Shape::Grid, 10, 0, 0).unwrap();
+    s.sim.qp = QpSolver::Exact;
+    s.sim.infeasible = policy;
+    s.sim.controller = controller;
+    s
+}
+
+fn opts() -> RunOptions {
+    RunOptions {
+        record_every: 400,
+        ..RunOptions::default()
+    }
+}
+
+/// On the 10-agent grid (T = 800) `relax` gives up pair rows, every one of them for a pair
+/// term over its budget, and ends closer than d0; `clamp` gives up none, stays safe and reaches
+/// Ω, and no later than the centralized controller on the same start.
+#[test]
+fn clamp_keeps_the_10_agent_grid_safe_and_reaching() {
+    let scenarios = [
+        grid10(Infeasible::Relax, ControllerKind::Distributed),
+        grid10(Infeasible::Clamp, ControllerKind::Distributed),
+        grid10(Infeasible::Relax, ControllerKind::Centralized),
+    ];
+    let results = runner::run_each(Backend::Reference, &scenarios, &opts()).unwrap();
+    let [relax, clamp, central] = [0, 1, 2].map(|b| results[b].as_ref().unwrap().metrics.clone());
+
+    assert!(relax.safety_relaxed > 0);
+    let causes = relax
+        .safety_relaxed_causes
+        .expect("the CPU path attributes them");
+    assert_eq!(causes.pair_mismatch, relax.safety_relaxed);
+    assert_eq!(causes.connectivity_mismatch + causes.unsafe_state, 0);
+    assert!(!relax.safe && relax.min_pair_distance < 0.3);
+    assert!(relax.agents_safe < 1.0, "some agent came within d0");
+    assert!(relax.clamp.is_none());
+
+    assert_eq!(clamp.safety_relaxed, 0);
+    assert_eq!(clamp.connectivity_relaxed, 0);
+    assert_eq!(clamp.qp_failed, 0);
+    assert!(clamp.safe, "closest pair {}", clamp.min_pair_distance);
+    assert_eq!(
+        (
+            clamp.agents_safe,
+            clamp.agents_reached,
+            clamp.agents_succeeded
+        ),
+        (1.0, 1.0, 1.0)
+    );
+    // An agent held by clamped pairs may stall for 20 time units and still reach later: a
+    // deadlock by the progress rule is counted whenever it happens, not only at the end.
+    let cascades = clamp.clamp.expect("clamp stats under clamp");
+    assert!(cascades.steps > 0 && cascades.clamped_pairs > 0);
+    // Each round clamps one agent at least: at most N rounds.
+    assert!((1..=10).contains(&cascades.rounds_max));
+    assert!(cascades.rounds_mean >= 1.0 && cascades.rounds_mean <= cascades.rounds_max as f64);
+
+    assert!(central.reached && central.safety_relaxed == 0);
+    let (tc, tr) = (
+        clamp.reach_time.expect("clamp reaches"),
+        central.reach_time.unwrap(),
+    );
+    assert!(
+        tc <= tr,
+        "clamp reached at {tc}, the centralized controller at {tr}"
+    );
+    assert!(relax.reached);
+}
+
+/// On the paper scenario no QP needs the clamp: the run is the `relax` run bit for bit, and
+/// reaches Ω at 471.1 as docs/maths.md §8 has it.
+#[test]
+fn no_clamp_fires_on_the_paper_run() {
+    let load = |policy| {
+        let mut s = Scenario::paper();
+        s.sim.qp = QpSolver::Exact;
+        s.sim.infeasible = policy;
+        s
+    };
+    let scenarios = [load(Infeasible::Relax), load(Infeasible::Clamp)];
+    let results = runner::run_each(Backend::Reference, &scenarios, &opts()).unwrap();
+    let (relax, clamp) = (results[0].as_ref().unwrap(), results[1].as_ref().unwrap());
+    let stats = clamp.metrics.clamp.expect("clamp stats");
+    assert_eq!((stats.steps, stats.clamped_pairs), (0, 0));
+    assert_eq!(clamp.final_positions, relax.final_positions);
+    assert_eq!(clamp.metrics.reach_time, Some(471.1));
+    assert_eq!(clamp.metrics.reach_time, relax.metrics.reach_time);
+    // Every agent safe and in Ω, and none ever without progress: near Ω the agents slow down
+    // (slower than 1e-3·c from t ≈ 350) but V_i keeps falling.
+    let m = &relax.metrics;
+    assert_eq!(
+        (m.agents_safe, m.agents_reached, m.agents_succeeded),
+        (1.0, 1.0, 1.0)
+    );
+    assert_eq!((m.deadlocked_agents, m.first_deadlock_time), (0, None));
+}
+
+/// The decentralized baseline on the 10-agent grid stops short of Ω: its agents are counted as
+/// deadlocked, and as not reached, from the progress rule of docs/maths.md §7.
+#[test]
+fn a_deadlock_is_found_by_progress() {
+    let s = grid10(Infeasible::Relax, ControllerKind::Decentralized);
+    let r = runner::run_one(Backend::Reference, &s, &opts()).unwrap();
+    let m = &r.metrics;
+    assert!(!m.reached && m.safe);
+    assert!(m.agents_reached < 1.0);
+    assert!(m.deadlocked_agents > 0);
+    // A deadlock needs the 20 time units of history the rule looks back over.
+    assert!(m.first_deadlock_time.unwrap() >= 20.0);
+}
+
+/// A generator is a scenario wherever a file is: `run --scenario grid:6` writes
+/// `out/grid-6-distributed/`, and a sweep over `agents` runs one swarm size per cell.
+#[test]
+fn generators_run_and_sweep_the_swarm_size() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = common::bin()
+        .current_dir(dir.path())
+        .args([
+            "run",
+            "--scenario",
+            "grid:6",
+            "--backend",
+            "cpu",
+            "--set",
+            "sim.horizon=1",
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let m: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.path().join("out/grid-6-distributed/metrics.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(m["agents"].as_array().unwrap().len(), 6);
+    let sweep = dir.path().join("sizes");
+    let out = common::bin()
+        .args([
+            "sweep",
+            "--scenario",
+            "grid",
+            "--grid",
+            "agents=4,6",
+            "--runs",
+            "1",
+        ])
+        .args(["--grid", "sim.controller=distributed,decentralized"])
+        .args(["--set", "sim.horizon=1", "--backend", "cpu", "--out"])
+        .arg(&sweep)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    for (n, controller) in [(4, "distributed"), (6, "decentralized")] {
+        let cell = sweep.join(format!("cells/agents={n},sim.controller={controller}"));
+        let runs = std::fs::read_to_string(cell.join("runs.csv")).unwrap();
+        let header = runs.lines().next().unwrap();
+        assert!(header.contains(&format!("x{}", n - 1)) && !header.contains(&format!("x{n},")));
+        let spec: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(cell.join("batch.json")).unwrap())
+                .unwrap();
+        assert_eq!(spec["scenario"], format!("grid-{n}"));
+        let toml = spec["scenario_toml"].as_str().unwrap();
+        assert!(
+            toml.contains(&format!("controller = \"{controller}\"")),
+            "{cell:?}"
+        );
+    }
+    let out = common::bin()
+        .args(["run", "--scenario", "grid:x"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(err.lines().count(), 1, "{err}");
+    assert!(err.contains("grid:x"), "{err}");
+}
+
+/// The decentralized controller has no fast variables and no tracking error; the batch-major
+/// backend runs it as the reference does, bit for bit; the GPU refuses it with one line.
+#[test]
+fn the_decentralized_baseline_runs_on_the_cpu_backends() {
+    let mut s = grid10(Infeasible::Relax, ControllerKind::Decentralized);
+    s.sim.horizon = 100.0;
+    let reference = runner::run_one(Backend::Reference, &s, &opts()).unwrap();
+    assert_eq!(reference.metrics.max_tracking_error, None);
+    assert!(reference.metrics.safe);
+    assert!(
+        reference.metrics.clf_relaxed > 0,
+        "its shares bind: CLF rows relaxed"
+    );
+    let lanes = runner::run_each(Backend::Cpu, std::slice::from_ref(&s), &opts()).unwrap();
+    let lanes = lanes[0].as_ref().unwrap();
+    assert_eq!(lanes.final_positions, reference.final_positions);
+    assert_eq!(lanes.metrics.clf_relaxed, reference.metrics.clf_relaxed);
+
+    if let Some(ctx) = common::gpu_or_skip(GpuContext::new(None)) {
+        match runner::run_each(Backend::gpu(&ctx), std::slice::from_ref(&s), &opts()) {
+            Err(Error::GpuBatch(why)) => assert!(why.contains("decentralized"), "{why}"),
+            other => panic!("the GPU ran the decentralized controller: {other:?}"),
+        }
+    }
+}
+
+/// The GPU's dense layouts refuse `clamp` with one line naming the layout that runs it.
+#[test]
+fn the_gpu_dense_layouts_refuse_clamp() {
+    let Some(ctx) = common::gpu_or_skip(GpuContext::new(None)) else {
+        return;
+    };
+    let s = grid10(Infeasible::Clamp, ControllerKind::Distributed);
+    match runner::run_each(Backend::gpu(&ctx), std::slice::from_ref(&s), &opts()) {
+        Err(Error::GpuBatch(why)) => {
+            assert!(
+                why.contains("sim.infeasible") && why.contains("neighbours"),
+                "{why}"
+            )
+        }
+        other => panic!("the dense layout ran clamp: {other:?}"),
+    }
+}
