@@ -26,7 +26,7 @@ use crate::phases::PhaseSeconds;
 use crate::qp::QpSolver;
 use crate::runner::gpu_dense::GpuDense;
 use crate::runner::{Backend, Failures, Runner};
-use crate::scenario::{RunPlan, Scenario};
+use crate::scenario::{ControllerKind, RunPlan, Scenario};
 use crate::sim::{RunOptions, Simulation};
 use glam::DVec2;
 use rayon::prelude::*;
@@ -36,6 +36,8 @@ use std::time::Instant;
 /// One line of `bench.json`.
 #[derive(Debug, Clone, Serialize)]
 pub struct BenchResult {
+    /// The controller: `distributed`, `decentralized` or `centralized`.
+    pub controller: &'static str,
     /// `reference`, `cpu` (batch-major) or `gpu`.
     pub backend: &'static str,
     /// The local-QP solver, `clarabel` or `exact`.
@@ -155,6 +157,7 @@ impl BenchResult {
     ) -> BenchResult {
         let scenario_steps = (b * steps) as f64;
         BenchResult {
+            controller: ControllerKind::Distributed.name(),
             backend,
             qp: qp.name(),
             layout: None,
@@ -203,6 +206,31 @@ fn timed(mut runner: Runner<'_>, steps: usize) -> Result<(f64, PhaseSeconds)> {
         Some((_, e)) => Err(e),
         None => Ok((wall, phases)),
     }
+}
+
+/// The closed loop of a controller without a fast phase (decentralized, centralized) on a CPU
+/// backend; the fast phase's throughputs are NaN (null in bench.json).
+fn loop_result(backend: BackendKind, scenarios: &[Scenario], steps: usize) -> Result<BenchResult> {
+    let (name, runner_backend) = match backend {
+        BackendKind::Cpu => ("cpu", Backend::Cpu),
+        _ => ("reference", Backend::Reference),
+    };
+    let runner = Runner::new(runner_backend, scenarios, &RunOptions::default())?;
+    let (wall, seconds) = timed(runner, steps)?;
+    let s0 = &scenarios[0];
+    let mut result = BenchResult::new(
+        name,
+        s0.sim.qp,
+        format!("cpu ({} threads)", rayon::current_num_threads()),
+        scenarios.len(),
+        s0.agents.len(),
+        steps,
+        (wall, wall, f64::NAN),
+        scaled_phases(seconds, wall),
+        (f64::NAN, f64::NAN),
+    );
+    result.controller = s0.sim.controller.name();
+    Ok(result)
 }
 
 /// The batch-major CPU path: the closed loop on the runner's lanes backend, and the fast phase
@@ -384,6 +412,7 @@ fn gpu_result(
 /// Benchmarks every batch size with every local-QP solver on every backend of `backends` (the
 /// GPU with `ctx`, which `Gpu` requires, in every layout of `layouts`, or the one chosen by N
 /// when that is empty).
+#[allow(clippy::too_many_arguments)]
 pub fn bench(
     ctx: Option<&GpuContext>,
     scenario: &Scenario,
@@ -392,6 +421,7 @@ pub fn bench(
     solvers: &[QpSolver],
     backends: &[BackendKind],
     layouts: &[GpuLayout],
+    controllers: &[ControllerKind],
 ) -> Result<Vec<BenchResult>> {
     let chosen = [GpuLayout::chosen(scenario.agents.len())];
     let layouts = if layouts.is_empty() {
@@ -440,13 +470,24 @@ pub fn bench(
     }
     let mut out = Vec::new();
     for &b in sizes {
-        for &qp in solvers {
+        for (&qp, &controller) in solvers
+            .iter()
+            .flat_map(|q| controllers.iter().map(move |c| (q, c)))
+        {
             let mut scenarios = perturbed_copies(scenario, b, steps, 7)?;
             for s in &mut scenarios {
                 s.sim.qp = qp;
+                s.sim.controller = controller;
             }
+            let distributed = controller == ControllerKind::Distributed;
             for backend in backends {
                 match (backend, ctx) {
+                    // The other controllers have no fast phase to time apart, and run on the
+                    // CPU only.
+                    (BackendKind::Reference | BackendKind::Cpu, _) if !distributed => {
+                        out.push(loop_result(*backend, &scenarios, steps)?)
+                    }
+                    (BackendKind::Gpu, _) if !distributed => {}
                     (BackendKind::Reference, _) => out.push(cpu_result(&scenarios, steps)?),
                     (BackendKind::Cpu, _) => out.push(lanes_result(&scenarios, steps)?),
                     (BackendKind::Gpu, Some(ctx)) => {
@@ -471,7 +512,8 @@ pub fn bench(
 /// The results as a table.
 pub fn table(results: &[BenchResult]) -> String {
     let mut s = format!(
-        "{:<9} {:<9} {:<8} {:>6} {:>6} {:>9} {:>9} {:>14} {:>14} {:>9} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8}\n",
+        "{:<13} {:<9} {:<9} {:<8} {:>6} {:>6} {:>9} {:>9} {:>14} {:>14} {:>9} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8}\n",
+        "controller",
         "backend",
         "qp",
         "layout",
@@ -491,7 +533,8 @@ pub fn table(results: &[BenchResult]) -> String {
     );
     for r in results {
         s += &format!(
-            "{:<9} {:<9} {:<8} {:>6} {:>6} {:>9.3} {:>9.3} {:>14.1} {:>14.1} {:>9.2} {:>8.3} {:>8.3} {:>8.3} {:>8.3} {:>8.3} {:>8.3}\n",
+            "{:<13} {:<9} {:<9} {:<8} {:>6} {:>6} {:>9.3} {:>9.3} {:>14.1} {:>14.1} {:>9.2} {:>8.3} {:>8.3} {:>8.3} {:>8.3} {:>8.3} {:>8.3}\n",
+            r.controller,
             r.backend,
             r.qp,
             r.layout.unwrap_or("-"),

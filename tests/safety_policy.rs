@@ -242,3 +242,66 @@ fn the_gpu_dense_layouts_refuse_clamp() {
         other => panic!("the dense layout ran clamp: {other:?}"),
     }
 }
+
+/// `bench --controller` puts a row per controller beside the others; the decentralized rows
+/// have no fast phase (null), and the GPU rows are the distributed controller's only.
+#[test]
+fn bench_times_each_controller() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = common::bin()
+        .args([
+            "bench",
+            "--batch",
+            "2",
+            "--steps",
+            "2",
+            "--qp",
+            "exact",
+            "--cpu-only",
+        ])
+        .args([
+            "--backend",
+            "reference,cpu",
+            "--controller",
+            "distributed,decentralized",
+        ])
+        .args(["--set", "sim.infeasible=clamp", "--out"])
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("bench.json")).unwrap())
+            .unwrap();
+    let rows = json["results"].as_array().unwrap();
+    let names: Vec<(&str, &str)> = rows
+        .iter()
+        .map(|r| {
+            (
+                r["controller"].as_str().unwrap(),
+                r["backend"].as_str().unwrap(),
+            )
+        })
+        .collect();
+    assert_eq!(
+        names,
+        [
+            ("distributed", "reference"),
+            ("distributed", "cpu"),
+            ("decentralized", "reference"),
+            ("decentralized", "cpu")
+        ]
+    );
+    for r in rows {
+        assert!(r["scenario_steps_per_s"].as_f64().unwrap() > 0.0);
+        let fast = &r["fast_scenario_steps_per_s"];
+        match r["controller"].as_str().unwrap() {
+            "decentralized" => assert!(fast.is_null(), "{r}"),
+            _ => assert!(fast.as_f64().unwrap() > 0.0),
+        }
+    }
+}

@@ -7,14 +7,22 @@ use distcbf::backend::BackendKind;
 use distcbf::gpu::{GpuContext, GpuLayout};
 use distcbf::output;
 use distcbf::qp::QpSolver;
+use distcbf::scenario::ControllerKind;
 use std::path::{Path, PathBuf};
 
 /// The arguments of `distcbf bench`.
 #[derive(clap::Args)]
 pub struct BenchArgs {
-    /// `paper` (built in) or a scenario TOML file.
+    /// `paper` (built in), a generator (`grid:100`) or a scenario TOML file.
     #[arg(long, default_value = "paper")]
     scenario: String,
+    /// Override a scenario field, e.g. `sim.infeasible=clamp` (repeatable).
+    #[arg(long = "set", value_name = "SECTION.KEY=VALUE")]
+    set: Vec<String>,
+    /// Controllers, comma-separated: a row per (controller, backend, solver, B); the GPU runs
+    /// the distributed one only (default the scenario's).
+    #[arg(long, value_enum, value_delimiter = ',')]
+    controller: Vec<ControllerKind>,
     /// Output directory.
     #[arg(long, default_value = "out/bench")]
     out: PathBuf,
@@ -74,7 +82,11 @@ pub fn bench(args: BenchArgs) -> Result<(), Error> {
         });
         return write_bench(&args.out, &json);
     }
-    let s = load_scenario(&args.scenario, &[])?;
+    let s = load_scenario(&args.scenario, &args.set)?;
+    let controllers = match args.controller.is_empty() {
+        true => vec![s.sim.controller],
+        false => args.controller.clone(),
+    };
     let backend: Vec<_> = args
         .backend
         .iter()
@@ -94,6 +106,7 @@ pub fn bench(args: BenchArgs) -> Result<(), Error> {
         &args.qp,
         &backend,
         &args.gpu_layout,
+        &controllers,
     )?;
     print!("{}", distcbf::bench::table(&results));
     let limits = ctx.as_ref().map(distcbf::bench::adapter_limits);
