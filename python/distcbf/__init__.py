@@ -100,7 +100,8 @@ class Scenario:
 
 
 def load_scenario(path_or_name: "str | os.PathLike[str]" = "paper") -> Scenario:
-    """The built-in ``"paper"`` scenario, or a scenario TOML file."""
+    """The built-in ``"paper"`` scenario, a generated swarm (``"grid:100"``, ``"ring:40"``,
+    ``"random:200:0:7"``: SHAPE:N[:K[:SEED]]), or a scenario TOML file."""
     return Scenario(os.fspath(path_or_name))
 
 
@@ -134,7 +135,8 @@ def run(
     gap: bool = False,
     allow_invalid_start: bool = False,
 ) -> RunResult:
-    """Simulates ``scenario``; ``controller`` (``"distributed"`` or ``"centralized"``) and
+    """Simulates ``scenario``; ``controller`` (``"distributed"``, ``"centralized"`` or
+    ``"decentralized"``) and
     ``qp`` (``"clarabel"`` or ``"exact"``) are overrides of ``sim.controller`` and ``sim.qp``,
     made on a copy. ``record_every`` keeps every k-th step (and the last); ``gap`` (distributed
     controller only) also solves the centralized QP each step and reports

@@ -208,3 +208,23 @@ def test_the_backend_is_chosen_as_the_command_line_chooses_it():
     # `auto` runs wherever the command line's `auto` would: a hardware GPU, else the CPU path.
     auto = distcbf.batch(short(horizon=1), runs=2, backend="auto")
     assert list(auto["index"]) == [0, 1] and auto["status"] == ["ok", "ok"]
+
+
+def test_a_generator_is_a_scenario_and_runs_every_controller_and_policy():
+    s = distcbf.load_scenario("grid:6")
+    assert s.name == "grid-6" and len(s["agents"]) == 6
+    s["sim.horizon"] = 1
+    s["sim.infeasible"] = "clamp"
+    r = distcbf.run(s, controller="decentralized", qp="exact")
+    m = r.metrics
+    assert r.positions.shape[1:] == (6, 2)
+    assert m["controller"] == "decentralized" and m["max_tracking_error"] is None
+    assert m["clamp"] == {"steps": 0, "rounds_max": 0, "rounds_mean": 0.0, "clamped_pairs": 0}
+    assert m["safety_relaxed_causes"] == {
+        "pair_mismatch": 0,
+        "connectivity_mismatch": 0,
+        "unsafe_state": 0,
+    }
+    assert (m["agents_safe"], m["agents_reached"]) == (1.0, 0.0)
+    with pytest.raises(ValueError, match="grid:x"):
+        distcbf.load_scenario("grid:x")
