@@ -21,6 +21,16 @@ fn grid10(policy: Infeasible, controller: ControllerKind) -> Scenario {
     s
 }
 
+/// Runs `cmd`, which must succeed.
+fn succeeds(cmd: &mut std::process::Command) {
+    let out = cmd.output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
 fn opts() -> RunOptions {
     RunOptions {
         record_every: 400,
@@ -130,49 +140,35 @@ fn a_deadlock_is_found_by_progress() {
 #[test]
 fn generators_run_and_sweep_the_swarm_size() {
     let dir = tempfile::tempdir().unwrap();
-    let out = common::bin()
-        .current_dir(dir.path())
-        .args([
-            "run",
-            "--scenario",
-            "grid:6",
-            "--backend",
-            "cpu",
-            "--set",
-            "sim.horizon=1",
-        ])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    succeeds(common::bin().current_dir(dir.path()).args([
+        "run",
+        "--scenario",
+        "grid:6",
+        "--backend",
+        "cpu",
+        "--set",
+        "sim.horizon=1",
+    ]));
     let m: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(dir.path().join("out/grid-6-distributed/metrics.json")).unwrap(),
     )
     .unwrap();
     assert_eq!(m["agents"].as_array().unwrap().len(), 6);
     let sweep = dir.path().join("sizes");
-    let out = common::bin()
-        .args([
-            "sweep",
-            "--scenario",
-            "grid",
-            "--grid",
-            "agents=4,6",
-            "--runs",
-            "1",
-        ])
-        .args(["--grid", "sim.controller=distributed,decentralized"])
-        .args(["--set", "sim.horizon=1", "--backend", "cpu", "--out"])
-        .arg(&sweep)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    succeeds(
+        common::bin()
+            .args([
+                "sweep",
+                "--scenario",
+                "grid",
+                "--grid",
+                "agents=4,6",
+                "--runs",
+                "1",
+            ])
+            .args(["--grid", "sim.controller=distributed,decentralized"])
+            .args(["--set", "sim.horizon=1", "--backend", "cpu", "--out"])
+            .arg(&sweep),
     );
     for (n, controller) in [(4, "distributed"), (6, "decentralized")] {
         let cell = sweep.join(format!("cells/agents={n},sim.controller={controller}"));
@@ -248,31 +244,26 @@ fn the_gpu_dense_layouts_refuse_clamp() {
 #[test]
 fn bench_times_each_controller() {
     let dir = tempfile::tempdir().unwrap();
-    let out = common::bin()
-        .args([
-            "bench",
-            "--batch",
-            "2",
-            "--steps",
-            "2",
-            "--qp",
-            "exact",
-            "--cpu-only",
-        ])
-        .args([
-            "--backend",
-            "reference,cpu",
-            "--controller",
-            "distributed,decentralized",
-        ])
-        .args(["--set", "sim.infeasible=clamp", "--out"])
-        .arg(dir.path())
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    succeeds(
+        common::bin()
+            .args([
+                "bench",
+                "--batch",
+                "2",
+                "--steps",
+                "2",
+                "--qp",
+                "exact",
+                "--cpu-only",
+            ])
+            .args([
+                "--backend",
+                "reference,cpu",
+                "--controller",
+                "distributed,decentralized",
+            ])
+            .args(["--set", "sim.infeasible=clamp", "--out"])
+            .arg(dir.path()),
     );
     let json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.path().join("bench.json")).unwrap())
