@@ -54,8 +54,8 @@ pub struct Metrics {
     pub clf_relaxed: usize,
     /// QPs solved with safety rows relaxed (possible violation).
     pub safety_relaxed: usize,
-    /// The safety-relaxed QPs by what made them infeasible (docs/maths.md §6); null where the
-    /// backend does not attribute them (the GPU's dense layouts).
+    /// The safety-relaxed QPs by what made them infeasible (docs/maths.md §6); null where one
+    /// was not attributed.
     pub safety_relaxed_causes: Option<RelaxCauses>,
     /// QPs solved with the CLF and connectivity rows relaxed, pair and obstacle rows hard (the
     /// `clamp` policy).

@@ -221,6 +221,30 @@ fn the_decentralized_baseline_runs_on_the_cpu_backends() {
     }
 }
 
+/// The GPU's dense layout attributes its safety-relaxed QPs from the rows the device built, as
+/// the CPU does from its own: on the 10-agent grid to t = 100 (the first ones come after t = 80)
+/// every one is a pair term over its budget on both.
+#[test]
+fn the_gpu_dense_layout_attributes_its_safety_relaxed_qps() {
+    let Some(ctx) = common::gpu_or_skip(GpuContext::new(None)) else {
+        return;
+    };
+    let mut s = grid10(Infeasible::Relax, ControllerKind::Distributed);
+    s.sim.horizon = 100.0;
+    let cpu = runner::run_one(Backend::Reference, &s, &opts())
+        .unwrap()
+        .metrics;
+    let gpu = runner::run_each(Backend::gpu(&ctx), std::slice::from_ref(&s), &opts()).unwrap();
+    let gpu = gpu[0].as_ref().unwrap().metrics.clone();
+    for (name, m) in [("cpu", &cpu), ("gpu", &gpu)] {
+        assert!(m.safety_relaxed > 0, "{name}");
+        let causes = m
+            .safety_relaxed_causes
+            .unwrap_or_else(|| panic!("{name}: no causes"));
+        assert_eq!(causes.pair_mismatch, m.safety_relaxed, "{name}");
+    }
+}
+
 /// The GPU's dense layouts refuse `clamp` with one line naming the layout that runs it.
 #[test]
 fn the_gpu_dense_layouts_refuse_clamp() {

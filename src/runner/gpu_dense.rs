@@ -29,10 +29,12 @@ use crate::gpu::wgsl::{self, Control, StepConstants};
 use crate::gpu::{GpuContext, GpuLayout, GpuPositions};
 use crate::metrics::step_time;
 use crate::model::Model;
-use crate::model::rows::{RowIndex, RowKind};
+use crate::model::clamp::relax_cause;
+use crate::model::rows::{QpRow, RowIndex, RowKind};
+use crate::model::terms::Terms;
 use crate::phases::PhaseSeconds;
-use crate::qp::QpSolver;
 use crate::qp::local::LocalSolution;
+use crate::qp::{QpSolver, QpStatus};
 use crate::scenario::{Infeasible, Scenario};
 use crate::sim::{RunOptions, RunResult, Simulation, StepEnd};
 use glam::DVec2;
@@ -280,13 +282,21 @@ impl GpuDense {
             .enumerate()
             .map(|(lb, (sim, live))| {
                 live.then(|| {
-                    sim.local_qps_mut()
+                    let sols: Result<Vec<LocalSolution>> = sim
+                        .local_qps_mut()
                         .iter_mut()
                         .enumerate()
                         .map(|(i, qp)| {
                             qp.solve_normalised(|r| (data.qp_row(mnb, n, lb, i, r), 1.0))
                         })
-                        .collect()
+                        .collect();
+                    let mut sols = sols?;
+                    for (i, sol) in sols.iter_mut().enumerate() {
+                        let estimate = data.estimates.get(lb * n + i).map(|e| e.0);
+                        let row = |r| data.qp_row(mnb, n, lb, i, r);
+                        attribute(sol, sim.model(), sim.positions(), i, estimate, row);
+                    }
+                    Ok(sols)
                 })
             })
             .collect();
@@ -374,8 +384,11 @@ impl GpuDense {
                 let sim = &mut self.sims[b];
                 let dt = sim.scenario().sim.dt;
                 let x0 = sim.positions()[i];
-                let sol = sim.local_qps_mut()[i].solve_normalised(|r| (qp_row(rows[r]), 1.0));
-                if let Ok(sol) = &sol {
+                let mut sol = sim.local_qps_mut()[i].solve_normalised(|r| (qp_row(rows[r]), 1.0));
+                if let Ok(sol) = &mut sol {
+                    let estimate = data.estimates.get(idx).map(|e| e.0);
+                    let row = |r: usize| qp_row(rows[r]);
+                    attribute(sol, sim.model(), sim.positions(), i, estimate, row);
                     positions[idx] = x0 + dt * sol.u;
                     batch.write_positions(idx, &[positions[idx]]);
                 }
@@ -456,6 +469,39 @@ impl Lockstep for GpuDense {
         })
         .collect()
     }
+}
+
+/// Sets the cause of `sol`, agent `i`'s local solution at positions `x`, where it gave up a
+/// safety row: from its rows as the device built them (`row(r)`, normalised, with the factor
+/// `scale` back to natural units), each row's value at u = 0 being its mismatch term less its
+/// constant (docs/maths.md §6). The pair constants ½·gamma1·(‖D_ij‖² − d0²) come from the
+/// positions in f64, the connectivity one from the agent's own λ2 estimate where it has one,
+/// else the exact λ2 at `x` (evaluated only here: a safety-relaxed QP is rare).
+fn attribute(
+    sol: &mut LocalSolution,
+    model: &Model,
+    x: &[DVec2],
+    i: usize,
+    estimate: Option<f64>,
+    row: impl Fn(usize) -> QpRow,
+) {
+    if sol.status != QpStatus::SafetyRelaxed {
+        return;
+    }
+    let at_zero = |r: usize| match row(r) {
+        QpRow::Active { rhs, scale, .. } => -rhs * scale,
+        QpRow::Constant { value } => value,
+    };
+    let n = model.n;
+    let pairs = (0..n - 1).map(|r| {
+        let j = if r < i { r } else { r + 1 };
+        let c = 0.5 * model.gamma[0] * (x[i].distance_squared(x[j]) - model.d0 * model.d0);
+        (at_zero(r) + c, c)
+    });
+    let lambda2 = estimate.unwrap_or_else(|| Terms::evaluate(model, x).lambda2());
+    let b = model.gamma[3] / n as f64 * (lambda2 - model.chi);
+    let conn = at_zero(n - 1 + model.k());
+    sol.cause = Some(relax_cause(pairs, (conn + b, b)));
 }
 
 /// An agent's local solution as `qp_exact` left it (a control it solved, as stated or with the
