@@ -654,7 +654,7 @@ fn opt(v: Option<f64>) -> String {
 
 /// The columns of `sweep.csv` after the axes' keys (and `controller`); `error` says why a cell
 /// has no runs.
-pub const SWEEP_COLUMNS: [&str; 20] = [
+pub const SWEEP_COLUMNS: [&str; 24] = [
     "runs",
     "successes",
     "success_rate",
@@ -673,6 +673,10 @@ pub const SWEEP_COLUMNS: [&str; 20] = [
     "relaxed_rate",
     "safety_relaxed_rate",
     "max_gap_to_centralized_median",
+    "agents_safe",
+    "agents_reached",
+    "agents_succeeded",
+    "deadlocked_runs",
     "complete",
     "error",
 ];
@@ -710,6 +714,10 @@ pub fn write_table(dir: &Path, axes: &[Axis], both: bool, cells: &[CellResult]) 
             opt(s.relaxed_rate),
             opt(s.safety_relaxed_rate),
             opt(s.max_gap_to_centralized.median),
+            opt(s.agents.pooled.map(|a| a.safe)),
+            opt(s.agents.pooled.map(|a| a.reached)),
+            opt(s.agents.pooled.map(|a| a.succeeded)),
+            s.deadlocked_runs.to_string(),
             s.complete.to_string(),
             error.clone(),
         ]);

@@ -117,6 +117,13 @@ fn a_sweep_runs_every_cell_on_the_same_starts() {
             r["controller"] == "centralized",
             "{r:?}"
         );
+        // A run whose every agent is safe and reached succeeds: the pooled per-agent success
+        // is at least the fraction of runs that succeeded and reached.
+        let succeeded: f64 = r["agents_succeeded"].parse().unwrap();
+        assert!(
+            (0.0..=1.0).contains(&succeeded) && succeeded >= rate,
+            "{r:?}"
+        );
     }
     // The reach time scales as 1/gamma3 (the CLF decays at rate gamma3): README's paper runs
     // reach at 471.1 (distributed) and 539.95 (centralized) with gamma3 = 0.01 and at 47.1 and
