@@ -9,6 +9,7 @@ use crate::output::read_json;
 use crate::qp::central::CentralQp;
 use crate::qp::local::LocalQp;
 use crate::scenario::Scenario;
+use crate::sim::fast::DenseFast;
 use glam::DVec2;
 use serde::Deserialize;
 use serde_json::{Value, json};
@@ -113,11 +114,21 @@ pub fn inspect(
     let terms = Terms::evaluate(&model, x);
     let rows = LocalRows::build(&model, &terms, x);
     let rho = scenario.plan().rho;
-    let central = CentralQp::new(n, model.k(), model.c, rho).solve(&model, &terms, x)?;
+    let policy = scenario.sim.infeasible;
+    let central = CentralQp::new(n, model.k(), model.c, rho)
+        .with_policy(policy)
+        .solve(&model, &terms, x)?;
+    // Every agent's QP through the scenario's infeasibility policy, as a run solves them.
     let local_solve = |z: &Mismatch| -> Result<Vec<_>> {
-        (0..n)
-            .map(|i| LocalQp::new(rows.layout, i, model.c, rho, scenario.sim.qp).solve(&rows, z))
-            .collect()
+        let mut fast = DenseFast::zeros(rows.layout);
+        fast.rows = Some(rows.clone());
+        fast.state.z = z.clone();
+        let mut qps: Vec<LocalQp> = (0..n)
+            .map(|i| {
+                LocalQp::new(rows.layout, i, model.c, rho, scenario.sim.qp).with_policy(policy)
+            })
+            .collect();
+        Ok(crate::sim::solve_local_qps(&fast, &mut qps, policy, false)?.0)
     };
     let local = local_solve(z)?;
     let mut out = json!({
@@ -137,6 +148,7 @@ pub fn inspect(
         "local": {
             "u": vecs(&local.iter().map(|s| s.u).collect::<Vec<_>>()),
             "status": local.iter().map(|s| s.status.name()).collect::<Vec<_>>(),
+            "cause": local.iter().map(|s| s.cause).collect::<Vec<_>>(),
         },
     });
     if let Some(steps) = fast_steps {

@@ -320,3 +320,52 @@ fn bench_times_each_controller() {
         }
     }
 }
+
+/// `inspect` solves the local QPs through the scenario's policy: a pair term far over its budget
+/// is the cause under `relax`, and the clamp cures it.
+#[test]
+fn inspect_takes_the_policy_and_names_the_cause() {
+    let dir = tempfile::tempdir().unwrap();
+    let state = dir.path().join("state.json");
+    let z = dir.path().join("z.json");
+    std::fs::write(
+        &state,
+        r#"{"positions": [[0, 0], [0.31, 0], [0.62, 0], [0, 0.31], [0.31, 0.31]]}"#,
+    )
+    .unwrap();
+    let mut zz = vec![vec![0.0; 5]; 5];
+    zz[0][1] = 50.0;
+    let zero = vec![0.0; 5];
+    let zs = serde_json::json!({"Z": zz, "zc": zero, "zl": zero});
+    std::fs::write(&z, zs.to_string()).unwrap();
+    let local = |policy: &str| {
+        let out = common::bin()
+            .args(["inspect", "--state"])
+            .arg(&state)
+            .arg("--z")
+            .arg(&z)
+            .args(["--set", &format!("sim.infeasible={policy}")])
+            .args(["--set", "sim.qp=exact"])
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        v["local"].clone()
+    };
+    let relax = local("relax");
+    assert_eq!(relax["status"][0], "safety_relaxed");
+    assert_eq!(relax["cause"][0], "pair_mismatch");
+    assert!(relax["cause"][1].is_null());
+    let clamp = local("clamp");
+    assert!(
+        clamp["status"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|s| s == "solved")
+    );
+}
