@@ -230,6 +230,10 @@ fn loop_result(backend: BackendKind, scenarios: &[Scenario], steps: usize) -> Re
         (f64::NAN, f64::NAN),
     );
     result.controller = s0.sim.controller.name();
+    if s0.sim.controller == ControllerKind::Centralized {
+        // The centralized QP is Clarabel's whatever `sim.qp` says.
+        result.qp = QpSolver::Clarabel.name();
+    }
     Ok(result)
 }
 

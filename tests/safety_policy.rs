@@ -263,8 +263,9 @@ fn the_gpu_dense_layouts_refuse_clamp() {
     }
 }
 
-/// `bench --controller` puts a row per controller beside the others; the decentralized rows
-/// have no fast phase (null), and the GPU rows are the distributed controller's only.
+/// `bench --controller` puts a row per controller beside the others; the decentralized and
+/// centralized rows have no fast phase (null), and the GPU rows are the distributed
+/// controller's only.
 #[test]
 fn bench_times_each_controller() {
     let dir = tempfile::tempdir().unwrap();
@@ -284,7 +285,7 @@ fn bench_times_each_controller() {
                 "--backend",
                 "reference,cpu",
                 "--controller",
-                "distributed,decentralized",
+                "distributed,decentralized,centralized",
             ])
             .args(["--set", "sim.infeasible=clamp", "--out"])
             .arg(dir.path()),
@@ -308,16 +309,25 @@ fn bench_times_each_controller() {
             ("distributed", "reference"),
             ("distributed", "cpu"),
             ("decentralized", "reference"),
-            ("decentralized", "cpu")
+            ("decentralized", "cpu"),
+            ("centralized", "reference"),
+            ("centralized", "cpu")
         ]
     );
     for r in rows {
         assert!(r["scenario_steps_per_s"].as_f64().unwrap() > 0.0);
         let fast = &r["fast_scenario_steps_per_s"];
         match r["controller"].as_str().unwrap() {
-            "decentralized" => assert!(fast.is_null(), "{r}"),
-            _ => assert!(fast.as_f64().unwrap() > 0.0),
+            "distributed" => assert!(fast.as_f64().unwrap() > 0.0),
+            _ => assert!(fast.is_null(), "{r}"),
         }
+        // The centralized QP is always Clarabel's.
+        let qp = if r["controller"] == "centralized" {
+            "clarabel"
+        } else {
+            "exact"
+        };
+        assert_eq!(r["qp"], qp);
     }
 }
 
