@@ -115,7 +115,8 @@ pub struct ClampStats {
     pub steps: usize,
     /// The most rounds (exchanges between neighbours) one step's cascade took.
     pub rounds_max: usize,
-    /// Rounds per step that clamped, on average (0 where none did).
+    /// Rounds per step that clamped, on average (0 where none did), from `rounds_total` when
+    /// the run's metrics are taken.
     pub rounds_mean: f64,
     /// Pairs clamped, summed over the steps.
     pub clamped_pairs: usize,
@@ -196,31 +197,20 @@ struct AgentStats {
 }
 
 impl AgentStats {
-    fn observe(&mut self, model: &Model, positions: &[DVec2], terms: &Terms, k: usize, t: f64) {
-        let n = positions.len();
+    /// Room for `n` agents (the first sample sets it).
+    fn ensure(&mut self, n: usize) {
         if self.unsafe_.len() != n {
             self.unsafe_ = vec![false; n];
             self.last_outside = vec![None; n];
             self.deadlocked = vec![false; n];
             self.history = vec![0.0; n * (self.window + 1)];
         }
-        let floor = model.d0 - SAFETY_TOLERANCE;
-        for p in terms.pairs.iter().filter(|p| p.dist < floor) {
-            self.unsafe_[p.i] = true;
-            self.unsafe_[p.j] = true;
-        }
-        for (i, x) in positions.iter().enumerate() {
-            if model
-                .obstacles
-                .iter()
-                .any(|o| x.distance(o.center) - o.radius < -SAFETY_TOLERANCE)
-            {
-                self.unsafe_[i] = true;
-            }
-            if !model.in_target(*x) {
-                self.last_outside[i] = Some(k);
-            }
-        }
+    }
+
+    /// Takes in sample `k`'s V_i (its safety and reach [`Observer::observe`] has marked): who
+    /// made too little progress over the window.
+    fn progress(&mut self, terms: &Terms, k: usize, t: f64) {
+        let n = terms.v.len();
         if self.window == 0 {
             return;
         }
@@ -339,19 +329,31 @@ impl Observer {
                 }
             }
         }
+        // One pass over the pairs and one over the agents serve the run's metrics and each
+        // agent's own.
+        self.agents.ensure(positions.len());
+        let floor = model.d0 - SAFETY_TOLERANCE;
         for p in &terms.pairs {
             self.min_pair = self.min_pair.min(p.dist);
+            if p.dist < floor {
+                self.agents.unsafe_[p.i] = true;
+                self.agents.unsafe_[p.j] = true;
+            }
         }
-        for x in positions {
+        for (i, x) in positions.iter().enumerate() {
             for o in &model.obstacles {
                 let c = x.distance(o.center) - o.radius;
                 self.min_clearance = Some(self.min_clearance.map_or(c, |m| m.min(c)));
+                if c < -SAFETY_TOLERANCE {
+                    self.agents.unsafe_[i] = true;
+                }
+            }
+            if !model.in_target(*x) {
+                self.last_outside = Some(k);
+                self.agents.last_outside[i] = Some(k);
             }
         }
-        if positions.iter().any(|x| !model.in_target(*x)) {
-            self.last_outside = Some(k);
-        }
-        self.agents.observe(model, positions, terms, k, t);
+        self.agents.progress(terms, k, t);
         let l2b = terms.lambda2_binary;
         let spectrum = &terms.spectrum;
         let l2w = spectrum.lambda2;
@@ -432,7 +434,6 @@ impl Observer {
         c.steps += 1;
         c.rounds_max = c.rounds_max.max(rounds);
         c.rounds_total += rounds;
-        c.rounds_mean = c.rounds_total as f64 / c.steps as f64;
         c.clamped_pairs += pairs;
     }
 
@@ -468,7 +469,10 @@ impl Observer {
             safety_relaxed: self.safety_relaxed,
             safety_relaxed_causes: self.causes,
             connectivity_relaxed: self.connectivity_relaxed,
-            clamp: self.clamp,
+            clamp: self.clamp.map(|c| ClampStats {
+                rounds_mean: c.rounds_total as f64 / c.steps.max(1) as f64,
+                ..c
+            }),
             lambda2_below_chi: self.below_chi,
             qp_failed: self.qp_failed,
             max_tracking_error: self.max_tracking,

@@ -21,14 +21,11 @@ fn grid10(policy: Infeasible, controller: ControllerKind) -> Scenario {
     s
 }
 
-/// Runs `cmd`, which must succeed.
-fn succeeds(cmd: &mut std::process::Command) {
+/// Runs `cmd`, which must succeed, and returns what it printed.
+fn succeeds(cmd: &mut std::process::Command) -> std::process::Output {
     let out = cmd.output().unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert!(out.status.success(), "{}", common::stderr(&out));
+    out
 }
 
 fn opts() -> RunOptions {
@@ -189,10 +186,8 @@ fn generators_run_and_sweep_the_swarm_size() {
         .args(["run", "--scenario", "grid:x"])
         .output()
         .unwrap();
-    assert_eq!(out.status.code(), Some(2));
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(err.lines().count(), 1, "{err}");
-    assert!(err.contains("grid:x"), "{err}");
+    common::assert_refused(&out, "grid:x");
+    assert_eq!(common::stderr(&out).lines().count(), 1);
 }
 
 /// The decentralized controller has no fast variables and no tracking error; the batch-major
@@ -349,19 +344,14 @@ fn inspect_takes_the_policy_and_names_the_cause() {
     let zs = serde_json::json!({"Z": zz, "zc": zero, "zl": zero});
     std::fs::write(&z, zs.to_string()).unwrap();
     let local = |policy: &str| {
-        let out = common::bin()
-            .args(["inspect", "--state"])
-            .arg(&state)
-            .arg("--z")
-            .arg(&z)
-            .args(["--set", &format!("sim.infeasible={policy}")])
-            .args(["--set", "sim.qp=exact"])
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
+        let out = succeeds(
+            common::bin()
+                .args(["inspect", "--state"])
+                .arg(&state)
+                .arg("--z")
+                .arg(&z)
+                .args(["--set", &format!("sim.infeasible={policy}")])
+                .args(["--set", "sim.qp=exact"]),
         );
         let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
         v["local"].clone()

@@ -157,6 +157,13 @@ impl RowSet {
         self.cols.len()
     }
 
+    /// Whether a row other than those `skip` names is a violated constant row (infeasible
+    /// whatever the control, while it stays hard).
+    fn violated_besides(&self, skip: [Option<usize>; 2]) -> bool {
+        (0..self.m())
+            .any(|r| !skip.contains(&Some(r)) && matches!(self.state[r], RowState::Violated { .. }))
+    }
+
     /// Writes the value of the redundant placeholder row into row r.
     fn placeholder(&self, r: usize) -> (Vec<f64>, f64) {
         let mut c = vec![0.0; self.cols[r].len()];
@@ -577,10 +584,7 @@ impl PolicySolver {
         if rs.n_vars != 2 {
             return true;
         }
-        let violated = (0..rs.m()).any(|r| {
-            Some(r) != rs.clf_row && r != conn && matches!(rs.state[r], RowState::Violated { .. })
-        });
-        if violated {
+        if rs.violated_besides([rs.clf_row, Some(conn)]) {
             return false;
         }
         self.half_planes([rs.clf_row, Some(conn)]);
@@ -679,9 +683,7 @@ impl PolicySolver {
     fn clf_relaxed_exact(&mut self) -> Option<Vec<f64>> {
         let rs = &self.rows;
         let clf = rs.clf_row?;
-        let others_violated =
-            (0..rs.m()).any(|r| r != clf && matches!(rs.state[r], RowState::Violated { .. }));
-        if others_violated {
+        if rs.violated_besides([Some(clf), None]) {
             return None;
         }
         self.half_planes([Some(clf), None]);

@@ -30,7 +30,7 @@ use crate::gpu::{GpuContext, GpuLayout, GpuPositions};
 use crate::metrics::step_time;
 use crate::model::Model;
 use crate::model::clamp::relax_cause;
-use crate::model::rows::{QpRow, RowIndex, RowKind};
+use crate::model::rows::{QpRow, RowIndex, RowKind, connectivity_row, pair_row};
 use crate::model::terms::Terms;
 use crate::phases::PhaseSeconds;
 use crate::qp::local::LocalSolution;
@@ -495,11 +495,12 @@ fn attribute(
     let n = model.n;
     let pairs = (0..n - 1).map(|r| {
         let j = if r < i { r } else { r + 1 };
-        let c = 0.5 * model.gamma[0] * (x[i].distance_squared(x[j]) - model.d0 * model.d0);
+        let (_, _, c) = pair_row(model, 1.0, x[i] - x[j]);
         (at_zero(r) + c, c)
     });
     let lambda2 = estimate.unwrap_or_else(|| Terms::evaluate(model, x).lambda2());
-    let b = model.gamma[3] / n as f64 * (lambda2 - model.chi);
+    // The row's constant is −b; its gradient does not enter.
+    let b = -connectivity_row(model, n, lambda2, DVec2::ZERO).1;
     let conn = at_zero(n - 1 + model.k());
     sol.cause = Some(relax_cause(pairs, (conn + b, b)));
 }

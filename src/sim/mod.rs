@@ -667,25 +667,24 @@ fn clamp_cascade(
     local: &mut [LocalQp],
     sols: &mut [LocalSolution],
 ) -> Result<Option<Cascade>> {
+    // Past the CLF relaxation; a failed solve holds the agent (u = 0), which its rows' clamped
+    // terms let meet them.
+    let beyond = |s: &LocalSolution| {
+        matches!(
+            s.status,
+            QpStatus::SafetyRelaxed | QpStatus::ConnectivityRelaxed | QpStatus::Failed
+        )
+    };
+    // The connectivity stage calls for a clamp only while λ2_i ≥ chi, where clamping can cure it.
+    let wants = |i: usize, sol: &LocalSolution, c: &Clamp| {
+        !c.is_marked(i)
+            && beyond(sol)
+            && (sol.status != QpStatus::ConnectivityRelaxed || c.budget(i) >= 0.0)
+    };
     let mut clamp: Option<Clamp> = None;
     let mut rounds = 0;
     loop {
-        let wants = |i: usize, sol: &LocalSolution, c: &Clamp| {
-            !c.is_marked(i)
-                && match sol.status {
-                    // A failed solve holds the agent (u = 0), which its rows' clamped terms let
-                    // meet them.
-                    QpStatus::SafetyRelaxed | QpStatus::Failed => true,
-                    QpStatus::ConnectivityRelaxed => c.budget(i) >= 0.0,
-                    _ => false,
-                }
-        };
-        if !sols.iter().any(|s| {
-            matches!(
-                s.status,
-                QpStatus::SafetyRelaxed | QpStatus::ConnectivityRelaxed | QpStatus::Failed
-            )
-        }) {
+        if !sols.iter().any(beyond) {
             break;
         }
         let c = clamp.get_or_insert_with(|| fast.clamp());
