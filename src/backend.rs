@@ -6,7 +6,7 @@
 use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, GpuOptions};
 use crate::runner::Backend;
-use crate::scenario::ControllerKind;
+use crate::scenario::{ControllerKind, NominalKind};
 
 /// A backend as asked for.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -69,14 +69,30 @@ impl Chosen {
     }
 }
 
-/// Resolves `kind` for `controller`: `gpu` requires an adapter (`adapter`: by index or part of
-/// its name) and the distributed controller; `auto` takes a hardware adapter (or the one named)
-/// and otherwise the CPU path, saying why; `cpu` and `reference` open no device.
-pub fn choose(
-    kind: BackendKind,
-    adapter: Option<&str>,
-    controller: ControllerKind,
-) -> Result<Chosen> {
+/// Why the GPU path cannot run scenarios of `controller` and nominal control `nominal`, if it
+/// cannot: it runs the distributed controller with the paper's objective.
+pub fn gpu_refusal(controller: ControllerKind, nominal: NominalKind) -> Option<String> {
+    if controller != ControllerKind::Distributed {
+        Some(format!(
+            "the GPU path runs the distributed controller; use --backend cpu for the {} one",
+            controller.name()
+        ))
+    } else if nominal != NominalKind::Clf {
+        Some(format!(
+            "the GPU path runs the paper's objective ([nominal] kind = \"clf\"); use --backend \
+             cpu for kind = \"{}\"",
+            nominal.name()
+        ))
+    } else {
+        None
+    }
+}
+
+/// Resolves `kind` for runs the GPU path can or cannot take (`refusal`, from [`gpu_refusal`]):
+/// `gpu` requires an adapter (`adapter`: by index or part of its name) and no refusal; `auto`
+/// takes a hardware adapter (or the one named) and otherwise the CPU path, saying why; `cpu`
+/// and `reference` open no device.
+pub fn choose(kind: BackendKind, adapter: Option<&str>, refusal: Option<String>) -> Result<Chosen> {
     let cpu = |why: Option<String>| Chosen {
         ctx: None,
         gpu: GpuOptions::default(),
@@ -86,14 +102,10 @@ pub fn choose(
     match kind {
         BackendKind::Cpu | BackendKind::Reference => Ok(cpu(None)),
         BackendKind::Gpu => {
-            if controller != ControllerKind::Distributed {
+            if let Some(why) = refusal {
                 return Err(Error::BadOption {
                     option: "--backend gpu".into(),
-                    why: format!(
-                        "the GPU path runs the distributed controller; use --backend cpu for \
-                         the {} one",
-                        controller.name()
-                    ),
+                    why,
                 });
             }
             Ok(Chosen {
@@ -104,7 +116,7 @@ pub fn choose(
             })
         }
         BackendKind::Auto => {
-            if controller != ControllerKind::Distributed {
+            if refusal.is_some() {
                 return Ok(cpu(None));
             }
             Ok(match GpuContext::new(adapter) {
@@ -153,19 +165,40 @@ mod tests {
             e,
             "option backend: `tpu`: expected one of auto, gpu, cpu, reference"
         );
-        let d = ControllerKind::Distributed;
-        let cpu = choose(BackendKind::Cpu, None, d).unwrap();
+        let d = gpu_refusal(ControllerKind::Distributed, NominalKind::Clf);
+        assert_eq!(d, None);
+        let cpu = choose(BackendKind::Cpu, None, d.clone()).unwrap();
         assert!(cpu.ctx.is_none() && cpu.why.is_none());
         assert_eq!(cpu.backend().name(), "cpu");
         let reference = choose(BackendKind::Reference, None, d).unwrap();
         assert_eq!(reference.backend().name(), "reference");
         assert_eq!(reference.cpu_backend().name(), "reference");
-        // The centralized controller: the GPU refused, `auto` on the CPU without a device.
-        let c = ControllerKind::Centralized;
-        let e = choose(BackendKind::Gpu, None, c).err().unwrap().to_string();
-        assert!(e.starts_with("option --backend gpu: "), "{e}");
-        let auto = choose(BackendKind::Auto, None, c).unwrap();
-        assert!(auto.ctx.is_none() && auto.why.is_none());
-        assert_eq!(auto.backend().name(), "cpu");
+        // The centralized controller, and the goal nominal control: the GPU refused, `auto` on
+        // the CPU without a device.
+        for (controller, nominal, says) in [
+            (
+                ControllerKind::Centralized,
+                NominalKind::Clf,
+                "the centralized one",
+            ),
+            (
+                ControllerKind::Distributed,
+                NominalKind::Goal,
+                "kind = \"goal\"",
+            ),
+        ] {
+            let c = gpu_refusal(controller, nominal);
+            let e = choose(BackendKind::Gpu, None, c.clone())
+                .err()
+                .unwrap()
+                .to_string();
+            assert!(
+                e.starts_with("option --backend gpu: ") && e.ends_with(says),
+                "{e}"
+            );
+            let auto = choose(BackendKind::Auto, None, c).unwrap();
+            assert!(auto.ctx.is_none() && auto.why.is_none());
+            assert_eq!(auto.backend().name(), "cpu");
+        }
     }
 }

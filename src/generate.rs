@@ -143,6 +143,7 @@ pub fn generate(shape: Shape, n: usize, k: usize, seed: u64) -> Result<Scenario>
         .iter()
         .map(|p| AgentSpec {
             position: [p.x, p.y],
+            goal: None,
         })
         .collect();
     let inv = 1.0 / (radius * radius);

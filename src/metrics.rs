@@ -94,6 +94,10 @@ pub struct Metrics {
     pub deadlocked_agents: usize,
     /// The first time an agent was deadlocked; null if none was.
     pub first_deadlock_time: Option<f64>,
+    /// `goal` runs: the time each agent first came within its goal's radius (null for an
+    /// agent that never did); absent in the paper's runs.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub goal_reach_times: Option<Vec<Option<f64>>>,
     /// min_pair_distance ≥ d0 − 1e-6 and min_obstacle_clearance ≥ −1e-6.
     pub safe: bool,
     /// min_lambda2_binary > 0.
@@ -181,6 +185,8 @@ pub struct Observer {
     estimate: Option<EstimateStats>,
     pending_estimate: Option<(f64, f64)>,
     agents: AgentStats,
+    /// Whether each agent has its own goal (a `goal` run).
+    goals: bool,
 }
 
 /// Each agent's safety, reach and progress over the samples (docs/maths.md §7).
@@ -194,6 +200,8 @@ struct AgentStats {
     window: usize,
     deadlocked: Vec<bool>,
     first_deadlock: Option<f64>,
+    /// The sample at which each agent first arrived.
+    first_arrival: Vec<Option<usize>>,
 }
 
 impl AgentStats {
@@ -203,27 +211,29 @@ impl AgentStats {
             self.unsafe_ = vec![false; n];
             self.last_outside = vec![None; n];
             self.deadlocked = vec![false; n];
+            self.first_arrival = vec![None; n];
             self.history = vec![0.0; n * (self.window + 1)];
         }
     }
 
-    /// Takes in sample `k`'s V_i (its safety and reach [`Observer::observe`] has marked): who
-    /// made too little progress over the window.
-    fn progress(&mut self, terms: &Terms, k: usize, t: f64) {
-        let n = terms.v.len();
+    /// Takes in sample `k`'s measure of what is left to go, V_i or the distance to the goal
+    /// (its safety and arrival [`Observer::observe`] has marked): who made too little progress
+    /// over the window.
+    fn progress(&mut self, left: &[f64], k: usize, t: f64) {
+        let n = left.len();
         if self.window == 0 {
             return;
         }
         let slot = |k: usize| (k % (self.window + 1)) * n;
         let (now, then) = (slot(k), slot(k + 1));
-        self.history[now..now + n].copy_from_slice(&terms.v);
+        self.history[now..now + n].copy_from_slice(left);
         if k < self.window {
             return;
         }
         // `then` holds sample k − window: the ring has window + 1 slots.
-        for i in 0..n {
+        for (i, now) in left.iter().enumerate() {
             let outside = self.last_outside[i] == Some(k);
-            if outside && self.history[then + i] - terms.v[i] < DEADLOCK_PROGRESS {
+            if outside && self.history[then + i] - now < DEADLOCK_PROGRESS {
                 self.deadlocked[i] = true;
                 self.first_deadlock.get_or_insert(t);
             }
@@ -279,6 +289,7 @@ impl Observer {
             estimate: None,
             pending_estimate: None,
             agents: AgentStats::default(),
+            goals: model.goals.is_some(),
         }
     }
 
@@ -348,12 +359,24 @@ impl Observer {
                     self.agents.unsafe_[i] = true;
                 }
             }
-            if !model.in_target(*x) {
+            if model.arrived(i, *x) {
+                self.agents.first_arrival[i].get_or_insert(k);
+            } else {
                 self.last_outside = Some(k);
                 self.agents.last_outside[i] = Some(k);
             }
         }
-        self.agents.progress(terms, k, t);
+        match &model.goals {
+            None => self.agents.progress(&terms.v, k, t),
+            Some(g) => {
+                let left: Vec<f64> = positions
+                    .iter()
+                    .zip(&g.at)
+                    .map(|(x, goal)| x.distance(*goal))
+                    .collect();
+                self.agents.progress(&left, k, t);
+            }
+        }
         let l2b = terms.lambda2_binary;
         let spectrum = &terms.spectrum;
         let l2w = spectrum.lambda2;
@@ -487,6 +510,13 @@ impl Observer {
             agents_succeeded,
             deadlocked_agents: self.agents.deadlocked.iter().filter(|d| **d).count(),
             first_deadlock_time: self.agents.first_deadlock,
+            goal_reach_times: self.goals.then(|| {
+                self.agents
+                    .first_arrival
+                    .iter()
+                    .map(|k| k.map(|k| step_time(k, dt)))
+                    .collect()
+            }),
             safe,
             connected: self.min_l2_bin > 0.0,
             reached: reach_time.is_some(),
@@ -510,19 +540,33 @@ pub struct TrajectorySample {
     pub u: Option<DVec2>,
     /// V_i(x).
     pub v: f64,
+    /// `goal` runs: the nominal control u_nom,i at x.
+    pub nominal: Option<DVec2>,
 }
 
 /// The columns of `trajectory.csv`.
 pub const TRAJECTORY_HEADER: [&str; 7] = ["t", "agent", "x", "y", "ux", "uy", "V"];
 
+/// The columns a `goal` run's `trajectory.csv` adds: the nominal control.
+pub const NOMINAL_COLUMNS: [&str; 2] = ["ux_nom", "uy_nom"];
+
+/// The columns of `trajectory.csv` for a run of `model`.
+pub fn trajectory_header(model: &Model) -> Vec<&'static str> {
+    let mut h = TRAJECTORY_HEADER.to_vec();
+    if model.goals.is_some() {
+        h.extend(NOMINAL_COLUMNS);
+    }
+    h
+}
+
 impl TrajectorySample {
     /// Its row of `trajectory.csv`, every number in the shortest form that reads back exactly
-    /// (the control empty at the final time).
-    pub fn csv_row(&self) -> [String; 7] {
+    /// (the control empty at the final time), with the nominal control where it is kept.
+    pub fn csv_row(&self) -> Vec<String> {
         let (ux, uy) = self.u.map_or((String::new(), String::new()), |u| {
             (format!("{}", u.x), format!("{}", u.y))
         });
-        [
+        let mut row = vec![
             format!("{}", self.t),
             self.agent.to_string(),
             format!("{}", self.x.x),
@@ -530,7 +574,11 @@ impl TrajectorySample {
             ux,
             uy,
             format!("{}", self.v),
-        ]
+        ];
+        if let Some(p) = self.nominal {
+            row.extend([format!("{}", p.x), format!("{}", p.y)]);
+        }
+        row
     }
 }
 
@@ -597,7 +645,7 @@ impl Recorder {
         let file = std::fs::File::create(path).map_err(|e| err(&e))?;
         let mut writer = csv::Writer::from_writer(std::io::BufWriter::new(file));
         writer
-            .write_record(TRAJECTORY_HEADER)
+            .write_record(trajectory_header(model))
             .map_err(|e| err(&e))?;
         let every = record_every.max(1);
         let instants = steps / every + 2;
@@ -650,6 +698,7 @@ impl Recorder {
                 x: *p,
                 u: u.map(|u| u[i]),
                 v: terms.v[i],
+                nominal: model.goals.is_some().then(|| terms.nominal[i]),
             });
             let keep = match &mut self.stream {
                 None => true,

@@ -2,7 +2,7 @@
 //! renamed into place), `metrics.json` last. A run that fails writes nothing.
 
 use crate::error::{Error, Result};
-use crate::metrics::TRAJECTORY_HEADER;
+use crate::metrics::trajectory_header;
 use crate::scenario::Scenario;
 use crate::sim::{RunOptions, RunResult};
 use serde_json::json;
@@ -167,7 +167,7 @@ pub fn write_run(
         }
         None => {
             let traj = csv_bytes(
-                &TRAJECTORY_HEADER,
+                &trajectory_header(&crate::model::Model::new(scenario)),
                 result.trajectory.iter().map(|s| s.csv_row()),
             );
             write_atomic(&traj_path, &traj)?;

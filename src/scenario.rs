@@ -263,13 +263,78 @@ pub struct Target {
     pub center: [f64; 2],
 }
 
-/// One agent's initial position.
+/// One agent's initial position, and its goal where the nominal control is `goal`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct AgentSpec {
     /// Initial position x_i(0).
     #[serde(deserialize_with = "exact_len::pair")]
     pub position: [f64; 2],
+    /// The agent's own goal (`[nominal] kind = "goal"` only).
+    #[serde(
+        default,
+        deserialize_with = "exact_len::optional_pair",
+        skip_serializing_if = "Option::is_none"
+    )]
+    pub goal: Option<[f64; 2]>,
+}
+
+/// Where each agent's nominal control u_nom,i of the objective ½‖u_i − u_nom,i‖² comes from
+/// (docs/maths.md §5).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum NominalKind {
+    /// The paper's: u_nom = 0, and the CLF row steers every agent to the shared target.
+    #[default]
+    Clf,
+    /// Each agent to its own goal: u_nom,i = gain·(goal_i − x_i) clipped componentwise to
+    /// ±max_speed, and no CLF row.
+    Goal,
+}
+
+impl NominalKind {
+    /// The lowercase name used in files.
+    pub fn name(self) -> &'static str {
+        match self {
+            NominalKind::Clf => "clf",
+            NominalKind::Goal => "goal",
+        }
+    }
+}
+
+/// The `[nominal]` table.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NominalSpec {
+    /// `clf` (the default) or `goal`.
+    pub kind: NominalKind,
+    /// `goal`: the gain k (default [`DEFAULT_GOAL_GAIN`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gain: Option<f64>,
+    /// `goal`: the componentwise bound of u_nom, at most c (default c).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_speed: Option<f64>,
+    /// `goal`: an agent within this distance of its goal has reached it (default
+    /// [`DEFAULT_GOAL_RADIUS`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub radius: Option<f64>,
+}
+
+/// Default gain of the `goal` nominal control.
+pub const DEFAULT_GOAL_GAIN: f64 = 1.0;
+
+/// Default radius of a goal.
+pub const DEFAULT_GOAL_RADIUS: f64 = 0.05;
+
+/// The `goal` nominal control resolved: gain, bound and radius.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GoalPlan {
+    /// k.
+    pub gain: f64,
+    /// The componentwise bound of u_nom.
+    pub max_speed: f64,
+    /// The goal's radius.
+    pub radius: f64,
 }
 
 /// One circular obstacle.
@@ -318,6 +383,9 @@ pub struct Scenario {
     /// Optional: the gains of the λ2 estimator (`sim.lambda2 = "estimated"`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub estimator: Option<EstimatorSettings>,
+    /// Optional: the nominal control (`kind = "clf"`, the paper's, when absent).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub nominal: Option<NominalSpec>,
 }
 
 /// Fixed-size arrays read with their length checked: serde's arrays take the first N elements
@@ -330,6 +398,11 @@ mod exact_len {
         let v = Vec::<f64>::deserialize(d)?;
         <[f64; 2]>::try_from(v.as_slice())
             .map_err(|_| D::Error::invalid_length(v.len(), &"an array of exactly 2 numbers"))
+    }
+
+    /// An optional [`pair`]: present only where the field is.
+    pub fn optional_pair<'de, D: Deserializer<'de>>(d: D) -> Result<Option<[f64; 2]>, D::Error> {
+        pair(d).map(Some)
     }
 
     /// Exactly two rows of two numbers, e.g. Σ.
@@ -543,6 +616,7 @@ impl Scenario {
         self.validate_params()?;
         self.validate_target()?;
         self.validate_world()?;
+        self.validate_nominal()?;
         self.validate_estimator()?;
         self.validate_derived()
     }
@@ -585,6 +659,20 @@ impl Scenario {
         for (i, a) in self.agents.iter().enumerate() {
             for (k, v) in a.position.iter().enumerate() {
                 floats.push((format!("agents[{i}].position[{k}]"), *v));
+            }
+            for (k, v) in a.goal.iter().flatten().enumerate() {
+                floats.push((format!("agents[{i}].goal[{k}]"), *v));
+            }
+        }
+        if let Some(n) = &self.nominal {
+            for (f, v) in [
+                ("gain", n.gain),
+                ("max_speed", n.max_speed),
+                ("radius", n.radius),
+            ] {
+                if let Some(v) = v {
+                    floats.push((format!("nominal.{f}"), v));
+                }
             }
         }
         for (i, o) in self.obstacles.iter().enumerate() {
@@ -775,6 +863,82 @@ impl Scenario {
             }
         }
         Ok(())
+    }
+
+    /// The nominal control's kind: what it reads given (every agent's goal, positive gain,
+    /// radius, and a bound within (0, c]) and nothing it does not read.
+    fn validate_nominal(&self) -> Result<()> {
+        let kind = self.nominal_kind();
+        let with_goal = self.agents.iter().position(|a| a.goal.is_some());
+        let without_goal = self.agents.iter().position(|a| a.goal.is_none());
+        match (kind, with_goal, without_goal) {
+            (NominalKind::Clf, Some(i), _) => {
+                return Err(Error::bad(
+                    format!("agents[{i}].goal"),
+                    "is read only with [nominal] kind = \"goal\"",
+                ));
+            }
+            (NominalKind::Goal, _, Some(i)) => {
+                return Err(Error::bad(
+                    format!("agents[{i}].goal"),
+                    "is required with [nominal] kind = \"goal\" (every agent has its own)",
+                ));
+            }
+            _ => {}
+        }
+        let Some(n) = &self.nominal else {
+            return Ok(());
+        };
+        if kind == NominalKind::Clf {
+            if let Some(f) = [
+                ("gain", n.gain),
+                ("max_speed", n.max_speed),
+                ("radius", n.radius),
+            ]
+            .into_iter()
+            .find_map(|(f, v)| v.map(|_| f))
+            {
+                return Err(Error::bad(
+                    format!("nominal.{f}"),
+                    "is read only with kind = \"goal\"",
+                ));
+            }
+            return Ok(());
+        }
+        let c = self.params.c;
+        for (f, v) in [("gain", n.gain), ("radius", n.radius)] {
+            if let Some(v) = v.filter(|v| *v <= 0.0) {
+                return Err(Error::bad(
+                    format!("nominal.{f}"),
+                    format!("must be positive, got {v}"),
+                ));
+            }
+        }
+        if let Some(v) = n.max_speed.filter(|v| !(*v > 0.0 && *v <= c)) {
+            return Err(Error::bad(
+                "nominal.max_speed",
+                format!("must lie in (0, c = {c}] (the box bounds the control anyway), got {v}"),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Where the nominal control comes from.
+    pub fn nominal_kind(&self) -> NominalKind {
+        self.nominal.as_ref().map_or(NominalKind::Clf, |n| n.kind)
+    }
+
+    /// The `goal` nominal control's values with their defaults; `None` for `clf`.
+    pub fn goal_plan(&self) -> Option<GoalPlan> {
+        let n = self
+            .nominal
+            .as_ref()
+            .filter(|n| n.kind == NominalKind::Goal)?;
+        Some(GoalPlan {
+            gain: n.gain.unwrap_or(DEFAULT_GOAL_GAIN),
+            max_speed: n.max_speed.unwrap_or(self.params.c),
+            radius: n.radius.unwrap_or(DEFAULT_GOAL_RADIUS),
+        })
     }
 
     /// The estimator's gains positive, its start of length N and not constant, and its stable

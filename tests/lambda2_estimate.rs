@@ -23,6 +23,7 @@ fn estimated(x: &[DVec2]) -> Scenario {
         .iter()
         .map(|p| AgentSpec {
             position: [p.x, p.y],
+            goal: None,
         })
         .collect();
     s

@@ -771,7 +771,7 @@ fn compare_qps(e: &Evaluated<'_>, t: &mut Table) -> Result<()> {
             // flushed count as held on both sides (the row comparison above covers them).
             let cu = cq.solve_holding(rows, &fast.z, |r| flushed.contains(&r))?.u;
             let gu = gq
-                .solve_normalised(|r| (gpu.step.qp_row(mnb, n, s, i, r), 1.0))?
+                .solve_normalised(DVec2::ZERO, |r| (gpu.step.qp_row(mnb, n, s, i, r), 1.0))?
                 .u;
             qu.push((gu.x, cu.x, format!("{}, agent {i}", name(s))));
             qu.push((gu.y, cu.y, format!("{}, agent {i}", name(s))));

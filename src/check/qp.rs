@@ -181,8 +181,8 @@ pub fn compare_solvers(scenario: &Scenario, count: usize, seed: u64) -> Result<Q
                 .map(|case| {
                     let row = |r: usize| (case.rows[r], 1.0);
                     Ok(Pair {
-                        clarabel: clar[case.agent].solve_normalised(row)?,
-                        exact: exact[case.agent].solve_normalised(row)?,
+                        clarabel: clar[case.agent].solve_normalised(DVec2::ZERO, row)?,
+                        exact: exact[case.agent].solve_normalised(DVec2::ZERO, row)?,
                         rows: case.rows.iter().map(|&r| decide(r, model.c)).collect(),
                         clf: layout.clf(),
                         place: case.place.clone(),
@@ -276,7 +276,7 @@ pub fn compare_gpu(
             .iter()
             .map(|&r| qp_row(r))
             .collect();
-        let sol = cpu[case.agent].solve_normalised(|r| (f32_rows[r], 1.0))?;
+        let sol = cpu[case.agent].solve_normalised(DVec2::ZERO, |r| (f32_rows[r], 1.0))?;
         let decided: Vec<QpRow> = f32_rows.iter().map(|&r| decide(r, c)).collect();
         let (gs, cs) = (ctl.outcome(), sol.status);
         let gu = DVec2::new(f64::from(ctl.u[0]), f64::from(ctl.u[1]));

@@ -3,7 +3,7 @@
 
 use super::{GpuArgs, SamplerArg, load_scenario, progress_reporter};
 use clap::ValueEnum;
-use distcbf::backend::Chosen;
+use distcbf::backend::{Chosen, gpu_refusal};
 use distcbf::mc::{CampaignOptions, Summary};
 use distcbf::qp::QpSolver;
 use distcbf::source::Generator;
@@ -71,7 +71,7 @@ impl CampaignArgs {
         let sampler = self.sampler.sampler(self.perturb);
         // Fail on a sampler that cannot work before opening a device.
         distcbf::mc::draw_start(s, sampler, self.seed, 0)?;
-        let chosen = self.gpu.chosen(controller)?;
+        let chosen = self.gpu.chosen(controller, s.nominal_kind())?;
         let opts = CampaignOptions {
             runs: self.runs,
             seed: self.seed,
@@ -228,9 +228,9 @@ pub fn sweep(args: SweepArgs) -> Result<(), Error> {
         }
         report(done, owned);
     };
-    let backend = |s: &Scenario| match s.sim.controller {
-        ControllerKind::Distributed => chosen.backend(),
-        ControllerKind::Centralized | ControllerKind::Decentralized => chosen.cpu_backend(),
+    let backend = |s: &Scenario| match gpu_refusal(s.sim.controller, s.nominal_kind()) {
+        None => chosen.backend(),
+        Some(_) => chosen.cpu_backend(),
     };
     let results = sweep.run(&c.scenario, &set, &backend, &dir, &mut progress)?;
     let both = sweep.controllers.len() > 1;

@@ -9,8 +9,9 @@ pub mod inspect;
 pub mod run;
 
 use clap::ValueEnum;
-use distcbf::backend::{BackendKind, Chosen, choose};
+use distcbf::backend::{BackendKind, Chosen, choose, gpu_refusal};
 use distcbf::gpu::{GpuLayout, GpuOptions, GpuPositions};
+use distcbf::scenario::NominalKind;
 use distcbf::{ControllerKind, Error, Scenario};
 
 /// Where a run or a batch simulates, and how the GPU path runs there.
@@ -32,9 +33,15 @@ pub struct GpuArgs {
 }
 
 impl GpuArgs {
-    /// The backend these options resolve to for `controller`, its reason printed as a note.
-    pub fn chosen(&self, controller: ControllerKind) -> Result<Chosen, Error> {
-        let mut chosen = choose(self.backend, self.adapter.as_deref(), controller)?;
+    /// The backend these options resolve to for runs of `controller` and `nominal`, its reason
+    /// printed as a note.
+    pub fn chosen(
+        &self,
+        controller: ControllerKind,
+        nominal: NominalKind,
+    ) -> Result<Chosen, Error> {
+        let refusal = gpu_refusal(controller, nominal);
+        let mut chosen = choose(self.backend, self.adapter.as_deref(), refusal)?;
         chosen.gpu = GpuOptions {
             layout: self.gpu_layout,
             positions: self.gpu_positions,
@@ -115,6 +122,6 @@ pub fn progress_reporter() -> impl FnMut(usize, usize) {
 
 /// The device of the GPU checks and timings (`check`, `bench`): the adapter named, or the first.
 pub fn gpu_context(adapter: Option<&str>) -> Result<distcbf::gpu::GpuContext, Error> {
-    let chosen = choose(BackendKind::Gpu, adapter, ControllerKind::Distributed)?;
+    let chosen = choose(BackendKind::Gpu, adapter, None)?;
     Ok(chosen.ctx.expect("the GPU backend opens a device"))
 }

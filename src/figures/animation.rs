@@ -288,6 +288,7 @@ mod tests {
                     x: DVec2::new(k as f64, i as f64),
                     u: None,
                     v: 0.0,
+                    nominal: None,
                 })
             })
             .collect()

@@ -1,7 +1,7 @@
 //! The fast mismatch/dual dynamics (20) at a frozen state, in fast time s = t/tau, and their
 //! forward–backward Euler discretization (docs/maths.md §5):
 //!
-//! - primal: `w_i += eta·(−w_i − Ψ_iᵀ y_i)`, `Z[i][j] += eta·(−xi·Z[i][j] − h_ij (Y[i][j] − Y[j][i]))`,
+//! - primal: `w_i += eta·(u_nom,i − w_i − Ψ_iᵀ y_i)`, `Z[i][j] += eta·(−xi·Z[i][j] − h_ij (Y[i][j] − Y[j][i]))`,
 //!   `zc_i += eta·(−xi·zc_i − Σ_j h_ij (yc_i − yc_j))`, `zl_i += eta·(−xi·zl_i − Σ_j W_ij (yl_i − yl_j))`,
 //!   all with the duals of the previous substep;
 //! - dual, at the new primal: `y_i = max(0, y_i + eta·g_i(w_i; z, x))`.
@@ -242,9 +242,11 @@ struct AgentMajor {
     /// `z`), as indices of single f64.
     y_swap: Vec<(usize, usize)>,
     z_swap: Vec<(usize, usize)>,
-    /// w_i, zc_i, zl_i at chunk c.
+    /// w_i, zc_i, zl_i and the nominal control u_nom,i at chunk c.
     w_x: Vec<Chunk>,
     w_y: Vec<Chunk>,
+    nominal_x: Vec<Chunk>,
+    nominal_y: Vec<Chunk>,
     zc: Vec<Chunk>,
     zl: Vec<Chunk>,
     xi: f64,
@@ -298,6 +300,8 @@ impl AgentMajor {
             z_swap,
             w_x: zeros(1),
             w_y: zeros(1),
+            nominal_x: zeros(1),
+            nominal_y: zeros(1),
             zc: zeros(1),
             zl: zeros(1),
             xi,
@@ -324,6 +328,8 @@ impl AgentMajor {
             }
             a.w_x[c][l] = fast.w[i].x;
             a.w_y[c][l] = fast.w[i].y;
+            a.nominal_x[c][l] = rows.nominal[i].x;
+            a.nominal_y[c][l] = rows.nominal[i].y;
             a.zc[c][l] = fast.z.zc[i];
             a.zl[c][l] = fast.z.zl[i];
         }
@@ -379,9 +385,10 @@ impl AgentMajor {
                 }
             }
             let (wx, wy) = (&mut self.w_x[c], &mut self.w_y[c]);
+            let (px, py) = (&self.nominal_x[c], &self.nominal_y[c]);
             for l in 0..CHUNK {
-                wx[l] += eta * (-wx[l] - fx[l]);
-                wy[l] += eta * (-wy[l] - fy[l]);
+                wx[l] += eta * (px[l] - wx[l] - fx[l]);
+                wy[l] += eta * (py[l] - wy[l] - fy[l]);
             }
             let (yc, yl) = (y[conn], y[clf]);
             let pairs = c * n..(c + 1) * n;
@@ -493,7 +500,7 @@ mod tests {
             let yi = &y[i * m..(i + 1) * m];
             let force: DVec2 = (0..m).map(|r| rows.psi[i * m + r] * yi[r]).sum();
             let wi = f.w[i];
-            f.w[i] = wi + eta * (-wi - force);
+            f.w[i] = wi + eta * (rows.nominal[i] - wi - force);
             let (mut sc, mut sl) = (0.0, 0.0);
             for j in (0..n).filter(|&j| j != i) {
                 let yj = &y[j * m..(j + 1) * m];

@@ -27,9 +27,11 @@ pub struct FastLanes {
     /// h_ij and W_ij at `i·n + j`.
     h: Vec<Lane>,
     wgt: Vec<Lane>,
-    /// w_i.
+    /// w_i and the nominal control u_nom,i.
     w_x: Vec<Lane>,
     w_y: Vec<Lane>,
+    nominal_x: Vec<Lane>,
+    nominal_y: Vec<Lane>,
     /// Z[i][j] at `i·n + j`, zc_i, zl_i.
     zz: Vec<Lane>,
     zc: Vec<Lane>,
@@ -64,6 +66,8 @@ impl FastLanes {
             wgt: zeros(n * n),
             w_x: zeros(n),
             w_y: zeros(n),
+            nominal_x: zeros(n),
+            nominal_y: zeros(n),
             zz: zeros(n * n),
             zc: zeros(n),
             zl: zeros(n),
@@ -96,6 +100,8 @@ impl FastLanes {
         for i in 0..self.layout.n {
             self.w_x[i][l] = fast.w[i].x;
             self.w_y[i][l] = fast.w[i].y;
+            self.nominal_x[i][l] = rows.nominal[i].x;
+            self.nominal_y[i][l] = rows.nominal[i].y;
             self.zc[i][l] = fast.z.zc[i];
             self.zl[i][l] = fast.z.zl[i];
         }
@@ -167,9 +173,10 @@ impl FastLanes {
                 }
             }
             let (wx, wy) = (&mut self.w_x[i], &mut self.w_y[i]);
+            let (px, py) = (&self.nominal_x[i], &self.nominal_y[i]);
             for l in 0..LANES {
-                wx[l] += eta[l] * (-wx[l] - fx[l]);
-                wy[l] += eta[l] * (-wy[l] - fy[l]);
+                wx[l] += eta[l] * (px[l] - wx[l] - fx[l]);
+                wy[l] += eta[l] * (py[l] - wy[l] - fy[l]);
             }
             let (mut sc, mut sl) = ([0.0; LANES], [0.0; LANES]);
             for r in 0..n - 1 {

@@ -19,7 +19,7 @@ pub mod sparse_spectrum;
 pub mod spectrum;
 pub mod terms;
 
-use crate::scenario::{Eigensolver, Scenario};
+use crate::scenario::{Eigensolver, GoalPlan, Scenario};
 use glam::{DMat2, DVec2};
 
 /// A circular obstacle.
@@ -62,6 +62,31 @@ pub struct Model {
     pub obstacles: Vec<Obstacle>,
     /// How the exact λ2 is computed.
     pub eigensolver: Eigensolver,
+    /// The `goal` nominal control, each agent to its own goal; `None` for the paper's (u_nom = 0
+    /// and the CLF row).
+    pub goals: Option<Goals>,
+}
+
+/// Every agent's goal and the `goal` nominal control's gain, bound and radius.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Goals {
+    /// goal_i.
+    pub at: Vec<DVec2>,
+    /// Gain, bound and radius.
+    pub plan: GoalPlan,
+}
+
+impl Goals {
+    /// u_nom,i = gain·(goal_i − x_i), clipped componentwise to ±max_speed.
+    pub fn nominal(&self, i: usize, x: DVec2) -> DVec2 {
+        let bound = DVec2::splat(self.plan.max_speed);
+        (self.plan.gain * (self.at[i] - x)).clamp(-bound, bound)
+    }
+
+    /// Whether agent i at x is within the radius of its goal.
+    pub fn reached(&self, i: usize, x: DVec2) -> bool {
+        x.distance(self.at[i]) <= self.plan.radius
+    }
 }
 
 impl Model {
@@ -92,6 +117,39 @@ impl Model {
                 })
                 .collect(),
             eigensolver: s.sim.eigensolver,
+            goals: s.goal_plan().map(|plan| Goals {
+                at: s
+                    .agents
+                    .iter()
+                    .map(|a| DVec2::from(a.goal.unwrap_or_default()))
+                    .collect(),
+                plan,
+            }),
+        }
+    }
+
+    /// Whether the local and centralized QPs carry the CLF row (the paper's objective).
+    pub fn clf_row(&self) -> bool {
+        self.goals.is_none()
+    }
+
+    /// Every agent's nominal control at `positions`: zero for the paper's objective.
+    pub fn nominal(&self, positions: &[DVec2]) -> Vec<DVec2> {
+        match &self.goals {
+            None => vec![DVec2::ZERO; positions.len()],
+            Some(g) => positions
+                .iter()
+                .enumerate()
+                .map(|(i, x)| g.nominal(i, *x))
+                .collect(),
+        }
+    }
+
+    /// Whether agent i at x has arrived: inside Ω, or within its goal's radius in a `goal` run.
+    pub fn arrived(&self, i: usize, x: DVec2) -> bool {
+        match &self.goals {
+            None => self.in_target(x),
+            Some(g) => g.reached(i, x),
         }
     }
 

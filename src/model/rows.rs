@@ -272,6 +272,8 @@ pub struct LocalRows {
     diff: Vec<DVec2>,
     /// ½·gamma1·(‖D_ij‖² − d0²) (N×N), the pair rows' constant without the factor h_ij.
     pair_const: Vec<f64>,
+    /// Every agent's nominal control u_nom,i: the objective is ½‖u_i − u_nom,i‖².
+    pub nominal: Vec<DVec2>,
 }
 
 impl LocalRows {
@@ -309,6 +311,7 @@ impl LocalRows {
             w: terms.w_matrix(),
             diff,
             pair_const,
+            nominal: terms.nominal.clone(),
         }
     }
 

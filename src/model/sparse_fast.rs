@@ -42,6 +42,7 @@ struct Frozen<'a> {
     phi: &'a [f64],
     psi_own: &'a [DVec2],
     phi_own: &'a [f64],
+    nominal: &'a [DVec2],
     own: usize,
     conn: usize,
     clf: usize,
@@ -72,6 +73,7 @@ impl Frozen<'_> {
             wgt,
             psi,
             psi_own,
+            nominal,
             own,
             conn,
             clf,
@@ -92,9 +94,9 @@ impl Frozen<'_> {
                 f.x += p.x * y;
                 f.y += p.y * y;
             }
-            let w = &mut w[i - a0];
-            w.x += eta * (-w.x - f.x);
-            w.y += eta * (-w.y - f.y);
+            let (w, p) = (&mut w[i - a0], nominal[i]);
+            w.x += eta * (p.x - w.x - f.x);
+            w.y += eta * (p.y - w.y - f.y);
             let (yc, yl) = (y_own[i * own + conn], y_own[i * own + clf]);
             let (mut sc, mut sl) = (0.0, 0.0);
             for s in slots {
@@ -220,6 +222,8 @@ pub struct SparseFast {
     pub(crate) own: usize,
     /// w_i.
     pub w: Vec<DVec2>,
+    /// The step's nominal controls u_nom,i.
+    pub(crate) nominal: Vec<DVec2>,
     pub(crate) zc: Vec<f64>,
     pub(crate) zl: Vec<f64>,
     /// Ψ, φ and the dual of agent i's own row r at `i · own + r`.
@@ -254,6 +258,7 @@ impl SparseFast {
             layout: RowIndex { n, k },
             own,
             w: vec![DVec2::ZERO; n],
+            nominal: vec![DVec2::ZERO; n],
             zc: vec![0.0; n],
             zl: vec![0.0; n],
             psi_own: vec![DVec2::ZERO; n * own],
@@ -278,6 +283,7 @@ impl SparseFast {
     /// memory (docs/maths.md §5 table): stage 2 of a slow step.
     pub fn load(&mut self, model: &Model, terms: &Terms, positions: &[DVec2]) {
         let (n, own) = (self.n, self.own);
+        self.nominal.clone_from(&terms.nominal);
         for (i, x) in positions.iter().enumerate() {
             for (r, (p, f)) in agent_rows(model, terms, *x, i).enumerate() {
                 self.psi_own[i * own + r] = p;
@@ -435,6 +441,7 @@ impl SparseFast {
             y,
             psi,
             phi,
+            nominal,
             own,
             ..
         } = self;
@@ -446,6 +453,7 @@ impl SparseFast {
             phi,
             psi_own,
             phi_own,
+            nominal,
             own: *own,
             conn: k,
             clf: k + 1,
@@ -628,6 +636,11 @@ impl SparseFast {
             -self.phi_own[i * self.own + self.layout.k],
         );
         relax_cause(pairs, conn)
+    }
+
+    /// Agent `i`'s nominal control u_nom,i at the step's state.
+    pub fn nominal(&self, i: usize) -> DVec2 {
+        self.nominal[i]
     }
 
     /// Agent `i`'s `r`-th partner (its pair rows' order).

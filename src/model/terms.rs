@@ -218,6 +218,8 @@ pub struct Terms {
     pub hv: Vec<f64>,
     /// ∇(h_i V_i).
     pub grad_hv: Vec<DVec2>,
+    /// Every agent's nominal control u_nom,i (zero for the paper's objective).
+    pub nominal: Vec<DVec2>,
 }
 
 impl Terms {
@@ -262,6 +264,13 @@ impl Terms {
         for i in 0..n {
             (v[i], h_clf[i], hv[i], grad_hv[i]) = clf(model, positions[i]);
         }
+        if !model.clf_row() {
+            // Without the CLF row every agent's CLF terms are those of an agent inside Ω^ε:
+            // the row reads 0 ≤ 0, which holds without u, and its mismatch variables decouple.
+            h_clf.fill(0.0);
+            hv.fill(0.0);
+            grad_hv.fill(DVec2::ZERO);
+        }
         for p in &mut pairs {
             p.w = [p.h * h_clf[p.i] * h_clf[p.j], p.h * h_clf[p.j] * h_clf[p.i]];
         }
@@ -276,6 +285,7 @@ impl Terms {
             h_clf,
             hv,
             grad_hv,
+            nominal: model.nominal(positions),
         }
     }
 

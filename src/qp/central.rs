@@ -121,6 +121,9 @@ impl CentralQp {
         for s in self.policy.rows.state.iter_mut() {
             *s = RowState::Satisfied;
         }
+        for (i, p) in terms.nominal.iter().enumerate() {
+            self.policy.rows.nominal[2 * i..2 * i + 2].copy_from_slice(&[p.x, p.y]);
+        }
         for row in central_rows(model, terms, positions) {
             let slot = self.slot(row.kind);
             let set = &mut self.policy.rows;

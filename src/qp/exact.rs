@@ -276,10 +276,17 @@ const STEP_TOL: f64 = 1e-12;
 /// minimiser lies outside the box, the box's minimiser lies on its boundary (f is convex), and
 /// each of the four edges is a one-dimensional problem that [`line_min`] solves exactly.
 pub fn min_penalised(penalties: &[Penalty], c: f64) -> Option<DVec2> {
+    min_penalised_in(penalties, DVec2::splat(-c), DVec2::splat(c))
+}
+
+/// [`min_penalised`] over the box lo ≤ u ≤ hi (componentwise), which must hold the origin or
+/// not: the problem of a QP with a nominal control, solved for v = u − u_nom over the box
+/// shifted with it. The box |u|∞ ≤ c gives [`min_penalised`]'s arithmetic exactly.
+pub fn min_penalised_in(penalties: &[Penalty], lo: DVec2, hi: DVec2) -> Option<DVec2> {
     let finite = |p: &Penalty| {
         p.kappa.is_finite() && p.kappa >= 0.0 && p.row.dir.is_finite() && p.row.rhs.is_finite()
     };
-    if !(c.is_finite() && c >= 0.0 && penalties.iter().all(finite)) {
+    if !(lo.is_finite() && hi.is_finite() && lo.cmple(hi).all() && penalties.iter().all(finite)) {
         return None;
     }
     let cost = |u: DVec2| {
@@ -288,14 +295,22 @@ pub fn min_penalised(penalties: &[Penalty], c: f64) -> Option<DVec2> {
         })
     };
     let u = newton(penalties)?;
-    if u.abs().max_element() <= c {
+    if lo.cmple(u).all() && u.cmple(hi).all() {
         return Some(u);
     }
-    box_rows(c)
+    // The edges u_x = hi.x, u_y = hi.y, u_x = lo.x, u_y = lo.y, each the line rhs·dir + t·perp
+    // of its box row dir·u ≤ rhs, t over the edge's extent along perp.
+    let edges = [
+        (DVec2::X, hi.x, lo.y, hi.y),
+        (DVec2::Y, hi.y, -hi.x, -lo.x),
+        (-DVec2::X, -lo.x, -hi.y, -lo.y),
+        (-DVec2::Y, -lo.y, lo.x, hi.x),
+    ];
+    edges
         .into_iter()
-        .map(|edge| {
-            let (from, along) = (edge.rhs * edge.dir, edge.dir.perp());
-            from + line_min(penalties, from, along, -c, c) * along
+        .map(|(dir, rhs, t0, t1)| {
+            let (from, along) = (rhs * dir, dir.perp());
+            from + line_min(penalties, from, along, t0, t1) * along
         })
         .min_by(|a, b| cost(*a).total_cmp(&cost(*b)))
 }

@@ -1,4 +1,4 @@
-//! Problem (18): the joint QP over (u, z) with cost ½‖u‖² + ½·xi·‖z‖² and every agent's local
+//! Problem (18): the joint QP over (u, z) with cost ½‖u − u_nom‖² + ½·xi·‖z‖² and every agent's local
 //! rows. The fast dynamics converge to its optimum at a frozen state, so it is the oracle the
 //! fast path is tested against. Built fresh on every call; not used in the closed loop.
 
@@ -99,7 +99,14 @@ pub fn solve_joint(rows: &LocalRows, c: f64, xi: f64) -> Result<JointSolution> {
             origin.push((i, r, 1.0));
         }
     }
-    let (status, x, z) = solve_fresh(&p_diag, &cols, &vals, &b)?;
+    // The linear term −u_nom of the cost ½‖u − u_nom‖² (the z part has none).
+    let q: Vec<f64> = rows
+        .nominal
+        .iter()
+        .flat_map(|p| [-p.x, -p.y])
+        .map(|v| if v == 0.0 { 0.0 } else { v })
+        .collect();
+    let (status, x, z) = solve_fresh(&p_diag, &q, &cols, &vals, &b)?;
     if !is_solved(status) {
         return Err(Error::QpSetup(format!(
             "problem (18) not solved: {status:?}"

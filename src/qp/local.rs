@@ -1,4 +1,5 @@
-//! The local QP (19) of one agent: ū_i = argmin ½‖u_i‖² s.t. g_i(u_i; z, x) ≤ 0.
+//! The local QP (19) of one agent: ū_i = argmin ½‖u_i − u_nom,i‖² s.t. g_i(u_i; z, x) ≤ 0
+//! (u_nom,i = 0 in the paper's objective).
 
 use super::{PolicySolver, QpSolver, QpStatus, RowSet, RowState};
 use crate::error::Result;
@@ -124,7 +125,11 @@ impl LocalQp {
         let i = self.agent;
         self.reserve_pairs(fast.degree(i));
         let m = self.m_nonbox();
-        self.solve_rows(|r| fast.qp_row_with(i, r, m, clamp), |r| fast.partner(i, r))
+        self.solve_rows(
+            fast.nominal(i),
+            |r| fast.qp_row_with(i, r, m, clamp),
+            |r| fast.partner(i, r),
+        )
     }
 
     /// Solves (19) as [`Self::solve`] does with the rows r where `held(r)` taken as held
@@ -148,7 +153,7 @@ impl LocalQp {
         let i = self.agent;
         let layout = rows.layout;
         let n = layout.n;
-        self.solve_normalised(|r| {
+        self.solve_normalised(rows.nominal[i], |r| {
             // Pair rows' natural units are the CBF row without the factor h_ij.
             let natural = match layout.kind(i, r) {
                 RowKind::Pair(j) => rows.h[i * n + j],
@@ -165,23 +170,27 @@ impl LocalQp {
 
     /// Solves (19) from its non-box rows already normalised: `row(r)` gives row r and the factor
     /// from the row's original units to its natural units (the units its relaxation slack is
-    /// measured in: the CBF row without h_ij for pairs, the original row otherwise).
+    /// measured in: the CBF row without h_ij for pairs, the original row otherwise), for the
+    /// agent's nominal control `nominal`.
     pub fn solve_normalised(
         &mut self,
+        nominal: DVec2,
         row: impl Fn(usize) -> (QpRow, f64),
     ) -> Result<LocalSolution> {
         let i = self.agent;
-        self.solve_rows(row, |s| if s < i { s } else { s + 1 })
+        self.solve_rows(nominal, row, |s| if s < i { s } else { s + 1 })
     }
 
     /// [`Self::solve_normalised`] for rows whose pair row s is that of the partner `partner(s)`.
     pub fn solve_rows(
         &mut self,
+        nominal: DVec2,
         row: impl Fn(usize) -> (QpRow, f64),
         partner: impl Fn(usize) -> usize,
     ) -> Result<LocalSolution> {
         let m = self.m_nonbox();
         let set = &mut self.policy.rows;
+        set.nominal.copy_from_slice(&[nominal.x, nominal.y]);
         let c = set.bound;
         for r in 0..m {
             let (q, natural) = row(r);

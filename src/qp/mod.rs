@@ -136,6 +136,9 @@ pub(crate) struct RowSet {
     pub state: Vec<RowState>,
     /// Which row is the CLF row (relaxed first).
     pub clf_row: Option<usize>,
+    /// The nominal control p of the objective ½‖x − p‖², one entry per variable (zero: the
+    /// paper's ½‖x‖²).
+    pub nominal: Vec<f64>,
 }
 
 impl RowSet {
@@ -149,7 +152,24 @@ impl RowSet {
             rhs: vec![0.0; m],
             state: vec![RowState::Satisfied; m],
             clf_row,
+            nominal: vec![0.0; n_vars],
         }
+    }
+
+    /// The linear term q = −p of the objective ½xᵀx + qᵀx (with p = 0 exactly the zero vector
+    /// the paper's problems pass, signs of zero included).
+    fn linear_term(&self) -> Vec<f64> {
+        self.nominal
+            .iter()
+            .map(|&p| if p == 0.0 { 0.0 } else { -p })
+            .collect()
+    }
+
+    /// The nominal control of a two-variable QP, where it is not zero: the exact solver then
+    /// solves for v = x − p, the minimum-norm problem over the rows shifted by −p.
+    fn shift(&self) -> Option<glam::DVec2> {
+        (self.n_vars == 2 && self.nominal.iter().any(|&p| p != 0.0))
+            .then(|| glam::DVec2::new(self.nominal[0], self.nominal[1]))
     }
 
     /// Number of non-box rows.
@@ -191,6 +211,8 @@ struct StructuredQp {
     nz: Vec<Vec<usize>>,
     nzval: Vec<f64>,
     b: Vec<f64>,
+    /// The linear term the solver holds.
+    q: Vec<f64>,
 }
 
 /// Builds the CSC matrix of rows given by (column pattern, values); returns it and, for each
@@ -230,9 +252,11 @@ fn csc_from_rows(
     (CscMatrix::new(m, n_cols, colptr, rowval, nzval), nz)
 }
 
-/// Solves min ½ xᵀ diag(p) x s.t. rows once, with a freshly built solver.
+/// Solves min ½ xᵀ diag(p) x + qᵀx s.t. rows once, with a freshly built solver; `q` gives the
+/// first entries of the linear term, the rest are zero.
 fn solve_fresh(
     p_diag: &[f64],
+    q: &[f64],
     cols: &[Vec<usize>],
     vals: &[Vec<f64>],
     b: &[f64],
@@ -240,7 +264,8 @@ fn solve_fresh(
     let n = p_diag.len();
     let p = CscMatrix::new(n, n, (0..=n).collect(), (0..n).collect(), p_diag.to_vec());
     let (a, _) = csc_from_rows(n, cols, vals);
-    let q = vec![0.0; n];
+    let mut q = q.to_vec();
+    q.resize(n, 0.0);
     let cones = [NonnegativeConeT(b.len())];
     let mut solver = DefaultSolver::new(&p, &q, &a, b, &cones, settings())
         .map_err(|e| Error::QpSetup(e.to_string()))?;
@@ -375,6 +400,7 @@ impl PolicySolver {
     fn solve_stated(&mut self) -> Result<(SolverStatus, Vec<f64>, Vec<f64>)> {
         let (kept, mut vals, mut b) = self.stated_rows();
         let (n, m) = (self.rows.n_vars, self.rows.m());
+        let q = self.rows.linear_term();
         // One solver per count of rows kept: the pattern of a problem depends on nothing else.
         let slot = kept.len();
         if self.cached.len() <= slot {
@@ -393,13 +419,18 @@ impl PolicySolver {
             qp.solver
                 .update_b(&qp.b)
                 .map_err(|e| Error::QpSetup(e.to_string()))?;
+            if qp.q != q {
+                qp.solver
+                    .update_q(&q)
+                    .map_err(|e| Error::QpSetup(e.to_string()))?;
+                qp.q = q;
+            }
         } else {
             let mut cols: Vec<Vec<usize>> =
                 kept.iter().map(|&r| self.rows.cols[r].clone()).collect();
             Self::push_box(n, self.rows.bound, &mut cols, &mut vals, &mut b);
             let p = CscMatrix::new(n, n, (0..=n).collect(), (0..n).collect(), vec![1.0; n]);
             let (a, nz) = csc_from_rows(n, &cols, &vals);
-            let q = vec![0.0; n];
             let cones = [NonnegativeConeT(b.len())];
             let solver = DefaultSolver::new(&p, &q, &a, &b, &cones, settings())
                 .map_err(|e| Error::QpSetup(e.to_string()))?;
@@ -409,6 +440,7 @@ impl PolicySolver {
                 nz,
                 nzval,
                 b,
+                q,
             });
         }
         let qp = self.cached[slot].as_mut().expect("built above");
@@ -489,7 +521,7 @@ impl PolicySolver {
             vals.push(vec![-1.0]);
             b.push(0.0);
         }
-        let (status, x, _) = solve_fresh(&p_diag, &cols, &vals, &b)?;
+        let (status, x, _) = solve_fresh(&p_diag, &rs.linear_term(), &cols, &vals, &b)?;
         Ok((status, x[..n].to_vec()))
     }
 
@@ -646,6 +678,11 @@ impl PolicySolver {
                 index.push(r);
             }
         }
+        if let Some(p) = rs.shift() {
+            for plane in planes.iter_mut() {
+                plane.rhs -= plane.dir.dot(p);
+            }
+        }
     }
 
     /// The stated problem with the exact solver (no violated constant row).
@@ -663,6 +700,7 @@ impl PolicySolver {
                         _ => lambda,
                     };
                 }
+                let u = self.rows.shift().map_or(u, |p| u + p);
                 Stated::Solved {
                     x: vec![u.x, u.y],
                     duals,
@@ -690,10 +728,13 @@ impl PolicySolver {
         let (rs, hard) = (&self.rows, &self.planes);
         let u = match rs.state[clf] {
             RowState::Active { slack, .. } => {
-                let soft = exact::HalfPlane::unit(
+                let mut soft = exact::HalfPlane::unit(
                     glam::DVec2::new(rs.coef[clf][0], rs.coef[clf][1]),
                     rs.rhs[clf],
                 );
+                if let Some(p) = rs.shift() {
+                    soft.rhs -= soft.dir.dot(p);
+                }
                 exact::min_relaxed(
                     hard,
                     soft,
@@ -706,12 +747,14 @@ impl PolicySolver {
                 exact::MinNorm::Infeasible { .. } => return None,
             },
         };
+        let u = rs.shift().map_or(u, |p| u + p);
         Some(vec![u.x, u.y])
     }
 
     /// The all-rows-relaxed problem with the exact solver: min ½‖u‖² + Σ ½·(weight/slack²)·
     /// [coef·u − rhs]₊² over the box, the slacks of `solve_relaxed(Relax::All)` eliminated (a violated
-    /// constant row only adds a constant). `None` where [`exact::min_penalised`] gives no answer;
+    /// constant row only adds a constant; with a nominal control, for v = u − u_nom over the
+    /// shifted box). `None` where [`exact::min_penalised`] gives no answer;
     /// the caller then asks Clarabel.
     fn all_relaxed_exact(&self) -> Option<Vec<f64>> {
         let rs = &self.rows;
@@ -730,7 +773,24 @@ impl PolicySolver {
                 _ => None,
             })
             .collect();
-        let u = exact::min_penalised(&penalties, rs.bound)?;
+        let u = match rs.shift() {
+            None => exact::min_penalised(&penalties, rs.bound)?,
+            Some(p) => {
+                // For v = u − u_nom: the rows and the box shifted by −u_nom.
+                let shifted: Vec<exact::Penalty> = penalties
+                    .iter()
+                    .map(|q| exact::Penalty {
+                        row: exact::HalfPlane {
+                            rhs: q.row.rhs - q.row.dir.dot(p),
+                            ..q.row
+                        },
+                        ..*q
+                    })
+                    .collect();
+                let c = glam::DVec2::splat(rs.bound);
+                exact::min_penalised_in(&shifted, -c - p, c - p)? + p
+            }
+        };
         Some(vec![u.x, u.y])
     }
 

@@ -287,7 +287,9 @@ impl GpuDense {
                         .iter_mut()
                         .enumerate()
                         .map(|(i, qp)| {
-                            qp.solve_normalised(|r| (data.qp_row(mnb, n, lb, i, r), 1.0))
+                            qp.solve_normalised(DVec2::ZERO, |r| {
+                                (data.qp_row(mnb, n, lb, i, r), 1.0)
+                            })
                         })
                         .collect();
                     let mut sols = sols?;
@@ -384,7 +386,8 @@ impl GpuDense {
                 let sim = &mut self.sims[b];
                 let dt = sim.scenario().sim.dt;
                 let x0 = sim.positions()[i];
-                let mut sol = sim.local_qps_mut()[i].solve_normalised(|r| (qp_row(rows[r]), 1.0));
+                let mut sol = sim.local_qps_mut()[i]
+                    .solve_normalised(DVec2::ZERO, |r| (qp_row(rows[r]), 1.0));
                 if let Ok(sol) = &mut sol {
                     let estimate = data.estimates.get(idx).map(|e| e.0);
                     let row = |r: usize| qp_row(rows[r]);

@@ -24,7 +24,7 @@ pub mod reference;
 use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, GpuLayout, GpuOptions};
 use crate::phases::PhaseSeconds;
-use crate::scenario::{ControllerKind, Scenario};
+use crate::scenario::Scenario;
 use crate::sim::{RunOptions, RunResult, Simulation};
 use glam::DVec2;
 use std::time::Instant;
@@ -308,12 +308,8 @@ fn gpu_simulations(
                 s.name
             )));
         }
-        if s.sim.controller != ControllerKind::Distributed {
-            return Err(Error::GpuBatch(format!(
-                "scenario {b} ({}) uses the {} controller; the GPU path runs the distributed one",
-                s.name,
-                s.sim.controller.name()
-            )));
+        if let Some(why) = crate::backend::gpu_refusal(s.sim.controller, s.nominal_kind()) {
+            return Err(Error::GpuBatch(format!("scenario {b} ({}): {why}", s.name)));
         }
         if s.sim.qp != first.sim.qp {
             return Err(Error::GpuBatch(format!(
