@@ -12,11 +12,23 @@
 //!   agent by d0 and of Ω and of each other;
 //! - chi = min(0.1, ½·λ2(start)), λ2 of the start's weighted Laplacian: the paper's chi = 0.1 is a
 //!   five-agent value (a 1,000-agent grid at spacing 0.5 starts at λ2 = 0.0034).
+//!
+//! Two shapes give every agent its own goal (`[nominal] kind = "goal"`, docs/maths.md §11), the
+//! scenarios the safety-filter literature evaluates on:
+//! - `swap`: the ring, each agent's goal the antipodal point (the classic symmetry and deadlock
+//!   test); no obstacles.
+//! - `navigate`: starts and goals in an L×L square (`--area`, default max(4, √N)) with K circular
+//!   obstacles, the starts and the goals each drawn as a random tree of links 0.35–0.6 (a
+//!   connected formation: uniform draws almost never are), obstacles clear of both by d0; chi
+//!   from the smaller λ2 of the two formations, so that the goals are a valid state too.
+//!
+//! Ω stays in the file (the format requires it; a `goal` run does not use it): the disc over
+//! the goals.
 
 use crate::error::{Error, Result};
 use crate::model::terms::Terms;
 use crate::model::{Model, positions};
-use crate::scenario::{AgentSpec, ObstacleSpec, Scenario, Target};
+use crate::scenario::{AgentSpec, NominalKind, NominalSpec, ObstacleSpec, Scenario, Target};
 use glam::DVec2;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -30,6 +42,10 @@ pub enum Shape {
     Ring,
     /// A random tree of links 0.35–0.6 long.
     Random,
+    /// The ring, each agent's goal the antipodal point.
+    Swap,
+    /// Starts and goals as random trees in an L×L square with obstacles.
+    Navigate,
 }
 
 impl Shape {
@@ -39,7 +55,14 @@ impl Shape {
             Shape::Grid => "grid",
             Shape::Ring => "ring",
             Shape::Random => "random",
+            Shape::Swap => "swap",
+            Shape::Navigate => "navigate",
         }
+    }
+
+    /// Whether each agent has its own goal.
+    pub fn has_goals(self) -> bool {
+        matches!(self, Shape::Swap | Shape::Navigate)
     }
 }
 
@@ -58,8 +81,8 @@ impl Shape {
     /// The most agents this shape is generated with.
     pub fn max_agents(self) -> usize {
         match self {
-            Shape::Ring => MAX_RING_AGENTS,
-            Shape::Grid | Shape::Random => MAX_AGENTS,
+            Shape::Ring | Shape::Swap => MAX_RING_AGENTS,
+            Shape::Grid | Shape::Random | Shape::Navigate => MAX_AGENTS,
         }
     }
 }
@@ -81,14 +104,14 @@ fn start(shape: Shape, n: usize, d0: f64, rng: &mut ChaCha8Rng) -> Result<Vec<DV
                 .map(|k| DVec2::new((k % cols) as f64, (k / cols) as f64) * SPACING)
                 .collect()
         }
-        Shape::Ring => {
+        Shape::Ring | Shape::Swap => {
             // Neighbours SPACING apart along the chord.
             let r = SPACING / (2.0 * (std::f64::consts::PI / n as f64).sin());
             (0..n)
                 .map(|k| r * DVec2::from_angle(k as f64 * std::f64::consts::TAU / n as f64))
                 .collect()
         }
-        Shape::Random => {
+        Shape::Random | Shape::Navigate => {
             let apart = d0 + 0.02;
             crate::sample::random_tree(rng, n, DVec2::ZERO, 0.35..0.6, apart, 1000 * n).ok_or_else(
                 || {
@@ -102,8 +125,41 @@ fn start(shape: Shape, n: usize, d0: f64, rng: &mut ChaCha8Rng) -> Result<Vec<DV
     })
 }
 
-/// The scenario `shape` of `n` agents and `k` obstacles, drawn with `seed`.
+/// The scenario `shape` of `n` agents and `k` obstacles, drawn with `seed` (`navigate` in its
+/// default area).
 pub fn generate(shape: Shape, n: usize, k: usize, seed: u64) -> Result<Scenario> {
+    generate_in(shape, n, k, seed, None)
+}
+
+/// The default side L of the `navigate` square.
+pub fn default_area(n: usize) -> f64 {
+    (n as f64).sqrt().max(4.0)
+}
+
+/// [`generate`] with the side of the `navigate` square (`None`: [`default_area`]; refused for
+/// the other shapes).
+pub fn generate_in(
+    shape: Shape,
+    n: usize,
+    k: usize,
+    seed: u64,
+    area: Option<f64>,
+) -> Result<Scenario> {
+    if area.is_some() && shape != Shape::Navigate {
+        return Err(bad(
+            "--area",
+            format!(
+                "is the side of the navigate square; {} has none",
+                shape.name()
+            ),
+        ));
+    }
+    if shape == Shape::Swap && k > 0 {
+        return Err(bad(
+            "--obstacles",
+            format!("a swap has no obstacles (its agents cross the ring's centre), got {k}"),
+        ));
+    }
     let most = shape.max_agents();
     if !(2..=most).contains(&n) {
         let why = if shape == Shape::Ring && n > most {
@@ -122,6 +178,9 @@ pub fn generate(shape: Shape, n: usize, k: usize, seed: u64) -> Result<Scenario>
             "--obstacles",
             format!("at most 10 per agent ({}), got {k}", 10 * n),
         ));
+    }
+    if shape == Shape::Navigate {
+        return navigate(n, k, seed, area.unwrap_or_else(|| default_area(n)));
     }
     let mut s = Scenario::paper();
     let d0 = s.params.d0;
@@ -182,11 +241,20 @@ pub fn generate(shape: Shape, n: usize, k: usize, seed: u64) -> Result<Scenario>
         }
     }
     s.obstacles = obstacles;
+    if shape == Shape::Swap {
+        // Each agent to the antipodal point of the ring (the ring is centred at the origin).
+        let goals: Vec<DVec2> = x.iter().map(|p| -*p).collect();
+        return finish_with_goals(s, &x, &goals);
+    }
     let terms = Terms::evaluate(&Model::new(&s), &positions(&s));
     s.params.chi = (0.5 * terms.lambda2()).min(0.1);
+    checked(s, &terms)
+}
+
+/// `s` validated, its start checked on `terms` (λ2 included; they do not depend on chi).
+fn checked(s: Scenario, terms: &Terms) -> Result<Scenario> {
     s.validate()?;
-    // The terms (λ2 included) do not depend on chi: the start is checked on the same ones.
-    let violations = Model::new(&s).start_violations_with(&positions(&s), &terms);
+    let violations = Model::new(&s).start_violations_with(&positions(&s), terms);
     if let Some(v) = violations.first() {
         return Err(Error::InvalidStart {
             why: format!("the generated start fails its own check: {v}"),
@@ -195,11 +263,121 @@ pub fn generate(shape: Shape, n: usize, k: usize, seed: u64) -> Result<Scenario>
     Ok(s)
 }
 
-/// The scenario as a TOML file with a header saying how it was generated.
-pub fn to_file_text(s: &Scenario, shape: Shape, seed: u64) -> String {
+/// `s` with the starts `x`, each agent's goal from `goals`, the `goal` nominal control at its
+/// defaults, Ω the disc over the goals, and chi = min(0.1, ½·λ2) of the smaller λ2 of the start
+/// and of the goals (a valid state too, so that every agent can be at its goal at once).
+fn finish_with_goals(mut s: Scenario, x: &[DVec2], goals: &[DVec2]) -> Result<Scenario> {
+    s.agents = x
+        .iter()
+        .zip(goals)
+        .map(|(p, g)| AgentSpec {
+            position: [p.x, p.y],
+            goal: Some([g.x, g.y]),
+        })
+        .collect();
+    s.nominal = Some(NominalSpec {
+        kind: NominalKind::Goal,
+        gain: None,
+        max_speed: None,
+        radius: None,
+    });
+    let centre = goals.iter().sum::<DVec2>() / goals.len() as f64;
+    let r = goals.iter().map(|g| g.distance(centre)).fold(1.0, f64::max);
+    s.target = Target {
+        sigma: [[1.0 / (r * r), 0.0], [0.0, 1.0 / (r * r)]],
+        center: [centre.x, centre.y],
+    };
+    let model = Model::new(&s);
+    let terms = Terms::evaluate(&model, x);
+    let at_goals = Terms::evaluate(&model, goals);
+    s.params.chi = (0.5 * terms.lambda2().min(at_goals.lambda2())).min(0.1);
+    let goal_faults = Model::new(&s).start_violations_with(goals, &at_goals);
+    if let Some(v) = goal_faults.first() {
+        return Err(Error::InvalidStart {
+            why: format!("the generated goals fail the start's check: {v}"),
+        });
+    }
+    checked(s, &terms)
+}
+
+/// Draws a random tree of `n` agents, d0 + 0.02 apart, inside the square [0, l]²: from a root
+/// drawn in the square, redrawn (tree and root) until every agent lies inside.
+fn tree_in_square(rng: &mut ChaCha8Rng, n: usize, d0: f64, l: f64) -> Option<Vec<DVec2>> {
+    let apart = d0 + 0.02;
+    (0..200).find_map(|_| {
+        let root = DVec2::new(rng.random_range(0.0..l), rng.random_range(0.0..l));
+        let x = crate::sample::random_tree(rng, n, root, 0.35..0.6, apart, 1000 * n)?;
+        x.iter()
+            .all(|p| p.cmpge(DVec2::ZERO).all() && p.cmple(DVec2::splat(l)).all())
+            .then_some(x)
+    })
+}
+
+/// The `navigate` scenario: see the module documentation.
+fn navigate(n: usize, k: usize, seed: u64, l: f64) -> Result<Scenario> {
+    if !(l.is_finite() && l > 0.0) {
+        return Err(bad("--area", format!("must be a positive number, got {l}")));
+    }
+    let mut s = Scenario::paper();
+    let d0 = s.params.d0;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let no_room = || {
+        bad(
+            "--area",
+            format!("could not place {n} agents as a random tree inside a {l}×{l} square"),
+        )
+    };
+    let x = tree_in_square(&mut rng, n, d0, l).ok_or_else(no_room)?;
+    let goals = tree_in_square(&mut rng, n, d0, l).ok_or_else(no_room)?;
+    let mut obstacles: Vec<ObstacleSpec> = Vec::new();
+    let mut tries = 0;
+    while obstacles.len() < k {
+        tries += 1;
+        if tries > 10_000 * k {
+            return Err(bad(
+                "--obstacles",
+                format!(
+                    "could place only {} of {k} obstacles in the {l}×{l} square clear of the \
+                     starts and the goals",
+                    obstacles.len()
+                ),
+            ));
+        }
+        let r: f64 = rng.random_range(0.12..0.25);
+        let c = DVec2::new(rng.random_range(0.0..l), rng.random_range(0.0..l));
+        let clear = x.iter().chain(&goals).all(|p| p.distance(c) >= r + d0)
+            && obstacles
+                .iter()
+                .all(|o| c.distance(DVec2::from(o.center)) >= r + o.radius + d0);
+        if clear {
+            obstacles.push(ObstacleSpec {
+                center: [c.x, c.y],
+                radius: r,
+            });
+        }
+    }
+    s.name = format!("navigate-{n}");
+    s.obstacles = obstacles;
+    finish_with_goals(s, &x, &goals)
+}
+
+/// The scenario as a TOML file with a header saying how it was generated (`area`: the
+/// `navigate` square's side as asked for).
+pub fn to_file_text(s: &Scenario, shape: Shape, seed: u64, area: Option<f64>) -> String {
+    let area = area.map_or(String::new(), |l| format!(" --area {l}"));
+    let rest = if shape.has_goals() {
+        "chi = min(0.1, λ2/2) of the start and of the goals"
+    } else {
+        "chi = min(0.1, λ2(start)/2)"
+    };
+    let omega = if shape.has_goals() {
+        "Ω the disc over the goals (unused: each agent has its own goal)"
+    } else {
+        "Ω a disc of area 4·N·d0²"
+    };
     format!(
-        "# distcbf generate {} --agents {} --obstacles {} --seed {seed}: the paper's parameters,\n\
-         # chi = min(0.1, λ2(start)/2) = {}, Ω a disc of area 4·N·d0².\n{}",
+        "# distcbf generate {} --agents {} --obstacles {}{area} --seed {seed}: the paper's \
+         parameters,\n# {rest} = {}, {omega}.\n{}",
         shape.name(),
         s.agents.len(),
         s.obstacles.len(),
@@ -234,10 +412,54 @@ mod tests {
                 let r2 = 1.0 / s.target.sigma[0][0];
                 assert!(std::f64::consts::PI * r2 >= 4.0 * n as f64 * 0.09 - 1e-9);
                 // Reading the file back gives the same scenario.
-                let text = to_file_text(&s, shape, 7);
+                let text = to_file_text(&s, shape, 7, None);
                 assert_eq!(Scenario::from_toml_str(&text, "g", &[]).unwrap(), s);
             }
         }
+    }
+
+    /// `swap` and `navigate`: every agent has a goal, the goals are a valid state too (d0
+    /// apart, clear of the obstacles, λ2 above chi), the swap's goals are antipodal and the
+    /// navigate formations inside their square; the file reads back the same.
+    #[test]
+    fn goal_shapes_give_valid_starts_and_valid_goals() {
+        for (shape, n, k, area) in [
+            (Shape::Swap, 8, 0, None),
+            (Shape::Swap, 40, 0, None),
+            (Shape::Navigate, 16, 4, None),
+            (Shape::Navigate, 50, 10, Some(9.0)),
+        ] {
+            let s = generate_in(shape, n, k, 3, area).unwrap();
+            assert_eq!((s.agents.len(), s.obstacles.len()), (n, k));
+            assert_eq!(s.nominal_kind(), NominalKind::Goal);
+            let model = Model::new(&s);
+            let goals: Vec<DVec2> = s.agents.iter().map(|a| a.goal.unwrap().into()).collect();
+            for x in [positions(&s), goals.clone()] {
+                assert!(model.start_violations(&x).is_empty(), "{shape:?} {n}");
+            }
+            if shape == Shape::Swap {
+                for (a, g) in s.agents.iter().zip(&goals) {
+                    assert_eq!(*g, -DVec2::from(a.position));
+                }
+            } else {
+                let l = area.unwrap_or_else(|| default_area(n));
+                let inside =
+                    |p: &DVec2| p.cmpge(DVec2::ZERO).all() && p.cmple(DVec2::splat(l)).all();
+                assert!(positions(&s).iter().chain(&goals).all(inside), "{shape:?}");
+            }
+            let text = to_file_text(&s, shape, 3, area);
+            assert_eq!(Scenario::from_toml_str(&text, "g", &[]).unwrap(), s);
+        }
+        let refused = |r: Result<Scenario>, says: &str| {
+            let e = r.unwrap_err().to_string();
+            assert!(e.contains(says), "{e}");
+        };
+        refused(generate_in(Shape::Grid, 9, 0, 0, Some(5.0)), "--area");
+        refused(generate(Shape::Swap, 8, 2, 0), "a swap has no obstacles");
+        refused(
+            generate_in(Shape::Navigate, 200, 0, 0, Some(2.0)),
+            "inside a 2×2 square",
+        );
     }
 
     #[test]

@@ -31,6 +31,8 @@ impl Generator {
             "grid" => Shape::Grid,
             "ring" => Shape::Ring,
             "random" => Shape::Random,
+            "swap" => Shape::Swap,
+            "navigate" => Shape::Navigate,
             _ => return None,
         };
         let rest: Vec<&str> = parts.collect();
@@ -103,7 +105,7 @@ impl Generator {
         })?;
         let mut s = generate(self.shape, n, self.obstacles, self.seed)?;
         s.name = self.name();
-        let text = to_file_text(&s, self.shape, self.seed);
+        let text = to_file_text(&s, self.shape, self.seed, None);
         Scenario::from_toml_str(&text, &s.name, overrides)
     }
 }

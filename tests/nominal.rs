@@ -276,3 +276,30 @@ fn the_exact_solver_and_clarabel_agree_with_a_nominal_control() {
     }
     assert!(outside_box > 100);
 }
+
+/// `generate swap` and `generate navigate` write runnable `goal` scenarios; the animation of a
+/// `goal` run marks every agent's goal in place of Ω.
+#[test]
+fn generated_goal_scenarios_run_and_draw_their_goals() {
+    use distcbf::generate::{Shape, generate};
+    for (shape, k) in [(Shape::Swap, 0), (Shape::Navigate, 2)] {
+        let mut s = generate(shape, 6, k, 1).unwrap();
+        s.sim.horizon = 2.0;
+        let opts = RunOptions {
+            record_every: 10,
+            ..RunOptions::default()
+        };
+        let r = runner::run_one(Backend::Reference, &s, &opts).unwrap();
+        let model = distcbf::model::Model::new(&s);
+        let page = distcbf::figures::animation::html(&model, &r.trajectory, "t").unwrap();
+        let goals = model.goals.as_ref().unwrap();
+        let json = |v: f64| serde_json::to_string(&v).unwrap();
+        let first = format!(
+            "\"goals\":[[{},{},",
+            json(goals.at[0].x),
+            json(goals.at[0].y)
+        );
+        assert!(page.contains(&first), "{shape:?}");
+        assert!(page.contains("\"omega\":[]"), "{shape:?}");
+    }
+}

@@ -1,7 +1,7 @@
 //! `distcbf generate`: a scenario file for a swarm.
 
 use distcbf::Error;
-use distcbf::generate::{Shape, generate, to_file_text};
+use distcbf::generate::{Shape, generate_in, to_file_text};
 use std::path::PathBuf;
 
 /// The arguments of `distcbf generate`.
@@ -19,17 +19,27 @@ pub struct GenerateArgs {
     /// Seed of the random tree and the obstacles.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// `navigate` only: the side L of the square the starts, goals and obstacles lie in
+    /// (default max(4, √N)).
+    #[arg(long)]
+    area: Option<f64>,
     /// Output file (default `SHAPE-N.toml`).
     #[arg(long)]
     out: Option<PathBuf>,
 }
 
 pub fn write_swarm(args: GenerateArgs) -> Result<(), Error> {
-    let s = generate(args.shape, args.agents, args.obstacles, args.seed)?;
+    let s = generate_in(
+        args.shape,
+        args.agents,
+        args.obstacles,
+        args.seed,
+        args.area,
+    )?;
     let path = args
         .out
         .unwrap_or_else(|| PathBuf::from(format!("{}.toml", s.name)));
-    let text = to_file_text(&s, args.shape, args.seed);
+    let text = to_file_text(&s, args.shape, args.seed, args.area);
     distcbf::output::write_atomic(&path, text.as_bytes())?;
     println!(
         "wrote {} ({} agents, {} obstacles, chi = {:.4e})",

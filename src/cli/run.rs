@@ -4,6 +4,7 @@ use super::{GpuArgs, SamplerArg, load_scenario};
 use distcbf::figures::{self, animation, or_note};
 use distcbf::model::Model;
 use distcbf::qp::QpSolver;
+use distcbf::scenario::NominalKind;
 use distcbf::{ControllerKind, Error, RunOptions, RunResult, Scenario, output};
 use std::path::{Path, PathBuf};
 
@@ -164,9 +165,13 @@ fn print_summary(s: &Scenario, r: &RunResult, dir: &Path) {
         m.final_time,
         m.wall_seconds
     );
+    let target = match s.nominal_kind() {
+        NominalKind::Clf => "Ω",
+        NominalKind::Goal => "every goal",
+    };
     match m.reach_time {
-        Some(t) => println!("  reached Ω at t = {t:.2}"),
-        None => println!("  did not reach Ω within the horizon"),
+        Some(t) => println!("  reached {target} at t = {t:.2}"),
+        None => println!("  did not reach {target} within the horizon"),
     }
     println!(
         "  closest pair {:.6} (d0 = {}), safe: {}",

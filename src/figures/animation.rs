@@ -240,7 +240,7 @@ pub fn html(model: &Model, samples: &[TrajectorySample], title: &str) -> Result<
                 .iter()
                 .flat_map(|o| super::circle(o.center, o.radius)),
         )
-        .chain(super::ellipse(model, 1.0));
+        .chain(super::destination(model));
     let (xr, yr) = equal_ranges(world, CANVAS.0, CANVAS.1).map_err(crate::error::Error::Figure)?;
     let pts = |v: Vec<(f64, f64)>| {
         v.into_iter()
@@ -257,8 +257,9 @@ pub fn html(model: &Model, samples: &[TrajectorySample], title: &str) -> Result<
         "canvas": [CANVAS.0, CANVAS.1],
         "frame_ms": frame_ms(),
         "colors": colors,
-        "omega": pts(super::ellipse(model, 1.0)),
-        "omega_eps": pts(super::ellipse(model, 1.0 - model.eps)),
+        "omega": if model.goals.is_some() { Vec::new() } else { pts(super::ellipse(model, 1.0)) },
+        "omega_eps": if model.goals.is_some() { Vec::new() } else { pts(super::ellipse(model, 1.0 - model.eps)) },
+        "goals": model.goals.iter().flat_map(|g| g.at.iter().map(|p| [p.x, p.y, g.plan.radius])).collect::<Vec<_>>(),
         "obstacles": model.obstacles.iter().map(|o| [o.center.x, o.center.y, o.radius]).collect::<Vec<_>>(),
         "frames": frames.iter().map(|f| serde_json::json!({
             "t": f.t,

@@ -141,6 +141,18 @@ fn ellipse(model: &Model, level: f64) -> Vec<(f64, f64)> {
         .collect()
 }
 
+/// The outline of where the agents are headed: Ω, or in a `goal` run every agent's goal disc.
+fn destination(model: &Model) -> Vec<(f64, f64)> {
+    match &model.goals {
+        None => ellipse(model, 1.0),
+        Some(g) => {
+            g.at.iter()
+                .flat_map(|p| circle(*p, g.plan.radius))
+                .collect()
+        }
+    }
+}
+
 fn circle(c: DVec2, r: f64) -> Vec<(f64, f64)> {
     (0..=64)
         .map(|k| {
@@ -240,7 +252,7 @@ fn world_chart<'a, DB: DrawingBackend>(
                 .iter()
                 .flat_map(|o| circle(o.center, o.radius)),
         )
-        .chain(ellipse(model, 1.0));
+        .chain(destination(model));
     let (w, h) = root.dim_in_pixel();
     let (xr, yr) = equal_ranges(pts, w as f64 - 80.0, h as f64 - 90.0)?;
     let mut chart = ChartBuilder::on(root)
@@ -264,8 +276,43 @@ fn world_chart<'a, DB: DrawingBackend>(
     Ok(chart)
 }
 
-/// The world: obstacles, Ω (filled) and Ω^ε (dashed).
+/// The world: obstacles, Ω (filled) and Ω^ε (dashed), or in a `goal` run each agent's goal
+/// (a ring of its radius, in the agent's colour, and a cross at its centre).
 fn draw_world<DB: DrawingBackend>(
+    chart: &mut WorldChart<'_, DB>,
+    model: &Model,
+) -> std::result::Result<(), String> {
+    if let Some(g) = &model.goals {
+        for (i, p) in g.at.iter().enumerate() {
+            let color = AGENT_COLORS[i % AGENT_COLORS.len()];
+            let mut ring = circle(*p, g.plan.radius);
+            ring.push(ring[0]);
+            chart
+                .draw_series(std::iter::once(PathElement::new(
+                    ring,
+                    color.stroke_width(1),
+                )))
+                .map_err(err)?;
+            chart
+                .draw_series(std::iter::once(Cross::new((p.x, p.y), 4, color)))
+                .map_err(err)?;
+        }
+    } else {
+        draw_target(chart, model)?;
+    }
+    for o in &model.obstacles {
+        chart
+            .draw_series(std::iter::once(Polygon::new(
+                circle(o.center, o.radius),
+                RGBColor(230, 120, 120).mix(0.45).filled(),
+            )))
+            .map_err(err)?;
+    }
+    Ok(())
+}
+
+/// Ω (filled) and Ω^ε (dashed).
+fn draw_target<DB: DrawingBackend>(
     chart: &mut WorldChart<'_, DB>,
     model: &Model,
 ) -> std::result::Result<(), String> {
@@ -292,14 +339,6 @@ fn draw_world<DB: DrawingBackend>(
         .map_err(err)?
         .label("Ωε = {V ≤ 0}")
         .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 12, y)], RGBColor(40, 120, 40)));
-    for o in &model.obstacles {
-        chart
-            .draw_series(std::iter::once(Polygon::new(
-                circle(o.center, o.radius),
-                RGBColor(230, 120, 120).mix(0.45).filled(),
-            )))
-            .map_err(err)?;
-    }
     Ok(())
 }
 
