@@ -27,7 +27,7 @@ import numpy as np
 from . import _native
 
 __version__ = _native.__version__
-__all__ = ["Scenario", "RunResult", "load_scenario", "run", "batch"]
+__all__ = ["Scenario", "RunResult", "SafetyFilter", "load_scenario", "run", "batch"]
 
 
 class Scenario:
@@ -177,3 +177,98 @@ def batch(
         return into(os.fspath(out))
     with tempfile.TemporaryDirectory(prefix="distcbf-batch-") as d:
         return into(os.path.join(d, "batch"))
+
+
+_CONTROLLERS = ("distributed", "centralized", "decentralized")
+
+
+def _states(name: str, a: Any) -> np.ndarray:
+    """``a`` as a C-contiguous float64 array of shape (N, 2) or (B, N, 2), else ValueError
+    naming ``name``."""
+    if not isinstance(a, np.ndarray):
+        raise ValueError(f"{name}: expected a numpy array, got {type(a).__name__}")
+    if a.dtype != np.float64:
+        raise ValueError(f"{name}: expected dtype float64, got {a.dtype}")
+    if a.ndim not in (2, 3) or a.shape[-1] != 2:
+        raise ValueError(f"{name}: expected shape (N, 2) or (B, N, 2), got {a.shape}")
+    if not np.isfinite(a).all():
+        bad = tuple(int(i) for i in np.argwhere(~np.isfinite(a))[0])
+        raise ValueError(f"{name}: non-finite value {a[bad]} at index {bad}")
+    return np.ascontiguousarray(a)
+
+
+class SafetyFilter:
+    """A distributed safety filter for your own simulation loop (docs/maths.md §11).
+
+    ``f = SafetyFilter(scenario, controller="distributed", clf=False)`` takes the scenario's
+    parameters, obstacles and infeasibility policy (its agents and target are not used: the
+    states are yours). ``u = f(x, u_nom)`` with ``x`` and ``u_nom`` numpy float64 arrays of shape
+    (N, 2) — or (B, N, 2) for B independent teams at once, stepped side by side and equal to B
+    separate filters — returns the safe controls: each agent's QP minimises ½‖u_i − u_nom,i‖²
+    under the CBF rows (pairs, obstacles, connectivity), with the paper's CLF row only if
+    ``clf=True``. A call is one slow step: the distributed controller's fast variables carry over
+    from call to call, and the safety argument assumes you integrate x ← x + dt·u with the
+    scenario's ``sim.dt``. ``f.reset()`` forgets the teams (required before a call with another
+    B or N). ``f.info`` describes the last call as numpy arrays: ``status`` (each agent's QP:
+    ``solved``, ``clf_relaxed``, ``connectivity_relaxed``, ``safety_relaxed``, ``failed``),
+    ``active_rows`` (rows active at each agent's solution, box rows included; −1 where its QP
+    was not solved as stated), ``tracking_error`` (‖w_i − u_i‖ of the fast variables; NaN but
+    for the distributed controller), ``lambda2`` (of the weighted graph at x), ``violations``
+    (what makes x unsafe: pairs within d0, agents in obstacles, λ2 below chi — an unsafe x is
+    filtered all the same and reported here) and ``safe_state``; with (B, N, 2) input each has a
+    leading axis B (``violations`` a list per team).
+
+    Errors: ``ValueError`` naming the argument (type, dtype, shape, a non-finite value, B or N
+    other than the filter's); ``RuntimeError`` where the fast variables diverge. The GIL is
+    released during a call. Only the CPU runs the filter for now.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        controller: str = "distributed",
+        clf: bool = False,
+        backend: str = "cpu",
+    ):
+        if controller not in _CONTROLLERS:
+            raise ValueError(
+                f"controller: expected one of {', '.join(_CONTROLLERS)}, got {controller!r}"
+            )
+        if backend != "cpu":
+            raise ValueError(f"backend: the filter runs on the CPU only for now, got {backend!r}")
+        overrides = scenario.overrides + [f"sim.controller={json.dumps(controller)}"]
+        self._native = _native.Filter(scenario._source, overrides, bool(clf))
+        self.controller = controller
+        self.clf = bool(clf)
+        self.dt = float(scenario["sim.dt"])
+        self.info: Dict[str, Any] = {}
+
+    def reset(self) -> None:
+        """Forgets the teams and their fast variables."""
+        self._native.reset()
+        self.info = {}
+
+    def __call__(self, x: np.ndarray, u_nom: np.ndarray) -> np.ndarray:
+        x = _states("x", x)
+        u_nom = _states("u_nom", u_nom)
+        if u_nom.shape != x.shape:
+            raise ValueError(f"u_nom: expected the shape of x {x.shape}, got {u_nom.shape}")
+        single = x.ndim == 2
+        if single:
+            x, u_nom = x[None], u_nom[None]
+        held = self._native.shape()
+        if held is not None and held != x.shape[:2]:
+            raise ValueError(
+                f"x: the filter holds {held[0]} team(s) of {held[1]} agents, got "
+                f"{x.shape[0]} of {x.shape[1]}; call reset() before a call with another B or N"
+            )
+        u, info = self._native.step(x, u_nom)
+        b, n = x.shape[:2]
+        info["status"] = np.array(info["status"], dtype=str).reshape(b, n)
+        info["safe_state"] = np.array([not v for v in info["violations"]])
+        if single:
+            info = {k: v[0] for k, v in info.items()}
+            u = u[0]
+        self.info = info
+        return u
+

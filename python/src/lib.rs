@@ -7,14 +7,18 @@
 //! as the Python arguments: `ValueError` for bad input (exit 2 there), `RuntimeError` for a
 //! failure of the run itself.
 
+use distcbf::Simulation;
 use distcbf::backend::BackendKind;
 use distcbf::mc::{self, CampaignOptions, Sampler};
 use distcbf::runner::Backend;
+use distcbf::sim::StepReport;
 use distcbf::{Error, RunOptions, Scenario};
-use numpy::{PyArray1, PyArrayMethods};
+use glam::DVec2;
+use numpy::{PyArray1, PyArrayMethods, PyReadonlyArray3, PyUntypedArrayMethods};
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
+use rayon::prelude::*;
 
 /// The Python argument (or override) that stands for a command-line option.
 fn argument(option: &str) -> String {
@@ -290,6 +294,121 @@ fn batch<'py>(
     Ok(cols)
 }
 
+/// A safety filter over B teams of N agents: one [`Simulation::filter`] per team, made at the
+/// first call (or the first after `reset`) from its states, stepped side by side.
+#[pyclass(module = "distcbf._native")]
+struct Filter {
+    scenario: Scenario,
+    clf: bool,
+    teams: Vec<Simulation>,
+}
+
+/// Rows of a (B, N, 2) array as B teams of N points.
+fn teams(a: &PyReadonlyArray3<f64>) -> PyResult<Vec<Vec<DVec2>>> {
+    let shape = a.shape();
+    let flat = a.as_slice()?;
+    Ok(flat
+        .chunks(shape[1] * 2)
+        .map(|team| team.chunks(2).map(|p| DVec2::new(p[0], p[1])).collect())
+        .collect())
+}
+
+#[pymethods]
+impl Filter {
+    #[new]
+    fn new(source: &str, overrides: Vec<String>, clf: bool) -> PyResult<Filter> {
+        Ok(Filter {
+            scenario: load(source, &overrides)?,
+            clf,
+            teams: Vec::new(),
+        })
+    }
+
+    /// Forgets the teams and their fast variables.
+    fn reset(&mut self) {
+        self.teams.clear();
+    }
+
+    /// (B, N) of the teams held, if any.
+    fn shape(&self) -> Option<(usize, usize)> {
+        self.teams.first().map(|t| (self.teams.len(), t.model().n))
+    }
+
+    /// One slow step of every team from `x` and `u_nom`, both (B, N, 2) C-contiguous float64
+    /// (checked by the Python wrapper): the safe controls (B, N, 2) and the step's report as a
+    /// dict of arrays with the leading axis B.
+    fn step<'py>(
+        &mut self,
+        py: Python<'py>,
+        x: PyReadonlyArray3<'py, f64>,
+        u_nom: PyReadonlyArray3<'py, f64>,
+    ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyDict>)> {
+        let (xs, us) = (teams(&x)?, teams(&u_nom)?);
+        let (b, n) = (xs.len(), xs.first().map_or(0, Vec::len));
+        if self.teams.is_empty() {
+            let (scenario, clf) = (&self.scenario, self.clf);
+            self.teams = py
+                .detach(|| {
+                    xs.par_iter()
+                        .map(|x| Simulation::filter(scenario.clone(), x, clf))
+                        .collect::<Result<Vec<_>, Error>>()
+                })
+                .map_err(py_err)?;
+        }
+        if self.shape() != Some((b, n)) {
+            let (hb, hn) = self.shape().unwrap_or_default();
+            return Err(PyValueError::new_err(format!(
+                "x: the filter holds {hb} team(s) of {hn} agents, got {b} of {n}; call reset() \
+                 before a call with another B or N"
+            )));
+        }
+        let reports: Vec<StepReport> = py
+            .detach(|| {
+                self.teams
+                    .par_iter_mut()
+                    .zip(&xs)
+                    .zip(&us)
+                    .map(|((sim, x), u)| sim.filter_step(x, u).cloned())
+                    .collect::<Result<Vec<_>, Error>>()
+            })
+            .map_err(py_err)?;
+        let u: Vec<f64> = reports
+            .iter()
+            .flat_map(|r| r.u.iter().flat_map(|p| [p.x, p.y]))
+            .collect();
+        let info = PyDict::new(py);
+        let status: Vec<&str> = reports
+            .iter()
+            .flat_map(|r| r.status.iter().map(|s| s.name()))
+            .collect();
+        info.set_item("status", PyList::new(py, status)?)?;
+        let active: Vec<i64> = reports
+            .iter()
+            .flat_map(|r| r.active_rows.iter().map(|a| a.map_or(-1, |a| a as i64)))
+            .collect();
+        info.set_item(
+            "active_rows",
+            PyArray1::from_vec(py, active).reshape([b, n])?,
+        )?;
+        let tracking: Vec<f64> = reports
+            .iter()
+            .flat_map(|r| match &r.tracking_error {
+                Some(e) => e.clone(),
+                None => vec![f64::NAN; n],
+            })
+            .collect();
+        info.set_item(
+            "tracking_error",
+            PyArray1::from_vec(py, tracking).reshape([b, n])?,
+        )?;
+        let lambda2: Vec<f64> = reports.iter().map(|r| r.lambda2).collect();
+        info.set_item("lambda2", PyArray1::from_vec(py, lambda2))?;
+        let violations: Vec<Vec<String>> = reports.iter().map(|r| r.violations.clone()).collect();
+        info.set_item("violations", violations)?;
+        Ok((array3(py, u, [b, n, 2])?, info))
+    }
+}
+
 #[pymodule]
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     // NumPy's C API is fetched now, while nothing is interrupted: fetched on a first call that a
@@ -299,6 +418,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(scenario_toml, m)?)?;
     m.add_function(wrap_pyfunction!(run, m)?)?;
     m.add_function(wrap_pyfunction!(batch, m)?)?;
+    m.add_class::<Filter>()?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
 }

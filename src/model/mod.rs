@@ -65,6 +65,9 @@ pub struct Model {
     /// The `goal` nominal control, each agent to its own goal; `None` for the paper's (u_nom = 0
     /// and the CLF row).
     pub goals: Option<Goals>,
+    /// Whether the QPs carry the CLF row: the paper's objective, not a `goal` run's (a safety
+    /// filter chooses).
+    pub clf: bool,
 }
 
 /// Every agent's goal and the `goal` nominal control's gain, bound and radius.
@@ -125,12 +128,13 @@ impl Model {
                     .collect(),
                 plan,
             }),
+            clf: s.nominal_kind() == crate::scenario::NominalKind::Clf,
         }
     }
 
     /// Whether the local and centralized QPs carry the CLF row (the paper's objective).
     pub fn clf_row(&self) -> bool {
-        self.goals.is_none()
+        self.clf
     }
 
     /// Every agent's nominal control at `positions`: zero for the paper's objective.

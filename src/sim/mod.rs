@@ -195,6 +195,35 @@ pub struct Simulation {
     spectrum: Spectra,
     /// Time per phase so far.
     pub seconds: PhaseSeconds,
+    /// As a safety filter ([`Simulation::filter_step`]): the caller's nominal controls for the
+    /// next step, and what the last step did.
+    filter: Option<FilterState>,
+}
+
+/// A safety filter's state between steps.
+#[derive(Debug, Clone, Default)]
+struct FilterState {
+    nominal: Vec<DVec2>,
+    report: StepReport,
+}
+
+/// What one step of a safety filter did, per agent where it says so.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct StepReport {
+    /// The safe controls.
+    pub u: Vec<DVec2>,
+    /// How each agent's QP was solved (the centralized QP's status for every agent).
+    pub status: Vec<QpStatus>,
+    /// Rows active at each agent's solution (a dual above [`ACTIVE_DUAL`]; box rows included),
+    /// where its QP was solved as stated.
+    pub active_rows: Vec<Option<usize>>,
+    /// ‖w_i − ū_i‖, the fast primal's distance from the control (distributed only).
+    pub tracking_error: Option<Vec<f64>>,
+    /// λ2 of the weighted Laplacian at the step's state.
+    pub lambda2: f64,
+    /// What makes the step's state unsafe: pairs within d0, agents in obstacles, λ2 below chi
+    /// (empty at a safe state).
+    pub violations: Vec<String>,
 }
 
 impl Simulation {
@@ -302,7 +331,56 @@ impl Simulation {
             invalid_start,
             spectrum: Spectra::default(),
             seconds: PhaseSeconds::default(),
+            filter: None,
         })
+    }
+
+    /// A safety filter (docs/maths.md §11) for the agents at `x` with the parameters, obstacles
+    /// and controller of `scenario`: each [`Self::filter_step`] takes the caller's state and
+    /// nominal controls and returns the safe controls, the fast variables carried over between
+    /// calls. The CLF row (the paper's objective) is kept only with `clf`. Any state is taken,
+    /// an unsafe one reported ([`StepReport::violations`]).
+    pub fn filter(mut scenario: Scenario, x: &[DVec2], clf: bool) -> Result<Simulation> {
+        scenario.agents = x
+            .iter()
+            .map(|p| crate::scenario::AgentSpec {
+                position: [p.x, p.y],
+                goal: None,
+            })
+            .collect();
+        scenario.nominal = None;
+        scenario.validate()?;
+        let opts = RunOptions {
+            record_every: usize::MAX,
+            allow_invalid_start: true,
+            ..RunOptions::default()
+        };
+        let mut sim = Simulation::new(scenario, opts)?;
+        sim.model.clf = clf;
+        sim.filter = Some(FilterState::default());
+        Ok(sim)
+    }
+
+    /// One slow step of a safety filter (see [`Self::filter`]) from the state `x` with the
+    /// nominal controls `nominal` (N each): the safe controls and what the step did.
+    pub fn filter_step(&mut self, x: &[DVec2], nominal: &[DVec2]) -> Result<&StepReport> {
+        let n = self.model.n;
+        if x.len() != n || nominal.len() != n {
+            return Err(Error::BadOption {
+                option: "x".into(),
+                why: format!(
+                    "the filter is for {n} agents, got {} states and {} nominal controls",
+                    x.len(),
+                    nominal.len()
+                ),
+            });
+        }
+        self.x.copy_from_slice(x);
+        let f = self.filter.get_or_insert_with(FilterState::default);
+        f.nominal.clear();
+        f.nominal.extend_from_slice(nominal);
+        self.step()?;
+        Ok(&self.filter.as_ref().expect("set above").report)
     }
 
     /// The model being simulated.
@@ -355,7 +433,12 @@ impl Simulation {
     /// rest.
     pub fn begin_step(&mut self) -> StepStage {
         let t0 = Instant::now();
-        let terms = Terms::evaluate_with(&self.model, &self.x, &mut self.spectrum);
+        let mut terms = Terms::evaluate_with(&self.model, &self.x, &mut self.spectrum);
+        if let Some(f) = &mut self.filter {
+            terms.nominal.clone_from(&f.nominal);
+            f.report.lambda2 = terms.lambda2();
+            f.report.violations = self.model.start_violations_with(&self.x, &terms);
+        }
         if let Controller::Local {
             estimator, fast, ..
         } = &mut self.controller
@@ -460,6 +543,12 @@ impl Simulation {
                 let cause =
                     (sol.status == QpStatus::SafetyRelaxed).then_some(RelaxCause::UnsafeState);
                 self.recorder.observer.count(sol.status, cause);
+                if let Some(f) = &mut self.filter {
+                    f.report.u.clone_from(&sol.u);
+                    f.report.status = vec![sol.status; sol.u.len()];
+                    f.report.active_rows = central_active_rows(&sol);
+                    f.report.tracking_error = None;
+                }
                 if strict && sol.status != QpStatus::Solved {
                     let rows = failure_rows(sol.status, &sol.failing);
                     return Err(self.infeasible("centralized".into(), rows));
@@ -487,6 +576,20 @@ impl Simulation {
         let mut u = Vec::with_capacity(self.model.n);
         let mut tracking = 0.0f64;
         let mut first_bad = None;
+        if let Some(f) = &mut self.filter {
+            let r = &mut f.report;
+            r.status = sols.iter().map(|s| s.status).collect();
+            r.active_rows = sols
+                .iter()
+                .map(|s| {
+                    s.duals
+                        .as_ref()
+                        .map(|d| d.iter().filter(|y| **y > ACTIVE_DUAL).count())
+                })
+                .collect();
+            r.tracking_error =
+                w.map(|w| sols.iter().zip(w).map(|(s, w)| w.distance(s.u)).collect());
+        }
         for (i, sol) in sols.into_iter().enumerate() {
             self.recorder.observer.count(sol.status, sol.cause);
             if sol.status != QpStatus::Solved && first_bad.is_none() {
@@ -517,6 +620,9 @@ impl Simulation {
             && let Some((i, rows)) = first_bad
         {
             return Err(self.infeasible(format!("agent {i}"), rows));
+        }
+        if let Some(f) = &mut self.filter {
+            f.report.u.clone_from(&u);
         }
         self.plant_step(&u, terms, next);
         Ok(())
@@ -720,6 +826,38 @@ fn clamp_cascade(
             pairs,
         }
     }))
+}
+
+/// A row whose dual exceeds this counts as active in a [`StepReport`]: the exact solver's duals
+/// of inactive rows are 0, Clarabel's fall to about its tolerances (1e-8) instead.
+pub const ACTIVE_DUAL: f64 = 1e-7;
+
+/// The rows active at the centralized solution (a dual above [`ACTIVE_DUAL`]) that hold each agent's control:
+/// its pairs, its obstacles, the connectivity and CLF rows, its box rows; `None` for every agent
+/// where the QP was not solved as stated.
+fn central_active_rows(sol: &crate::qp::central::CentralSolution) -> Vec<Option<usize>> {
+    use crate::model::rows::CentralKind;
+    let n = sol.u.len();
+    if sol.status != QpStatus::Solved {
+        return vec![None; n];
+    }
+    let mut count = vec![0; n];
+    for (kind, _) in sol.row_duals.iter().filter(|(_, d)| *d > ACTIVE_DUAL) {
+        match *kind {
+            CentralKind::Pair(i, j) => {
+                count[i] += 1;
+                count[j] += 1;
+            }
+            CentralKind::Obstacle(i, _) => count[i] += 1,
+            CentralKind::Connectivity | CentralKind::Clf => count.iter_mut().for_each(|c| *c += 1),
+        }
+    }
+    for (k, d) in sol.box_duals.iter().enumerate() {
+        if *d > ACTIVE_DUAL {
+            count[(k % (2 * n)) / 2] += 1;
+        }
+    }
+    count.into_iter().map(Some).collect()
 }
 
 /// Every agent's local QP solved with `solve`, in agent order. The QPs are independent (each
