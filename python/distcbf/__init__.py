@@ -248,6 +248,11 @@ class SafetyFilter:
         self._native.reset()
         self.info = {}
 
+    def reset_team(self, b: int) -> None:
+        """Forgets team ``b``'s fast variables alone: it starts afresh from its states at the
+        next call, the other teams go on."""
+        self._native.reset_team(int(b))
+
     def __call__(self, x: np.ndarray, u_nom: np.ndarray) -> np.ndarray:
         x = _states("x", x)
         u_nom = _states("u_nom", u_nom)

@@ -295,12 +295,15 @@ fn batch<'py>(
 }
 
 /// A safety filter over B teams of N agents: one [`Simulation::filter`] per team, made at the
-/// first call (or the first after `reset`) from its states, stepped side by side.
+/// first call (or the first after `reset`) from its states, stepped side by side; a team reset
+/// alone (`None`) is made again from its states at the next call.
 #[pyclass(module = "distcbf._native")]
 struct Filter {
     scenario: Scenario,
     clf: bool,
-    teams: Vec<Simulation>,
+    teams: Vec<Option<Simulation>>,
+    /// (B, N) of the teams held.
+    shape: Option<(usize, usize)>,
 }
 
 /// Rows of a (B, N, 2) array as B teams of N points.
@@ -321,17 +324,29 @@ impl Filter {
             scenario: load(source, &overrides)?,
             clf,
             teams: Vec::new(),
+            shape: None,
         })
     }
 
     /// Forgets the teams and their fast variables.
     fn reset(&mut self) {
         self.teams.clear();
+        self.shape = None;
+    }
+
+    /// Forgets team `b`'s fast variables: it starts afresh at the next call, the others go on.
+    fn reset_team(&mut self, b: usize) -> PyResult<()> {
+        let held = self.teams.len();
+        let team = self.teams.get_mut(b).ok_or_else(|| {
+            PyValueError::new_err(format!("b: the filter holds {held} team(s), got team {b}"))
+        })?;
+        *team = None;
+        Ok(())
     }
 
     /// (B, N) of the teams held, if any.
     fn shape(&self) -> Option<(usize, usize)> {
-        self.teams.first().map(|t| (self.teams.len(), t.model().n))
+        self.shape
     }
 
     /// One slow step of every team from `x` and `u_nom`, both (B, N, 2) C-contiguous float64
@@ -345,15 +360,9 @@ impl Filter {
     ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyDict>)> {
         let (xs, us) = (teams(&x)?, teams(&u_nom)?);
         let (b, n) = (xs.len(), xs.first().map_or(0, Vec::len));
-        if self.teams.is_empty() {
-            let (scenario, clf) = (&self.scenario, self.clf);
-            self.teams = py
-                .detach(|| {
-                    xs.par_iter()
-                        .map(|x| Simulation::filter(scenario.clone(), x, clf))
-                        .collect::<Result<Vec<_>, Error>>()
-                })
-                .map_err(py_err)?;
+        if self.shape.is_none() {
+            self.teams = (0..b).map(|_| None).collect();
+            self.shape = Some((b, n));
         }
         if self.shape() != Some((b, n)) {
             let (hb, hn) = self.shape().unwrap_or_default();
@@ -362,16 +371,30 @@ impl Filter {
                  before a call with another B or N"
             )));
         }
-        let reports: Vec<StepReport> = py
-            .detach(|| {
-                self.teams
-                    .par_iter_mut()
-                    .zip(&xs)
-                    .zip(&us)
-                    .map(|((sim, x), u)| sim.filter_step(x, u).cloned())
-                    .collect::<Result<Vec<_>, Error>>()
-            })
-            .map_err(py_err)?;
+        let (scenario, clf) = (&self.scenario, self.clf);
+        let reports = py.detach(|| {
+            self.teams
+                .par_iter_mut()
+                .zip(&xs)
+                .zip(&us)
+                .map(|((team, x), u)| {
+                    if team.is_none() {
+                        *team = Some(Simulation::filter(scenario.clone(), x, clf)?);
+                    }
+                    team.as_mut().expect("made above").filter_step(x, u).cloned()
+                })
+                .collect::<Result<Vec<StepReport>, Error>>()
+        });
+        let reports = match reports {
+            Ok(r) => r,
+            Err(e) => {
+                // A team that failed to start leaves the filter as it was before the call.
+                if self.teams.iter().all(Option::is_none) {
+                    self.reset();
+                }
+                return Err(py_err(e));
+            }
+        };
         let u: Vec<f64> = reports
             .iter()
             .flat_map(|r| r.u.iter().flat_map(|p| [p.x, p.y]))

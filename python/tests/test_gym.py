@@ -1,0 +1,45 @@
+"""The Gymnasium environments on the safety filter (distcbf.gym)."""
+
+import numpy as np
+from gymnasium.utils.env_checker import check_env
+
+import distcbf
+from distcbf.gym import SafeTeamEnv, SafeTeamVectorEnv
+
+
+def test_the_single_team_env_passes_gymnasiums_checker():
+    env = SafeTeamEnv(distcbf.load_scenario("swap:4"), perturb=0.02, max_steps=50)
+    check_env(env, skip_render_check=True)
+
+
+def test_an_episode_is_filtered_and_ends_at_the_goals():
+    env = SafeTeamEnv(distcbf.load_scenario("swap:4"), controller="centralized", perturb=0.02)
+    x, _ = env.reset(seed=1)
+    goals = env.team.goals
+    closest, ended = np.inf, False
+    for step in range(600):
+        x, reward, terminated, truncated, info = env.step(np.clip(goals - x, -1, 1))
+        gaps = np.linalg.norm(x[:, None] - x[None], axis=-1)
+        closest = min(closest, gaps[~np.eye(len(x), dtype=bool)].min())
+        assert reward <= 0.0 and info["u"].shape == x.shape
+        if terminated:
+            ended = True
+            break
+    # The centralized filter holds every pair at d0 to its solver's 1e-8.
+    assert ended and closest >= 0.3 - 1e-6
+    assert (np.linalg.norm(x - goals, axis=1) <= 0.05).all()
+
+
+def test_the_vector_env_steps_teams_and_restarts_each_on_its_own():
+    s = distcbf.load_scenario("swap:4")
+    env = SafeTeamVectorEnv(s, num_envs=3, controller="centralized", max_steps=5)
+    x, _ = env.reset(seed=2)
+    assert x.shape == (3, 4, 2) and env.single_action_space.shape == (4, 2)
+    goals = env.team.goals
+    for step in range(5):
+        x, r, term, trunc, info = env.step(np.clip(goals - x, -1, 1))
+    assert trunc.all() and not term.any() and r.shape == (3,)
+    # The next step restarts every team: its new start, reward 0, nothing ended.
+    x, r, term, trunc, _ = env.step(np.zeros((3, 4, 2)))
+    assert (r == 0).all() and not (term | trunc).any() and (env.steps == 0).all()
+    np.testing.assert_array_less(np.abs(x - env.team.start), 0.05 + 1e-12)
