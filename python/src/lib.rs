@@ -381,7 +381,10 @@ impl Filter {
                     if team.is_none() {
                         *team = Some(Simulation::filter(scenario.clone(), x, clf)?);
                     }
-                    team.as_mut().expect("made above").filter_step(x, u).cloned()
+                    team.as_mut()
+                        .expect("made above")
+                        .filter_step(x, u)
+                        .cloned()
                 })
                 .collect::<Result<Vec<StepReport>, Error>>()
         });
