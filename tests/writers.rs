@@ -499,11 +499,16 @@ fn the_readme_test_command_installs_what_it_runs() {
         .expect("README has a test command");
     assert!(line.contains("pip install \"./python[test]\""), "{line}");
     assert!(line.contains("python3 -m pytest python/tests"), "{line}");
+    // The test extra installs the packages the Python tests import beyond numpy: pytest, pandas
+    // and gymnasium.
     let pyproject = std::fs::read_to_string(root.join("python/pyproject.toml")).unwrap();
-    assert!(
-        pyproject.contains("test = [\"pytest\", \"pandas\"]"),
-        "{pyproject}"
-    );
+    let extra = pyproject
+        .lines()
+        .find(|l| l.starts_with("test = ["))
+        .unwrap_or_else(|| panic!("no test extra in {pyproject}"));
+    for needed in ["\"pytest\"", "\"pandas\"", "\"gymnasium"] {
+        assert!(extra.contains(needed), "{needed} missing from {extra}");
+    }
     let ci = std::fs::read_to_string(root.join(".ci/run")).unwrap();
     assert!(ci.contains("grep -m1 '^cargo test ' README.md"), "{ci}");
     assert!(
