@@ -154,7 +154,10 @@ def test_batch_columns_are_typed_for_any_rows():
 
 
 SLOW = """
-import sys, distcbf
+import signal, sys, distcbf
+# Python leaves SIGINT ignored where its parent ignored it (a shell's background job does):
+# this child takes Ctrl-C as a terminal's user would, however the tests were started.
+signal.signal(signal.SIGINT, signal.default_int_handler)
 s = distcbf.load_scenario("paper")
 kind, out = sys.argv[1], sys.argv[2]
 print("started", flush=True)
