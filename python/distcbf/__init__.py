@@ -1,4 +1,6 @@
-"""distcbf for Python: load a scenario, change it like a dict, run it, run Monte-Carlo batches.
+"""distcbf for Python: load a scenario, change it like a dict, run it, run Monte-Carlo batches,
+and filter your own controller's commands through the distributed safety filter
+(``SafetyFilter``; Gymnasium environments on it in ``distcbf.gym``).
 
 >>> import distcbf
 >>> s = distcbf.load_scenario("paper")
