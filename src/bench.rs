@@ -484,6 +484,8 @@ pub fn bench(
                 s.sim.controller = controller;
             }
             let distributed = controller == ControllerKind::Distributed;
+            // The GPU rows of what the GPU path does not run are left out, as the CPU's stand.
+            let on_gpu = crate::backend::gpu_refusal(controller, scenario.nominal_kind()).is_none();
             for backend in backends {
                 match (backend, ctx) {
                     // The other controllers have no fast phase to time apart, and run on the
@@ -491,7 +493,7 @@ pub fn bench(
                     (BackendKind::Reference | BackendKind::Cpu, _) if !distributed => {
                         out.push(loop_result(*backend, &scenarios, steps)?)
                     }
-                    (BackendKind::Gpu, _) if !distributed => {}
+                    (BackendKind::Gpu, _) if !on_gpu => {}
                     (BackendKind::Reference, _) => out.push(cpu_result(&scenarios, steps)?),
                     (BackendKind::Cpu, _) => out.push(lanes_result(&scenarios, steps)?),
                     (BackendKind::Gpu, Some(ctx)) => {

@@ -387,3 +387,58 @@ fn bench_times_the_sparse_lambda2_with_products_on_the_device() {
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("--scaling"));
 }
+
+/// A `goal` scenario: `run --backend gpu` refuses it in one line (exit 2), `auto` runs it on
+/// the CPU, and `bench` times its CPU rows and leaves out the GPU's.
+#[test]
+fn goal_runs_stay_on_the_cpu() {
+    let d = tempfile::tempdir().unwrap();
+    let o = bin()
+        .args(["run", "--scenario", "swap:4", "--set", "sim.horizon=1"])
+        .args(["--backend", "gpu", "--out"])
+        .arg(d.path().join("g"))
+        .output()
+        .unwrap();
+    common::assert_refused(&o, "[nominal] kind = \"clf\"");
+    let o = bin()
+        .args([
+            "run",
+            "--scenario",
+            "swap:4",
+            "--set",
+            "sim.horizon=1",
+            "--out",
+        ])
+        .arg(d.path().join("a"))
+        .output()
+        .unwrap();
+    succeeded(&o);
+    assert_eq!(metrics(&d.path().join("a"))["backend"], "reference");
+    if !have_gpu() {
+        return;
+    }
+    let o = bin()
+        .args([
+            "bench",
+            "--scenario",
+            "swap:4",
+            "--batch",
+            "2",
+            "--steps",
+            "2",
+            "--out",
+        ])
+        .arg(d.path().join("b"))
+        .output()
+        .unwrap();
+    succeeded(&o);
+    let v: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(d.path().join("b/bench.json")).unwrap()).unwrap();
+    let backends: Vec<&str> = v["results"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["backend"].as_str().unwrap())
+        .collect();
+    assert_eq!(backends, ["reference", "cpu"]);
+}
