@@ -211,35 +211,20 @@ pub fn generate_in(
         center: [center.x, center.y],
     };
     // Obstacles in the band between the start and Ω, across the start's height.
-    let mut obstacles: Vec<ObstacleSpec> = Vec::new();
     let (x0, x1) = (hi.x + 0.3, center.x - radius - 0.3);
     let (y0, y1) = (lo.y - 0.5, hi.y + 0.5);
-    let mut tries = 0;
-    while obstacles.len() < k {
-        tries += 1;
-        if tries > 10_000 * k.max(1) || x1 - x0 < 0.5 {
-            return Err(bad(
-                "--obstacles",
-                format!(
-                    "could place only {} of {k} obstacles clear of the start and of Ω",
-                    obstacles.len()
-                ),
-            ));
-        }
-        let r: f64 = rng.random_range(0.12..0.25);
-        let c = DVec2::new(rng.random_range(x0..x1), rng.random_range(y0..y1));
-        let clear = x.iter().all(|p| p.distance(c) >= r + d0)
-            && c.distance(center) >= radius + r + 0.1
-            && obstacles
-                .iter()
-                .all(|o| c.distance(DVec2::from(o.center)) >= r + o.radius + d0);
-        if clear {
-            obstacles.push(ObstacleSpec {
-                center: [c.x, c.y],
-                radius: r,
-            });
-        }
+    let band = (DVec2::new(x0, y0), DVec2::new(x1, y1));
+    let clear_of_omega = |c: DVec2, r: f64| c.distance(center) >= radius + r + 0.1;
+    let obstacles = match x1 - x0 < 0.5 {
+        true if k > 0 => Err(0),
+        _ => place_obstacles(&mut rng, k, band, d0, &x, clear_of_omega),
     }
+    .map_err(|placed| {
+        bad(
+            "--obstacles",
+            format!("could place only {placed} of {k} obstacles clear of the start and of Ω"),
+        )
+    })?;
     s.obstacles = obstacles;
     if shape == Shape::Swap {
         // Each agent to the antipodal point of the ring (the ring is centred at the origin).
@@ -300,6 +285,42 @@ fn finish_with_goals(mut s: Scenario, x: &[DVec2], goals: &[DVec2]) -> Result<Sc
     checked(s, &terms)
 }
 
+/// `k` obstacles of radius 0.12–0.25, centres drawn uniformly in the box `area` (lower-left,
+/// upper-right), each clear of every point of `clear_of` and of the others by d0 and where
+/// `room(centre, radius)` holds; the count placed when 10,000·k draws have not placed them all.
+fn place_obstacles(
+    rng: &mut ChaCha8Rng,
+    k: usize,
+    area: (DVec2, DVec2),
+    d0: f64,
+    clear_of: &[DVec2],
+    room: impl Fn(DVec2, f64) -> bool,
+) -> std::result::Result<Vec<ObstacleSpec>, usize> {
+    let (lo, hi) = area;
+    let mut obstacles: Vec<ObstacleSpec> = Vec::new();
+    let mut tries = 0;
+    while obstacles.len() < k {
+        tries += 1;
+        if tries > 10_000 * k {
+            return Err(obstacles.len());
+        }
+        let r: f64 = rng.random_range(0.12..0.25);
+        let c = DVec2::new(rng.random_range(lo.x..hi.x), rng.random_range(lo.y..hi.y));
+        let clear = clear_of.iter().all(|p| p.distance(c) >= r + d0)
+            && room(c, r)
+            && obstacles
+                .iter()
+                .all(|o| c.distance(DVec2::from(o.center)) >= r + o.radius + d0);
+        if clear {
+            obstacles.push(ObstacleSpec {
+                center: [c.x, c.y],
+                radius: r,
+            });
+        }
+    }
+    Ok(obstacles)
+}
+
 /// Draws a random tree of `n` agents, d0 + 0.02 apart, inside the square [0, l]²: from a root
 /// drawn in the square, redrawn (tree and root) until every agent lies inside.
 fn tree_in_square(rng: &mut ChaCha8Rng, n: usize, d0: f64, l: f64) -> Option<Vec<DVec2>> {
@@ -329,33 +350,18 @@ fn navigate(n: usize, k: usize, seed: u64, l: f64) -> Result<Scenario> {
     };
     let x = tree_in_square(&mut rng, n, d0, l).ok_or_else(no_room)?;
     let goals = tree_in_square(&mut rng, n, d0, l).ok_or_else(no_room)?;
-    let mut obstacles: Vec<ObstacleSpec> = Vec::new();
-    let mut tries = 0;
-    while obstacles.len() < k {
-        tries += 1;
-        if tries > 10_000 * k {
-            return Err(bad(
+    let square = (DVec2::ZERO, DVec2::splat(l));
+    let both: Vec<DVec2> = x.iter().chain(&goals).copied().collect();
+    let obstacles =
+        place_obstacles(&mut rng, k, square, d0, &both, |_, _| true).map_err(|placed| {
+            bad(
                 "--obstacles",
                 format!(
-                    "could place only {} of {k} obstacles in the {l}×{l} square clear of the \
-                     starts and the goals",
-                    obstacles.len()
+                    "could place only {placed} of {k} obstacles in the {l}×{l} square clear of the \
+                 starts and the goals"
                 ),
-            ));
-        }
-        let r: f64 = rng.random_range(0.12..0.25);
-        let c = DVec2::new(rng.random_range(0.0..l), rng.random_range(0.0..l));
-        let clear = x.iter().chain(&goals).all(|p| p.distance(c) >= r + d0)
-            && obstacles
-                .iter()
-                .all(|o| c.distance(DVec2::from(o.center)) >= r + o.radius + d0);
-        if clear {
-            obstacles.push(ObstacleSpec {
-                center: [c.x, c.y],
-                radius: r,
-            });
-        }
-    }
+            )
+        })?;
     s.name = format!("navigate-{n}");
     s.obstacles = obstacles;
     finish_with_goals(s, &x, &goals)
