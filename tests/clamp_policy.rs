@@ -120,7 +120,8 @@ proptest! {
 }
 
 /// A pair term far over its budget: `relax` gives up the pair rows and says why; `clamp`
-/// clamps the pair in one round and keeps every safety row.
+/// clamps the pair in one round, on the ladder's first rung (agent i pays what its box can on
+/// the pair: no other row asks anything of it), and keeps every safety row.
 #[test]
 fn a_pair_term_over_budget_is_the_cause_and_the_clamp_cures_it() {
     let (model, terms, x) = safe_state(6, 1, 3).unwrap();
@@ -140,7 +141,7 @@ fn a_pair_term_over_budget_is_the_cause_and_the_clamp_cures_it() {
     let (clamped, cascade) = solve(&model, &terms, &x, &z, Infeasible::Clamp);
     let cascade = cascade.expect("the clamp ran");
     assert_eq!(cascade.rounds, 1);
-    assert!(cascade.clamp.is_marked(i) && cascade.clamp.pair(j, i));
+    assert!(cascade.clamp.pair(i, j) && !cascade.clamp.is_strict(i));
     assert!(cascade.pairs >= 1);
     for s in &clamped {
         assert!(matches!(s.status, QpStatus::Solved | QpStatus::ClfRelaxed));

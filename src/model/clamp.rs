@@ -4,46 +4,65 @@
 //! At a safe state the control u_i = 0 meets agent i's pair row with j whenever its mismatch
 //! term Z_ij − Z_ji is at most the pair's budget ½·gamma1·max(‖D_ij‖² − d0², 0), and its
 //! connectivity row whenever Σ_j h_ij (zc_i − zc_j) is at most (gamma4/N)·max(λ2 − chi, 0). The
-//! clamp bounds the terms by those budgets; it is odd in each term and symmetric in the pair, so
-//! the two agents of a pair (or an edge) compute it alike from what they already exchange and
-//! their shares still sum to the centralized constraint.
+//! clamp bounds the terms by those budgets, first widened by a share of what each agent's box
+//! can pay and narrowed rung by rung while a QP stays infeasible; it is odd in each term and
+//! symmetric in the pair, so the two agents of a pair (or an edge) compute it alike from what
+//! they already exchange and their shares still sum to the centralized constraint.
 
+use glam::DVec2;
 use serde::Serialize;
 
-/// Which terms a step's cascade has clamped: every pair and connectivity-edge term of a marked
-/// agent, at both ends (so the partner's row of the pair is clamped too), with what the edge
-/// budgets need: each agent's degree (partners with h_ij > 0) and connectivity budget.
+/// Rungs of the clamp's ladder that let an agent borrow: on rung r (1 ≤ r ≤ this) a pair's
+/// budget is widened by 4^(1−r) of what each agent's box can pay on the pair, shared over its
+/// partners; the rung above them is the budget itself. Six rungs reach 4^−5 ≈ 1e-3 of the box;
+/// on the 10-agent grid four (down to 4^−3) reached Ω in 12 of 20 perturbed starts, six in 20
+/// of 20, eight in 20 of 20 but later (docs/maths.md §6).
+pub const BORROW_RUNGS: u8 = 6;
+
+/// The rung on which a pair's terms are clipped to the budget itself.
+const STRICT: u8 = BORROW_RUNGS + 1;
+
+/// Which terms a step's cascade has clamped and how tightly: each agent's rung of the ladder
+/// (0: not clamped), a pair (or edge) taking the higher rung of its two agents, with what the
+/// budgets need: each agent's degree (partners with h_ij > 0), connectivity budget and box
+/// bound c.
 #[derive(Debug, Clone)]
 pub struct Clamp {
-    marked: Vec<bool>,
+    rung: Vec<u8>,
     degree: Vec<usize>,
     budget: Vec<f64>,
+    c: f64,
 }
 
 impl Clamp {
     /// Nothing clamped yet, for agents of these degrees and connectivity budgets
-    /// (gamma4/N)(λ2_i − chi), λ2_i as agent i knows it.
-    pub fn new(degree: Vec<usize>, budget: Vec<f64>) -> Clamp {
+    /// (gamma4/N)(λ2_i − chi), λ2_i as agent i knows it, and the box ‖u_i‖∞ ≤ `c`.
+    pub fn new(degree: Vec<usize>, budget: Vec<f64>, c: f64) -> Clamp {
         Clamp {
-            marked: vec![false; degree.len()],
+            rung: vec![0; degree.len()],
             degree,
             budget,
+            c,
         }
     }
 
-    /// Marks agent `i`'s terms as clamped; whether they were not yet.
-    pub fn mark(&mut self, i: usize) -> bool {
-        !std::mem::replace(&mut self.marked[i], true)
+    /// Moves agent `i`'s terms one rung tighter; whether they were not yet at the budget itself.
+    pub fn tighten(&mut self, i: usize) -> bool {
+        let tighter = self.rung[i] < STRICT;
+        if tighter {
+            self.rung[i] += 1;
+        }
+        tighter
     }
 
-    /// Whether agent `i`'s own terms are clamped.
-    pub fn is_marked(&self, i: usize) -> bool {
-        self.marked[i]
+    /// Whether agent `i`'s own terms are clipped to the budget itself, the last rung.
+    pub fn is_strict(&self, i: usize) -> bool {
+        self.rung[i] == STRICT
     }
 
     /// Whether the terms of pair (or edge) {i, j} are clamped.
     pub fn pair(&self, i: usize, j: usize) -> bool {
-        self.marked[i] || self.marked[j]
+        self.rung[i] > 0 || self.rung[j] > 0
     }
 
     /// Agent `i`'s connectivity budget (gamma4/N)(λ2_i − chi), negative where λ2_i < chi.
@@ -51,9 +70,9 @@ impl Clamp {
         self.budget[i]
     }
 
-    /// Agents marked.
+    /// Agents whose terms are clamped.
     pub fn marked(&self) -> usize {
-        self.marked.iter().filter(|m| **m).count()
+        self.rung.iter().filter(|r| **r > 0).count()
     }
 
     /// The budget of edge {i, j}'s connectivity term: the smaller of the two agents' budgets,
@@ -64,7 +83,8 @@ impl Clamp {
         b / self.degree[i].max(self.degree[j]).max(1) as f64
     }
 
-    /// Edge {i, j}'s term h_ij (zc_i − zc_j) as agent i's connectivity row takes it.
+    /// Edge {i, j}'s term h_ij (zc_i − zc_j) as agent i's connectivity row takes it (on every
+    /// rung clipped to the edge's budget).
     pub fn edge_term(&self, i: usize, j: usize, term: f64) -> f64 {
         if self.pair(i, j) {
             let b = self.edge_budget(i, j);
@@ -75,13 +95,22 @@ impl Clamp {
     }
 
     /// Pair {i, j}'s term Z_ij − Z_ji as agent i's pair row takes it, `pair_const` =
-    /// ½·gamma1·(‖D_ij‖² − d0²).
-    pub fn pair_term(&self, i: usize, j: usize, dz: f64, pair_const: f64) -> f64 {
-        if self.pair(i, j) {
-            clamp_pair(dz, pair_const)
-        } else {
-            dz
+    /// ½·gamma1·(‖D_ij‖² − d0²) and `d` = D_ij. On a borrowing rung agent i's share of the pair
+    /// row, budget − term, may fall to −κ_i (i moving away from j), with κ_i = 4^(1−r)·2c‖D_ij‖₁
+    /// / deg_i, 2c‖D_ij‖₁ being the most that i's box can pay on the row; j's likewise, so the
+    /// clip is odd and the same at both ends.
+    pub fn pair_term(&self, i: usize, j: usize, dz: f64, pair_const: f64, d: DVec2) -> f64 {
+        let rung = self.rung[i].max(self.rung[j]);
+        if rung == 0 {
+            return dz;
         }
+        if rung == STRICT {
+            return clamp_pair(dz, pair_const);
+        }
+        let pay = 2.0 * self.c * (d.x.abs() + d.y.abs()) * 0.25f64.powi(i32::from(rung) - 1);
+        let share = |k: usize| pay / self.degree[k].max(1) as f64;
+        let b = pair_const.max(0.0);
+        dz.clamp(-b - share(j), b + share(i))
     }
 }
 
@@ -151,14 +180,16 @@ mod tests {
     /// term still cancel; a term within budget passes unchanged.
     #[test]
     fn clamped_terms_stay_antisymmetric_and_within_budget() {
-        let mut c = Clamp::new(vec![2, 1, 1], vec![0.3, 0.6, -0.1]);
-        assert_eq!(c.pair_term(0, 1, 5.0, 0.25), 5.0);
-        assert!(c.mark(0) && !c.mark(0));
-        assert_eq!(c.pair_term(0, 1, 5.0, 0.25), 0.25);
-        assert_eq!(c.pair_term(1, 0, -5.0, 0.25), -0.25);
-        assert_eq!(c.pair_term(0, 1, 0.1, 0.25), 0.1);
+        let mut c = Clamp::new(vec![2, 1, 1], vec![0.3, 0.6, -0.1], 1.0);
+        let d = DVec2::new(0.3, -0.1);
+        assert_eq!(c.pair_term(0, 1, 5.0, 0.25, d), 5.0);
+        while c.tighten(0) {}
+        assert!(c.is_strict(0) && !c.tighten(0));
+        assert_eq!(c.pair_term(0, 1, 5.0, 0.25, d), 0.25);
+        assert_eq!(c.pair_term(1, 0, -5.0, 0.25, -d), -0.25);
+        assert_eq!(c.pair_term(0, 1, 0.1, 0.25, d), 0.1);
         // Within d0: no budget at all.
-        assert_eq!(c.pair_term(0, 1, 0.1, -0.2), 0.0);
+        assert_eq!(c.pair_term(0, 1, 0.1, -0.2, d), 0.0);
         // Edge {0, 1}: min(0.3, 0.6) shared over max(2, 1).
         assert_eq!(c.edge_budget(0, 1), 0.15);
         assert_eq!(c.edge_term(0, 1, 1.0), 0.15);
@@ -167,6 +198,33 @@ mod tests {
         assert_eq!(c.edge_term(0, 2, 1.0), 0.0);
         assert_eq!(c.edge_term(1, 2, 1.0), 1.0, "neither end marked");
         assert_eq!(c.marked(), 1);
+    }
+
+    /// On the first rung agent 0 (two partners) may pay half of its box's 2c‖D‖₁ = 0.8 on the
+    /// pair and agent 1 (one partner) all of it; the rungs narrow by 4 each to the budget.
+    #[test]
+    fn borrowing_rungs_widen_the_budget_by_the_box_and_narrow_to_it() {
+        let mut c = Clamp::new(vec![2, 1], vec![0.3, 0.6], 1.0);
+        let d = DVec2::new(0.3, -0.1);
+        assert!(c.tighten(0) && !c.is_strict(0));
+        assert_eq!(c.pair_term(0, 1, 5.0, 0.25, d), 0.25 + 0.4);
+        assert_eq!(c.pair_term(1, 0, -5.0, 0.25, -d), -0.25 - 0.4);
+        assert_eq!(c.pair_term(0, 1, -5.0, 0.25, d), -0.25 - 0.8);
+        assert_eq!(c.pair_term(1, 0, 5.0, 0.25, -d), 0.25 + 0.8);
+        assert!(c.tighten(1));
+        assert_eq!(
+            c.pair_term(0, 1, 5.0, 0.25, d),
+            0.25 + 0.4,
+            "the pair takes the higher rung"
+        );
+        assert!(c.tighten(1));
+        assert_eq!(c.pair_term(0, 1, 5.0, 0.25, d), 0.25 + 0.1);
+        let mut rungs = 2;
+        while c.tighten(1) {
+            rungs += 1;
+        }
+        assert_eq!(rungs, STRICT);
+        assert_eq!(c.pair_term(0, 1, 5.0, 0.25, d), 0.25);
     }
 
     #[test]

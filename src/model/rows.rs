@@ -274,6 +274,8 @@ pub struct LocalRows {
     pair_const: Vec<f64>,
     /// Every agent's nominal control u_nom,i: the objective is ½‖u_i − u_nom,i‖².
     pub nominal: Vec<DVec2>,
+    /// The box bound c, for what the clamp lets an agent borrow.
+    c: f64,
 }
 
 impl LocalRows {
@@ -312,6 +314,7 @@ impl LocalRows {
             diff,
             pair_const,
             nominal: terms.nominal.clone(),
+            c: model.c,
         }
     }
 
@@ -392,7 +395,9 @@ impl LocalRows {
     fn pair_term(&self, i: usize, j: usize, z: &Mismatch, clamp: Option<&Clamp>) -> f64 {
         let (n, ij) = (self.layout.n, i * self.layout.n + j);
         let dz = z.zz[ij] - z.zz[j * n + i];
-        clamp.map_or(dz, |c| c.pair_term(i, j, dz, self.pair_const[ij]))
+        clamp.map_or(dz, |c| {
+            c.pair_term(i, j, dz, self.pair_const[ij], self.diff[ij])
+        })
     }
 
     /// Agent i's connectivity z term as its row takes it: [`Self::theta_conn`], each edge's
@@ -420,6 +425,7 @@ impl LocalRows {
         Clamp::new(
             (0..n).map(|i| self.partners(i).count()).collect(),
             (0..n).map(|i| -self.phi[i * m + conn]).collect(),
+            self.c,
         )
     }
 

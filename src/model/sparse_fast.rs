@@ -241,6 +241,8 @@ pub struct SparseFast {
     pub(crate) phi: Vec<f64>,
     diff: Vec<DVec2>,
     pair_const: Vec<f64>,
+    /// The box bound c, for what the clamp lets an agent borrow.
+    c: f64,
     /// Every remembered pair in increasing (i, j), and for each pair of the step its place
     /// there and its lower agent's slot.
     memory: Vec<Remembered>,
@@ -273,6 +275,7 @@ impl SparseFast {
             phi: Vec::new(),
             diff: Vec::new(),
             pair_const: Vec::new(),
+            c: 0.0,
             memory: Vec::new(),
             current: Vec::new(),
             steps: 0,
@@ -283,6 +286,7 @@ impl SparseFast {
     /// memory (docs/maths.md §5 table): stage 2 of a slow step.
     pub fn load(&mut self, model: &Model, terms: &Terms, positions: &[DVec2]) {
         let (n, own) = (self.n, self.own);
+        self.c = model.c;
         self.nominal.clone_from(&terms.nominal);
         for (i, x) in positions.iter().enumerate() {
             for (r, (p, f)) in agent_rows(model, terms, *x, i).enumerate() {
@@ -588,7 +592,7 @@ impl SparseFast {
     fn pair_term(&self, i: usize, s: usize, clamp: Option<&Clamp>) -> f64 {
         let dz = self.z[s] - self.z[self.nb.mirror[s]];
         clamp.map_or(dz, |c| {
-            c.pair_term(i, self.nb.partner[s], dz, self.pair_const[s])
+            c.pair_term(i, self.nb.partner[s], dz, self.pair_const[s], self.diff[s])
         })
     }
 
@@ -620,6 +624,7 @@ impl SparseFast {
             (0..self.n)
                 .map(|i| -self.phi_own[i * self.own + conn])
                 .collect(),
+            self.c,
         )
     }
 

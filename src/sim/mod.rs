@@ -764,10 +764,11 @@ pub fn solve_local_qps(
 
 /// The clamp's cascade (docs/maths.md §6): while some agent's QP, solved with its CLF row
 /// relaxed, is still infeasible (at a λ2 that meets chi as the agent knows it), needed its pair
-/// or obstacle rows relaxed, or failed, that agent's pair and connectivity-edge terms are clamped (at
-/// its partners too) and it and its partners solve again. Clamps are only added, one agent at
-/// least each round, so it ends within N rounds; with every term clamped, u_i = 0 meets every
-/// pair and obstacle row at a safe state. `None` where no QP needed it.
+/// or obstacle rows relaxed, or failed, that agent's pair and connectivity-edge terms are clamped
+/// one rung of the ladder tighter (at its partners too) and it and its partners solve again.
+/// Clamps only tighten, one agent at least one rung each round, so it ends within
+/// (BORROW_RUNGS + 1)·N rounds; with every term clipped to its budget, u_i = 0 meets every pair
+/// and obstacle row at a safe state. `None` where no QP needed it.
 fn clamp_cascade(
     fast: &dyn FastModel,
     local: &mut [LocalQp],
@@ -783,7 +784,7 @@ fn clamp_cascade(
     };
     // The connectivity stage calls for a clamp only while λ2_i ≥ chi, where clamping can cure it.
     let wants = |i: usize, sol: &LocalSolution, c: &Clamp| {
-        !c.is_marked(i)
+        !c.is_strict(i)
             && beyond(sol)
             && (sol.status != QpStatus::ConnectivityRelaxed || c.budget(i) >= 0.0)
     };
@@ -801,7 +802,7 @@ fn clamp_cascade(
         rounds += 1;
         let mut affected = vec![false; sols.len()];
         for &i in &newly {
-            c.mark(i);
+            c.tighten(i);
             affected[i] = true;
             for j in fast.partners(i) {
                 affected[j] = true;
