@@ -89,6 +89,13 @@ impl LocalQp {
         }
     }
 
+    /// Whether the next solves stop where the QP is infeasible with its CLF row relaxed
+    /// (returning it as safety-relaxed with u = 0, the later stages of the policy not run): for
+    /// the clamp's cascade, which solves such an agent again with a tighter clamp.
+    pub fn set_probe(&mut self, probe: bool) {
+        self.policy.probe = probe;
+    }
+
     /// The agent whose QP this is.
     pub fn agent(&self) -> usize {
         self.agent

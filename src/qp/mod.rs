@@ -330,6 +330,10 @@ pub(crate) struct PolicySolver {
     /// before every row is, and a solver failure holds the agent (u = 0) rather than apply the
     /// fully relaxed control.
     pub clamp_connectivity: Option<usize>,
+    /// Stop where a QP is infeasible with its CLF row relaxed, the later stages not run: it
+    /// returns at once as safety-relaxed with u = 0, for the clamp's cascade, which tightens that
+    /// agent's clamp and solves it again (so such an outcome is never applied).
+    pub probe: bool,
     cached: Vec<Option<StructuredQp>>,
     rho: f64,
     /// The exact solver's half-planes and their row indices, reused from solve to solve.
@@ -342,6 +346,7 @@ impl PolicySolver {
         PolicySolver {
             rows,
             clamp_connectivity: None,
+            probe: false,
             cached: Vec::new(),
             rho,
             planes: Vec::new(),
@@ -572,6 +577,14 @@ impl PolicySolver {
             if !is_infeasible(status) {
                 return self.fallback_failed();
             }
+        }
+        if self.probe {
+            return Ok(Outcome {
+                x: vec![0.0; self.rows.n_vars],
+                status: QpStatus::SafetyRelaxed,
+                duals: None,
+                failing,
+            });
         }
         if let Some(conn) = self.clamp_connectivity
             && self.hard_rows_feasible(conn)

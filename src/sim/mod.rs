@@ -748,12 +748,22 @@ pub fn solve_local_qps(
     policy: Infeasible,
     spread: bool,
 ) -> Result<(Vec<LocalSolution>, Option<Cascade>)> {
+    // Under `clamp` an agent the cascade can still tighten needs no stage past the CLF
+    // relaxation: it is solved again with its terms clamped.
+    let clamp = (policy == Infeasible::Clamp).then(|| fast.clamp());
+    if let Some(c) = &clamp {
+        for (i, qp) in local.iter_mut().enumerate() {
+            qp.set_probe(c.budget(i) >= 0.0);
+        }
+    }
     let sols = solve_spread(local, spread, &|qp| fast.solve(qp, None));
-    let mut sols = sols.into_iter().collect::<Result<Vec<_>>>()?;
-    let cascade = match policy {
-        Infeasible::Clamp => clamp_cascade(fast, local, &mut sols)?,
-        Infeasible::Relax => None,
+    let sols = sols.into_iter().collect::<Result<Vec<_>>>();
+    let cascade = match (sols, clamp) {
+        (Ok(mut sols), Some(c)) => clamp_cascade(fast, local, &mut sols, c).map(|c| (sols, c)),
+        (sols, _) => sols.map(|sols| (sols, None)),
     };
+    local.iter_mut().for_each(|qp| qp.set_probe(false));
+    let (mut sols, cascade) = cascade?;
     for (i, sol) in sols.iter_mut().enumerate() {
         if sol.status == QpStatus::SafetyRelaxed {
             sol.cause = Some(fast.relax_cause(i, cascade.as_ref().map(|c| &c.clamp)));
@@ -773,6 +783,7 @@ fn clamp_cascade(
     fast: &dyn FastModel,
     local: &mut [LocalQp],
     sols: &mut [LocalSolution],
+    mut c: Clamp,
 ) -> Result<Option<Cascade>> {
     // Past the CLF relaxation; a failed solve holds the agent (u = 0), which its rows' clamped
     // terms let meet them.
@@ -788,14 +799,11 @@ fn clamp_cascade(
             && beyond(sol)
             && (sol.status != QpStatus::ConnectivityRelaxed || c.budget(i) >= 0.0)
     };
-    let mut clamp: Option<Clamp> = None;
     let mut rounds = 0;
-    loop {
-        if !sols.iter().any(beyond) {
-            break;
-        }
-        let c = clamp.get_or_insert_with(|| fast.clamp());
-        let newly: Vec<usize> = (0..sols.len()).filter(|&i| wants(i, &sols[i], c)).collect();
+    while sols.iter().any(beyond) {
+        let newly: Vec<usize> = (0..sols.len())
+            .filter(|&i| wants(i, &sols[i], &c))
+            .collect();
         if newly.is_empty() {
             break;
         }
@@ -809,20 +817,21 @@ fn clamp_cascade(
             }
         }
         for (i, qp) in local.iter_mut().enumerate().filter(|(i, _)| affected[*i]) {
-            sols[i] = fast.solve(qp, Some(c))?;
+            qp.set_probe(!c.is_strict(i) && c.budget(i) >= 0.0);
+            sols[i] = fast.solve(qp, Some(&c))?;
         }
     }
-    Ok(clamp.filter(|_| rounds > 0).map(|clamp| {
+    Ok((rounds > 0).then(|| {
         let pairs = (0..sols.len())
             .map(|i| {
                 fast.partners(i)
                     .into_iter()
-                    .filter(|&j| j > i && clamp.pair(i, j))
+                    .filter(|&j| j > i && c.pair(i, j))
                     .count()
             })
             .sum();
         Cascade {
-            clamp,
+            clamp: c,
             rounds,
             pairs,
         }
