@@ -282,15 +282,8 @@ impl GpuDense {
             .enumerate()
             .map(|(lb, (sim, live))| {
                 live.then(|| {
-                    let sols: Result<Vec<LocalSolution>> = sim
-                        .local_qps_mut()
-                        .iter_mut()
-                        .enumerate()
-                        .map(|(i, qp)| {
-                            qp.solve_normalised(DVec2::ZERO, |r| {
-                                (data.qp_row(mnb, n, lb, i, r), 1.0)
-                            })
-                        })
+                    let sols: Result<Vec<LocalSolution>> = (0..n)
+                        .map(|i| sim.solve_local(i, |r| (data.qp_row(mnb, n, lb, i, r), 1.0)))
                         .collect();
                     let mut sols = sols?;
                     for (i, sol) in sols.iter_mut().enumerate() {
@@ -386,8 +379,7 @@ impl GpuDense {
                 let sim = &mut self.sims[b];
                 let dt = sim.scenario().sim.dt;
                 let x0 = sim.positions()[i];
-                let mut sol = sim.local_qps_mut()[i]
-                    .solve_normalised(DVec2::ZERO, |r| (qp_row(rows[r]), 1.0));
+                let mut sol = sim.solve_local(i, |r| (qp_row(rows[r]), 1.0));
                 if let Ok(sol) = &mut sol {
                     let estimate = data.estimates.get(idx).map(|e| e.0);
                     let row = |r: usize| qp_row(rows[r]);
@@ -463,7 +455,7 @@ impl Lockstep for GpuDense {
         let runs = sims.into_iter().zip(repeated).zip(handed).enumerate();
         runs.map(|(b, ((sim, repeated), handed))| {
             failed.is_live(b).then(|| {
-                let mut r = sim.finish_from_positions(wall);
+                let mut r = sim.finish(wall);
                 r.adapter = Some(adapter.clone());
                 r.gpu_lambda2_repeated = Some(repeated);
                 r.gpu_plant = plant.map(|p| (p, handed));

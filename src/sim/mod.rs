@@ -19,7 +19,7 @@ pub use crate::metrics::TrajectorySample;
 use crate::metrics::{EdgeEvent, GraphSample, Metrics, Recorder, max_abs_gap};
 use crate::model::clamp::{Clamp, RelaxCause};
 use crate::model::estimator::Estimator;
-use crate::model::rows::RowIndex;
+use crate::model::rows::{QpRow, RowIndex};
 use crate::model::sparse_fast::SparseFast;
 use crate::model::terms::{Spectra, Terms};
 use crate::model::{Model, positions};
@@ -198,6 +198,9 @@ pub struct Simulation {
     /// As a safety filter ([`Simulation::filter_step`]): the caller's nominal controls for the
     /// next step, and what the last step did.
     filter: Option<FilterState>,
+    /// Whether a backend solved the steps itself ([`StepEnd::Solved`]): the final state is then
+    /// sampled from the positions alone, as those steps were.
+    solved_elsewhere: bool,
 }
 
 /// A safety filter's state between steps.
@@ -332,6 +335,7 @@ impl Simulation {
             spectrum: Spectra::default(),
             seconds: PhaseSeconds::default(),
             filter: None,
+            solved_elsewhere: false,
         })
     }
 
@@ -500,6 +504,7 @@ impl Simulation {
                 estimates,
                 next,
             } => {
+                self.solved_elsewhere = true;
                 // Where the agents estimate λ2, the exact terms their estimates are held against
                 // also serve the sample.
                 let terms = estimates.and_then(|est| self.record_estimates(est));
@@ -682,11 +687,19 @@ impl Simulation {
         Some(terms)
     }
 
-    /// Each agent's local-QP solver, for a backend that builds the QP rows itself.
-    pub fn local_qps_mut(&mut self) -> &mut [LocalQp] {
+    /// Agent `i`'s local QP (the paper's objective, u_nom = 0) from rows a backend built
+    /// itself: `row(r)` gives non-box row r normalised and its factor to the row's natural units
+    /// (see [`LocalQp::solve_normalised`]). A centralized run has no local QPs: an error.
+    pub fn solve_local(
+        &mut self,
+        i: usize,
+        row: impl Fn(usize) -> (QpRow, f64),
+    ) -> Result<LocalSolution> {
         match &mut self.controller {
-            Controller::Local { local, .. } => local,
-            Controller::Centralized { .. } => &mut [],
+            Controller::Local { local, .. } => local[i].solve_normalised(DVec2::ZERO, row),
+            Controller::Centralized { .. } => Err(Error::QpSetup(
+                "the centralized controller has no local QPs".into(),
+            )),
         }
     }
 
@@ -700,19 +713,18 @@ impl Simulation {
         (self.k, self.plan.steps)
     }
 
-    /// Samples the final state and returns the run's result (`wall_seconds` as given).
+    /// Samples the final state and returns the run's result (`wall_seconds` as given). Where a
+    /// backend solved the steps itself, the state is sampled from the positions alone, as a step
+    /// ended by [`StepEnd::Solved`] without estimates samples its state.
     pub fn finish(mut self, wall_seconds: f64) -> RunResult {
-        let terms = Terms::evaluate_with(&self.model, &self.x, &mut self.spectrum);
-        self.sample(&terms, None);
-        self.result(wall_seconds)
-    }
-
-    /// Like [`Self::finish`], the final state sampled from the positions alone (as a step ended
-    /// by [`StepEnd::Solved`] without estimates samples its state).
-    pub fn finish_from_positions(mut self, wall_seconds: f64) -> RunResult {
-        let t = self.time();
-        self.recorder
-            .sample_positions(&self.model, &self.x, self.k, t, None);
+        if self.solved_elsewhere {
+            let t = self.time();
+            self.recorder
+                .sample_positions(&self.model, &self.x, self.k, t, None);
+        } else {
+            let terms = Terms::evaluate_with(&self.model, &self.x, &mut self.spectrum);
+            self.sample(&terms, None);
+        }
         self.result(wall_seconds)
     }
 
