@@ -6,7 +6,6 @@
 use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, GpuOptions};
 use crate::runner::Backend;
-use crate::scenario::{ControllerKind, NominalKind};
 
 /// A backend as asked for.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -69,26 +68,7 @@ impl Chosen {
     }
 }
 
-/// Why the GPU path cannot run scenarios of `controller` and nominal control `nominal`, if it
-/// cannot: it runs the distributed controller with the paper's objective.
-pub fn gpu_refusal(controller: ControllerKind, nominal: NominalKind) -> Option<String> {
-    if controller != ControllerKind::Distributed {
-        Some(format!(
-            "the GPU path runs the distributed controller; use --backend cpu for the {} one",
-            controller.name()
-        ))
-    } else if nominal != NominalKind::Clf {
-        Some(format!(
-            "the GPU path runs the paper's objective ([nominal] kind = \"clf\"); use --backend \
-             cpu for kind = \"{}\"",
-            nominal.name()
-        ))
-    } else {
-        None
-    }
-}
-
-/// Resolves `kind` for runs the GPU path can or cannot take (`refusal`, from [`gpu_refusal`]):
+/// Resolves `kind` for runs the GPU path can or cannot take (`refusal`, from [`crate::runner::gpu_refusal`]):
 /// `gpu` requires an adapter (`adapter`: by index or part of its name) and no refusal; `auto`
 /// takes a hardware adapter (or the one named) and otherwise the CPU path, saying why; `cpu`
 /// and `reference` open no device.
@@ -147,6 +127,8 @@ pub fn choose(kind: BackendKind, adapter: Option<&str>, refusal: Option<String>)
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::runner::gpu_refusal;
+    use crate::scenario::{ControllerKind, NominalKind};
 
     #[test]
     fn kinds_parse_by_name_and_cpu_paths_open_no_device() {

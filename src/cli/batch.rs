@@ -3,9 +3,10 @@
 
 use super::{GpuArgs, SamplerArg, load_scenario, progress_reporter};
 use clap::ValueEnum;
-use distcbf::backend::{Chosen, gpu_refusal};
+use distcbf::backend::Chosen;
 use distcbf::mc::{CampaignOptions, Summary};
 use distcbf::qp::QpSolver;
+use distcbf::runner::gpu_refusal;
 use distcbf::source::Generator;
 use distcbf::sweep::{Axis, Sweep};
 use distcbf::{ControllerKind, Error, RunOptions, Scenario};

@@ -9,8 +9,9 @@ pub mod inspect;
 pub mod run;
 
 use clap::ValueEnum;
-use distcbf::backend::{BackendKind, Chosen, choose, gpu_refusal};
+use distcbf::backend::{BackendKind, Chosen, choose};
 use distcbf::gpu::{GpuLayout, GpuOptions, GpuPositions};
+use distcbf::runner::gpu_refusal;
 use distcbf::scenario::NominalKind;
 use distcbf::{ControllerKind, Error, Scenario};
 
