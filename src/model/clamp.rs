@@ -19,6 +19,10 @@ use serde::Serialize;
 /// of 20, eight in 20 of 20 but later (docs/maths.md §6).
 pub const BORROW_RUNGS: u8 = 6;
 
+/// 4^(1−r) on borrowing rung r, the share of the box a pair may borrow there (exact powers of
+/// two, as `powi` gives them).
+const WIDTH: [f64; BORROW_RUNGS as usize] = [1.0, 0.25, 0.0625, 0.015625, 0.00390625, 0.0009765625];
+
 /// The rung on which a pair's terms are clipped to the budget itself.
 const STRICT: u8 = BORROW_RUNGS + 1;
 
@@ -107,7 +111,7 @@ impl Clamp {
         if rung == STRICT {
             return clamp_pair(dz, pair_const);
         }
-        let pay = 2.0 * self.c * (d.x.abs() + d.y.abs()) * 0.25f64.powi(i32::from(rung) - 1);
+        let pay = 2.0 * self.c * (d.x.abs() + d.y.abs()) * WIDTH[usize::from(rung) - 1];
         let share = |k: usize| pay / self.degree[k].max(1) as f64;
         let b = pair_const.max(0.0);
         dz.clamp(-b - share(j), b + share(i))
@@ -225,6 +229,14 @@ mod tests {
         }
         assert_eq!(rungs, STRICT);
         assert_eq!(c.pair_term(0, 1, 5.0, 0.25, d), 0.25);
+    }
+
+    /// The rungs' widths are 4^(1−r) exactly, as `powi` computes them.
+    #[test]
+    fn rung_widths_are_powers_of_a_quarter() {
+        for (r, w) in WIDTH.iter().enumerate() {
+            assert_eq!(*w, 0.25f64.powi(r as i32), "rung {}", r + 1);
+        }
     }
 
     #[test]

@@ -429,6 +429,18 @@ impl LocalRows {
         )
     }
 
+    /// Agent i's pair terms (every other agent, in row order) and connectivity term as its rows
+    /// take them under `clamp`, appended to `out`: all that a clamp changes in its QP.
+    pub fn clamped_terms(&self, i: usize, z: &Mismatch, clamp: &Clamp, out: &mut Vec<f64>) {
+        let n = self.layout.n;
+        out.extend(
+            (0..n)
+                .filter(|&j| j != i)
+                .map(|j| self.pair_term(i, j, z, Some(clamp))),
+        );
+        out.push(self.conn_term(i, &z.zc, Some(clamp)));
+    }
+
     /// Why agent i's QP needed its safety rows relaxed (see [`relax_cause`]), its terms as its
     /// rows took them.
     pub fn relax_cause(&self, i: usize, z: &Mismatch, clamp: Option<&Clamp>) -> RelaxCause {

@@ -628,6 +628,13 @@ impl SparseFast {
         )
     }
 
+    /// Agent i's pair terms (its pair rows' order) and connectivity term as its rows take them
+    /// under `clamp`, appended to `out`: all that a clamp changes in its QP.
+    pub fn clamped_terms(&self, i: usize, clamp: &Clamp, out: &mut Vec<f64>) {
+        out.extend(self.nb.slots(i).map(|s| self.pair_term(i, s, Some(clamp))));
+        out.push(self.conn_term(i, Some(clamp)));
+    }
+
     /// Why agent i's QP needed its safety rows relaxed (see [`relax_cause`]), its terms as its
     /// rows took them.
     pub fn relax_cause(&self, i: usize, clamp: Option<&Clamp>) -> RelaxCause {

@@ -34,6 +34,10 @@ pub trait FastModel: Send + Sync {
     /// Nothing clamped yet, with what the loaded rows' edge budgets need.
     fn clamp(&self) -> Clamp;
 
+    /// Agent `i`'s pair and connectivity terms as its rows take them under `clamp`, appended to
+    /// `out`: two solves of its QP under clamps with equal terms give the same solution.
+    fn clamped_terms(&self, i: usize, clamp: &Clamp, out: &mut Vec<f64>);
+
     /// Agent `i`'s partners at the loaded rows (h_ij > 0), whose rows share its pair and edge
     /// terms.
     fn partners(&self, i: usize) -> Vec<usize>;
@@ -120,6 +124,10 @@ impl FastModel for DenseFast {
         self.rows().clamp()
     }
 
+    fn clamped_terms(&self, i: usize, clamp: &Clamp, out: &mut Vec<f64>) {
+        self.rows().clamped_terms(i, &self.state.z, clamp, out);
+    }
+
     fn partners(&self, i: usize) -> Vec<usize> {
         self.rows().partners(i).collect()
     }
@@ -163,6 +171,10 @@ impl FastModel for SparseFast {
 
     fn clamp(&self) -> Clamp {
         SparseFast::clamp(self)
+    }
+
+    fn clamped_terms(&self, i: usize, clamp: &Clamp, out: &mut Vec<f64>) {
+        SparseFast::clamped_terms(self, i, clamp, out);
     }
 
     fn partners(&self, i: usize) -> Vec<usize> {

@@ -811,6 +811,11 @@ fn clamp_cascade(
             && beyond(sol)
             && (sol.status != QpStatus::ConnectivityRelaxed || c.budget(i) >= 0.0)
     };
+    // The probe flag and terms of each agent's last solve under the clamp: a QP whose terms a
+    // round left as they were solves to the same answer and is not solved again (its first solve
+    // was without the clamp, so a first clamped solve always runs).
+    let mut seen: Vec<Option<(bool, Vec<f64>)>> = vec![None; sols.len()];
+    let mut terms = Vec::new();
     let mut rounds = 0;
     while sols.iter().any(beyond) {
         let newly: Vec<usize> = (0..sols.len())
@@ -829,8 +834,24 @@ fn clamp_cascade(
             }
         }
         for (i, qp) in local.iter_mut().enumerate().filter(|(i, _)| affected[*i]) {
-            qp.set_probe(!c.is_strict(i) && c.budget(i) >= 0.0);
+            let probe = !c.is_strict(i) && c.budget(i) >= 0.0;
+            terms.clear();
+            fast.clamped_terms(i, &c, &mut terms);
+            if let Some((p, t)) = &seen[i]
+                && *p == probe
+                && bitwise_equal(t, &terms)
+            {
+                continue;
+            }
+            qp.set_probe(probe);
             sols[i] = fast.solve(qp, Some(&c))?;
+            match &mut seen[i] {
+                Some((p, t)) => {
+                    *p = probe;
+                    std::mem::swap(t, &mut terms);
+                }
+                none => *none = Some((probe, std::mem::take(&mut terms))),
+            }
         }
     }
     Ok((rounds > 0).then(|| {
@@ -848,6 +869,11 @@ fn clamp_cascade(
             pairs,
         }
     }))
+}
+
+/// Whether two lists of numbers are the same bit for bit.
+fn bitwise_equal(a: &[f64], b: &[f64]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
 }
 
 /// A row whose dual exceeds this counts as active in a [`StepReport`]: the exact solver's duals
