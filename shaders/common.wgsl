@@ -53,6 +53,11 @@ struct Params {
     rho: f32,
     dt_hi: f32,
     dt_lo: f32,
+    // The `goal` nominal control u_nom,i = clip(goal_gain (goal_i - x_i), +-goal_speed) (no goal:
+    // goal_gain 0, u_nom = 0), and 1.0 where the QPs carry the CLF row, 0.0 where not.
+    goal_gain: f32,
+    goal_speed: f32,
+    clf_row: f32,
 }
 
 // Per-agent terms: V_i, h_i = exp(-1/V_i), h_i V_i, lambda2 as agent i knows it,
@@ -65,6 +70,10 @@ struct Agent {
     l2: f32,
     grad_hv: vec2<f32>,
     grad_l2: vec2<f32>,
+    // The `goal` nominal control's goal (written once) and u_nom,i at this step's state (zero for
+    // the paper's objective), from `weights`.
+    goal: vec2<f32>,
+    u_nom: vec2<f32>,
 }
 
 // Agent i's local QP as `qp_exact` solved it, for `plant` and the CPU: the control u, how it ended

@@ -14,7 +14,8 @@
 //   1 read       agent_info: array<vec4<u32>>   (first slot, end slot, eta bits, xi bits)
 //   2 read       slot_link: array<vec4<u32>>    (partner, mirror slot, W_ij bits, 0)
 //   3 read       slot_coef: array<vec4<f32>>    (Ψ.x, Ψ.y, φ, h_ij) of the pair row
-//   4 read       own_coef: array<vec4<f32>>     (Ψ.x, Ψ.y, φ, 0) of agent a's own row r at a·own + r
+//   4 read       own_coef: array<vec4<f32>>     (Ψ.x, Ψ.y, φ, ν) of agent a's own row r at a·own + r,
+//                                               ν of rows 0 and 1 u_nom,a's x and y (0 elsewhere)
 //   5 read_write slot_z: array<f32>             Z[i][j] per slot
 //   6 read_write slot_y: array<f32>             the pair row's dual per slot
 //   7 read_write own_y: array<f32>              the own rows' duals at a·own + r
@@ -59,7 +60,8 @@ fn primal(a: u32, info: vec4<u32>) {
         f += own_coef[base + r].xy * own_y[base + r];
     }
     var st = agent_state[a];
-    let w = st.xy + eta * (-st.xy - f);
+    let u_nom = vec2<f32>(own_coef[base].w, own_coef[base + 1u].w);
+    let w = st.xy + eta * ((-st.xy - f) + u_nom);
     let yc = own_y[base + nb.conn];
     let yl = own_y[base + nb.clf];
     var sc = 0.0;

@@ -13,20 +13,20 @@
 // data are the rows, h_ij and W_ij = h_ij h_i h_j.
 // One substep:
 //   primal, with the duals of the previous substep, agent by agent:
-//     w_i  += eta (-w_i - Psi_i^T y_i)
+//     w_i  += eta (u_nom,i - w_i - Psi_i^T y_i)
 //     Z_ij += eta (-xi Z_ij - h_ij (Y_ij - Y_ji))
 //     zc_i += eta (-xi zc_i - sum_j h_ij (yc_i - yc_j))
 //     zl_i += eta (-xi zl_i - sum_j W_ij (yl_i - yl_j))
 //   then the duals at the new primal: y_i = max(0, y_i + eta g_i(w_i; z, x)).
-// Private values per invocation: 5 N*M + 3 N*N + 4N floats (520 for the paper's N = 5, M = 17;
-// 5 952, 23.8 KB, at the limits N = 16, M = 64), held twice: in the `_io` arrays and as values.
+// Private values per invocation: 5 N*M + 3 N*N + 6N floats (530 for the paper's N = 5, M = 17;
+// 5 984, 23.9 KB, at the limits N = 16, M = 64), held twice: in the `_io` arrays and as values.
 //
 // Bindings (group 0), those of `fast_step`:
 //   0 uniform               globals   Globals              (substeps per dispatch)
 //   1 storage, read         params    array<Params>        [B]      (xi, eta)
 //   2 storage, read         rows      array<vec4<f32>>     [B*N*M]
 //   3 storage, read         pairs     array<vec4<f32>>     [B*N*N]  (h_ij)
-//   4 storage, read         agents    array<Agent>         [B*N]    (h_i)
+//   4 storage, read         agents    array<Agent>         [B*N]    (h_i, u_nom,i)
 //   5 storage, read_write   fast_w    array<vec2<f32>>     [B*N]
 //   6 storage, read_write   fast_z    array<f32>           [B*(N*N + 2N)]  (Z row-major, zc, zl)
 //   7 storage, read_write   fast_y    array<f32>           [B*N*M]
@@ -46,6 +46,8 @@ var<private> z_io: array<f32, N * N>;
 var<private> zc_io: array<f32, N>;
 var<private> zl_io: array<f32, N>;
 var<private> w_io: array<vec2<f32>, N>;
+// u_nom,i (zero for the paper's objective).
+var<private> un_io: array<vec2<f32>, N>;
 // The frozen rows (Psi_i row r in .xy, phi_i row r in .z), h_ij and W_ij.
 var<private> rp_io: array<vec4<f32>, N * M>;
 var<private> hp_io: array<f32, N * N>;
@@ -81,6 +83,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         zc_io[i] = fast_z[zb + N * N + i];
         zl_io[i] = fast_z[zb + N * N + N + i];
         w_io[i] = fast_w[b * N + i];
+        un_io[i] = agents[b * N + i].u_nom;
     }
     var y = y_io;
     var z = z_io;
@@ -90,6 +93,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let rp = rp_io;
     let hp = hp_io;
     let wp = wp_io;
+    let un = un_io;
     for (var s = 0u; s < globals.substeps; s++) {
         // SUBSTEP
     }

@@ -1,7 +1,7 @@
 // Kernel `fast_step`: all forward-backward substeps of the fast dynamics (20) of one slow step,
 // one workgroup per scenario and one invocation per agent (docs/maths.md §5):
 //   primal, with the duals of the previous substep:
-//     w_i  += eta (-w_i - Psi_i^T y_i)
+//     w_i  += eta (u_nom,i - w_i - Psi_i^T y_i)
 //     Z_ij += eta (-xi Z_ij - h_ij (Y_ij - Y_ji))
 //     zc_i += eta (-xi zc_i - sum_j h_ij (yc_i - yc_j))
 //     zl_i += eta (-xi zl_i - sum_j W_ij (yl_i - yl_j)),   W_ij = h_ij h_i h_j
@@ -16,7 +16,7 @@
 //   1 storage, read         params    array<Params>        [B]      (xi, eta)
 //   2 storage, read         rows      array<vec4<f32>>     [B*N*M]
 //   3 storage, read         pairs     array<vec4<f32>>     [B*N*N]  (h_ij)
-//   4 storage, read         agents    array<Agent>         [B*N]    (h_i)
+//   4 storage, read         agents    array<Agent>         [B*N]    (h_i, u_nom,i)
 //   5 storage, read_write   fast_w    array<vec2<f32>>     [B*N]
 //   6 storage, read_write   fast_z    array<f32>           [B*(N*N + 2N)]  (Z row-major, zc, zl)
 //   7 storage, read_write   fast_y    array<f32>           [B*N*M]
@@ -61,7 +61,9 @@ fn main(
     var hrow: array<f32, 16>;
     var wrow: array<f32, 16>;
     var w = vec2<f32>(0.0);
+    var u_nom = vec2<f32>(0.0);
     if (live) {
+        u_nom = agents[b * n + i].u_nom;
         for (var r = 0u; r < m; r++) {
             psi[r] = rows[yi + r];
             sh_y[i * MAX_M + r] = fast_y[yi + r];
@@ -84,7 +86,7 @@ fn main(
             for (var r = 0u; r < m; r++) {
                 force += psi[r].xy * sh_y[i * MAX_M + r];
             }
-            w = w + p.eta * (-w - force);
+            w = w + p.eta * ((-w - force) + u_nom);
             var sc = 0.0;
             var sl = 0.0;
             for (var j = 0u; j < n; j++) {

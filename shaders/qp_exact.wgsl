@@ -1,5 +1,7 @@
-// Kernel `qp_exact`: agent i's local QP (19), min |u|^2 / 2 subject to its non-box rows and the box
-// |u|_inf <= c, solved exactly in f32 from the normalised rows `qp_rows` wrote, through the
+// Kernel `qp_exact`: agent i's local QP (19), min |u - u_nom,i|^2 / 2 subject to its non-box rows
+// and the box |u|_inf <= c, solved exactly in f32 from the normalised rows `qp_rows` wrote (with a
+// nominal control, for v = u - u_nom,i over the rows and the box shifted by -u_nom,i, as on the
+// CPU; the rows are decided in u), through the
 // infeasibility policy of docs/maths.md §6 as far as it goes in two dimensions: the stated
 // problem, then the CLF-relaxed one. A QP infeasible even with the CLF row relaxed (or with a
 // violated constant safety row) is handed to the CPU (QP_HANDED), which finishes the policy.
@@ -26,11 +28,13 @@
 //   1 storage, read         params    array<Params>        [B]      (c, rho)
 //   2 storage, read         qp        array<vec4<f32>>     [B*N*(M-4)]
 //   3 storage, read_write   control   array<Control>       [B*N]
+//   4 storage, read         agents    array<Agent>         [B*N]    (u_nom)
 
 @group(0) @binding(0) var<uniform> globals: Globals;
 @group(0) @binding(1) var<storage, read> params: array<Params>;
 @group(0) @binding(2) var<storage, read> qp: array<vec4<f32>>;
 @group(0) @binding(3) var<storage, read_write> control: array<Control>;
+@group(0) @binding(4) var<storage, read> agents: array<Agent>;
 
 const PARALLEL: f32 = 1.1920929e-7;
 const MARGIN: f32 = 2e-7;
@@ -53,6 +57,9 @@ var<private> transform: bool;
 var<private> ta: vec2<f32>;
 var<private> ts: f32;
 var<private> tshift: f32;
+// u_nom,i, and whether it is not zero (the rows and the box are then shifted by -u_nom,i).
+var<private> unom: vec2<f32>;
+var<private> shifted: bool;
 
 struct MinNorm {
     u: vec2<f32>,
@@ -100,6 +107,9 @@ fn plane(t: u32) -> vec4<f32> {
         }
     } else {
         return extra;
+    }
+    if (shifted) {
+        row.z -= dot(row.xy, unom);
     }
     if (transform) {
         // e.u <= f becomes (e.a / s, e.p).v <= f - (e.a) shift, normalised.
@@ -225,6 +235,14 @@ fn min_relaxed(a: vec2<f32>, b: f32, kappa: f32) -> MinNorm {
     return outside;
 }
 
+// u from the solution v of the shifted problem.
+fn unshifted(v: vec2<f32>) -> vec2<f32> {
+    if (shifted) {
+        return v + unom;
+    }
+    return v;
+}
+
 // Read from the bits: a compiler may assume that no float is NaN.
 fn not_finite(v: f32) -> bool {
     return (bitcast<u32>(v) & 0x7fffffffu) >= 0x7f800000u;
@@ -245,6 +263,8 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     mnb = globals.m - 4u;
     base = idx * mnb;
     let clf = mnb - 1u;
+    unom = agents[idx].u_nom;
+    shifted = any(unom != vec2<f32>(0.0));
     for (var r = 0u; r < mnb; r++) {
         let q = qp[base + r];
         for (var e = 0u; e < 4u; e++) {
@@ -272,7 +292,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         build(mnb);
         let stated = min_norm();
         if (stated.ok) {
-            control[idx] = Control(stated.u, QP_SOLVED, stated.cert);
+            control[idx] = Control(unshifted(stated.u), QP_SOLVED, stated.cert);
             return;
         }
         cert = stated.cert;
@@ -292,12 +312,16 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
             control[idx] = Control(vec2<f32>(0.0, 0.0), QP_HANDED, cert);
             return;
         }
-        relaxed = min_relaxed(soft.xy, soft.z, kappa);
+        var rhs = soft.z;
+        if (shifted) {
+            rhs -= dot(soft.xy, unom);
+        }
+        relaxed = min_relaxed(soft.xy, rhs, kappa);
     } else {
         relaxed = min_norm();
     }
     if (relaxed.ok) {
-        control[idx] = Control(relaxed.u, QP_CLF_RELAXED, cert);
+        control[idx] = Control(unshifted(relaxed.u), QP_CLF_RELAXED, cert);
     } else {
         control[idx] = Control(vec2<f32>(0.0, 0.0), QP_HANDED, cert);
     }

@@ -1,12 +1,12 @@
-// Kernel `weights`: truncation h_ij, Laplacian weights a_ij with da_ij/dx_i, and the CLF terms,
-// one invocation per (scenario, agent).
+// Kernel `weights`: truncation h_ij, Laplacian weights a_ij with da_ij/dx_i, the CLF terms and
+// the `goal` nominal control, one invocation per (scenario, agent).
 //
 // Bindings (group 0):
 //   0 uniform               globals   Globals
 //   1 storage, read         params    array<Params>        [B]
 //   2 storage, read         pos       array<vec2<f32>>     [B*N]
 //   3 storage, read_write   pairs     array<vec4<f32>>     [B*N*N]  (h_ij, a_ij, da_ij/dx_i)
-//   4 storage, read_write   agents    array<Agent>         [B*N]    (writes v, h, hv, grad_hv)
+//   4 storage, read_write   agents    array<Agent>         [B*N]    (writes v, h, hv, grad_hv, u_nom)
 //
 // f32 note: exp(-1/(d_c - d)) flushes to 0 once d_c - d < 1/87.3, so h_ij = 0 about 0.0115 before
 // d_c (the f64 path keeps ~1e-38..1e-300 there); the same holds for h_i when V_i < 0.0115.
@@ -57,7 +57,13 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     a.h = 0.0;
     a.hv = 0.0;
     a.grad_hv = vec2<f32>(0.0);
-    if (v > 0.0) {
+    if (p.goal_gain > 0.0) {
+        let bound = vec2<f32>(p.goal_speed);
+        a.u_nom = clamp(p.goal_gain * (a.goal - xi), -bound, bound);
+    }
+    // Without the CLF row every agent's CLF terms are those of an agent inside the target's
+    // eps-level set: the row reads 0 <= 0, and its mismatch variables decouple.
+    if (v > 0.0 && p.clf_row > 0.0) {
         let h = exp(-1.0 / v);
         a.h = h;
         a.hv = h * v;

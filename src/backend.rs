@@ -128,7 +128,7 @@ pub fn choose(kind: BackendKind, adapter: Option<&str>, refusal: Option<String>)
 mod tests {
     use super::*;
     use crate::runner::gpu_refusal;
-    use crate::scenario::{ControllerKind, NominalKind};
+    use crate::scenario::ControllerKind;
 
     #[test]
     fn kinds_parse_by_name_and_cpu_paths_open_no_device() {
@@ -147,7 +147,7 @@ mod tests {
             e,
             "option backend: `tpu`: expected one of auto, gpu, cpu, reference"
         );
-        let d = gpu_refusal(ControllerKind::Distributed, NominalKind::Clf);
+        let d = gpu_refusal(ControllerKind::Distributed);
         assert_eq!(d, None);
         let cpu = choose(BackendKind::Cpu, None, d.clone()).unwrap();
         assert!(cpu.ctx.is_none() && cpu.why.is_none());
@@ -155,21 +155,13 @@ mod tests {
         let reference = choose(BackendKind::Reference, None, d).unwrap();
         assert_eq!(reference.backend().name(), "reference");
         assert_eq!(reference.cpu_backend().name(), "reference");
-        // The centralized controller, and the goal nominal control: the GPU refused, `auto` on
-        // the CPU without a device.
-        for (controller, nominal, says) in [
-            (
-                ControllerKind::Centralized,
-                NominalKind::Clf,
-                "the centralized one",
-            ),
-            (
-                ControllerKind::Distributed,
-                NominalKind::Goal,
-                "kind = \"goal\"",
-            ),
+        // The centralized and decentralized controllers: the GPU refused, `auto` on the CPU
+        // without a device.
+        for (controller, says) in [
+            (ControllerKind::Centralized, "the centralized one"),
+            (ControllerKind::Decentralized, "the decentralized one"),
         ] {
-            let c = gpu_refusal(controller, nominal);
+            let c = gpu_refusal(controller);
             let e = choose(BackendKind::Gpu, None, c.clone())
                 .err()
                 .unwrap()

@@ -485,7 +485,7 @@ pub fn bench(
             }
             let distributed = controller == ControllerKind::Distributed;
             // The GPU rows of what the GPU path does not run are left out, as the CPU's stand.
-            let on_gpu = crate::runner::gpu_refusal(controller, scenario.nominal_kind()).is_none();
+            let on_gpu = crate::runner::gpu_refusal(controller).is_none();
             for backend in backends {
                 match (backend, ctx) {
                     // The other controllers have no fast phase to time apart, and run on the

@@ -388,35 +388,36 @@ fn bench_times_the_sparse_lambda2_with_products_on_the_device() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("--scaling"));
 }
 
-/// A `goal` scenario: `run --backend gpu` refuses it in one line (exit 2), `auto` runs it on
-/// the CPU, and `bench` times its CPU rows and leaves out the GPU's.
+/// A `goal` scenario runs on the GPU: `run --backend gpu` on the device (its metrics say so and
+/// its trajectory carries the nominal control), `auto` on the CPU where the only adapter is a
+/// software one, and `bench` times its GPU rows beside the CPU's.
 #[test]
-fn goal_runs_stay_on_the_cpu() {
+fn goal_runs_take_the_gpu() {
     let d = tempfile::tempdir().unwrap();
-    let o = bin()
-        .args(["run", "--scenario", "swap:4", "--set", "sim.horizon=1"])
-        .args(["--backend", "gpu", "--out"])
-        .arg(d.path().join("g"))
-        .output()
-        .unwrap();
-    common::assert_refused(&o, "[nominal] kind = \"clf\"");
-    let o = bin()
-        .args([
-            "run",
-            "--scenario",
-            "swap:4",
-            "--set",
-            "sim.horizon=1",
-            "--out",
-        ])
-        .arg(d.path().join("a"))
-        .output()
-        .unwrap();
-    succeeded(&o);
-    assert_eq!(metrics(&d.path().join("a"))["backend"], "reference");
+    let run = |name: &str, backend: &[&str]| {
+        bin()
+            .args(["run", "--scenario", "swap:4", "--set", "sim.horizon=1"])
+            .args(backend)
+            .arg("--out")
+            .arg(d.path().join(name))
+            .output()
+            .unwrap()
+    };
+    succeeded(&run("a", &[]));
+    let auto = metrics(&d.path().join("a"))["backend"].clone();
     if !have_gpu() {
+        assert_eq!(auto, "reference");
         return;
     }
+    succeeded(&run("g", &["--backend", "gpu"]));
+    let m = metrics(&d.path().join("g"));
+    assert_eq!(m["backend"], "gpu");
+    assert_eq!(m["safe"], true);
+    let traj = std::fs::read_to_string(d.path().join("g/trajectory.csv")).unwrap();
+    assert!(
+        traj.starts_with("t,agent,x,y,ux,uy,V,ux_nom,uy_nom\n"),
+        "{traj:.80}"
+    );
     let o = bin()
         .args([
             "bench",
@@ -440,5 +441,5 @@ fn goal_runs_stay_on_the_cpu() {
         .iter()
         .map(|r| r["backend"].as_str().unwrap())
         .collect();
-    assert_eq!(backends, ["reference", "cpu"]);
+    assert_eq!(backends, ["reference", "cpu", "gpu"]);
 }

@@ -669,3 +669,67 @@ fn check_takes_a_scenario_past_the_dense_limits() {
     );
     assert!(report.table().contains("40 agents"), "{}", report.table());
 }
+
+/// The paper's world with the `goal` nominal control, each agent's goal `shift` from its start.
+fn paper_with_goals(shift: [f64; 2], horizon: f64) -> Scenario {
+    use distcbf::scenario::{NominalKind, NominalSpec};
+    let mut s = Scenario::paper();
+    s.name = "paper-goals".into();
+    s.sim.horizon = horizon;
+    for a in &mut s.agents {
+        a.goal = Some([a.position[0] + shift[0], a.position[1] + shift[1]]);
+    }
+    s.nominal = Some(NominalSpec {
+        kind: NominalKind::Goal,
+        gain: None,
+        max_speed: None,
+        radius: None,
+    });
+    s.validate().unwrap();
+    s
+}
+
+/// A `goal` world (the CLF row off, u_nom,i in the fast primal and shifting the exact QP): every
+/// kernel matches the CPU reference as on the paper's objective, the local controls each with
+/// its own nominal control, the closed loop over 100 plant steps included.
+#[test]
+fn every_kernel_matches_with_the_goal_nominal_control() {
+    let Some(ctx) = gpu() else { return };
+    let s = paper_with_goals([1.5, 0.5], 30.0);
+    assert_check_passes(&ctx, &s, 6, 100, 3);
+}
+
+/// A `goal` run on each GPU layout follows the CPU path: goals 3 right of and 1 above the starts
+/// take the agents between the obstacles, with 71 QPs relaxed on every row by t = 3.4 (handed to
+/// the CPU with `--qp exact`). Positions stay within 1e-5 of the CPU's (1e-6 on llvmpipe: f32
+/// terms and QPs put about 1e-9 on each step's control, as on the paper's objective), and the
+/// relaxed QPs are the same ones. Past t = 3.4 the dense layouts part from the CPU path where a
+/// pair entering d_c has h_ij below f32's range (flushed to 0 there, about 1e-38 in f64), which
+/// a QP relaxed on every row still weighs in f64.
+#[test]
+fn goal_runs_on_the_gpu_follow_the_cpu_path() {
+    let Some(ctx) = gpu() else { return };
+    let mut s = paper_with_goals([3.0, 1.0], 3.4);
+    s.sim.qp = distcbf::qp::QpSolver::Exact;
+    let opts = RunOptions::default();
+    let cpu = &runner::run(Backend::Reference, std::slice::from_ref(&s), &opts).unwrap()[0];
+    assert_eq!(cpu.metrics.safety_relaxed, 71);
+    for layout in [GpuLayout::Scenario, GpuLayout::Agent, GpuLayout::Neighbours] {
+        let gpu = distcbf::gpu::GpuOptions {
+            layout: Some(layout),
+            ..Default::default()
+        };
+        let g = &runner::run(Backend::Gpu(&ctx, gpu), std::slice::from_ref(&s), &opts).unwrap()[0];
+        let gap = largest_gap(g, cpu);
+        eprintln!("{layout:?}: positions within {gap:.3e} of the cpu path");
+        assert!(gap < 1e-5, "{layout:?}: {gap:e}");
+        assert_eq!(
+            g.metrics.safety_relaxed, cpu.metrics.safety_relaxed,
+            "{layout:?}"
+        );
+        assert_eq!(g.metrics.safe, cpu.metrics.safe, "{layout:?}");
+        // The nominal control recorded from the positions, as on the CPU.
+        let (gt, ct) = (g.trajectory.last().unwrap(), cpu.trajectory.last().unwrap());
+        assert!(gt.nominal.unwrap().distance(ct.nominal.unwrap()) < 1e-5);
+    }
+}

@@ -256,7 +256,7 @@ fn batch<'py>(
         }
     };
     let kind = BackendKind::parse(backend, "backend").map_err(py_err)?;
-    let refusal = distcbf::runner::gpu_refusal(s.sim.controller, s.nominal_kind());
+    let refusal = distcbf::runner::gpu_refusal(s.sim.controller);
     let chosen = distcbf::backend::choose(kind, None, refusal).map_err(py_err)?;
     let opts = CampaignOptions {
         runs,

@@ -770,8 +770,10 @@ fn compare_qps(e: &Evaluated<'_>, t: &mut Table) -> Result<()> {
             // The control is compared with the CPU's QP as the GPU had it: rows the f32 range
             // flushed count as held on both sides (the row comparison above covers them).
             let cu = cq.solve_holding(rows, &fast.z, |r| flushed.contains(&r))?.u;
+            // Each with its own nominal control: the GPU's from its f32 positions.
+            let un = DVec2::from(gpu.agents[s * n + i].u_nom.map(f64::from));
             let gu = gq
-                .solve_normalised(DVec2::ZERO, |r| (gpu.step.qp_row(mnb, n, s, i, r), 1.0))?
+                .solve_normalised(un, |r| (gpu.step.qp_row(mnb, n, s, i, r), 1.0))?
                 .u;
             qu.push((gu.x, cu.x, format!("{}, agent {i}", name(s))));
             qu.push((gu.y, cu.y, format!("{}, agent {i}", name(s))));

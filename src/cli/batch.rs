@@ -72,7 +72,7 @@ impl CampaignArgs {
         let sampler = self.sampler.sampler(self.perturb);
         // Fail on a sampler that cannot work before opening a device.
         distcbf::mc::draw_start(s, sampler, self.seed, 0)?;
-        let chosen = self.gpu.chosen(controller, s.nominal_kind())?;
+        let chosen = self.gpu.chosen(controller)?;
         let opts = CampaignOptions {
             runs: self.runs,
             seed: self.seed,
@@ -229,7 +229,7 @@ pub fn sweep(args: SweepArgs) -> Result<(), Error> {
         }
         report(done, owned);
     };
-    let backend = |s: &Scenario| match gpu_refusal(s.sim.controller, s.nominal_kind()) {
+    let backend = |s: &Scenario| match gpu_refusal(s.sim.controller) {
         None => chosen.backend(),
         Some(_) => chosen.cpu_backend(),
     };

@@ -12,7 +12,6 @@ use clap::ValueEnum;
 use distcbf::backend::{BackendKind, Chosen, choose};
 use distcbf::gpu::{GpuLayout, GpuOptions, GpuPositions};
 use distcbf::runner::gpu_refusal;
-use distcbf::scenario::NominalKind;
 use distcbf::{ControllerKind, Error, Scenario};
 
 /// Where a run or a batch simulates, and how the GPU path runs there.
@@ -34,14 +33,10 @@ pub struct GpuArgs {
 }
 
 impl GpuArgs {
-    /// The backend these options resolve to for runs of `controller` and `nominal`, its reason
-    /// printed as a note.
-    pub fn chosen(
-        &self,
-        controller: ControllerKind,
-        nominal: NominalKind,
-    ) -> Result<Chosen, Error> {
-        let refusal = gpu_refusal(controller, nominal);
+    /// The backend these options resolve to for runs of `controller`, its reason printed as a
+    /// note.
+    pub fn chosen(&self, controller: ControllerKind) -> Result<Chosen, Error> {
+        let refusal = gpu_refusal(controller);
         let mut chosen = choose(self.backend, self.adapter.as_deref(), refusal)?;
         chosen.gpu = GpuOptions {
             layout: self.gpu_layout,

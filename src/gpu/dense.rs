@@ -287,7 +287,13 @@ impl Buffers {
             obstacles,
             pos: storage(device, "pos", b * fp.pos),
             pairs: storage(device, "pairs", b * fp.pairs),
-            agents: storage(device, "agents", b * fp.agents),
+            agents: init(
+                "agents",
+                bytemuck::cast_slice(&models.iter().flat_map(Agent::initial).collect::<Vec<_>>()),
+                wgpu::BufferUsages::STORAGE
+                    | wgpu::BufferUsages::COPY_SRC
+                    | wgpu::BufferUsages::COPY_DST,
+            ),
             spectrum: storage(device, "spectrum", b * fp.spectrum),
             rows: storage(device, "rows", b * fp.rows),
             fast_w: storage(device, "fast_w", b * fp.fast_w),
@@ -421,7 +427,7 @@ fn bind_kernels(
     if let Some(storage) = plant {
         kernels.push(bind(
             kernels::QP_EXACT,
-            &[&b.globals, &b.params, &b.qp, &b.control],
+            &[&b.globals, &b.params, &b.qp, &b.control, &b.agents],
         ));
         let plant = match storage {
             GpuPositions::F64 => kernels::PLANT_F64,

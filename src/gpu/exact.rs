@@ -3,7 +3,7 @@
 
 use super::buffers::{filled, fold, map_read, storage};
 use super::kernels::{self, Kernel};
-use super::wgsl::{Control, Globals, Params};
+use super::wgsl::{Agent, Control, Globals, Params};
 use crate::error::{Error, Result};
 use bytemuck::Zeroable;
 
@@ -64,8 +64,10 @@ pub fn solve_exact(
         usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
         mapped_at_creation: false,
     });
+    // No nominal control: every u_nom is zero.
+    let agents = storage(device, "agents", count * size_of::<Agent>());
     let kernel = Kernel::new(device, kernels::QP_EXACT);
-    let group = kernel.bind(device, &[&globals, &params, &qp, &control]);
+    let group = kernel.bind(device, &[&globals, &params, &qp, &control, &agents]);
     let groups = (count as u32).div_ceil(kernel.workgroup_size);
     let (x, y) = fold(
         groups,

@@ -143,7 +143,7 @@ pub const QP_ROWS: KernelSpec = KernelSpec {
 pub const QP_EXACT: KernelSpec = KernelSpec {
     name: "qp_exact",
     source: kernel_source!("qp_exact.wgsl"),
-    bindings: &[Uniform, Read, Read, ReadWrite],
+    bindings: &[Uniform, Read, Read, ReadWrite, Read],
     workgroup_size: 64,
     overridable: false,
     specialise: None,

@@ -227,8 +227,15 @@ impl<'a> NeighbourGpu<'a> {
                 ]);
                 coef.push(f32x4([f.psi[s].x, f.psi[s].y, f.phi[s], f.h[s]]));
             }
-            for (p, phi) in f.psi_own.iter().zip(&f.phi_own) {
-                own_coef.push(f32x4([p.x, p.y, *phi, 0.0]));
+            for (q, (p, phi)) in f.psi_own.iter().zip(&f.phi_own).enumerate() {
+                // Own rows 0 and 1 carry u_nom,i's components (`fast_neighbours.wgsl`).
+                let u_nom = f.nominal(q / own);
+                let nu = match q % own {
+                    0 => u_nom.x,
+                    1 => u_nom.y,
+                    _ => 0.0,
+                };
+                own_coef.push(f32x4([p.x, p.y, *phi, nu]));
             }
             z.extend(f32s(f.z.iter().copied()));
             y.extend(f32s(f.y.iter().copied()));

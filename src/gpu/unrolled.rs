@@ -46,7 +46,7 @@ fn primal(src: &mut String, rl: RowIndex) {
         }
         let _ = writeln!(
             src,
-            "            w[{i}] = w[{i}] + eta * (-w[{i}] - force);"
+            "            w[{i}] = w[{i}] + eta * ((-w[{i}] - force) + un[{i}]);"
         );
         src.push_str("            var sc = 0.0;\n            var sl = 0.0;\n");
         for j in (0..n).filter(|&j| j != i) {

@@ -115,6 +115,11 @@ pub struct Params {
     /// dt as `dt_hi + dt_lo`, `dt_hi = f32(dt)`: the plant step's f64 dt to 48 bits.
     pub dt_hi: f32,
     pub dt_lo: f32,
+    /// The `goal` nominal control's gain and bound (both 0 without goals).
+    pub goal_gain: f32,
+    pub goal_speed: f32,
+    /// 1.0 where the QPs carry the CLF row (the paper's objective), 0.0 where not.
+    pub clf_row: f32,
 }
 
 /// What a scenario's GPU step takes beside its model: the substep actually used, the CLF slack
@@ -227,12 +232,19 @@ impl Params {
             rho: k.rho as f32,
             dt_hi: k.dt as f32,
             dt_lo: (k.dt - f64::from(k.dt as f32)) as f32,
+            goal_gain: model.goals.as_ref().map_or(0.0, |g| g.plan.gain as f32),
+            goal_speed: model
+                .goals
+                .as_ref()
+                .map_or(0.0, |g| g.plan.max_speed as f32),
+            clf_row: if model.clf_row() { 1.0 } else { 0.0 },
         }
     }
 }
 
 /// `Agent` (storage element): V_i, h_i, h_i V_i, λ2 as agent i knows it, ∇(h_i V_i), ∂λ2/∂x_i
-/// as agent i knows it (exact, or its own estimate).
+/// as agent i knows it (exact, or its own estimate), the `goal` nominal control's goal_i and
+/// u_nom,i at the step's state.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
 pub struct Agent {
@@ -242,6 +254,23 @@ pub struct Agent {
     pub l2: f32,
     pub grad_hv: [f32; 2],
     pub grad_l2: [f32; 2],
+    pub goal: [f32; 2],
+    pub u_nom: [f32; 2],
+}
+
+impl Agent {
+    /// Every agent of `model` before its first step: zero terms, its goal where it has one.
+    pub fn initial(model: &Model) -> Vec<Agent> {
+        (0..model.n)
+            .map(|i| Agent {
+                goal: model
+                    .goals
+                    .as_ref()
+                    .map_or([0.0; 2], |g| [g.at[i].x as f32, g.at[i].y as f32]),
+                ..Agent::zeroed()
+            })
+            .collect()
+    }
 }
 
 #[cfg(test)]
@@ -254,17 +283,20 @@ mod tests {
     #[test]
     fn host_structs_match_the_wgsl_layout() {
         assert_eq!(size_of::<Globals>(), 32);
-        assert_eq!(size_of::<Params>(), 29 * 4);
+        assert_eq!(size_of::<Params>(), 32 * 4);
+        assert_eq!(std::mem::offset_of!(Params, clf_row), 31 * 4);
         assert_eq!(std::mem::offset_of!(Params, eta), 18 * 4);
         assert_eq!(std::mem::offset_of!(Params, est_sub), 25 * 4);
         assert_eq!(std::mem::offset_of!(Params, dt_lo), 28 * 4);
         assert_eq!(size_of::<Control>(), 16);
         assert_eq!(std::mem::offset_of!(Control, status), 8);
-        assert_eq!(size_of::<Agent>(), 32);
+        assert_eq!(size_of::<Agent>(), 48);
         assert_eq!(std::mem::offset_of!(Agent, grad_hv), 16);
         assert_eq!(std::mem::offset_of!(Agent, grad_l2), 24);
+        assert_eq!(std::mem::offset_of!(Agent, goal), 32);
+        assert_eq!(std::mem::offset_of!(Agent, u_nom), 40);
         assert_eq!(align_of::<Agent>(), 4);
-        // The WGSL Agent has alignment 8 (vec2) and size 32: the Rust stride 32 agrees.
+        // The WGSL Agent has alignment 8 (vec2) and size 48: the Rust stride 48 agrees.
         assert_eq!(size_of::<Agent>() % 8, 0);
     }
 
@@ -272,8 +304,32 @@ mod tests {
     fn wgsl_declares_the_same_fields() {
         let common = include_str!("../../shaders/common.wgsl");
         for f in [
-            "d_c", "r_weight", "sigma", "chi", "gamma1", "gamma4", "eps", "xi", "d0", "c", "s00",
-            "s11", "cx", "cy", "eta", "k1", "k3", "gamma_c", "kp", "ki", "rho", "dt_hi", "dt_lo",
+            "d_c",
+            "r_weight",
+            "sigma",
+            "chi",
+            "gamma1",
+            "gamma4",
+            "eps",
+            "xi",
+            "d0",
+            "c",
+            "s00",
+            "s11",
+            "cx",
+            "cy",
+            "eta",
+            "k1",
+            "k3",
+            "gamma_c",
+            "kp",
+            "ki",
+            "rho",
+            "dt_hi",
+            "dt_lo",
+            "goal_gain",
+            "goal_speed",
+            "clf_row",
         ] {
             assert!(
                 common.contains(&format!("    {f}: f32,")),

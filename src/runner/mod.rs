@@ -24,7 +24,7 @@ pub mod reference;
 use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, GpuLayout, GpuOptions};
 use crate::phases::PhaseSeconds;
-use crate::scenario::{ControllerKind, NominalKind, Scenario};
+use crate::scenario::{ControllerKind, Scenario};
 use crate::sim::{RunOptions, RunResult, Simulation};
 use glam::DVec2;
 use std::time::Instant;
@@ -287,23 +287,15 @@ pub fn run_one(backend: Backend<'_>, scenario: &Scenario, opts: &RunOptions) -> 
         .expect("one result per scenario"))
 }
 
-/// Why the GPU path cannot run scenarios of `controller` and nominal control `nominal`, if it
-/// cannot: it runs the distributed controller with the paper's objective.
-pub fn gpu_refusal(controller: ControllerKind, nominal: NominalKind) -> Option<String> {
-    if controller != ControllerKind::Distributed {
-        Some(format!(
+/// Why the GPU path cannot run scenarios of `controller`, if it cannot: it runs the distributed
+/// controller (with either nominal control).
+pub fn gpu_refusal(controller: ControllerKind) -> Option<String> {
+    (controller != ControllerKind::Distributed).then(|| {
+        format!(
             "the GPU path runs the distributed controller; use --backend cpu for the {} one",
             controller.name()
-        ))
-    } else if nominal != NominalKind::Clf {
-        Some(format!(
-            "the GPU path runs the paper's objective ([nominal] kind = \"clf\"); use --backend \
-             cpu for kind = \"{}\"",
-            nominal.name()
-        ))
-    } else {
-        None
-    }
+        )
+    })
 }
 
 /// Checks a GPU batch (every scenario distributed, with one λ2 source, one QP solver and the same
@@ -327,7 +319,7 @@ fn gpu_simulations(
                 s.name
             )));
         }
-        if let Some(why) = gpu_refusal(s.sim.controller, s.nominal_kind()) {
+        if let Some(why) = gpu_refusal(s.sim.controller) {
             return Err(Error::GpuBatch(format!("scenario {b} ({}): {why}", s.name)));
         }
         if s.sim.qp != first.sim.qp {

@@ -687,16 +687,21 @@ impl Simulation {
         Some(terms)
     }
 
-    /// Agent `i`'s local QP (the paper's objective, u_nom = 0) from rows a backend built
-    /// itself: `row(r)` gives non-box row r normalised and its factor to the row's natural units
-    /// (see [`LocalQp::solve_normalised`]). A centralized run has no local QPs: an error.
+    /// Agent `i`'s local QP, with its nominal control at the step's state, from rows a backend
+    /// built itself: `row(r)` gives non-box row r normalised and its factor to the row's natural
+    /// units (see [`LocalQp::solve_normalised`]). A centralized run has no local QPs: an error.
     pub fn solve_local(
         &mut self,
         i: usize,
         row: impl Fn(usize) -> (QpRow, f64),
     ) -> Result<LocalSolution> {
+        let nominal = self
+            .model
+            .goals
+            .as_ref()
+            .map_or(DVec2::ZERO, |g| g.nominal(i, self.x[i]));
         match &mut self.controller {
-            Controller::Local { local, .. } => local[i].solve_normalised(DVec2::ZERO, row),
+            Controller::Local { local, .. } => local[i].solve_normalised(nominal, row),
             Controller::Centralized { .. } => Err(Error::QpSetup(
                 "the centralized controller has no local QPs".into(),
             )),
