@@ -220,9 +220,16 @@ class SafetyFilter:
     filtered all the same and reported here) and ``safe_state``; with (B, N, 2) input each has a
     leading axis B (``violations`` a list per team).
 
+    ``backend="cpu"`` (the default) steps the teams on the CPU in parallel. ``backend="gpu"``
+    runs the distributed controller's fast substeps of every team on a GPU in one submission a
+    call (the GPU's neighbour layout, any N), the rows and the local QPs staying on the CPU: its
+    fast variables are f32, and its controls follow the CPU filter's to within 1e-4 (the
+    tolerance ``distcbf check`` holds the layout's controls to). It fails with ``RuntimeError``
+    where there is no adapter, and ``ValueError`` for the other controllers.
+
     Errors: ``ValueError`` naming the argument (type, dtype, shape, a non-finite value, B or N
     other than the filter's); ``RuntimeError`` where the fast variables diverge. The GIL is
-    released during a call. Only the CPU runs the filter for now.
+    released during a call.
     """
 
     def __init__(
@@ -236,10 +243,11 @@ class SafetyFilter:
             raise ValueError(
                 f"controller: expected one of {', '.join(_CONTROLLERS)}, got {controller!r}"
             )
-        if backend != "cpu":
-            raise ValueError(f"backend: the filter runs on the CPU only for now, got {backend!r}")
+        if backend not in ("cpu", "gpu"):
+            raise ValueError(f"backend: expected cpu or gpu, got {backend!r}")
         overrides = scenario.overrides + [f"sim.controller={json.dumps(controller)}"]
-        self._native = _native.Filter(scenario._source, overrides, bool(clf))
+        self._native = _native.Filter(scenario._source, overrides, bool(clf), backend)
+        self.backend = backend
         self.controller = controller
         self.clf = bool(clf)
         self.dt = float(scenario["sim.dt"])

@@ -9,8 +9,13 @@
 
 use distcbf::Simulation;
 use distcbf::backend::BackendKind;
+use distcbf::gpu::GpuContext;
+use distcbf::gpu::neighbours::NeighbourGpu;
 use distcbf::mc::{self, CampaignOptions, Sampler};
 use distcbf::runner::Backend;
+use distcbf::runner::gpu_neighbours::advance_on_device;
+use distcbf::runner::gpu_refusal;
+use distcbf::sim::StepEnd;
 use distcbf::sim::StepReport;
 use distcbf::{Error, RunOptions, Scenario};
 use glam::DVec2;
@@ -256,7 +261,7 @@ fn batch<'py>(
         }
     };
     let kind = BackendKind::parse(backend, "backend").map_err(py_err)?;
-    let refusal = distcbf::runner::gpu_refusal(s.sim.controller);
+    let refusal = gpu_refusal(s.sim.controller);
     let chosen = distcbf::backend::choose(kind, None, refusal).map_err(py_err)?;
     let opts = CampaignOptions {
         runs,
@@ -296,7 +301,8 @@ fn batch<'py>(
 
 /// A safety filter over B teams of N agents: one [`Simulation::filter`] per team, made at the
 /// first call (or the first after `reset`) from its states, stepped side by side; a team reset
-/// alone (`None`) is made again from its states at the next call.
+/// alone (`None`) is made again from its states at the next call. With a device, the fast
+/// substeps of every team run there in one submission a call (the GPU's neighbour layout).
 #[pyclass(module = "distcbf._native")]
 struct Filter {
     scenario: Scenario,
@@ -304,6 +310,33 @@ struct Filter {
     teams: Vec<Option<Simulation>>,
     /// (B, N) of the teams held.
     shape: Option<(usize, usize)>,
+    device: Option<NeighbourGpu>,
+}
+
+/// Every team's step from `xs` and `us` with its fast substeps on `gpu`: the teams' reports.
+fn step_on_device(
+    gpu: &mut NeighbourGpu,
+    teams: &mut [Option<Simulation>],
+    xs: &[Vec<DVec2>],
+    us: &[Vec<DVec2>],
+    (scenario, clf): (&Scenario, bool),
+) -> Result<Vec<StepReport>, Error> {
+    for ((team, x), u) in teams.iter_mut().zip(xs).zip(us) {
+        if team.is_none() {
+            *team = Some(Simulation::filter(scenario.clone(), x, clf)?);
+        }
+        team.as_mut().expect("made above").filter_input(x, u)?;
+    }
+    let mut sims: Vec<&mut Simulation> = teams.iter_mut().flatten().collect();
+    let stages: Vec<_> = sims.par_iter_mut().map(|s| s.begin_step()).collect();
+    advance_on_device(gpu, &mut sims)?;
+    sims.into_par_iter()
+        .zip(stages)
+        .map(|(sim, stage)| {
+            sim.finish_step(StepEnd::Fast(stage))?;
+            Ok(sim.filter_report().expect("a filter").clone())
+        })
+        .collect()
 }
 
 /// Rows of a (B, N, 2) array as B teams of N points.
@@ -319,12 +352,30 @@ fn teams(a: &PyReadonlyArray3<f64>) -> PyResult<Vec<Vec<DVec2>>> {
 #[pymethods]
 impl Filter {
     #[new]
-    fn new(source: &str, overrides: Vec<String>, clf: bool) -> PyResult<Filter> {
+    #[pyo3(signature = (source, overrides, clf, backend = "cpu"))]
+    fn new(source: &str, overrides: Vec<String>, clf: bool, backend: &str) -> PyResult<Filter> {
+        let scenario = load(source, &overrides)?;
+        let device = match backend {
+            "cpu" => None,
+            "gpu" => {
+                if let Some(why) = gpu_refusal(scenario.sim.controller) {
+                    return Err(PyValueError::new_err(format!("backend: {why}")));
+                }
+                let ctx = GpuContext::new(None).map_err(py_err)?;
+                Some(NeighbourGpu::new(&ctx))
+            }
+            other => {
+                return Err(PyValueError::new_err(format!(
+                    "backend: expected cpu or gpu, got {other:?}"
+                )));
+            }
+        };
         Ok(Filter {
-            scenario: load(source, &overrides)?,
+            scenario,
             clf,
             teams: Vec::new(),
             shape: None,
+            device,
         })
     }
 
@@ -372,8 +423,10 @@ impl Filter {
             )));
         }
         let (scenario, clf) = (&self.scenario, self.clf);
-        let reports = py.detach(|| {
-            self.teams
+        let (teams, device) = (&mut self.teams, &mut self.device);
+        let reports = py.detach(|| match device {
+            Some(gpu) => step_on_device(gpu, teams, &xs, &us, (scenario, clf)),
+            None => teams
                 .par_iter_mut()
                 .zip(&xs)
                 .zip(&us)
@@ -386,7 +439,7 @@ impl Filter {
                         .filter_step(x, u)
                         .cloned()
                 })
-                .collect::<Result<Vec<StepReport>, Error>>()
+                .collect::<Result<Vec<StepReport>, Error>>(),
         });
         let reports = match reports {
             Ok(r) => r,

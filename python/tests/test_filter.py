@@ -1,6 +1,8 @@
 """The safety filter for a user's own loop (distcbf.SafetyFilter): safe controls from nominal
 ones, batches of teams equal to separate filters, and its errors."""
 
+import os
+
 import numpy as np
 import pytest
 
@@ -96,5 +98,39 @@ def test_bad_calls_name_the_argument():
     assert f(three, np.zeros((3, 2))).shape == (3, 2)
     with pytest.raises(ValueError, match="controller"):
         distcbf.SafetyFilter(s, controller="central")
-    with pytest.raises(ValueError, match="backend"):
-        distcbf.SafetyFilter(s, backend="gpu")
+    with pytest.raises(ValueError, match="backend: expected cpu or gpu"):
+        distcbf.SafetyFilter(s, backend="tpu")
+    with pytest.raises(ValueError, match="backend: the GPU path runs the distributed"):
+        distcbf.SafetyFilter(s, controller="centralized", backend="gpu")
+
+
+def gpu_filter(s, **kw):
+    """The GPU filter, or a skip where there is no adapter (a failure with DISTCBF_REQUIRE_GPU=1,
+    as in CI on Mesa's software driver)."""
+    try:
+        return distcbf.SafetyFilter(s, backend="gpu", **kw)
+    except RuntimeError as e:
+        if os.environ.get("DISTCBF_REQUIRE_GPU") == "1":
+            raise
+        pytest.skip(f"no GPU adapter: {e}")
+
+
+def test_the_gpu_filter_follows_the_cpu_filter():
+    # Four teams of the paper's five agents, each with its goals to the right, 40 calls (2 time
+    # units) from the same states: the GPU's f32 fast variables give the CPU filter's controls to
+    # within the 1e-4 that `distcbf check` holds the neighbour layout's controls to (3.1e-6 on
+    # llvmpipe).
+    s = distcbf.load_scenario("paper")
+    x0 = np.array([a["position"] for a in s["agents"]])
+    rng = np.random.default_rng(5)
+    x = np.stack([x0 + rng.uniform(-0.05, 0.05, x0.shape) for _ in range(4)])
+    goals = x + np.array([2.0, 0.5])
+    cpu, gpu = distcbf.SafetyFilter(s), gpu_filter(s)
+    for _ in range(40):
+        u_nom = np.clip(goals - x, -1, 1)
+        uc, ug = cpu(x, u_nom), gpu(x, u_nom)
+        np.testing.assert_allclose(ug, uc, rtol=0, atol=1e-4)
+        assert (gpu.info["status"] == cpu.info["status"]).all()
+        np.testing.assert_allclose(gpu.info["lambda2"], cpu.info["lambda2"], rtol=0, atol=1e-12)
+        x = x + s["sim.dt"] * uc
+    assert cpu.info["safe_state"].all()

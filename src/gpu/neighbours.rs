@@ -48,8 +48,9 @@ struct Buffers {
 }
 
 /// The fast substeps of a batch of neighbour-sparse scenarios on one device.
-pub struct NeighbourGpu<'a> {
-    ctx: &'a GpuContext,
+pub struct NeighbourGpu {
+    device: wgpu::Device,
+    queue: wgpu::Queue,
     kernel: Kernel,
     globals: [wgpu::Buffer; 2],
     buffers: Option<Buffers>,
@@ -63,9 +64,10 @@ fn f32x4(v: [f64; 4]) -> [f32; 4] {
     v.map(|x| x as f32)
 }
 
-impl<'a> NeighbourGpu<'a> {
-    /// The kernel compiled on `ctx`'s device; buffers come with the first step.
-    pub fn new(ctx: &'a GpuContext) -> NeighbourGpu<'a> {
+impl NeighbourGpu {
+    /// The kernel compiled on `ctx`'s device (which it keeps a handle of); buffers come with the
+    /// first step.
+    pub fn new(ctx: &GpuContext) -> NeighbourGpu {
         let device = &ctx.device;
         // One uniform block per pass: a substep binds the primal's, then the dual's.
         let globals = [(); 2].map(|_| {
@@ -77,7 +79,8 @@ impl<'a> NeighbourGpu<'a> {
             })
         });
         NeighbourGpu {
-            ctx,
+            device: ctx.device.clone(),
+            queue: ctx.queue.clone(),
             kernel: Kernel::new(device, kernels::FAST_NEIGHBOURS),
             globals,
             buffers: None,
@@ -86,7 +89,7 @@ impl<'a> NeighbourGpu<'a> {
 
     /// Refuses a batch whose buffers pass the device's limits, naming the buffer and the limit.
     fn check(&self, agents: usize, slots: usize, own: usize) -> Result<()> {
-        let limits = self.ctx.device.limits();
+        let limits = self.device.limits();
         let most = limits
             .max_storage_buffer_binding_size
             .min(limits.max_buffer_size);
@@ -125,7 +128,7 @@ impl<'a> NeighbourGpu<'a> {
             let agents = agents.max(1);
             let slots = (slots + slots / 2).max(1);
             self.check(agents, slots, own)?;
-            let device = &self.ctx.device;
+            let device = &self.device;
             let info = storage(device, "agent_info", 16 * agents);
             let link = storage(device, "slot_link", 16 * slots);
             let coef = storage(device, "slot_coef", 16 * slots);
@@ -243,7 +246,7 @@ impl<'a> NeighbourGpu<'a> {
             a0 += n as u32;
             s0 += f.nb.len() as u32;
         }
-        let queue = &self.ctx.queue;
+        let queue = self.queue.clone();
         for (p, g) in self.globals.iter().enumerate() {
             let globals = NeighbourGlobals {
                 agents: agents as u32,
@@ -255,7 +258,7 @@ impl<'a> NeighbourGpu<'a> {
             };
             queue.write_buffer(g, 0, bytemuck::bytes_of(&globals));
         }
-        let device = &self.ctx.device;
+        let device = self.device.clone();
         let per_dim = device.limits().max_compute_workgroups_per_dimension;
         self.buffers(agents, slots, own)?;
         let bufs = self.buffers.as_ref().expect("allocated above");
@@ -303,7 +306,7 @@ impl<'a> NeighbourGpu<'a> {
             at += bytes as u64;
         }
         queue.submit([enc.finish()]);
-        let bytes = map_read(device, &bufs.staging, at.max(4))?;
+        let bytes = map_read(&device, &bufs.staging, at.max(4))?;
         let (zb, rest) = bytes.split_at(4 * slots);
         let (yb, rest) = rest.split_at(4 * slots);
         let (oyb, rest) = rest.split_at(4 * agents * own);

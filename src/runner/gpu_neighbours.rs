@@ -14,20 +14,20 @@ use glam::DVec2;
 use std::time::Instant;
 
 /// Every scenario's own simulation, its substeps on the device.
-pub struct GpuNeighbours<'a> {
+pub struct GpuNeighbours {
     sims: Vec<Simulation>,
-    gpu: NeighbourGpu<'a>,
+    gpu: NeighbourGpu,
     adapter: String,
     steps: usize,
 }
 
-impl<'a> GpuNeighbours<'a> {
+impl GpuNeighbours {
     /// Sets up the batch, checked as every GPU batch is.
     pub fn new(
-        ctx: &'a GpuContext,
+        ctx: &GpuContext,
         scenarios: &[Scenario],
         opts: &RunOptions,
-    ) -> Result<GpuNeighbours<'a>> {
+    ) -> Result<GpuNeighbours> {
         let sims = super::gpu_simulations(scenarios, opts, false)?;
         Ok(GpuNeighbours {
             steps: scenarios[0].plan().steps,
@@ -38,7 +38,34 @@ impl<'a> GpuNeighbours<'a> {
     }
 }
 
-impl Lockstep for GpuNeighbours<'_> {
+/// Stage 3 of a step of every simulation of `sims` (distributed runs of the neighbour-sparse
+/// model, their rows loaded by [`Simulation::begin_step`]) in one submission to the device,
+/// each charged an equal share of its time.
+pub fn advance_on_device(gpu: &mut NeighbourGpu, sims: &mut [&mut Simulation]) -> Result<()> {
+    let t0 = Instant::now();
+    let (mut fast, mut eta, mut xi, mut count) = (Vec::new(), Vec::new(), Vec::new(), 0);
+    for sim in sims.iter_mut() {
+        let stage = sim.fast().expect("a distributed run");
+        let (substeps, e, x) = (stage.substeps, stage.eta, stage.xi);
+        let f = stage.model.sparse().expect("a neighbour-sparse run");
+        f.prepare(x, e, substeps);
+        count = substeps;
+        fast.push(f);
+        eta.push(e);
+        xi.push(x);
+    }
+    gpu.advance(&mut fast, &eta, &xi, count)?;
+    for f in fast {
+        f.commit();
+    }
+    let share = t0.elapsed().as_secs_f64() / sims.len().max(1) as f64;
+    for sim in sims.iter_mut() {
+        sim.seconds.fast += share;
+    }
+    Ok(())
+}
+
+impl Lockstep for GpuNeighbours {
     fn name(&self) -> &'static str {
         "gpu"
     }
@@ -55,30 +82,15 @@ impl Lockstep for GpuNeighbours<'_> {
         for &b in &live {
             stages.push(self.sims[b].begin_step());
         }
-        let t0 = Instant::now();
-        let (mut fast, mut eta, mut xi, mut count) = (Vec::new(), Vec::new(), Vec::new(), 0);
-        for (b, sim) in self.sims.iter_mut().enumerate() {
-            if !failed.is_live(b) {
-                continue;
-            }
-            let stage = sim.fast().expect("a distributed run");
-            let (substeps, e, x) = (stage.substeps, stage.eta, stage.xi);
-            let f = stage.model.sparse().expect("a neighbour-sparse run");
-            f.prepare(x, e, substeps);
-            count = substeps;
-            fast.push(f);
-            eta.push(e);
-            xi.push(x);
-        }
-        self.gpu.advance(&mut fast, &eta, &xi, count)?;
-        for f in fast {
-            f.commit();
-        }
-        let share = t0.elapsed().as_secs_f64() / live.len().max(1) as f64;
+        let mut sims: Vec<&mut Simulation> = self
+            .sims
+            .iter_mut()
+            .enumerate()
+            .filter_map(|(b, s)| failed.is_live(b).then_some(s))
+            .collect();
+        advance_on_device(&mut self.gpu, &mut sims)?;
         for (b, stage) in live.into_iter().zip(stages) {
-            let sim = &mut self.sims[b];
-            sim.seconds.fast += share;
-            if let Err(e) = sim.finish_step(StepEnd::Fast(stage)) {
+            if let Err(e) = self.sims[b].finish_step(StepEnd::Fast(stage)) {
                 failed.fail(b, e);
             }
         }

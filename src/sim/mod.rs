@@ -368,6 +368,15 @@ impl Simulation {
     /// One slow step of a safety filter (see [`Self::filter`]) from the state `x` with the
     /// nominal controls `nominal` (N each): the safe controls and what the step did.
     pub fn filter_step(&mut self, x: &[DVec2], nominal: &[DVec2]) -> Result<&StepReport> {
+        self.filter_input(x, nominal)?;
+        self.step()?;
+        Ok(self.filter_report().expect("a filter"))
+    }
+
+    /// Sets a safety filter's state `x` and nominal controls `nominal` (N each) for its next
+    /// step, which a backend that runs the fast stage itself then takes as any step
+    /// ([`Self::begin_step`], the substeps, [`Self::finish_step`]).
+    pub fn filter_input(&mut self, x: &[DVec2], nominal: &[DVec2]) -> Result<()> {
         let n = self.model.n;
         if x.len() != n || nominal.len() != n {
             return Err(Error::BadOption {
@@ -383,8 +392,12 @@ impl Simulation {
         let f = self.filter.get_or_insert_with(FilterState::default);
         f.nominal.clear();
         f.nominal.extend_from_slice(nominal);
-        self.step()?;
-        Ok(&self.filter.as_ref().expect("set above").report)
+        Ok(())
+    }
+
+    /// What a safety filter's last step did (`None` for a simulation that is not a filter).
+    pub fn filter_report(&self) -> Option<&StepReport> {
+        self.filter.as_ref().map(|f| &f.report)
     }
 
     /// The model being simulated.
