@@ -93,3 +93,23 @@ fn scenarios_of_different_sizes_share_a_batch() {
     assert_eq!(lanes[1].final_positions.len(), 4);
     assert_eq!(max_position_gap(&lanes, &reference), 0.0);
 }
+
+/// A batch with a scenario past the dense lanes' size (`DENSE_MAX_AGENTS`) runs that one on the
+/// neighbour-sparse model in a chunk of its own, beside the paper's scenarios in lanes: every
+/// result still equals its reference run, and all are named `cpu`.
+#[test]
+fn scenarios_past_the_dense_size_take_the_sparse_model() {
+    use distcbf::runner::lanes::DENSE_MAX_AGENTS;
+    let n = DENSE_MAX_AGENTS + 6;
+    let mut grid = distcbf::generate::generate(distcbf::generate::Shape::Grid, n, 0, 1).unwrap();
+    grid.sim.horizon = 2.0;
+    grid.sim.qp = QpSolver::Exact;
+    let paper = scenario(&["sim.horizon=2"], 0.0, QpSolver::Exact);
+    let batch = vec![paper.clone(), grid.clone(), paper];
+    let opts = RunOptions::default();
+    let cpu = runner::run(Backend::Cpu, &batch, &opts).unwrap();
+    let reference = runner::run(Backend::Reference, &batch, &opts).unwrap();
+    assert_eq!(cpu[1].final_positions.len(), n);
+    assert_eq!(max_position_gap(&cpu, &reference), 0.0);
+    assert!(cpu.iter().all(|r| r.backend == "cpu"));
+}

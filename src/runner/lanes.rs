@@ -1,7 +1,8 @@
 //! The batch-major CPU backend of the runner: scenarios that share a row index (N, K), a substep count
 //! and a step count are put [`LANES`] to a chunk, and every chunk advances its fast substeps in
 //! one [`FastLanes`] (equal to the reference bit for bit) and everything else in each scenario's
-//! own [`Simulation`] of the dense layout (stages 1–2 and 4–5, the one closed-loop tail). The
+//! own [`Simulation`] of the dense layout (stages 1–2 and 4–5, the one closed-loop tail); a
+//! scenario past [`DENSE_MAX_AGENTS`] runs the neighbour-sparse model in a chunk of its own. The
 //! chunks of a step run in parallel over the cores.
 
 use super::{Failures, Lockstep};
@@ -17,7 +18,8 @@ use rayon::prelude::*;
 use std::time::Instant;
 
 /// Up to [`LANES`] simulations that advance in lockstep, their fast substeps in one
-/// [`FastLanes`] (a centralized scenario has a chunk of its own and no lanes).
+/// [`FastLanes`] (a centralized scenario, or one past [`DENSE_MAX_AGENTS`], has a chunk of its
+/// own and no lanes).
 struct Chunk {
     /// (index in the batch, simulation).
     sims: Vec<(usize, Simulation)>,
@@ -99,6 +101,14 @@ fn dense(sim: &mut Simulation) -> (&mut DenseFast, f64, f64) {
     )
 }
 
+/// The most agents a scenario has for its fast substeps to run in lanes of the dense layout
+/// (N×N rows and variables a scenario). Past it the neighbour-sparse model, whose work grows
+/// with the partners rather than with N, is faster: `bench --backend reference,cpu --qp exact
+/// --batch 16` on generated grids, lanes' scenario-steps/s over the sparse model's, 1.41× at
+/// N = 16 (two runs), 1.10× at 25 (two), 0.64× and 0.87× at 36, 0.50× at 64 (2-core machine,
+/// one core busy).
+pub const DENSE_MAX_AGENTS: usize = 30;
+
 /// The batch's scenarios in [`Chunk`]s.
 pub struct Lanes {
     chunks: Vec<Chunk>,
@@ -109,14 +119,21 @@ pub struct Lanes {
 
 impl Lanes {
     /// The scenarios set up and grouped into chunks: distributed scenarios with the same row
-    /// layout, substep count and step count share chunks, in order of first appearance. A
-    /// scenario that cannot start goes into `failed`.
+    /// layout, substep count and step count share chunks, in order of first appearance; a
+    /// scenario of more than [`DENSE_MAX_AGENTS`] agents has a chunk of its own with the
+    /// neighbour-sparse model instead (the same numbers bit for bit). A scenario that cannot
+    /// start goes into `failed`.
     pub fn new(scenarios: &[Scenario], opts: &RunOptions, failed: &mut Failures) -> Lanes {
         type Key = Option<(RowIndex, usize, usize)>;
         let mut groups: Vec<(Key, Vec<Chunk>)> = Vec::new();
         let mut steps = 0;
         for (b, s) in scenarios.iter().enumerate() {
-            let mut sim = match Simulation::with_dense_layout(s.clone(), opts.clone()) {
+            let made = if s.agents.len() > DENSE_MAX_AGENTS {
+                Simulation::new(s.clone(), opts.clone())
+            } else {
+                Simulation::with_dense_layout(s.clone(), opts.clone())
+            };
+            let mut sim = match made {
                 Ok(sim) => sim,
                 Err(e) => {
                     failed.fail(b, e);
@@ -125,9 +142,9 @@ impl Lanes {
             };
             let horizon = sim.progress().1;
             steps = steps.max(horizon);
-            let key = sim.fast().map(|f| {
-                let layout = f.model.dense().expect("the dense layout").state.layout;
-                (layout, f.substeps, horizon)
+            let key = sim.fast().and_then(|f| {
+                let substeps = f.substeps;
+                f.model.dense().map(|d| (d.state.layout, substeps, horizon))
             });
             let chunk = |sim| Chunk {
                 lanes: key.map(|(layout, substeps, _)| (FastLanes::new(layout), substeps)),
