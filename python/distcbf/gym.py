@@ -119,7 +119,8 @@ class SafeTeamEnv(gymnasium.Env):
 
 
 class SafeTeamVectorEnv(VectorEnv):
-    """``num_envs`` teams of the scenario's agents on the batched filter; a team that ends is
+    """``num_envs`` teams of the scenario's agents on the batched filter (``backend="gpu"``: its
+    fast substeps on a GPU, see ``SafetyFilter``); a team that ends is
     reset on its own at its next step (Gymnasium's next-step autoreset: that step returns its
     new start with reward 0, its action unused and its fresh filter stepped once there), the
     others go on."""
@@ -135,12 +136,15 @@ class SafeTeamVectorEnv(VectorEnv):
         max_steps: int = 1000,
         perturb: float = 0.05,
         unsafe_penalty: float = 1.0,
+        backend: str = "cpu",
     ):
         if num_envs < 1:
             raise ValueError(f"num_envs: must be at least 1, got {num_envs}")
         self.scenario = scenario if scenario is not None else load_scenario("swap:8")
         self.team = _Team(self.scenario, perturb)
-        self.filter = SafetyFilter(self.scenario, controller=controller, clf=clf)
+        self.filter = SafetyFilter(
+            self.scenario, controller=controller, clf=clf, backend=backend
+        )
         self.num_envs = int(num_envs)
         self.max_steps = int(max_steps)
         self.unsafe_penalty = float(unsafe_penalty)

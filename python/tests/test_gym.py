@@ -1,6 +1,9 @@
 """The Gymnasium environments on the safety filter (distcbf.gym)."""
 
+import os
+
 import numpy as np
+import pytest
 from gymnasium.utils.env_checker import check_env
 
 import distcbf
@@ -43,3 +46,25 @@ def test_the_vector_env_steps_teams_and_restarts_each_on_its_own():
     x, r, term, trunc, _ = env.step(np.zeros((3, 4, 2)))
     assert (r == 0).all() and not (term | trunc).any() and (env.steps == 0).all()
     np.testing.assert_array_less(np.abs(x - env.team.start), 0.05 + 1e-12)
+
+
+def test_the_vector_env_runs_on_the_gpu_filter():
+    # The same teams, actions and restarts on the CPU and the GPU filter: observations within
+    # dt·1e-4 a step of each other (the GPU filter's controls follow the CPU's to 1e-4).
+    s = distcbf.load_scenario("swap:4")
+    try:
+        gpu = SafeTeamVectorEnv(s, num_envs=2, max_steps=8, backend="gpu")
+    except RuntimeError as e:
+        if os.environ.get("DISTCBF_REQUIRE_GPU") == "1":
+            raise
+        pytest.skip(f"no GPU adapter: {e}")
+    cpu = SafeTeamVectorEnv(s, num_envs=2, max_steps=8)
+    xg, _ = gpu.reset(seed=4)
+    xc, _ = cpu.reset(seed=4)
+    goals = cpu.team.goals
+    for step in range(10):
+        action = np.clip(goals - xc, -1, 1)
+        xg, rg, tg, ug, _ = gpu.step(action)
+        xc, rc, tc, uc, _ = cpu.step(action)
+        np.testing.assert_allclose(xg, xc, rtol=0, atol=(step + 1) * s["sim.dt"] * 1e-4)
+        assert (ug == uc).all() and (tg == tc).all()
