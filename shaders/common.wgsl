@@ -53,8 +53,8 @@ struct Params {
     rho: f32,
     dt_hi: f32,
     dt_lo: f32,
-    // The `goal` nominal control u_nom,i = clip(goal_gain (goal_i - x_i), +-goal_speed) (no goal:
-    // goal_gain 0, u_nom = 0), and 1.0 where the QPs carry the CLF row, 0.0 where not.
+    // The `goal` nominal control u_nom,i = clip(goal_gain (goal_i - x_i), +-goal_speed), with
+    // goal_gain 0 and u_nom = 0 without goals; clf_row 1.0 where the QPs carry the CLF row.
     goal_gain: f32,
     goal_speed: f32,
     clf_row: f32,

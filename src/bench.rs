@@ -73,13 +73,14 @@ pub struct BenchResult {
 
 /// Floating-point operations of one fast substep of one scenario of `n` agents with `m` rows
 /// each, counted from the kernels' arithmetic (additions, multiplications and maxima; vec2
-/// operations count twice). Per agent: the primal force Ψᵀy (4M) and the w update (6); per
+/// operations count twice). Per agent: the primal force Ψᵀy (4M) and the w update with its
+/// nominal control (8); per
 /// partner the coupling weight, the Z update and the two consensus sums (14); the zc and zl
 /// updates (8); per agent j again the Θz sums of the connectivity and CLF rows (8N); per row
 /// g = Ψ·w + φ + θ and the projected dual step (8M), pair rows' θ (2 each). That is
-/// 12M + 16(N−1) + 8N + 14 per agent: 1 610 per substep for the paper's N = 5, M = 17.
+/// 12M + 16(N−1) + 8N + 16 per agent: 1 620 per substep for the paper's N = 5, M = 17.
 pub fn fast_flops(n: usize, m: usize) -> f64 {
-    let per_agent = 12 * m + 16 * n.saturating_sub(1) + 8 * n + 14;
+    let per_agent = 12 * m + 16 * n.saturating_sub(1) + 8 * n + 16;
     (n * per_agent) as f64
 }
 
@@ -95,11 +96,11 @@ pub fn fast_bytes(n: usize, m: usize) -> f64 {
 /// [`fast_flops`] and [`fast_bytes`] of the neighbour layout (`fast_neighbours`), for N agents
 /// with `own` rows besides their pair rows and `slots` partner slots in all: the same count
 /// with each agent's N − 1 partners and the N terms of its Θz sums replaced by its partners,
-/// 36·slots + 12·N·own + 14·N operations a substep; the state (Z and y per slot, the own rows'
+/// 36·slots + 12·N·own + 16·N operations a substep; the state (Z and y per slot, the own rows'
 /// duals, w, zc, zl) read and written once, the rows (32 bytes a slot, 16 an own row) and the
 /// slot ranges read once.
 pub fn neighbour_cost(n: usize, own: usize, slots: usize) -> (f64, f64) {
-    let flops = 36 * slots + 12 * n * own + 14 * n;
+    let flops = 36 * slots + 12 * n * own + 16 * n;
     let state = (2 * slots + n * own + 4 * n) * 4 * 2;
     let frozen = 32 * slots + 16 * n * own + 16 * n;
     (flops as f64, (state + frozen) as f64)
@@ -844,15 +845,15 @@ mod tests {
         assert_eq!(exponent(&[row(100, 1.0)]), None);
     }
 
-    /// The paper's N = 5, M = 17: 12·17 + 16·4 + 8·5 + 14 = 322 operations per agent and
+    /// The paper's N = 5, M = 17: 12·17 + 16·4 + 8·5 + 16 = 324 operations per agent and
     /// substep; 85 duals, 25 + 10 mismatch and 10 primal floats, read and written; 85 rows and 25
-    /// pair terms of 16 bytes and 5 agent terms of 32, read.
+    /// pair terms of 16 bytes and 5 agent terms of 48, read.
     #[test]
     fn the_paper_fast_phase_counts() {
-        assert_eq!(fast_flops(5, 17), 1610.0);
+        assert_eq!(fast_flops(5, 17), 1620.0);
         assert_eq!(
             fast_bytes(5, 17),
-            (130.0 * 8.0) + 85.0 * 16.0 + 25.0 * 16.0 + 160.0
+            (130.0 * 8.0) + 85.0 * 16.0 + 25.0 * 16.0 + 240.0
         );
     }
 }

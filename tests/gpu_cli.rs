@@ -233,7 +233,7 @@ fn adapters_check_and_bench_run() {
         assert!(sum <= wall * 1.05 + 1e-3, "phases {sum} exceed wall {wall}");
         assert_eq!(r["N"], 5);
         assert!(r["scenario_steps_per_s"].as_f64().unwrap() > 0.0);
-        // The counted operations of the paper's fast phase at its rate: 250 substeps of 1 610 in
+        // The counted operations of the paper's fast phase at its rate: 250 substeps of 1 620 in
         // the dense layouts; the reference path runs the neighbour-sparse model, counted at the
         // start's pairs (5 agents, 13 own rows each).
         let per_substep = if r["backend"] == "reference" {
@@ -245,7 +245,7 @@ fn adapters_check_and_bench_run() {
                 .len();
             distcbf::bench::neighbour_cost(5, 13, slots).0
         } else {
-            1610.0
+            1620.0
         };
         let gflops = r["fast_gflop_per_s"].as_f64().unwrap();
         let rate = r["fast_scenario_steps_per_s"].as_f64().unwrap();
