@@ -313,6 +313,19 @@ struct Filter {
     device: Option<NeighbourGpu>,
 }
 
+/// A team's filter, made from its states `x` where it has none yet (the first call, or the
+/// first after a reset).
+fn team_made<'t>(
+    team: &'t mut Option<Simulation>,
+    x: &[DVec2],
+    (scenario, clf): (&Scenario, bool),
+) -> Result<&'t mut Simulation, Error> {
+    if team.is_none() {
+        *team = Some(Simulation::filter(scenario.clone(), x, clf)?);
+    }
+    Ok(team.as_mut().expect("made above"))
+}
+
 /// Every team's step from `xs` and `us` with its fast substeps on `gpu`: the teams' reports.
 fn step_on_device(
     gpu: &mut NeighbourGpu,
@@ -322,10 +335,7 @@ fn step_on_device(
     (scenario, clf): (&Scenario, bool),
 ) -> Result<Vec<StepReport>, Error> {
     for ((team, x), u) in teams.iter_mut().zip(xs).zip(us) {
-        if team.is_none() {
-            *team = Some(Simulation::filter(scenario.clone(), x, clf)?);
-        }
-        team.as_mut().expect("made above").filter_input(x, u)?;
+        team_made(team, x, (scenario, clf))?.filter_input(x, u)?;
     }
     let mut sims: Vec<&mut Simulation> = teams.iter_mut().flatten().collect();
     let stages: Vec<_> = sims.par_iter_mut().map(|s| s.begin_step()).collect();
@@ -431,11 +441,7 @@ impl Filter {
                 .zip(&xs)
                 .zip(&us)
                 .map(|((team, x), u)| {
-                    if team.is_none() {
-                        *team = Some(Simulation::filter(scenario.clone(), x, clf)?);
-                    }
-                    team.as_mut()
-                        .expect("made above")
+                    team_made(team, x, (scenario, clf))?
                         .filter_step(x, u)
                         .cloned()
                 })

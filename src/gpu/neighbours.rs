@@ -246,7 +246,8 @@ impl NeighbourGpu {
             a0 += n as u32;
             s0 += f.nb.len() as u32;
         }
-        let queue = self.queue.clone();
+        self.buffers(agents, slots, own)?;
+        let (queue, device) = (&self.queue, &self.device);
         for (p, g) in self.globals.iter().enumerate() {
             let globals = NeighbourGlobals {
                 agents: agents as u32,
@@ -258,9 +259,7 @@ impl NeighbourGpu {
             };
             queue.write_buffer(g, 0, bytemuck::bytes_of(&globals));
         }
-        let device = self.device.clone();
         let per_dim = device.limits().max_compute_workgroups_per_dimension;
-        self.buffers(agents, slots, own)?;
         let bufs = self.buffers.as_ref().expect("allocated above");
         let write = |buffer: &wgpu::Buffer, data: &[u8]| {
             if !data.is_empty() {
@@ -306,7 +305,7 @@ impl NeighbourGpu {
             at += bytes as u64;
         }
         queue.submit([enc.finish()]);
-        let bytes = map_read(&device, &bufs.staging, at.max(4))?;
+        let bytes = map_read(device, &bufs.staging, at.max(4))?;
         let (zb, rest) = bytes.split_at(4 * slots);
         let (yb, rest) = rest.split_at(4 * slots);
         let (oyb, rest) = rest.split_at(4 * agents * own);

@@ -863,13 +863,9 @@ fn clamp_cascade(
             }
             qp.set_probe(probe);
             sols[i] = fast.solve(qp, Some(&c))?;
-            match &mut seen[i] {
-                Some((p, t)) => {
-                    *p = probe;
-                    std::mem::swap(t, &mut terms);
-                }
-                none => *none = Some((probe, std::mem::take(&mut terms))),
-            }
+            let (p, t) = seen[i].get_or_insert_with(|| (probe, Vec::new()));
+            *p = probe;
+            std::mem::swap(t, &mut terms);
         }
     }
     Ok((rounds > 0).then(|| {
