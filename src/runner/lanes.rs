@@ -6,7 +6,7 @@
 //! chunks of a step run in parallel over the cores.
 
 use super::{Failures, Lockstep};
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::model::lanes::{FastLanes, LANES};
 use crate::model::rows::RowIndex;
 use crate::phases::PhaseSeconds;
@@ -29,16 +29,37 @@ struct Chunk {
 }
 
 impl Chunk {
-    /// One slow step of every simulation `failed` leaves running; the outcome of each, by
-    /// position in the chunk (`None`: not stepped).
-    fn step(&mut self, failed: &Failures) -> Vec<Option<Result<()>>> {
+    /// `count` slow steps of every simulation `failed` leaves running (fewer where a stop is
+    /// requested from outside); the error of each that failed, by index in the batch.
+    fn advance(&mut self, count: usize, failed: &Failures) -> Vec<(usize, Error)> {
+        let mut dead: Vec<bool> = self.sims.iter().map(|(b, _)| !failed.is_live(*b)).collect();
+        let mut errors = Vec::new();
+        for _ in 0..count {
+            if crate::cancel::requested() {
+                break;
+            }
+            let outcomes = self.step(&dead);
+            for (l, outcome) in outcomes.into_iter().enumerate() {
+                if let Some(Err(e)) = outcome {
+                    dead[l] = true;
+                    errors.push((self.sims[l].0, e));
+                }
+            }
+        }
+        errors
+    }
+
+    /// One slow step of every simulation not `dead` (by position in the chunk); the outcome of
+    /// each, by position (`None`: not stepped).
+    fn step(&mut self, dead: &[bool]) -> Vec<Option<Result<()>>> {
         let t0 = Instant::now();
         let live: Vec<bool> = self
             .sims
             .iter()
-            .map(|(b, s)| {
+            .zip(dead)
+            .map(|((_, s), dead)| {
                 let (k, steps) = s.progress();
-                failed.is_live(*b) && k < steps
+                !dead && k < steps
             })
             .collect();
         let outcomes = match &mut self.lanes {
@@ -184,21 +205,23 @@ impl Lockstep for Lanes {
     }
 
     fn step(&mut self, failed: &mut Failures) -> Result<()> {
-        let outcomes: Vec<Vec<Option<Result<()>>>> = {
+        self.advance(1, failed)
+    }
+
+    /// Each chunk's `count` steps one after another, the chunks in parallel (they share
+    /// nothing); a stop requested from outside ends every chunk's steps at the next one.
+    fn advance(&mut self, count: usize, failed: &mut Failures) -> Result<()> {
+        let errors: Vec<Vec<(usize, Error)>> = {
             let failed = &*failed;
             self.chunks
                 .par_iter_mut()
-                .map(|chunk| chunk.step(failed))
+                .map(|chunk| chunk.advance(count, failed))
                 .collect()
         };
-        for (chunk, outcomes) in self.chunks.iter().zip(outcomes) {
-            for ((b, _), outcome) in chunk.sims.iter().zip(outcomes) {
-                if let Some(Err(e)) = outcome {
-                    failed.fail(*b, e);
-                }
-            }
+        for (b, e) in errors.into_iter().flatten() {
+            failed.fail(b, e);
         }
-        Ok(())
+        crate::cancel::check()
     }
 
     fn positions(&self, b: usize) -> &[DVec2] {

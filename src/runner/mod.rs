@@ -1,10 +1,11 @@
 //! The lockstep runner: B scenarios advanced together one slow step at a time, the closed loop
 //! written once over every backend.
 //!
-//! [`Runner`] owns the loop: it asks its backend for one slow step of every scenario still
-//! running, keeps each failed scenario's error by its index in the batch (a scenario that fails
-//! or diverges is masked and the others go on), checks for a stop requested from outside
-//! between steps, and collects the results in order. A backend implements [`Lockstep`], in a
+//! [`Runner`] owns the loop: it asks its backend for the slow steps of every scenario still
+//! running (one at a time in lockstep, or each scenario's together where the scenarios share
+//! nothing, [`Lockstep::advance`]), keeps each failed scenario's error by its index in the
+//! batch (a scenario that fails or diverges is masked and the others go on), has a stop
+//! requested from outside checked between steps, and collects the results in order. A backend implements [`Lockstep`], in a
 //! file of its own:
 //! - [`reference::Reference`]: one [`Simulation`] per scenario, of the neighbour-sparse model,
 //!   stepped in parallel over the cores;
@@ -107,6 +108,23 @@ pub trait Lockstep: Send {
     /// error is a fault of the whole batch (a device lost).
     fn step(&mut self, failed: &mut Failures) -> Result<()>;
 
+    /// `count` slow steps as [`Self::step`] takes them, a stop requested from outside checked
+    /// before each ([`Error::Interrupted`]). A backend whose scenarios share nothing within a
+    /// step (the CPU paths) takes each scenario's steps one after another instead, so that its
+    /// working memory stays in cache: 1,024 paper scenarios stepped all together one step at a
+    /// time took 5–7% longer on one thread (`bench --backend reference --qp clarabel --batch
+    /// 1024`, 6.16–6.19 s against 5.78–5.86 s, 2-core machine).
+    fn advance(&mut self, count: usize, failed: &mut Failures) -> Result<()> {
+        for _ in 0..count {
+            if !failed.any_live() {
+                break;
+            }
+            crate::cancel::check()?;
+            self.step(failed)?;
+        }
+        Ok(())
+    }
+
     /// Scenario `b`'s current positions.
     fn positions(&self, b: usize) -> &[DVec2];
 
@@ -174,30 +192,23 @@ impl<'a> Runner<'a> {
         self.k >= self.backend.steps() || !self.failed.any_live()
     }
 
-    /// One slow step of every scenario still running.
-    pub fn step(&mut self) -> Result<()> {
-        let start = Instant::now();
-        self.backend.step(&mut self.failed)?;
-        self.k += 1;
-        self.wall += start.elapsed().as_secs_f64();
-        Ok(())
-    }
-
-    /// Advances `count` slow steps (or until [`Self::done`]), checking between steps for a stop
-    /// requested from outside. Called outside rayon's pool, the steps move onto one of its
-    /// threads once, so that a step's parallel work (the scenarios, an agent's QPs) starts
-    /// there rather than waking a thread every step.
+    /// Advances `count` slow steps (or until [`Self::done`]), the backend checking between steps
+    /// for a stop requested from outside. Called outside rayon's pool, the steps move onto one
+    /// of its threads once, so that a step's parallel work (the scenarios, an agent's QPs)
+    /// starts there rather than waking a thread every step.
     pub fn advance(&mut self, count: usize) -> Result<()> {
         if rayon::current_thread_index().is_none() {
             return rayon::scope(|_| self.advance(count));
         }
-        for _ in 0..count {
-            if self.done() {
-                break;
-            }
-            crate::cancel::check()?;
-            self.step()?;
+        if self.done() {
+            return Ok(());
         }
+        let count = count.min(self.backend.steps() - self.k);
+        let start = Instant::now();
+        let advanced = self.backend.advance(count, &mut self.failed);
+        self.wall += start.elapsed().as_secs_f64();
+        advanced?;
+        self.k += count;
         Ok(())
     }
 

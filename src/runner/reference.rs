@@ -3,7 +3,7 @@
 //! cores (and, within a scenario, its agents' Clarabel QPs).
 
 use super::{Failures, Lockstep};
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::phases::PhaseSeconds;
 use crate::scenario::Scenario;
 use crate::sim::{RunOptions, RunResult, Simulation};
@@ -58,27 +58,40 @@ impl Lockstep for Reference {
     }
 
     fn step(&mut self, failed: &mut Failures) -> Result<()> {
-        let outcomes: Vec<Option<Result<()>>> = self
+        self.advance(1, failed)
+    }
+
+    /// Each scenario's `count` steps one after another, the scenarios in parallel (they share
+    /// nothing); a stop requested from outside ends every scenario's steps at the next one.
+    fn advance(&mut self, count: usize, failed: &mut Failures) -> Result<()> {
+        let outcomes: Vec<Option<Error>> = self
             .runs
             .par_iter_mut()
             .enumerate()
             .map(|(b, run)| {
-                let sim = run.sim.as_mut().filter(|s| {
-                    let (k, steps) = s.progress();
-                    failed.is_live(b) && k < steps
-                })?;
+                let sim = run.sim.as_mut().filter(|_| failed.is_live(b))?;
                 let t0 = Instant::now();
-                let outcome = sim.step();
+                let mut outcome = None;
+                for _ in 0..count {
+                    let (k, steps) = sim.progress();
+                    if k >= steps || crate::cancel::requested() {
+                        break;
+                    }
+                    if let Err(e) = sim.step() {
+                        outcome = Some(e);
+                        break;
+                    }
+                }
                 run.seconds += t0.elapsed().as_secs_f64();
-                Some(outcome)
+                outcome
             })
             .collect();
         for (b, outcome) in outcomes.into_iter().enumerate() {
-            if let Some(Err(e)) = outcome {
+            if let Some(e) = outcome {
                 failed.fail(b, e);
             }
         }
-        Ok(())
+        crate::cancel::check()
     }
 
     fn positions(&self, b: usize) -> &[DVec2] {
