@@ -6,8 +6,9 @@
 //! smallest eigenpairs of L on 1⊥ are λ2 and λ3 (a block of two, so that a repeated λ2 = λ3 —
 //! a ring, a square grid — converges as a pair rather than stalling); λ_max, which only scales
 //! the near-repeated tolerance, comes from a short solve for the largest eigenvalue. A solve
-//! that does not reach its tolerance falls back on the dense decomposition, so the answer is
-//! always the accurate one; [`SparseSpectrum::fallbacks`] counts them.
+//! that does not reach its tolerance is tried once more from a cold start, then falls back on
+//! the dense decomposition, so the answer is always the accurate one;
+//! [`SparseSpectrum::cold_retries`] and [`SparseSpectrum::fallbacks`] count them.
 
 use super::neighbours::Partners;
 use super::spectrum::{LAMBDA2_REPEAT_TOL, Spectrum, dense_spectrum, sign_fiedler};
@@ -140,6 +141,8 @@ pub struct SparseSpectrum {
     low: Option<Array2<f64>>,
     /// The last top eigenvector, N×1.
     top: Option<Array2<f64>>,
+    /// Warm solves that broke down and were solved again from a cold start.
+    pub cold_retries: usize,
     /// Solves that fell back on the dense decomposition.
     pub fallbacks: usize,
 }
@@ -180,16 +183,32 @@ impl SparseSpectrum {
                 }
             }
         };
-        let low = lobpcg(
-            op,
-            start(&self.low, 2, 2),
-            jacobi,
-            Some(ones.view()),
-            RESIDUAL_TOL,
-            MAX_ITER,
-            Order::Smallest,
-        );
-        let Ok(low) = low else {
+        // A warm solve that breaks down (its Gram matrix not positive definite, seen where the
+        // swarm stands nearly still and the last vectors are all but converged) is tried once
+        // more from a cold start, about 40 ms at N = 1,000 against the dense decomposition's
+        // 830 (2-core machine); only a cold solve that fails too falls back on the dense one.
+        let low_pair = |from: Array2<f64>| {
+            let low = lobpcg(
+                op,
+                from,
+                jacobi,
+                Some(ones.view()),
+                RESIDUAL_TOL,
+                MAX_ITER,
+                Order::Smallest,
+            )
+            .ok()?;
+            let fiedler: Vec<f64> = low.eigvecs.column(0).to_vec();
+            is_fiedler_pair(lap, low.eigvals[0], &fiedler).then_some((low, fiedler))
+        };
+        let warm = self.low.as_ref().filter(|v| v.dim() == (n, 2)).is_some();
+        let solved = low_pair(start(&self.low, 2, 2)).or_else(|| {
+            warm.then(|| {
+                self.cold_retries += 1;
+                low_pair(start(&None, 2, 2))
+            })?
+        });
+        let Some((low, mut fiedler)) = solved else {
             self.fallbacks += 1;
             self.low = None;
             return dense_spectrum(&lap.dense(), n);
@@ -216,12 +235,6 @@ impl SparseSpectrum {
             Err((_, None)) => bound,
         };
         let (l2, l3) = (low.eigvals[0], low.eigvals[1]);
-        let mut fiedler: Vec<f64> = low.eigvecs.column(0).to_vec();
-        if !is_fiedler_pair(lap, l2, &fiedler) {
-            self.fallbacks += 1;
-            self.low = None;
-            return dense_spectrum(&lap.dense(), n);
-        }
         sign_fiedler(&mut fiedler);
         self.low = Some(low.eigvecs);
         let gap = l2.min(l3 - l2);
@@ -369,5 +382,35 @@ mod tests {
             assert!((sparse.lambda2 - dense.lambda2).abs() < 1e-9, "{shape:?}");
             assert!(dense.repeated && sparse.repeated, "{shape:?}: flagged");
         }
+    }
+
+    /// A warm start that breaks LOBPCG down (here two equal vectors, whose Gram matrix is
+    /// singular) is solved again from a cold start, to the dense answer, without the dense
+    /// decomposition.
+    #[test]
+    fn a_warm_start_that_breaks_down_is_solved_again_cold() {
+        let n = 60;
+        let s = generate(Shape::Grid, n, 0, 3).unwrap();
+        let model = Model::new(&s);
+        let x: Vec<DVec2> = crate::model::positions(&s);
+        let a = weight_matrix(&model, &x);
+        let lap = SparseLaplacian::from_dense(&a, n);
+        let dense = dense_spectrum(&a, n);
+        let mut solver = SparseSpectrum::default();
+        let cold = solver.solve(&lap);
+        assert_eq!((solver.cold_retries, solver.fallbacks), (0, 0));
+        let column = Array2::from_shape_fn((n, 1), |(i, _)| (i as f64).sin());
+        solver.low = Some(ndarray::concatenate![ndarray::Axis(1), column, column]);
+        let again = solver.solve(&lap);
+        assert_eq!(solver.cold_retries, 1, "the broken warm start was retried");
+        assert_eq!(solver.fallbacks, 0, "without the dense decomposition");
+        // The residual tolerance 1e-10 puts λ2 within about 1e-15 of the exact value (module
+        // constants); 1e-9 leaves room for the dense decomposition's own round-off.
+        assert!((again.lambda2 - dense.lambda2).abs() < 1e-9);
+        assert_eq!(
+            again.lambda2.to_bits(),
+            cold.lambda2.to_bits(),
+            "the cold solve's answer"
+        );
     }
 }
