@@ -153,3 +153,45 @@ fn a_pair_term_over_budget_is_the_cause_and_the_clamp_cures_it() {
     assert!(c.is_none());
     assert!(a.iter().zip(&b).all(|(p, q)| p.u == q.u));
 }
+
+/// A cascade whose rounds re-solve more agents than one thread takes as a piece (60 agents,
+/// every mismatch variable far over its budget) ends on rayon's pool, its rounds spread over
+/// the threads, exactly where it ends solved in turn outside the pool.
+#[test]
+fn a_cascade_spread_over_threads_gives_the_answer_solved_in_turn() {
+    let (model, terms, x) = safe_state(60, 2, 11).unwrap();
+    let n = model.n;
+    let z: Vec<f64> = (0..n * n + 2 * n)
+        .map(|v| if v % 2 == 0 { 1e6 } else { -1e6 })
+        .collect();
+    let (relaxed, _) = solve(&model, &terms, &x, &z, Infeasible::Relax);
+    let infeasible = relaxed
+        .iter()
+        .filter(|s| s.status == QpStatus::SafetyRelaxed)
+        .count();
+    assert!(
+        infeasible > 32,
+        "the first round re-solves more than a piece: {infeasible} agents"
+    );
+    let (in_turn, cascade) = solve(&model, &terms, &x, &z, Infeasible::Clamp);
+    assert!(
+        rayon::current_thread_index().is_none(),
+        "a test thread is not rayon's"
+    );
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(2)
+        .build()
+        .unwrap();
+    let (spread, spread_cascade) =
+        pool.install(|| solve(&model, &terms, &x, &z, Infeasible::Clamp));
+    let (a, b) = (cascade.unwrap(), spread_cascade.unwrap());
+    assert_eq!((a.rounds, a.pairs), (b.rounds, b.pairs));
+    for (i, (p, q)) in in_turn.iter().zip(&spread).enumerate() {
+        assert_eq!(p.status, q.status, "agent {i}");
+        assert_eq!(
+            p.u.to_array().map(f64::to_bits),
+            q.u.to_array().map(f64::to_bits),
+            "agent {i}"
+        );
+    }
+}

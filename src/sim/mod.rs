@@ -32,6 +32,7 @@ use crate::scenario::{
 };
 use fast::{DenseFast, FastModel};
 use glam::DVec2;
+use rayon::prelude::*;
 use std::time::Instant;
 
 /// How to run a scenario, beyond the scenario itself.
@@ -851,7 +852,8 @@ fn clamp_cascade(
                 affected[j] = true;
             }
         }
-        for (i, qp) in local.iter_mut().enumerate().filter(|(i, _)| affected[*i]) {
+        let mut again = vec![false; sols.len()];
+        for i in (0..sols.len()).filter(|&i| affected[i]) {
             let probe = !c.is_strict(i) && c.budget(i) >= 0.0;
             terms.clear();
             fast.clamped_terms(i, &c, &mut terms);
@@ -861,11 +863,32 @@ fn clamp_cascade(
             {
                 continue;
             }
-            qp.set_probe(probe);
-            sols[i] = fast.solve(qp, Some(&c))?;
+            local[i].set_probe(probe);
+            again[i] = true;
             let (p, t) = seen[i].get_or_insert_with(|| (probe, Vec::new()));
             *p = probe;
             std::mem::swap(t, &mut terms);
+        }
+        // The round's QPs are independent (each agent solves its own at the round's clamp): on a
+        // thread of rayon's pool they are spread over it in pieces of CASCADE_PIECE, which a
+        // 1,000-agent swarm's rounds of a few hundred solves fill.
+        let todo: Vec<(usize, &mut LocalQp)> = local
+            .iter_mut()
+            .enumerate()
+            .filter(|(i, _)| again[*i])
+            .collect();
+        let solve = |(i, qp): (usize, &mut LocalQp)| (i, fast.solve(qp, Some(&c)));
+        let solved: Vec<(usize, Result<LocalSolution>)> =
+            if todo.len() > CASCADE_PIECE && rayon::current_thread_index().is_some() {
+                todo.into_par_iter()
+                    .with_min_len(CASCADE_PIECE)
+                    .map(solve)
+                    .collect()
+            } else {
+                todo.into_iter().map(solve).collect()
+            };
+        for (i, sol) in solved {
+            sols[i] = sol?;
         }
     }
     Ok((rounds > 0).then(|| {
@@ -884,6 +907,10 @@ fn clamp_cascade(
         }
     }))
 }
+
+/// The fewest re-solves of a cascade round that a thread of rayon's pool takes as one piece: an
+/// exact local QP costs a few microseconds, a hand-off to another thread about as much as ten.
+const CASCADE_PIECE: usize = 32;
 
 /// Whether two lists of numbers are the same bit for bit.
 fn bitwise_equal(a: &[f64], b: &[f64]) -> bool {
