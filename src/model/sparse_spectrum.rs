@@ -183,12 +183,8 @@ impl SparseSpectrum {
                 }
             }
         };
-        // A warm solve that breaks down (its Gram matrix not positive definite, seen where the
-        // swarm stands nearly still and the last vectors are all but converged) is tried once
-        // more from a cold start, about 40 ms at N = 1,000 against the dense decomposition's
-        // 830 (2-core machine); only a cold solve that fails too falls back on the dense one.
         let low_pair = |from: Array2<f64>| {
-            let low = lobpcg(
+            lobpcg(
                 op,
                 from,
                 jacobi,
@@ -197,16 +193,21 @@ impl SparseSpectrum {
                 MAX_ITER,
                 Order::Smallest,
             )
-            .ok()?;
+        };
+        let warm = self.low.as_ref().is_some_and(|v| v.dim() == (n, 2));
+        let mut low = low_pair(start(&self.low, 2, 2));
+        // A warm solve that breaks down (its Gram matrix not positive definite, seen where the
+        // swarm stands nearly still and the last vectors are all but converged) is tried once
+        // more from a cold start, about 40 ms at N = 1,000 against the dense decomposition's
+        // 830 (2-core machine). One that runs out of iterations (a ring's nearly repeated λ2)
+        // would run out cold too: it, and a cold solve that fails, fall back on the dense one.
+        if low.is_err() && warm {
+            self.cold_retries += 1;
+            low = low_pair(start(&None, 2, 2));
+        }
+        let solved = low.ok().and_then(|low| {
             let fiedler: Vec<f64> = low.eigvecs.column(0).to_vec();
             is_fiedler_pair(lap, low.eigvals[0], &fiedler).then_some((low, fiedler))
-        };
-        let warm = self.low.as_ref().filter(|v| v.dim() == (n, 2)).is_some();
-        let solved = low_pair(start(&self.low, 2, 2)).or_else(|| {
-            warm.then(|| {
-                self.cold_retries += 1;
-                low_pair(start(&None, 2, 2))
-            })?
         });
         let Some((low, mut fiedler)) = solved else {
             self.fallbacks += 1;
@@ -384,9 +385,9 @@ mod tests {
         }
     }
 
-    /// A warm start that breaks LOBPCG down (here two equal vectors, whose Gram matrix is
-    /// singular) is solved again from a cold start, to the dense answer, without the dense
-    /// decomposition.
+    /// A warm start that breaks LOBPCG down (here one vector of it zero: its Gram matrix is
+    /// singular, and the Cholesky factorisation fails) is solved again from a cold start, to the
+    /// dense answer, without the dense decomposition.
     #[test]
     fn a_warm_start_that_breaks_down_is_solved_again_cold() {
         let n = 60;
@@ -399,8 +400,9 @@ mod tests {
         let mut solver = SparseSpectrum::default();
         let cold = solver.solve(&lap);
         assert_eq!((solver.cold_retries, solver.fallbacks), (0, 0));
-        let column = Array2::from_shape_fn((n, 1), |(i, _)| (i as f64).sin());
-        solver.low = Some(ndarray::concatenate![ndarray::Axis(1), column, column]);
+        solver.low = Some(Array2::from_shape_fn((n, 2), |(i, k)| {
+            if k == 0 { (i as f64).sin() } else { 0.0 }
+        }));
         let again = solver.solve(&lap);
         assert_eq!(solver.cold_retries, 1, "the broken warm start was retried");
         assert_eq!(solver.fallbacks, 0, "without the dense decomposition");
