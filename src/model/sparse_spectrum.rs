@@ -193,6 +193,7 @@ impl SparseSpectrum {
                 MAX_ITER,
                 Order::Smallest,
             )
+            .ok()
         };
         let warm = self.low.as_ref().is_some_and(|v| v.dim() == (n, 2));
         let mut low = low_pair(start(&self.low, 2, 2));
@@ -201,11 +202,11 @@ impl SparseSpectrum {
         // more from a cold start, about 40 ms at N = 1,000 against the dense decomposition's
         // 830 (2-core machine). One that runs out of iterations (a ring's nearly repeated λ2)
         // would run out cold too: it, and a cold solve that fails, fall back on the dense one.
-        if low.is_err() && warm {
+        if low.is_none() && warm {
             self.cold_retries += 1;
             low = low_pair(start(&None, 2, 2));
         }
-        let solved = low.ok().and_then(|low| {
+        let solved = low.and_then(|low| {
             let fiedler: Vec<f64> = low.eigvecs.column(0).to_vec();
             is_fiedler_pair(lap, low.eigvals[0], &fiedler).then_some((low, fiedler))
         });
