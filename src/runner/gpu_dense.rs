@@ -93,7 +93,7 @@ impl GpuDense {
         layout: GpuLayout,
         positions: Option<GpuPositions>,
     ) -> Result<GpuDense> {
-        let sims = super::gpu_simulations(scenarios, opts, true)?;
+        let mut sims = super::gpu_simulations(scenarios, opts, true)?;
         let first = &scenarios[0];
         if let Some((b, s)) = scenarios
             .iter()
@@ -134,9 +134,9 @@ impl GpuDense {
             batch.reset_fast();
             batch.write_positions(0, &x[first * models[0].n..(first + count) * models[0].n]);
             // The estimator's state after its warm-up on the CPU.
-            for (k, sim) in sims[first..first + count].iter().enumerate() {
-                if let Some(state) = sim.estimator_state() {
-                    batch.write_estimator(k * models[0].n, &state);
+            for (k, sim) in sims[first..first + count].iter_mut().enumerate() {
+                if let Some(estimator) = sim.fast().and_then(|f| f.estimator) {
+                    batch.write_estimator(k * models[0].n, &estimator.state());
                 }
             }
             halves.push(Half {

@@ -179,6 +179,9 @@ pub struct FastStage<'a> {
     pub eta: f64,
     /// The mismatch decay xi.
     pub xi: f64,
+    /// With `sim.lambda2 = "estimated"`, the agents' λ2 estimator, for a backend that runs it
+    /// itself (its state after the CPU's warm-up seeds the device's).
+    pub estimator: Option<&'a Estimator>,
 }
 
 /// A scenario being simulated on the CPU reference path.
@@ -485,12 +488,14 @@ impl Simulation {
             Controller::Local {
                 fast,
                 mismatch: true,
+                estimator,
                 ..
             } => Some(FastStage {
                 model: fast.as_mut(),
                 substeps: self.plan.substeps,
                 eta: self.plan.eta,
                 xi: self.model.xi,
+                estimator: estimator.as_deref().map(|(e, _)| e),
             }),
             _ => None,
         }
@@ -670,18 +675,6 @@ impl Simulation {
         }
         self.k += 1;
         self.seconds.plant += t1.elapsed().as_secs_f64();
-    }
-
-    /// The λ2 estimator's state per agent (see [`Estimator::state`]) where the agents estimate
-    /// λ2, for a backend that runs the estimator itself.
-    pub fn estimator_state(&self) -> Option<Vec<[f64; 5]>> {
-        match &self.controller {
-            Controller::Local {
-                estimator: Some(boxed),
-                ..
-            } => Some(boxed.0.state()),
-            _ => None,
-        }
     }
 
     /// Records the agents' own λ2 estimates `est` (λ̂2_i, ∂λ̂2/∂x_i) that the current step's
