@@ -863,8 +863,9 @@ fn clamp_cascade(
             std::mem::swap(t, &mut terms);
         }
         // The round's QPs are independent (each agent solves its own at the round's clamp): on a
-        // thread of rayon's pool they are spread over it in pieces of CASCADE_PIECE, which a
-        // 1,000-agent swarm's rounds of a few hundred solves fill.
+        // thread of rayon's pool they are spread over it in pieces of CASCADE_PIECE. At a
+        // clamping 1,000-agent state that took `clamp`'s step from 1.29× `relax`'s to 1.15×
+        // (two threads).
         let todo: Vec<(usize, &mut LocalQp)> = local
             .iter_mut()
             .enumerate()
@@ -901,8 +902,9 @@ fn clamp_cascade(
     }))
 }
 
-/// The fewest re-solves of a cascade round that a thread of rayon's pool takes as one piece: an
-/// exact local QP costs a few microseconds, a hand-off to another thread about as much as ten.
+/// The fewest re-solves of a cascade round that a thread of rayon's pool takes as one piece, so
+/// that a hand-off to another thread (microseconds) is paid for by many QPs (an exact one takes
+/// about a microsecond as stated, more through the relaxed stages).
 const CASCADE_PIECE: usize = 32;
 
 /// Whether two lists of numbers are the same bit for bit.
