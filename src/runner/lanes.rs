@@ -35,7 +35,7 @@ impl Chunk {
         let mut dead: Vec<bool> = self.sims.iter().map(|(b, _)| !failed.is_live(*b)).collect();
         let mut errors = Vec::new();
         for _ in 0..count {
-            if crate::cancel::requested() {
+            if !self.live(&dead).contains(&true) || crate::cancel::requested() {
                 break;
             }
             let outcomes = self.step(&dead);
@@ -49,19 +49,23 @@ impl Chunk {
         errors
     }
 
-    /// One slow step of every simulation not `dead` (by position in the chunk); the outcome of
-    /// each, by position (`None`: not stepped).
-    fn step(&mut self, dead: &[bool]) -> Vec<Option<Result<()>>> {
-        let t0 = Instant::now();
-        let live: Vec<bool> = self
-            .sims
+    /// Which simulations (by position in the chunk) are not `dead` and short of their horizon.
+    fn live(&self, dead: &[bool]) -> Vec<bool> {
+        self.sims
             .iter()
             .zip(dead)
             .map(|((_, s), dead)| {
                 let (k, steps) = s.progress();
                 !dead && k < steps
             })
-            .collect();
+            .collect()
+    }
+
+    /// One slow step of every simulation not `dead` (by position in the chunk); the outcome of
+    /// each, by position (`None`: not stepped).
+    fn step(&mut self, dead: &[bool]) -> Vec<Option<Result<()>>> {
+        let t0 = Instant::now();
+        let live = self.live(dead);
         let outcomes = match &mut self.lanes {
             None => self
                 .sims
