@@ -74,8 +74,8 @@ pub struct BenchResult {
 /// Floating-point operations of one fast substep of one scenario of `n` agents with `m` rows
 /// each, counted from the kernels' arithmetic (additions, multiplications and maxima; vec2
 /// operations count twice). Per agent: the primal force Ψᵀy (4M) and the w update with its
-/// nominal control (8); per
-/// partner the coupling weight, the Z update and the two consensus sums (14); the zc and zl
+/// nominal control (8); per partner the coupling weight, the Z update and the two consensus
+/// sums (14); the zc and zl
 /// updates (8); per agent j again the Θz sums of the connectivity and CLF rows (8N); per row
 /// g = Ψ·w + φ + θ and the projected dual step (8M), pair rows' θ (2 each). That is
 /// 12M + 16(N−1) + 8N + 16 per agent: 1 620 per substep for the paper's N = 5, M = 17.

@@ -5,10 +5,10 @@
 //! L = diag(A·1) − A is held as neighbour lists, so one product L·X costs O(edges). The two
 //! smallest eigenpairs of L on 1⊥ are λ2 and λ3 (a block of two, so that a repeated λ2 = λ3 —
 //! a ring, a square grid — converges as a pair rather than stalling); λ_max, which only scales
-//! the near-repeated tolerance, comes from a short solve for the largest eigenvalue. A solve
-//! that does not reach its tolerance is tried once more from a cold start, then falls back on
-//! the dense decomposition, so the answer is always the accurate one;
-//! [`SparseSpectrum::cold_retries`] and [`SparseSpectrum::fallbacks`] count them.
+//! the near-repeated tolerance, comes from a short solve for the largest eigenvalue. A warm
+//! solve that breaks down is tried once more from a cold start; a solve that still does not
+//! reach its tolerance falls back on the dense decomposition, so the answer is always the
+//! accurate one. [`SparseSpectrum::cold_retries`] and [`SparseSpectrum::fallbacks`] count them.
 
 use super::neighbours::Partners;
 use super::spectrum::{LAMBDA2_REPEAT_TOL, Spectrum, dense_spectrum, sign_fiedler};

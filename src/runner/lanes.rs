@@ -35,10 +35,11 @@ impl Chunk {
         let mut dead: Vec<bool> = self.sims.iter().map(|(b, _)| !failed.is_live(*b)).collect();
         let mut errors = Vec::new();
         for _ in 0..count {
-            if !self.live(&dead).contains(&true) || crate::cancel::requested() {
+            let live = self.live(&dead);
+            if !live.contains(&true) || crate::cancel::requested() {
                 break;
             }
-            let outcomes = self.step(&dead);
+            let outcomes = self.step(&live);
             for (l, outcome) in outcomes.into_iter().enumerate() {
                 if let Some(Err(e)) = outcome {
                     dead[l] = true;
@@ -61,23 +62,22 @@ impl Chunk {
             .collect()
     }
 
-    /// One slow step of every simulation not `dead` (by position in the chunk); the outcome of
-    /// each, by position (`None`: not stepped).
-    fn step(&mut self, dead: &[bool]) -> Vec<Option<Result<()>>> {
+    /// One slow step of every simulation `live` marks (by position in the chunk); the outcome
+    /// of each, by position (`None`: not stepped).
+    fn step(&mut self, live: &[bool]) -> Vec<Option<Result<()>>> {
         let t0 = Instant::now();
-        let live = self.live(dead);
         let outcomes = match &mut self.lanes {
             None => self
                 .sims
                 .iter_mut()
-                .zip(&live)
+                .zip(live)
                 .map(|((_, sim), live)| live.then(|| sim.step()))
                 .collect(),
             Some((lanes, substeps)) => {
                 let mut stages: Vec<_> = self
                     .sims
                     .iter_mut()
-                    .zip(&live)
+                    .zip(live)
                     .map(|((_, s), live)| live.then(|| s.begin_step()))
                     .collect();
                 let t1 = Instant::now();

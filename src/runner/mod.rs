@@ -5,8 +5,8 @@
 //! running (one at a time in lockstep, or each scenario's together where the scenarios share
 //! nothing, [`Lockstep::advance`]), keeps each failed scenario's error by its index in the
 //! batch (a scenario that fails or diverges is masked and the others go on), has a stop
-//! requested from outside checked between steps, and collects the results in order. A backend implements [`Lockstep`], in a
-//! file of its own:
+//! requested from outside checked between steps, and collects the results in order. A backend
+//! implements [`Lockstep`], in a file of its own:
 //! - [`reference::Reference`]: one [`Simulation`] per scenario, of the neighbour-sparse model,
 //!   stepped in parallel over the cores;
 //! - [`lanes::Lanes`]: the batch-major CPU path, scenarios of one row index (N, K) in SIMD lanes;
