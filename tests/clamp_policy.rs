@@ -120,8 +120,11 @@ proptest! {
 }
 
 /// A pair term far over its budget: `relax` gives up the pair rows and says why; `clamp`
-/// clamps the pair in one round, on the ladder's first rung (agent i pays what its box can on
-/// the pair: no other row asks anything of it), and keeps every safety row.
+/// cures it in two rounds and keeps every safety row. The first shifts the pair's term onto the
+/// partner, which has room for it (its share of the pair asks nothing of it); the agent's QP is
+/// then feasible with its CLF and connectivity rows relaxed but not with the CLF row alone, and
+/// the second round puts it on the ladder's first rung, which clips its connectivity edge terms
+/// to their budgets.
 #[test]
 fn a_pair_term_over_budget_is_the_cause_and_the_clamp_cures_it() {
     let (model, terms, x) = safe_state(6, 1, 3).unwrap();
@@ -140,8 +143,10 @@ fn a_pair_term_over_budget_is_the_cause_and_the_clamp_cures_it() {
     assert_eq!(relaxed[i].cause, Some(RelaxCause::PairMismatch));
     let (clamped, cascade) = solve(&model, &terms, &x, &z, Infeasible::Clamp);
     let cascade = cascade.expect("the clamp ran");
-    assert_eq!(cascade.rounds, 1);
+    assert_eq!(cascade.rounds, 2);
+    assert!(cascade.clamp.shifted(i, j));
     assert!(cascade.clamp.pair(i, j) && !cascade.clamp.is_strict(i));
+    assert_eq!(cascade.clamp.marked(), 1, "only agent i on the ladder");
     assert!(cascade.pairs >= 1);
     for s in &clamped {
         assert!(matches!(s.status, QpStatus::Solved | QpStatus::ClfRelaxed));

@@ -19,6 +19,11 @@ use serde::Serialize;
 /// of 20, eight in 20 of 20 but later (docs/maths.md §6).
 pub const BORROW_RUNGS: u8 = 6;
 
+/// Times the cascade may shift an agent's broken pair rows onto its partners before it moves the
+/// agent up the ladder. On the 10-agent grid, one run: 2 shifts reached Ω at 559.45, 4 at 516.9,
+/// 8 at 508.45 (`relax`: 507.6; the ladder alone: 695.4; docs/maths.md §6).
+pub const SHIFT_ROUNDS: u8 = 8;
+
 /// 4^(1−r) on borrowing rung r, the share of the box a pair may borrow there (exact powers of
 /// two, as `powi` gives them).
 const WIDTH: [f64; BORROW_RUNGS as usize] = [1.0, 0.25, 0.0625, 0.015625, 0.00390625, 0.0009765625];
@@ -36,6 +41,7 @@ pub struct Clamp {
     degree: Vec<usize>,
     budget: Vec<f64>,
     c: f64,
+    shift: std::collections::HashMap<(usize, usize), f64>,
 }
 
 impl Clamp {
@@ -47,6 +53,31 @@ impl Clamp {
             degree,
             budget,
             c,
+            shift: Default::default(),
+        }
+    }
+
+    /// Lowers pair {i, j}'s term Z_ij − Z_ji by `v`, at both ends alike (agent j's term
+    /// Z_ji − Z_ij rises by `v`): i's share of the pair row asks `v` less of it and j's `v` more,
+    /// and the two still sum to the centralized pair row. The ladder clips the shifted term.
+    pub fn shift(&mut self, i: usize, j: usize, v: f64) {
+        if i < j {
+            *self.shift.entry((i, j)).or_default() += v;
+        } else {
+            *self.shift.entry((j, i)).or_default() -= v;
+        }
+    }
+
+    /// Whether pair {i, j}'s term has been shifted.
+    pub fn shifted(&self, i: usize, j: usize) -> bool {
+        self.shift.contains_key(&(i.min(j), i.max(j)))
+    }
+
+    fn shift_of(&self, i: usize, j: usize) -> f64 {
+        if i < j {
+            self.shift.get(&(i, j)).copied().unwrap_or(0.0)
+        } else {
+            -self.shift.get(&(j, i)).copied().unwrap_or(0.0)
         }
     }
 
@@ -64,7 +95,7 @@ impl Clamp {
         self.rung[i] == STRICT
     }
 
-    /// Whether the terms of pair (or edge) {i, j} are clamped.
+    /// Whether the terms of pair (or edge) {i, j} are clamped on a rung of the ladder.
     pub fn pair(&self, i: usize, j: usize) -> bool {
         self.rung[i] > 0 || self.rung[j] > 0
     }
@@ -104,6 +135,7 @@ impl Clamp {
     /// / deg_i, 2c‖D_ij‖₁ being the most that i's box can pay on the row; j's likewise, so the
     /// clip is odd and the same at both ends.
     pub fn pair_term(&self, i: usize, j: usize, dz: f64, pair_const: f64, d: DVec2) -> f64 {
+        let dz = dz - self.shift_of(i, j);
         let rung = self.rung[i].max(self.rung[j]);
         if rung == 0 {
             return dz;
@@ -229,6 +261,22 @@ mod tests {
         }
         assert_eq!(rungs, STRICT);
         assert_eq!(c.pair_term(0, 1, 5.0, 0.25, d), 0.25);
+    }
+
+    /// A shift lowers agent i's term and raises agent j's alike, accumulates, and is clipped by
+    /// the ladder after it.
+    #[test]
+    fn a_shift_moves_a_pairs_term_at_both_ends_alike() {
+        let mut c = Clamp::new(vec![1, 1], vec![0.3, 0.3], 1.0);
+        let d = DVec2::new(0.3, -0.1);
+        c.shift(1, 0, 0.5);
+        c.shift(0, 1, 0.25);
+        assert!(c.shifted(0, 1) && c.shifted(1, 0) && !c.pair(0, 1));
+        assert_eq!(c.pair_term(0, 1, 2.0, 0.25, d), 2.0 + 0.5 - 0.25);
+        assert_eq!(c.pair_term(1, 0, -2.0, 0.25, -d), -2.0 - 0.5 + 0.25);
+        while c.tighten(0) {}
+        assert_eq!(c.pair_term(0, 1, 2.0, 0.25, d), 0.25);
+        assert_eq!(c.pair_term(1, 0, -2.0, 0.25, -d), -0.25);
     }
 
     /// The rungs' widths are 4^(1−r) exactly, as `powi` computes them.

@@ -418,6 +418,27 @@ impl LocalRows {
         (0..n).filter(move |&j| j != i && self.h[i * n + j] > 0.0)
     }
 
+    /// Agent i's pair rows violated by `u` as (partner, violation, 2‖D_ij‖), in the units of
+    /// the pair's term: −2D_ij·u − ½gamma1(‖D_ij‖² − d0²) + term.
+    pub fn pair_violations(
+        &self,
+        i: usize,
+        z: &Mismatch,
+        clamp: &Clamp,
+        u: DVec2,
+        out: &mut Vec<(usize, f64, f64)>,
+    ) {
+        let n = self.layout.n;
+        for j in self.partners(i) {
+            let d = self.diff[i * n + j];
+            let v =
+                -2.0 * d.dot(u) - self.pair_const[i * n + j] + self.pair_term(i, j, z, Some(clamp));
+            if v > 0.0 {
+                out.push((j, v, 2.0 * d.length()));
+            }
+        }
+    }
+
     /// Nothing clamped yet, with every agent's degree and connectivity budget.
     pub fn clamp(&self) -> Clamp {
         let (n, m) = (self.layout.n, self.m());

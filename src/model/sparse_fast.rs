@@ -616,6 +616,24 @@ impl SparseFast {
             .map(|s| self.nb.partner[s])
     }
 
+    /// Agent i's pair rows violated by `u` as (partner, violation, 2‖D_ij‖), in the units of
+    /// the pair's term: −2D_ij·u − ½gamma1(‖D_ij‖² − d0²) + term.
+    pub fn pair_violations(
+        &self,
+        i: usize,
+        clamp: &Clamp,
+        u: DVec2,
+        out: &mut Vec<(usize, f64, f64)>,
+    ) {
+        for s in self.nb.slots(i).filter(|&s| self.h[s] > 0.0) {
+            let d = self.diff[s];
+            let v = -2.0 * d.dot(u) - self.pair_const[s] + self.pair_term(i, s, Some(clamp));
+            if v > 0.0 {
+                out.push((self.nb.partner[s], v, 2.0 * d.length()));
+            }
+        }
+    }
+
     /// Nothing clamped yet, with every agent's degree and connectivity budget.
     pub fn clamp(&self) -> Clamp {
         let conn = self.layout.k;

@@ -38,6 +38,10 @@ pub trait FastModel: Send + Sync {
     /// `out`: two solves of its QP under clamps with equal terms give the same solution.
     fn clamped_terms(&self, i: usize, clamp: &Clamp, out: &mut Vec<f64>);
 
+    /// Agent `i`'s pair rows violated by the control `u`, each as (partner, violation in the
+    /// units of the pair's term), its terms as `clamp` has them.
+    fn pair_violations(&self, i: usize, clamp: &Clamp, u: DVec2, out: &mut Vec<(usize, f64, f64)>);
+
     /// Agent `i`'s partners at the loaded rows (h_ij > 0), whose rows share its pair and edge
     /// terms.
     fn partners(&self, i: usize) -> Vec<usize>;
@@ -132,6 +136,10 @@ impl FastModel for DenseFast {
         self.rows().partners(i).collect()
     }
 
+    fn pair_violations(&self, i: usize, clamp: &Clamp, u: DVec2, out: &mut Vec<(usize, f64, f64)>) {
+        self.rows().pair_violations(i, &self.state.z, clamp, u, out);
+    }
+
     fn relax_cause(&self, i: usize, clamp: Option<&Clamp>) -> RelaxCause {
         self.rows().relax_cause(i, &self.state.z, clamp)
     }
@@ -179,6 +187,10 @@ impl FastModel for SparseFast {
 
     fn partners(&self, i: usize) -> Vec<usize> {
         SparseFast::partners(self, i).collect()
+    }
+
+    fn pair_violations(&self, i: usize, clamp: &Clamp, u: DVec2, out: &mut Vec<(usize, f64, f64)>) {
+        SparseFast::pair_violations(self, i, clamp, u, out);
     }
 
     fn relax_cause(&self, i: usize, clamp: Option<&Clamp>) -> RelaxCause {

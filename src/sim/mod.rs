@@ -17,7 +17,7 @@ pub mod fast;
 use crate::error::{Error, Result};
 pub use crate::metrics::TrajectorySample;
 use crate::metrics::{EdgeEvent, GraphSample, Metrics, Recorder, max_abs_gap};
-use crate::model::clamp::{Clamp, RelaxCause};
+use crate::model::clamp::{Clamp, RelaxCause, SHIFT_ROUNDS};
 use crate::model::estimator::Estimator;
 use crate::model::rows::{QpRow, RowIndex};
 use crate::model::sparse_fast::SparseFast;
@@ -798,11 +798,14 @@ pub fn solve_local_qps(
 
 /// The clamp's cascade (docs/maths.md §6): while some agent's QP, solved with its CLF row
 /// relaxed, is still infeasible (at a λ2 that meets chi as the agent knows it), needed its pair
-/// or obstacle rows relaxed, or failed, that agent's pair and connectivity-edge terms are clamped
-/// one rung of the ladder tighter (at its partners too) and it and its partners solve again.
-/// Clamps only tighten, one agent at least one rung each round, so it ends within
-/// (BORROW_RUNGS + 1)·N rounds; with every term clipped to its budget, u_i = 0 meets every pair
-/// and obstacle row at a safe state. `None` where no QP needed it.
+/// or obstacle rows relaxed, or failed, that agent is given a remedy and it and the partners it
+/// touches solve again: for its first SHIFT_ROUNDS times, where the pair rows are what it
+/// breaks, each broken pair's term is shifted onto the partner by what it breaks it by
+/// ([`shift_pairs`]); after that, or where no pair row is broken, its pair and
+/// connectivity-edge terms are clamped one rung of the ladder tighter (at its partners too).
+/// Each round an agent takes one of its SHIFT_ROUNDS + BORROW_RUNGS + 1 remedies, so it ends
+/// within that many times N rounds; with every term clipped to its budget, u_i = 0 meets every
+/// pair and obstacle row at a safe state. `None` where no QP needed it.
 fn clamp_cascade(
     fast: &dyn FastModel,
     local: &mut [LocalQp],
@@ -829,6 +832,8 @@ fn clamp_cascade(
     let mut seen: Vec<Option<(bool, Vec<f64>)>> = vec![None; sols.len()];
     let mut terms = Vec::new();
     let mut rounds = 0;
+    let mut shifts = vec![0u8; sols.len()];
+    let mut viol = Vec::new();
     while sols.iter().any(beyond) {
         let newly: Vec<usize> = (0..sols.len())
             .filter(|&i| wants(i, &sols[i], &c))
@@ -839,6 +844,12 @@ fn clamp_cascade(
         rounds += 1;
         let mut affected = vec![false; sols.len()];
         for &i in &newly {
+            if shifts[i] < SHIFT_ROUNDS && shift_pairs(fast, &mut local[i], &mut c, &mut viol)? {
+                shifts[i] += 1;
+                affected[i] = true;
+                viol.iter().for_each(|&(j, _, _)| affected[j] = true);
+                continue;
+            }
             c.tighten(i);
             affected[i] = true;
             for j in fast.partners(i) {
@@ -890,7 +901,7 @@ fn clamp_cascade(
             .map(|i| {
                 fast.partners(i)
                     .into_iter()
-                    .filter(|&j| j > i && c.pair(i, j))
+                    .filter(|&j| j > i && (c.pair(i, j) || c.shifted(i, j)))
                     .count()
             })
             .sum();
@@ -901,6 +912,38 @@ fn clamp_cascade(
         }
     }))
 }
+
+/// The cascade's first remedy for agent `qp.agent()`: its QP solved with every safety row
+/// relaxed at the clamp `c`, and each pair row that control breaks shifted by what it breaks the
+/// row by (and a margin past the exact solver's), so that the agent's share of the pair asks
+/// that much less of it and its partner's that much more (docs/maths.md §6). Whether a pair was
+/// shifted; the shifted pairs are left in `viol` as (partner, violation, 2‖D_ij‖).
+fn shift_pairs(
+    fast: &dyn FastModel,
+    qp: &mut LocalQp,
+    c: &mut Clamp,
+    viol: &mut Vec<(usize, f64, f64)>,
+) -> Result<bool> {
+    let i = qp.agent();
+    viol.clear();
+    qp.set_probe(false);
+    let sol = fast.solve(qp, Some(c))?;
+    if sol.status == QpStatus::SafetyRelaxed {
+        fast.pair_violations(i, c, sol.u, viol);
+    }
+    for &(j, v, scale) in viol.iter() {
+        c.shift(i, j, v * (1.0 + SHIFT_MARGIN) + SHIFT_ROOM * scale);
+    }
+    Ok(!viol.is_empty())
+}
+
+/// What a shift adds past a pair row's violation, as a fraction of it, and [`SHIFT_ROOM`] in the
+/// row's normalised units (ten times the exact solver's margin 1e-9), so that the control that
+/// broke the row meets it with room after the shift.
+const SHIFT_MARGIN: f64 = 1e-6;
+
+/// See [`SHIFT_MARGIN`].
+const SHIFT_ROOM: f64 = 1e-8;
 
 /// The fewest re-solves of a cascade round that a thread of rayon's pool takes as one piece, so
 /// that a hand-off to another thread (microseconds) is paid for by many QPs (an exact one takes
