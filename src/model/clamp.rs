@@ -41,7 +41,9 @@ pub struct Clamp {
     degree: Vec<usize>,
     budget: Vec<f64>,
     c: f64,
-    shift: std::collections::HashMap<(usize, usize), f64>,
+    /// Each agent's shifted pairs, as (partner, how much lower agent i's term Z_ij − Z_ji is
+    /// taken): a few per agent, found by a scan.
+    shift: Vec<Vec<(usize, f64)>>,
 }
 
 impl Clamp {
@@ -50,10 +52,10 @@ impl Clamp {
     pub fn new(degree: Vec<usize>, budget: Vec<f64>, c: f64) -> Clamp {
         Clamp {
             rung: vec![0; degree.len()],
+            shift: vec![Vec::new(); degree.len()],
             degree,
             budget,
             c,
-            shift: Default::default(),
         }
     }
 
@@ -61,24 +63,28 @@ impl Clamp {
     /// Z_ji − Z_ij rises by `v`): i's share of the pair row asks `v` less of it and j's `v` more,
     /// and the two still sum to the centralized pair row. The ladder clips the shifted term.
     pub fn shift(&mut self, i: usize, j: usize, v: f64) {
-        if i < j {
-            *self.shift.entry((i, j)).or_default() += v;
-        } else {
-            *self.shift.entry((j, i)).or_default() -= v;
+        // Summed at the lower agent, and the other end its negation: the two stay exactly
+        // opposite.
+        let (lo, hi, v) = if i < j { (i, j, v) } else { (j, i, -v) };
+        let sum = self.shift_of(lo, hi) + v;
+        for (a, b, s) in [(lo, hi, sum), (hi, lo, -sum)] {
+            match self.shift[a].iter_mut().find(|(p, _)| *p == b) {
+                Some(e) => e.1 = s,
+                None => self.shift[a].push((b, s)),
+            }
         }
     }
 
     /// Whether pair {i, j}'s term has been shifted.
     pub fn shifted(&self, i: usize, j: usize) -> bool {
-        self.shift.contains_key(&(i.min(j), i.max(j)))
+        self.shift[i].iter().any(|(p, _)| *p == j)
     }
 
     fn shift_of(&self, i: usize, j: usize) -> f64 {
-        if i < j {
-            self.shift.get(&(i, j)).copied().unwrap_or(0.0)
-        } else {
-            -self.shift.get(&(j, i)).copied().unwrap_or(0.0)
-        }
+        self.shift[i]
+            .iter()
+            .find(|(p, _)| *p == j)
+            .map_or(0.0, |(_, s)| *s)
     }
 
     /// Moves agent `i`'s terms one rung tighter; whether they were not yet at the budget itself.

@@ -772,14 +772,9 @@ pub fn solve_local_qps(
     policy: Infeasible,
     spread: bool,
 ) -> Result<(Vec<LocalSolution>, Option<Cascade>)> {
-    // Under `clamp` an agent the cascade can still tighten needs no stage past the CLF
-    // relaxation: it is solved again with its terms clamped.
+    // Under `clamp` the first solves go through every stage of the policy: an infeasible
+    // agent's first remedy shifts the pair rows its relaxed control breaks.
     let clamp = (policy == Infeasible::Clamp).then(|| fast.clamp());
-    if let Some(c) = &clamp {
-        for (i, qp) in local.iter_mut().enumerate() {
-            qp.set_probe(c.budget(i) >= 0.0);
-        }
-    }
     let sols = solve_spread(local, spread, &|qp| fast.solve(qp, None));
     let sols = sols.into_iter().collect::<Result<Vec<_>>>();
     let cascade = match (sols, clamp) {
@@ -801,7 +796,8 @@ pub fn solve_local_qps(
 /// or obstacle rows relaxed, or failed, that agent is given a remedy and it and the partners it
 /// touches solve again: for its first SHIFT_ROUNDS times, where the pair rows are what it
 /// breaks, each broken pair's term is shifted onto the partner by what it breaks it by
-/// ([`shift_pairs`]); after that, or where no pair row is broken, its pair and
+/// (every such agent from its last solve, at the round's clamp, then the shifts in agent
+/// order); after that, or where no pair row is broken, its pair and
 /// connectivity-edge terms are clamped one rung of the ladder tighter (at its partners too).
 /// Each round an agent takes one of its SHIFT_ROUNDS + BORROW_RUNGS + 1 remedies, so it ends
 /// within that many times N rounds; with every term clipped to its budget, u_i = 0 meets every
@@ -833,7 +829,6 @@ fn clamp_cascade(
     let mut terms = Vec::new();
     let mut rounds = 0;
     let mut shifts = vec![0u8; sols.len()];
-    let mut viol = Vec::new();
     while sols.iter().any(beyond) {
         let newly: Vec<usize> = (0..sols.len())
             .filter(|&i| wants(i, &sols[i], &c))
@@ -843,11 +838,32 @@ fn clamp_cascade(
         }
         rounds += 1;
         let mut affected = vec![false; sols.len()];
+        // The pair rows each agent with shifts left breaks, all at the round's clamp (each agent
+        // acts on what its neighbours sent it last round: its last solve, through every stage of
+        // the policy, was at that clamp), then shifted in agent order.
+        let mut shifting = vec![false; sols.len()];
+        for &i in newly.iter().filter(|&&i| shifts[i] < SHIFT_ROUNDS) {
+            shifting[i] = sols[i].status == QpStatus::SafetyRelaxed;
+        }
+        let broken = (0..sols.len())
+            .filter(|&i| shifting[i])
+            .map(|i| {
+                let mut pairs = Vec::new();
+                fast.pair_violations(i, &c, sols[i].u, &mut pairs);
+                (i, pairs)
+            })
+            .collect::<Vec<_>>();
+        for (i, pairs) in broken {
+            shifting[i] = !pairs.is_empty();
+            for (j, v, scale) in pairs {
+                c.shift(i, j, v * (1.0 + SHIFT_MARGIN) + SHIFT_ROOM * scale);
+                affected[j] = true;
+            }
+        }
         for &i in &newly {
-            if shifts[i] < SHIFT_ROUNDS && shift_pairs(fast, &mut local[i], &mut c, &mut viol)? {
+            if shifting[i] {
                 shifts[i] += 1;
                 affected[i] = true;
-                viol.iter().for_each(|&(j, _, _)| affected[j] = true);
                 continue;
             }
             c.tighten(i);
@@ -858,7 +874,7 @@ fn clamp_cascade(
         }
         let mut again = vec![false; sols.len()];
         for i in (0..sols.len()).filter(|&i| affected[i]) {
-            let probe = !c.is_strict(i) && c.budget(i) >= 0.0;
+            let probe = probes(i, &c, &shifts);
             terms.clear();
             fast.clamped_terms(i, &c, &mut terms);
             if let Some((p, t)) = &seen[i]
@@ -913,28 +929,11 @@ fn clamp_cascade(
     }))
 }
 
-/// The cascade's first remedy for agent `qp.agent()`: its QP solved with every safety row
-/// relaxed at the clamp `c`, and each pair row that control breaks shifted by what it breaks the
-/// row by (and a margin past the exact solver's), so that the agent's share of the pair asks
-/// that much less of it and its partner's that much more (docs/maths.md §6). Whether a pair was
-/// shifted; the shifted pairs are left in `viol` as (partner, violation, 2‖D_ij‖).
-fn shift_pairs(
-    fast: &dyn FastModel,
-    qp: &mut LocalQp,
-    c: &mut Clamp,
-    viol: &mut Vec<(usize, f64, f64)>,
-) -> Result<bool> {
-    let i = qp.agent();
-    viol.clear();
-    qp.set_probe(false);
-    let sol = fast.solve(qp, Some(c))?;
-    if sol.status == QpStatus::SafetyRelaxed {
-        fast.pair_violations(i, c, sol.u, viol);
-    }
-    for &(j, v, scale) in viol.iter() {
-        c.shift(i, j, v * (1.0 + SHIFT_MARGIN) + SHIFT_ROOM * scale);
-    }
-    Ok(!viol.is_empty())
+/// Whether agent `i` is solved only as far as the CLF relaxation, its later stages' control
+/// unused: where its next remedy is a rung of the ladder (its shifts spent) and not the last
+/// rung, and its λ2 meets chi as it knows it.
+fn probes(i: usize, c: &Clamp, shifts: &[u8]) -> bool {
+    shifts[i] >= SHIFT_ROUNDS && !c.is_strict(i) && c.budget(i) >= 0.0
 }
 
 /// What a shift adds past a pair row's violation, as a fraction of it, and [`SHIFT_ROOM`] in the
