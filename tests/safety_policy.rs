@@ -37,9 +37,9 @@ fn opts() -> RunOptions {
 
 /// On the 10-agent grid (T = 800) `relax` gives up pair rows, every one of them for a pair
 /// term over its budget, and ends closer than d0; `clamp` gives up none, stays safe and reaches
-/// Ω with every agent, within 10% of the centralized controller's time on the same start
-/// (695.4 against 646.2: the ladder's borrowing costs this start some time and reaches on most
-/// starts near it, where the budget alone stalls; docs/maths.md §6).
+/// Ω with every agent, no later than the centralized controller on the same start (521.5
+/// against 646.2, `relax` 507.6; the ladder alone, before the shifts, took 695.4:
+/// docs/maths.md §6).
 #[test]
 fn clamp_keeps_the_10_agent_grid_safe_and_reaching() {
     let scenarios = [
@@ -76,8 +76,10 @@ fn clamp_keeps_the_10_agent_grid_safe_and_reaching() {
     // deadlock by the progress rule is counted whenever it happens, not only at the end.
     let cascades = clamp.clamp.expect("clamp stats under clamp");
     assert!(cascades.steps > 0 && cascades.clamped_pairs > 0);
-    // Each round moves one agent one rung at least: at most (rungs + 1)·N rounds.
-    let most = (usize::from(distcbf::model::clamp::BORROW_RUNGS) + 1) * 10;
+    // Each round gives one agent one of its remedies at least (its shifts, then the rungs): at
+    // most (shifts + rungs + 1)·N rounds.
+    use distcbf::model::clamp::{BORROW_RUNGS, SHIFT_ROUNDS};
+    let most = (usize::from(SHIFT_ROUNDS) + usize::from(BORROW_RUNGS) + 1) * 10;
     assert!((1..=most).contains(&cascades.rounds_max));
     assert!(cascades.rounds_mean >= 1.0 && cascades.rounds_mean <= cascades.rounds_max as f64);
 
@@ -87,7 +89,7 @@ fn clamp_keeps_the_10_agent_grid_safe_and_reaching() {
         central.reach_time.unwrap(),
     );
     assert!(
-        tc <= 1.1 * tr,
+        tc <= tr,
         "clamp reached at {tc}, the centralized controller at {tr}"
     );
     assert!(relax.reached);
@@ -193,7 +195,7 @@ fn generators_run_and_sweep_the_swarm_size() {
     assert_eq!(common::stderr(&out).lines().count(), 1);
 }
 
-/// The batch-major lanes (the dense N×N model) run the clamp's ladder as the reference (the
+/// The batch-major lanes (the dense N×N model) run the clamp (its shifts and its ladder) as the reference (the
 /// neighbour-sparse model) does, bit for bit: the same cascades and the same positions on the
 /// 10-agent grid to t = 300, past its first clamps.
 #[test]
@@ -207,7 +209,10 @@ fn the_lanes_clamp_as_the_reference_does() {
         reference.metrics.clamp.expect("clamp stats"),
         lanes.metrics.clamp.expect("clamp stats"),
     );
-    assert!(r.steps > 0 && r.rounds_max > 1, "the ladder climbed: {r:?}");
+    assert!(
+        r.steps > 0 && r.rounds_max > 1,
+        "the cascade went past one round: {r:?}"
+    );
     assert_eq!(
         (r.steps, r.rounds_max, r.clamped_pairs),
         (l.steps, l.rounds_max, l.clamped_pairs)
