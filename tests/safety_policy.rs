@@ -288,6 +288,33 @@ fn the_gpu_dense_layouts_refuse_clamp() {
     }
 }
 
+/// The GPU's neighbour layout runs `clamp` (its substeps on the device in f32, the QPs and the
+/// cascade on the CPU): on the 10-agent grid to t = 100, past its first clamps, no safety row is
+/// given up and the run stays safe, as on the reference path.
+#[test]
+fn the_gpu_neighbour_layout_clamps() {
+    let Some(ctx) = common::gpu_or_skip(GpuContext::new(None)) else {
+        return;
+    };
+    let mut s = grid10(Infeasible::Clamp, ControllerKind::Distributed);
+    s.sim.horizon = 100.0;
+    let neighbours = distcbf::gpu::GpuOptions {
+        layout: Some(distcbf::gpu::GpuLayout::Neighbours),
+        ..Default::default()
+    };
+    let gpu = runner::run_each(
+        Backend::Gpu(&ctx, neighbours),
+        std::slice::from_ref(&s),
+        &opts(),
+    )
+    .unwrap();
+    let m = &gpu[0].as_ref().unwrap().metrics;
+    let stats = m.clamp.expect("clamp stats");
+    assert!(stats.steps > 0, "the cascade ran: {stats:?}");
+    assert_eq!((m.safety_relaxed, m.qp_failed), (0, 0));
+    assert!(m.safe, "closest pair {}", m.min_pair_distance);
+}
+
 /// `bench --controller` puts a row per controller beside the others; the decentralized and
 /// centralized rows have no fast phase (null), and the GPU rows are the distributed
 /// controller's only.
