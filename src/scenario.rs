@@ -127,8 +127,9 @@ pub enum Infeasible {
     /// Every non-box row gets a slack (§6 step 3): a safety row may be given up.
     #[default]
     Relax,
-    /// The mismatch terms of the agent's rows are clamped, and its partners' of the same pairs,
-    /// one rung of the clamp's ladder tighter a round (budgets widened by what the boxes can pay,
+    /// The pair terms the agent's relaxed control breaks are shifted onto its partners (up to
+    /// 8 times), then its mismatch terms, and its partners' of the same pairs, are clamped one
+    /// rung of the clamp's ladder tighter a round (budgets widened by what the boxes can pay,
     /// then the budgets themselves), until every local QP is feasible with its pair and obstacle
     /// rows hard (§6, the clamp).
     Clamp,
