@@ -156,6 +156,13 @@ impl Clamp {
     }
 }
 
+/// How far the control `u` breaks agent i's pair row with j, in the units of the pair's term
+/// (`d` = D_ij, `pair_const` = ½·gamma1·(‖D_ij‖² − d0²), `term` as the row takes it):
+/// −2D_ij·u − pair_const + term, positive where broken. Both models' rows share it.
+pub fn pair_violation(d: DVec2, pair_const: f64, term: f64, u: DVec2) -> f64 {
+    -2.0 * d.dot(u) - pair_const + term
+}
+
 /// A pair's mismatch term Z_ij − Z_ji within its budget ½·gamma1·max(‖D_ij‖² − d0², 0).
 pub fn clamp_pair(dz: f64, pair_const: f64) -> f64 {
     let b = pair_const.max(0.0);

@@ -5,7 +5,7 @@
 //! pairs j ≠ i in increasing j, obstacles k, connectivity, CLF, box rows +u_x, +u_y, −u_x, −u_y.
 
 use super::Model;
-use super::clamp::{Clamp, RelaxCause, relax_cause};
+use super::clamp::{Clamp, RelaxCause, pair_violation, relax_cause};
 use super::terms::Terms;
 use glam::DVec2;
 use std::fmt;
@@ -431,8 +431,8 @@ impl LocalRows {
         let n = self.layout.n;
         for j in self.partners(i) {
             let d = self.diff[i * n + j];
-            let v =
-                -2.0 * d.dot(u) - self.pair_const[i * n + j] + self.pair_term(i, j, z, Some(clamp));
+            let term = self.pair_term(i, j, z, Some(clamp));
+            let v = pair_violation(d, self.pair_const[i * n + j], term, u);
             if v > 0.0 {
                 out.push((j, v, 2.0 * d.length()));
             }

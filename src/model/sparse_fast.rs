@@ -15,7 +15,7 @@
 //! pairs ever closer than d_c (and, of those, the ones with a nonzero variable).
 
 use super::Model;
-use super::clamp::{Clamp, RelaxCause, relax_cause};
+use super::clamp::{Clamp, RelaxCause, pair_violation, relax_cause};
 use super::fast::{DIVERGENCE_BOUND, FastState, dual_projection, flush_subnormal};
 use super::neighbours::Partners;
 use super::rows::{
@@ -627,7 +627,7 @@ impl SparseFast {
     ) {
         for s in self.nb.slots(i).filter(|&s| self.h[s] > 0.0) {
             let d = self.diff[s];
-            let v = -2.0 * d.dot(u) - self.pair_const[s] + self.pair_term(i, s, Some(clamp));
+            let v = pair_violation(d, self.pair_const[s], self.pair_term(i, s, Some(clamp)), u);
             if v > 0.0 {
                 out.push((self.nb.partner[s], v, 2.0 * d.length()));
             }
