@@ -44,6 +44,8 @@ pub struct Clamp {
     /// Each agent's shifted pairs, as (partner, how much lower agent i's term Z_ij − Z_ji is
     /// taken): a few per agent, found by a scan.
     shift: Vec<Vec<(usize, f64)>>,
+    /// How many times each agent has shifted its broken pair rows (at most [`SHIFT_ROUNDS`]).
+    shifts: Vec<u8>,
 }
 
 impl Clamp {
@@ -53,6 +55,7 @@ impl Clamp {
         Clamp {
             rung: vec![0; degree.len()],
             shift: vec![Vec::new(); degree.len()],
+            shifts: vec![0; degree.len()],
             degree,
             budget,
             c,
@@ -73,6 +76,23 @@ impl Clamp {
                 None => self.shift[a].push((b, s)),
             }
         }
+    }
+
+    /// Whether agent `i` has shifts left before the ladder.
+    pub fn may_shift(&self, i: usize) -> bool {
+        self.shifts[i] < SHIFT_ROUNDS
+    }
+
+    /// Counts one of agent `i`'s shifts.
+    pub fn count_shift(&mut self, i: usize) {
+        self.shifts[i] += 1;
+    }
+
+    /// Whether agent `i` is solved only as far as the CLF relaxation, its later stages' control
+    /// unused: where its next remedy is a rung of the ladder (its shifts spent) and not the last
+    /// rung, and its λ2 meets chi as it knows it.
+    pub fn probes(&self, i: usize) -> bool {
+        !self.may_shift(i) && !self.is_strict(i) && self.budget(i) >= 0.0
     }
 
     /// Whether pair {i, j}'s term has been shifted.

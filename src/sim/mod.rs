@@ -17,7 +17,7 @@ pub mod fast;
 use crate::error::{Error, Result};
 pub use crate::metrics::TrajectorySample;
 use crate::metrics::{EdgeEvent, GraphSample, Metrics, Recorder, max_abs_gap};
-use crate::model::clamp::{Clamp, RelaxCause, SHIFT_ROUNDS};
+use crate::model::clamp::{Clamp, RelaxCause};
 use crate::model::estimator::Estimator;
 use crate::model::rows::{QpRow, RowIndex};
 use crate::model::sparse_fast::SparseFast;
@@ -828,7 +828,6 @@ fn clamp_cascade(
     let mut seen: Vec<Option<(bool, Vec<f64>)>> = vec![None; sols.len()];
     let mut terms = Vec::new();
     let mut rounds = 0;
-    let mut shifts = vec![0u8; sols.len()];
     while sols.iter().any(beyond) {
         let newly: Vec<usize> = (0..sols.len())
             .filter(|&i| wants(i, &sols[i], &c))
@@ -842,7 +841,7 @@ fn clamp_cascade(
         // acts on what its neighbours sent it last round: its last solve, through every stage of
         // the policy, was at that clamp), then shifted in agent order.
         let mut shifting = vec![false; sols.len()];
-        for &i in newly.iter().filter(|&&i| shifts[i] < SHIFT_ROUNDS) {
+        for &i in newly.iter().filter(|&&i| c.may_shift(i)) {
             shifting[i] = sols[i].status == QpStatus::SafetyRelaxed;
         }
         let broken = (0..sols.len())
@@ -862,7 +861,7 @@ fn clamp_cascade(
         }
         for &i in &newly {
             if shifting[i] {
-                shifts[i] += 1;
+                c.count_shift(i);
                 affected[i] = true;
                 continue;
             }
@@ -874,7 +873,7 @@ fn clamp_cascade(
         }
         let mut again = vec![false; sols.len()];
         for i in (0..sols.len()).filter(|&i| affected[i]) {
-            let probe = probes(i, &c, &shifts);
+            let probe = c.probes(i);
             terms.clear();
             fast.clamped_terms(i, &c, &mut terms);
             if let Some((p, t)) = &seen[i]
@@ -927,13 +926,6 @@ fn clamp_cascade(
             pairs,
         }
     }))
-}
-
-/// Whether agent `i` is solved only as far as the CLF relaxation, its later stages' control
-/// unused: where its next remedy is a rung of the ladder (its shifts spent) and not the last
-/// rung, and its λ2 meets chi as it knows it.
-fn probes(i: usize, c: &Clamp, shifts: &[u8]) -> bool {
-    shifts[i] >= SHIFT_ROUNDS && !c.is_strict(i) && c.budget(i) >= 0.0
 }
 
 /// What a shift adds past a pair row's violation, as a fraction of it, and [`SHIFT_ROOM`] in the
