@@ -31,10 +31,10 @@ const WIDTH: [f64; BORROW_RUNGS as usize] = [1.0, 0.25, 0.0625, 0.015625, 0.0039
 /// The rung on which a pair's terms are clipped to the budget itself.
 const STRICT: u8 = BORROW_RUNGS + 1;
 
-/// Which terms a step's cascade has clamped and how tightly: each agent's rung of the ladder
-/// (0: not clamped), a pair (or edge) taking the higher rung of its two agents, with what the
-/// budgets need: each agent's degree (partners with h_ij > 0), connectivity budget and box
-/// bound c.
+/// Which terms a step's cascade has clamped and how tightly: the pairs' shifts, each agent's
+/// count of shifts and its rung of the ladder (0: not clamped), a pair (or edge) taking the
+/// higher rung of its two agents, with what the budgets need: each agent's degree (partners
+/// with h_ij > 0), connectivity budget and box bound c.
 #[derive(Debug, Clone)]
 pub struct Clamp {
     rung: Vec<u8>,
