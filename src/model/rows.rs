@@ -368,15 +368,16 @@ impl LocalRows {
         self.qp_row_with(i, r, z, None)
     }
 
-    /// [`Self::qp_row`] with the pair and connectivity terms `clamp` has clamped.
-    pub fn qp_row_with(&self, i: usize, r: usize, z: &Mismatch, clamp: Option<&Clamp>) -> QpRow {
+    /// [`Self::qp_row`] with agent i's pair and connectivity terms `terms` as a clamp has them
+    /// ([`Self::clamped_terms`]: its pair rows' order, then the connectivity term).
+    pub fn qp_row_with(&self, i: usize, r: usize, z: &Mismatch, terms: Option<&[f64]>) -> QpRow {
         let n = self.layout.n;
         let m = self.m();
         let (psi, phi) = (self.psi[i * m + r], self.phi[i * m + r]);
         match self.layout.kind(i, r) {
             RowKind::Pair(j) => {
                 let ij = i * n + j;
-                let dz = self.pair_term(i, j, z, clamp);
+                let dz = terms.map_or_else(|| self.pair_term(i, j, z, None), |t| t[r]);
                 pair_qp_row(
                     self.h[ij],
                     self.diff[ij],
@@ -386,7 +387,10 @@ impl LocalRows {
                     phi + self.h[ij] * dz,
                 )
             }
-            RowKind::Connectivity => normalise(psi, phi + self.conn_term(i, &z.zc, clamp)),
+            RowKind::Connectivity => {
+                let theta = terms.map_or_else(|| self.theta_conn(i, &z.zc), |t| t[n - 1]);
+                normalise(psi, phi + theta)
+            }
             _ => normalise(psi, phi + self.theta_z(i, r, z)),
         }
     }

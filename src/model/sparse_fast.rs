@@ -547,20 +547,21 @@ impl SparseFast {
         self.qp_row_with(i, r, m_nonbox, None)
     }
 
-    /// [`Self::qp_row`] with the pair and connectivity terms `clamp` has clamped.
+    /// [`Self::qp_row`] with agent i's pair and connectivity terms `terms` as a clamp has them
+    /// ([`Self::clamped_terms`]: its pair rows' order, then the connectivity term).
     pub fn qp_row_with(
         &self,
         i: usize,
         r: usize,
         m_nonbox: usize,
-        clamp: Option<&Clamp>,
+        terms: Option<&[f64]>,
     ) -> (QpRow, f64) {
         let slots = self.nb.slots(i);
         let degree = slots.len();
         let room = m_nonbox - (self.own - 4);
         if r < degree {
             let s = slots.start + r;
-            let dz = self.pair_term(i, s, clamp);
+            let dz = terms.map_or_else(|| self.pair_term(i, s, None), |t| t[r]);
             let row = pair_qp_row(
                 self.h[s],
                 self.diff[s],
@@ -576,7 +577,7 @@ impl SparseFast {
         } else {
             let o = r - room;
             let theta = match o {
-                o if o == self.layout.k => self.conn_term(i, clamp),
+                o if o == self.layout.k => terms.map_or_else(|| self.theta_conn(i), |t| t[degree]),
                 o if o == self.layout.k + 1 => self.theta_clf(i),
                 _ => 0.0,
             };

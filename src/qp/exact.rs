@@ -200,7 +200,9 @@ pub fn min_relaxed(hard: &[HalfPlane], soft: HalfPlane, kappa: f64, margin: f64)
     }
     let cost = |u: DVec2| 0.5 * u.length_squared() + 0.5 * kappa * soft.value(u).max(0.0).powi(2);
     // The side soft.value(u) ≤ 0, where the cost is ½‖u‖².
-    let mut rows = hard.to_vec();
+    // Room for the soft row from the start (`to_vec` and then `push` would reallocate).
+    let mut rows = Vec::with_capacity(hard.len() + 1);
+    rows.extend_from_slice(hard);
     rows.push(soft);
     let inside = match min_norm(&rows, margin) {
         MinNorm::Solved { u, .. } => Some(u),
@@ -221,7 +223,8 @@ pub fn min_relaxed(hard: &[HalfPlane], soft: HalfPlane, kappa: f64, margin: f64)
             rhs: (row.rhs - ca * shift) / len,
         }
     };
-    let mut rows: Vec<HalfPlane> = hard.iter().map(|&r| to_v(r)).collect();
+    rows.clear();
+    rows.extend(hard.iter().map(|&r| to_v(r)));
     rows.push(to_v(HalfPlane { dir: -a, rhs: -b }));
     let outside = match min_norm(&rows, margin) {
         MinNorm::Solved { u: v, .. } => Some((v.x / s + shift) * a + v.y * p),
@@ -320,9 +323,10 @@ pub fn min_penalised_in(penalties: &[Penalty], lo: DVec2, hi: DVec2) -> Option<D
 /// left the finite numbers.
 fn newton(penalties: &[Penalty]) -> Option<DVec2> {
     let mut u = DVec2::ZERO;
+    let mut pulled = Vec::with_capacity(penalties.len());
     for _ in 0..NEWTON_ITER {
         let (mut h, mut g) = (glam::DMat2::IDENTITY, u);
-        let mut pulled = Vec::with_capacity(penalties.len());
+        pulled.clear();
         for p in penalties {
             let v = p.row.value(u);
             if v > 0.0 {
@@ -373,20 +377,24 @@ fn line_min(penalties: &[Penalty], u: DVec2, d: DVec2, lo: f64, hi: f64) -> f64 
     if dd == 0.0 {
         return lo.max(0.0).min(hi);
     }
+    // Each row's (kappa, α, β), computed once for every evaluation of φ′ below.
+    let rows: Vec<(f64, f64, f64)> = penalties
+        .iter()
+        .map(|p| (p.kappa, p.row.value(u), p.row.dir.dot(d)))
+        .collect();
+    let ud = u.dot(d);
     let slope_at = |t: f64| {
-        penalties.iter().fold(u.dot(d) + t * dd, |s, p| {
-            let beta = p.row.dir.dot(d);
-            s + p.kappa * beta * (p.row.value(u) + t * beta).max(0.0)
+        rows.iter().fold(ud + t * dd, |s, &(kappa, alpha, beta)| {
+            s + kappa * beta * (alpha + t * beta).max(0.0)
         })
     };
-    let mut breaks: Vec<f64> = penalties
-        .iter()
-        .filter_map(|p| {
-            let beta = p.row.dir.dot(d);
-            (beta != 0.0 && p.kappa > 0.0).then(|| -p.row.value(u) / beta)
-        })
-        .filter(|t| *t > lo && *t < hi)
-        .collect();
+    let mut breaks = Vec::with_capacity(rows.len());
+    breaks.extend(
+        rows.iter()
+            .filter(|&&(kappa, _, beta)| beta != 0.0 && kappa > 0.0)
+            .map(|&(_, alpha, beta)| -alpha / beta)
+            .filter(|t| *t > lo && *t < hi),
+    );
     breaks.sort_by(f64::total_cmp);
     // The interval [a, b] of breaks (or ends) on which φ′ goes from < 0 to ≥ 0.
     if slope_at(lo) >= 0.0 {
@@ -404,14 +412,15 @@ fn line_min(penalties: &[Penalty], u: DVec2, d: DVec2, lo: f64, hi: f64) -> f64 
     } else {
         a + 1.0
     };
-    let (at0, rate) = penalties.iter().fold((u.dot(d), dd), |(at0, rate), p| {
-        let (alpha, beta) = (p.row.value(u), p.row.dir.dot(d));
-        if alpha + mid * beta > 0.0 {
-            (at0 + p.kappa * beta * alpha, rate + p.kappa * beta * beta)
-        } else {
-            (at0, rate)
-        }
-    });
+    let (at0, rate) = rows
+        .iter()
+        .fold((ud, dd), |(at0, rate), &(kappa, alpha, beta)| {
+            if alpha + mid * beta > 0.0 {
+                (at0 + kappa * beta * alpha, rate + kappa * beta * beta)
+            } else {
+                (at0, rate)
+            }
+        });
     (-at0 / rate).max(a).min(b)
 }
 

@@ -3,7 +3,7 @@
 
 use super::{PolicySolver, QpSolver, QpStatus, RowSet, RowState};
 use crate::error::Result;
-use crate::model::clamp::{Clamp, RelaxCause};
+use crate::model::clamp::RelaxCause;
 use crate::model::rows::{LocalRows, Mismatch, QpRow, RowIndex, RowKind, decide};
 use crate::model::sparse_fast::SparseFast;
 use crate::scenario::Infeasible;
@@ -111,30 +111,32 @@ impl LocalQp {
         self.solve_clamped(rows, z, None)
     }
 
-    /// [`Self::solve`] with the terms `clamp` has clamped.
+    /// [`Self::solve`] with the pair and connectivity terms `terms` as a clamp has them
+    /// ([`LocalRows::clamped_terms`]).
     pub fn solve_clamped(
         &mut self,
         rows: &LocalRows,
         z: &Mismatch,
-        clamp: Option<&Clamp>,
+        terms: Option<&[f64]>,
     ) -> Result<LocalSolution> {
-        self.solve_dense(rows, z, clamp, |_| false)
+        self.solve_dense(rows, z, terms, |_| false)
     }
 
     /// Solves (19) at the neighbour-sparse model's current rows and mismatch variables
     /// ([`SparseFast::qp_row`]), its pair rows those of the agent's partners in increasing order,
-    /// with the terms `clamp` has clamped.
+    /// with the pair and connectivity terms `terms` as a clamp has them
+    /// ([`SparseFast::clamped_terms`]).
     pub fn solve_sparse(
         &mut self,
         fast: &SparseFast,
-        clamp: Option<&Clamp>,
+        terms: Option<&[f64]>,
     ) -> Result<LocalSolution> {
         let i = self.agent;
         self.reserve_pairs(fast.degree(i));
         let m = self.m_nonbox();
         self.solve_rows(
             fast.nominal(i),
-            |r| fast.qp_row_with(i, r, m, clamp),
+            |r| fast.qp_row_with(i, r, m, terms),
             |r| fast.partner(i, r),
         )
     }
@@ -154,7 +156,7 @@ impl LocalQp {
         &mut self,
         rows: &LocalRows,
         z: &Mismatch,
-        clamp: Option<&Clamp>,
+        terms: Option<&[f64]>,
         held: impl Fn(usize) -> bool,
     ) -> Result<LocalSolution> {
         let i = self.agent;
@@ -169,7 +171,7 @@ impl LocalQp {
             let row = if held(r) {
                 QpRow::Constant { value: 0.0 }
             } else {
-                rows.qp_row_with(i, r, z, clamp)
+                rows.qp_row_with(i, r, z, terms)
             };
             (row, natural)
         })

@@ -31,6 +31,7 @@ use clarabel::solver::{
     DefaultSettings, DefaultSettingsBuilder, DefaultSolver, IPSolver, NonnegativeConeT,
     SolverStatus,
 };
+use glam::DVec2;
 use serde::Serialize;
 
 /// Safety-row slacks cost this many times the CLF slack weight rho in the last relaxation,
@@ -169,12 +170,23 @@ impl RowSet {
     /// solves for v = x − p, the minimum-norm problem over the rows shifted by −p.
     fn shift(&self) -> Option<glam::DVec2> {
         (self.n_vars == 2 && self.nominal.iter().any(|&p| p != 0.0))
-            .then(|| glam::DVec2::new(self.nominal[0], self.nominal[1]))
+            .then(|| DVec2::new(self.nominal[0], self.nominal[1]))
     }
 
     /// Number of non-box rows.
     pub fn m(&self) -> usize {
         self.cols.len()
+    }
+
+    /// The cost weight of row r's slack in the relaxed problems, in the row's natural units, for
+    /// the CLF slack weight `rho`: rho for the CLF row, [`SAFETY_SLACK_FACTOR`]·rho for a safety
+    /// row.
+    fn slack_weight(&self, rho: f64, r: usize) -> f64 {
+        if self.clf_row == Some(r) {
+            rho
+        } else {
+            rho * SAFETY_SLACK_FACTOR
+        }
     }
 
     /// Whether a row other than those `skip` names is a violated constant row (infeasible
@@ -302,6 +314,30 @@ fn is_infeasible(s: SolverStatus) -> bool {
     )
 }
 
+/// Active row r of `rows` as a unit half-plane ([`exact::HalfPlane::unit`]), kept in
+/// `planes[r]` with the row it was made from and taken from there while the row is the same.
+fn unit_row(
+    planes: &mut Vec<(DVec2, f64, exact::HalfPlane)>,
+    rows: &RowSet,
+    r: usize,
+) -> exact::HalfPlane {
+    let (coef, rhs) = (DVec2::new(rows.coef[r][0], rows.coef[r][1]), rows.rhs[r]);
+    if planes.len() <= r {
+        let none = exact::HalfPlane {
+            dir: DVec2::NAN,
+            rhs: f64::NAN,
+        };
+        planes.resize(r + 1, (DVec2::NAN, f64::NAN, none));
+    }
+    let (c, b, plane) = &mut planes[r];
+    // Bit for bit: a zero of the other sign gives a direction of the other sign.
+    let same = |a: f64, b: f64| a.to_bits() == b.to_bits();
+    if !(same(c.x, coef.x) && same(c.y, coef.y) && same(*b, rhs)) {
+        (*c, *b, *plane) = (coef, rhs, exact::HalfPlane::unit(coef, rhs));
+    }
+    *plane
+}
+
 /// How the stated problem ended.
 enum Stated {
     /// Solved: the solution and the duals (non-box rows in original units, then box rows).
@@ -339,6 +375,10 @@ pub(crate) struct PolicySolver {
     /// The exact solver's half-planes and their row indices, reused from solve to solve.
     planes: Vec<exact::HalfPlane>,
     index: Vec<usize>,
+    /// Each row's coefficients and right-hand side when last made a unit half-plane, and that
+    /// half-plane: one solve makes a row's half-plane for up to three of its stages, and the
+    /// re-solves of the clamp's cascade change only the rows whose terms a clamp moved.
+    unit_planes: Vec<(DVec2, f64, exact::HalfPlane)>,
 }
 
 impl PolicySolver {
@@ -351,6 +391,7 @@ impl PolicySolver {
             rho,
             planes: Vec::new(),
             index: Vec::new(),
+            unit_planes: Vec::new(),
         }
     }
 
@@ -462,11 +503,7 @@ impl PolicySolver {
     /// The cost weight of row r's slack in the relaxed problems, in the row's natural units:
     /// rho for the CLF row, [`SAFETY_SLACK_FACTOR`]·rho for a safety row.
     fn slack_weight(&self, r: usize) -> f64 {
-        if self.rows.clf_row == Some(r) {
-            self.rho
-        } else {
-            self.rho * SAFETY_SLACK_FACTOR
-        }
+        self.rows.slack_weight(self.rho, r)
     }
 
     /// Solves the relaxed problem, slacks on the rows `relax` names. Returns the status and u.
@@ -674,7 +711,7 @@ impl PolicySolver {
         let rs = &self.rows;
         debug_assert_eq!(rs.n_vars, 2, "the exact solver takes two-variable QPs");
         let m = rs.m();
-        let (planes, index) = (&mut self.planes, &mut self.index);
+        let (planes, index, units) = (&mut self.planes, &mut self.index, &mut self.unit_planes);
         planes.clear();
         index.clear();
         planes.extend(exact::box_rows(rs.bound));
@@ -684,10 +721,7 @@ impl PolicySolver {
                 continue;
             }
             if let RowState::Active { .. } = rs.state[r] {
-                planes.push(exact::HalfPlane::unit(
-                    glam::DVec2::new(rs.coef[r][0], rs.coef[r][1]),
-                    rs.rhs[r],
-                ));
+                planes.push(unit_row(units, rs, r));
                 index.push(r);
             }
         }
@@ -741,10 +775,7 @@ impl PolicySolver {
         let (rs, hard) = (&self.rows, &self.planes);
         let u = match rs.state[clf] {
             RowState::Active { slack, .. } => {
-                let mut soft = exact::HalfPlane::unit(
-                    glam::DVec2::new(rs.coef[clf][0], rs.coef[clf][1]),
-                    rs.rhs[clf],
-                );
+                let mut soft = unit_row(&mut self.unit_planes, rs, clf);
                 if let Some(p) = rs.shift() {
                     soft.rhs -= soft.dir.dot(p);
                 }
@@ -769,23 +800,22 @@ impl PolicySolver {
     /// constant row only adds a constant; with a nominal control, for v = u − u_nom over the
     /// shifted box). `None` where [`exact::min_penalised`] gives no answer;
     /// the caller then asks Clarabel.
-    fn all_relaxed_exact(&self) -> Option<Vec<f64>> {
-        let rs = &self.rows;
-        let penalties: Vec<exact::Penalty> = (0..rs.m())
-            .filter_map(|r| match rs.state[r] {
-                RowState::Active { slack, .. } => {
-                    let weight = self.slack_weight(r);
-                    let coef = glam::DVec2::new(rs.coef[r][0], rs.coef[r][1]);
-                    // [coef·u − rhs]₊ = ‖coef‖·[dir·u − rhs/‖coef‖]₊ for the unit row.
-                    let len2 = coef.length_squared();
-                    Some(exact::Penalty {
-                        row: exact::HalfPlane::unit(coef, rs.rhs[r]),
-                        kappa: weight / (slack * slack) * len2,
-                    })
-                }
-                _ => None,
-            })
-            .collect();
+    fn all_relaxed_exact(&mut self) -> Option<Vec<f64>> {
+        let (rs, units) = (&self.rows, &mut self.unit_planes);
+        let mut penalties = Vec::with_capacity(rs.m());
+        penalties.extend((0..rs.m()).filter_map(|r| match rs.state[r] {
+            RowState::Active { slack, .. } => {
+                let weight = rs.slack_weight(self.rho, r);
+                let coef = DVec2::new(rs.coef[r][0], rs.coef[r][1]);
+                // [coef·u − rhs]₊ = ‖coef‖·[dir·u − rhs/‖coef‖]₊ for the unit row.
+                let len2 = coef.length_squared();
+                Some(exact::Penalty {
+                    row: unit_row(units, rs, r),
+                    kappa: weight / (slack * slack) * len2,
+                })
+            }
+            _ => None,
+        }));
         let u = match rs.shift() {
             None => exact::min_penalised(&penalties, rs.bound)?,
             Some(p) => {
@@ -800,7 +830,7 @@ impl PolicySolver {
                         ..*q
                     })
                     .collect();
-                let c = glam::DVec2::splat(rs.bound);
+                let c = DVec2::splat(rs.bound);
                 exact::min_penalised_in(&shifted, -c - p, c - p)? + p
             }
         };

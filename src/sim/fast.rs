@@ -28,8 +28,9 @@ pub trait FastModel: Send + Sync {
     fn divergence(&self) -> Option<(usize, String, f64)>;
 
     /// Agent `qp.agent()`'s local QP at the loaded rows and the current mismatch variables,
-    /// with the terms `clamp` has clamped.
-    fn solve(&self, qp: &mut LocalQp, clamp: Option<&Clamp>) -> Result<LocalSolution>;
+    /// with its pair and connectivity terms `terms` as a clamp has them
+    /// ([`Self::clamped_terms`]).
+    fn solve(&self, qp: &mut LocalQp, terms: Option<&[f64]>) -> Result<LocalSolution>;
 
     /// Nothing clamped yet, with what the loaded rows' edge budgets need.
     fn clamp(&self) -> Clamp;
@@ -120,8 +121,8 @@ impl FastModel for DenseFast {
         self.state.divergence()
     }
 
-    fn solve(&self, qp: &mut LocalQp, clamp: Option<&Clamp>) -> Result<LocalSolution> {
-        qp.solve_clamped(self.rows(), &self.state.z, clamp)
+    fn solve(&self, qp: &mut LocalQp, terms: Option<&[f64]>) -> Result<LocalSolution> {
+        qp.solve_clamped(self.rows(), &self.state.z, terms)
     }
 
     fn clamp(&self) -> Clamp {
@@ -173,8 +174,8 @@ impl FastModel for SparseFast {
         SparseFast::divergence(self)
     }
 
-    fn solve(&self, qp: &mut LocalQp, clamp: Option<&Clamp>) -> Result<LocalSolution> {
-        qp.solve_sparse(self, clamp)
+    fn solve(&self, qp: &mut LocalQp, terms: Option<&[f64]>) -> Result<LocalSolution> {
+        qp.solve_sparse(self, terms)
     }
 
     fn clamp(&self) -> Clamp {

@@ -825,8 +825,7 @@ fn clamp_cascade(
     // The probe flag and terms of each agent's last solve under the clamp: a QP whose terms a
     // round left as they were solves to the same answer and is not solved again (its first solve
     // was without the clamp, so a first clamped solve always runs).
-    let mut seen: Vec<Option<(bool, Vec<f64>)>> = vec![None; sols.len()];
-    let mut terms = Vec::new();
+    let mut seen: Vec<LastSolve> = vec![None; sols.len()];
     let mut rounds = 0;
     while sols.iter().any(beyond) {
         let newly: Vec<usize> = (0..sols.len())
@@ -871,41 +870,51 @@ fn clamp_cascade(
                 affected[j] = true;
             }
         }
-        let mut again = vec![false; sols.len()];
-        for i in (0..sols.len()).filter(|&i| affected[i]) {
+        // Each affected agent compares its terms under the round's clamp with those of its last
+        // solve and solves again where they differ. The agents are independent (each solves its
+        // own QP at the round's clamp): on a thread of rayon's pool they are spread over it in
+        // pieces of CASCADE_PIECE. At a clamping 1,000-agent state that took `clamp`'s step from
+        // 1.29× `relax`'s to 1.15× (two threads).
+        let todo: Vec<(usize, &mut LocalQp, &mut LastSolve)> = local
+            .iter_mut()
+            .zip(seen.iter_mut())
+            .enumerate()
+            .filter(|(i, _)| affected[*i])
+            .map(|(i, (qp, last))| (i, qp, last))
+            .collect();
+        let c = &c;
+        // `terms` is scratch room (one for each piece of the pool's work), swapped with the last
+        // solve's terms where the QP is solved again: those are then the terms it took.
+        let resolve = |terms: &mut Vec<f64>,
+                       (i, qp, last): (usize, &mut LocalQp, &mut LastSolve)| {
             let probe = c.probes(i);
             terms.clear();
-            fast.clamped_terms(i, &c, &mut terms);
-            if let Some((p, t)) = &seen[i]
+            fast.clamped_terms(i, c, terms);
+            if let Some((p, t)) = last
                 && *p == probe
-                && bitwise_equal(t, &terms)
+                && bitwise_equal(t, terms)
             {
-                continue;
+                return None;
             }
-            local[i].set_probe(probe);
-            again[i] = true;
-            let (p, t) = seen[i].get_or_insert_with(|| (probe, Vec::new()));
+            qp.set_probe(probe);
+            let sol = fast.solve(qp, Some(terms));
+            let (p, t) = last.get_or_insert_with(|| (probe, Vec::new()));
             *p = probe;
-            std::mem::swap(t, &mut terms);
-        }
-        // The round's QPs are independent (each agent solves its own at the round's clamp): on a
-        // thread of rayon's pool they are spread over it in pieces of CASCADE_PIECE. At a
-        // clamping 1,000-agent state that took `clamp`'s step from 1.29× `relax`'s to 1.15×
-        // (two threads).
-        let todo: Vec<(usize, &mut LocalQp)> = local
-            .iter_mut()
-            .enumerate()
-            .filter(|(i, _)| again[*i])
-            .collect();
-        let solve = |(i, qp): (usize, &mut LocalQp)| (i, fast.solve(qp, Some(&c)));
+            std::mem::swap(t, terms);
+            Some((i, sol))
+        };
         let solved: Vec<(usize, Result<LocalSolution>)> =
             if todo.len() > CASCADE_PIECE && rayon::current_thread_index().is_some() {
                 todo.into_par_iter()
                     .with_min_len(CASCADE_PIECE)
-                    .map(solve)
+                    .map_init(Vec::new, resolve)
+                    .flatten()
                     .collect()
             } else {
-                todo.into_iter().map(solve).collect()
+                let mut terms = Vec::new();
+                todo.into_iter()
+                    .filter_map(|t| resolve(&mut terms, t))
+                    .collect()
             };
         for (i, sol) in solved {
             sols[i] = sol?;
@@ -927,6 +936,10 @@ fn clamp_cascade(
         }
     }))
 }
+
+/// The probe flag and terms ([`FastModel::clamped_terms`]) of an agent's last solve under the
+/// clamp's cascade, `None` before its first.
+type LastSolve = Option<(bool, Vec<f64>)>;
 
 /// What a shift adds past a pair row's violation, as a fraction of it, and [`SHIFT_ROOM`] in the
 /// row's normalised units (ten times the exact solver's margin 1e-9), so that the control that
