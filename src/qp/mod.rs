@@ -500,12 +500,6 @@ impl PolicySolver {
         Ok((sol.status, sol.x.clone(), z))
     }
 
-    /// The cost weight of row r's slack in the relaxed problems, in the row's natural units:
-    /// rho for the CLF row, [`SAFETY_SLACK_FACTOR`]·rho for a safety row.
-    fn slack_weight(&self, r: usize) -> f64 {
-        self.rows.slack_weight(self.rho, r)
-    }
-
     /// Solves the relaxed problem, slacks on the rows `relax` names. Returns the status and u.
     fn solve_relaxed(&self, relax: Relax) -> Result<(SolverStatus, Vec<f64>)> {
         let rs = &self.rows;
@@ -523,7 +517,7 @@ impl PolicySolver {
                 }
                 Relax::All => true,
             };
-            let weight = self.slack_weight(r);
+            let weight = rs.slack_weight(self.rho, r);
             match rs.state[r] {
                 RowState::Satisfied => {}
                 RowState::Active { slack, .. } => {
