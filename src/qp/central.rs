@@ -1,9 +1,9 @@
 //! The centralized QP (16) over u = col(u_1..u_N).
 
-use super::{PolicySolver, QpSolver, QpStatus, RowSet, RowState};
+use super::{Outcome, PolicySolver, QpSolver, QpStatus, RowSet, RowState};
 use crate::error::Result;
 use crate::model::Model;
-use crate::model::rows::{CentralKind, central_rows};
+use crate::model::rows::{CentralKind, CentralRow, central_rows};
 use crate::model::terms::Terms;
 use crate::scenario::Infeasible;
 use glam::DVec2;
@@ -24,21 +24,91 @@ pub struct CentralSolution {
     pub box_duals: Vec<f64>,
 }
 
+/// Past this many agents the centralized QP is solved over a working set of its rows (see
+/// [`CentralQp::solve`]); up to it, over every row, the same problem in one solve, so that the
+/// smaller swarms' runs are those of the whole problem to the last bit. Measured at a crowded
+/// state of the 1,000-agent grid (13,495 rows, 1,544 of them active; 2-core machine, one
+/// thread, 10 steps): 0.90 s a step over every row, 0.28 s over the working set, the
+/// trajectories within 4e-11 of each other.
+pub const WORKING_SET_FROM: usize = 200;
+
+/// How close to binding at the last step's control, in the rows' normalised units (a distance
+/// in the space of controls) as a fraction of the box bound c, a row must be to start a step in
+/// the working set.
+const WORKING_MARGIN: f64 = 0.1;
+
 /// The centralized QP solver. Its rows are those of the pairs in range (closer than d_c: a pair
 /// beyond has no row in (16)), every agent's obstacle rows, the connectivity row and the CLF
-/// row; the solver is kept from step to step and built again when the pairs in range change, so
-/// that a swarm's QP has O(N) rows rather than one per pair.
+/// row; the solver is kept from step to step and built again when its rows change, so that a
+/// swarm's QP has O(N) rows rather than one per pair.
 pub struct CentralQp {
     n: usize,
-    k: usize,
     c: f64,
     rho: f64,
-    /// The pairs with a row, in increasing (i, j).
-    pairs: Vec<(usize, usize)>,
+    /// The rows the solver has, in the order of [`central_rows`].
     kinds: Vec<CentralKind>,
     policy: PolicySolver,
     /// What a QP infeasible with its CLF row relaxed gives up.
     infeasible: Infeasible,
+    /// The last solve's control, from which a working set starts.
+    last: Option<Vec<f64>>,
+    /// Solves of the policy, over every step so far (one a step over every row).
+    pub solves: usize,
+    /// Above this many agents, the working set.
+    working_from: usize,
+}
+
+/// One row of (16), unit-normalised as the solver takes it.
+struct Row {
+    kind: CentralKind,
+    coeffs: Vec<(usize, DVec2)>,
+    rhs: f64,
+    state: RowState,
+}
+
+impl Row {
+    fn new(row: CentralRow) -> Row {
+        let norm = row
+            .coeffs
+            .iter()
+            .map(|(_, c)| c.length_squared())
+            .sum::<f64>()
+            .sqrt();
+        let (coeffs, rhs, state) = if norm > 0.0 && (row.rhs / norm).is_finite() {
+            let coeffs = row.coeffs.iter().map(|&(a, c)| (a, c / norm)).collect();
+            let state = RowState::Active {
+                slack: 1.0 / norm,
+                dual_scale: norm,
+            };
+            (coeffs, row.rhs / norm, state)
+        } else if row.rhs < 0.0 {
+            (Vec::new(), 0.0, RowState::Violated { value: -row.rhs })
+        } else {
+            (Vec::new(), 0.0, RowState::Satisfied)
+        };
+        Row {
+            kind: row.kind,
+            coeffs,
+            rhs,
+            state,
+        }
+    }
+
+    /// coef·x − rhs at the stacked control `x` (a distance: the coefficients are unit), ≤ 0
+    /// where the row holds; +∞ for a violated constant row, −∞ for a satisfied one.
+    fn value(&self, x: &[f64]) -> f64 {
+        match self.state {
+            RowState::Active { .. } => {
+                self.coeffs
+                    .iter()
+                    .map(|(a, c)| c.x * x[2 * a] + c.y * x[2 * a + 1])
+                    .sum::<f64>()
+                    - self.rhs
+            }
+            RowState::Violated { .. } => f64::INFINITY,
+            RowState::Satisfied => f64::NEG_INFINITY,
+        }
+    }
 }
 
 impl CentralQp {
@@ -46,15 +116,20 @@ impl CentralQp {
     pub fn new(n: usize, k: usize, c: f64, rho: f64) -> CentralQp {
         let mut qp = CentralQp {
             n,
-            k,
             c,
             rho,
-            pairs: Vec::new(),
             kinds: Vec::new(),
             policy: PolicySolver::new(RowSet::new(2 * n, c, Vec::new(), None), rho),
             infeasible: Infeasible::Relax,
+            last: None,
+            solves: 0,
+            working_from: WORKING_SET_FROM,
         };
-        qp.rows_for(Vec::new());
+        let mut kinds: Vec<CentralKind> = (0..n)
+            .flat_map(|i| (0..k).map(move |kk| CentralKind::Obstacle(i, kk)))
+            .collect();
+        kinds.extend([CentralKind::Connectivity, CentralKind::Clf]);
+        qp.rows_for(kinds);
         qp
     }
 
@@ -63,91 +138,101 @@ impl CentralQp {
     /// and a solver failure holds every agent.
     pub fn with_policy(mut self, infeasible: Infeasible) -> CentralQp {
         self.infeasible = infeasible;
-        let pairs = std::mem::take(&mut self.pairs);
-        self.rows_for(pairs);
+        let kinds = std::mem::take(&mut self.kinds);
+        self.rows_for(kinds);
         self
     }
 
-    /// Rows for the pairs `pairs` (increasing (i, j)) and every other row, a new solver for them.
-    fn rows_for(&mut self, pairs: Vec<(usize, usize)>) {
-        let (n, k) = (self.n, self.k);
-        let mut kinds = Vec::new();
-        let mut cols = Vec::new();
-        for &(i, j) in &pairs {
-            kinds.push(CentralKind::Pair(i, j));
-            cols.push(vec![2 * i, 2 * i + 1, 2 * j, 2 * j + 1]);
-        }
-        for i in 0..n {
-            for kk in 0..k {
-                kinds.push(CentralKind::Obstacle(i, kk));
-                cols.push(vec![2 * i, 2 * i + 1]);
-            }
-        }
-        kinds.push(CentralKind::Connectivity);
-        cols.push((0..2 * n).collect());
-        kinds.push(CentralKind::Clf);
-        cols.push((0..2 * n).collect());
+    /// A new solver for the rows `kinds` (in the order of [`central_rows`], the connectivity and
+    /// CLF rows last).
+    fn rows_for(&mut self, kinds: Vec<CentralKind>) {
+        let n = self.n;
+        let cols: Vec<Vec<usize>> = kinds
+            .iter()
+            .map(|kind| match *kind {
+                CentralKind::Pair(i, j) => vec![2 * i, 2 * i + 1, 2 * j, 2 * j + 1],
+                CentralKind::Obstacle(i, _) => vec![2 * i, 2 * i + 1],
+                CentralKind::Connectivity | CentralKind::Clf => (0..2 * n).collect(),
+            })
+            .collect();
         let clf = cols.len() - 1;
-        self.pairs = pairs;
+        debug_assert_eq!(kinds[clf], CentralKind::Clf);
+        debug_assert_eq!(kinds[clf - 1], CentralKind::Connectivity);
         self.kinds = kinds;
         self.policy = PolicySolver::new(RowSet::new(2 * n, self.c, cols, Some(clf)), self.rho);
         self.policy.clamp_connectivity = (self.infeasible == Infeasible::Clamp).then_some(clf - 1);
     }
 
-    fn slot(&self, kind: CentralKind) -> usize {
-        let pairs = self.pairs.len();
-        match kind {
-            CentralKind::Pair(i, j) => self
-                .pairs
-                .binary_search(&(i, j))
-                .expect("every pair row's pair is in range"),
-            CentralKind::Obstacle(i, k) => pairs + i * self.k + k,
-            CentralKind::Connectivity => pairs + self.n * self.k,
-            CentralKind::Clf => pairs + self.n * self.k + 1,
-        }
-    }
-
     /// Solves (16) at the state of `terms`.
+    ///
+    /// Past [`WORKING_SET_FROM`] agents it solves the problem over a working set of its rows:
+    /// the connectivity and CLF rows, every violated constant row, and the rows within
+    /// [`WORKING_MARGIN`]·c of binding at the last step's control. Every row left out is then
+    /// checked at the answer, and those it breaks join the set, which is solved again, until
+    /// the answer meets every row. That answer is the full problem's through every stage of
+    /// the policy (docs/maths.md §6): a subset of the rows infeasible at a stage makes the whole
+    /// set infeasible there, and a solution of a stage over the subset that meets every other row
+    /// solves that stage over them all, their slacks zero. The set only grows within a step, so
+    /// it ends within as many solves as there are rows.
     pub fn solve(
         &mut self,
         model: &Model,
         terms: &Terms,
         positions: &[DVec2],
     ) -> Result<CentralSolution> {
-        let in_range: Vec<(usize, usize)> = terms.pairs.iter().map(|p| (p.i, p.j)).collect();
-        if in_range != self.pairs {
-            self.rows_for(in_range);
-        }
-        for s in self.policy.rows.state.iter_mut() {
-            *s = RowState::Satisfied;
-        }
-        for (i, p) in terms.nominal.iter().enumerate() {
-            self.policy.rows.nominal[2 * i..2 * i + 2].copy_from_slice(&[p.x, p.y]);
-        }
-        for row in central_rows(model, terms, positions) {
-            let slot = self.slot(row.kind);
-            let set = &mut self.policy.rows;
-            let norm = row
-                .coeffs
-                .iter()
-                .map(|(_, c)| c.length_squared())
-                .sum::<f64>()
-                .sqrt();
-            if norm > 0.0 && (row.rhs / norm).is_finite() {
-                for (e, (_, c)) in row.coeffs.iter().enumerate() {
-                    set.coef[slot][2 * e] = c.x / norm;
-                    set.coef[slot][2 * e + 1] = c.y / norm;
+        let rows: Vec<Row> = central_rows(model, terms, positions)
+            .into_iter()
+            .map(Row::new)
+            .collect();
+        let working = self.n > self.working_from;
+        let margin = WORKING_MARGIN * self.c;
+        let mut keep: Vec<bool> = rows
+            .iter()
+            .map(|r| {
+                !working
+                    || matches!(r.kind, CentralKind::Connectivity | CentralKind::Clf)
+                    || self.last.as_ref().is_none_or(|x| r.value(x) > -margin)
+            })
+            .collect();
+        loop {
+            let out = self.solve_rows(&rows, &keep)?;
+            let mut grew = false;
+            for (r, k) in rows.iter().zip(keep.iter_mut()) {
+                if !*k && r.value(&out.x) > 0.0 {
+                    *k = true;
+                    grew = true;
                 }
-                set.rhs[slot] = row.rhs / norm;
-                set.state[slot] = RowState::Active {
-                    slack: 1.0 / norm,
-                    dual_scale: norm,
-                };
-            } else if row.rhs < 0.0 {
-                set.state[slot] = RowState::Violated { value: -row.rhs };
+            }
+            if !grew {
+                self.last = Some(out.x.clone());
+                return Ok(self.solution(out));
             }
         }
-        let out = self.policy.solve(QpSolver::Clarabel)?;
+    }
+
+    /// The policy's outcome over the rows `keep` marks.
+    fn solve_rows(&mut self, rows: &[Row], keep: &[bool]) -> Result<Outcome> {
+        let kept = || rows.iter().zip(keep).filter(|(_, k)| **k).map(|(r, _)| r);
+        if !kept().map(|r| r.kind).eq(self.kinds.iter().copied()) {
+            self.rows_for(kept().map(|r| r.kind).collect());
+        }
+        let set = &mut self.policy.rows;
+        for (slot, row) in kept().enumerate() {
+            set.state[slot] = row.state;
+            if let RowState::Active { .. } = row.state {
+                for (e, (_, c)) in row.coeffs.iter().enumerate() {
+                    set.coef[slot][2 * e] = c.x;
+                    set.coef[slot][2 * e + 1] = c.y;
+                }
+                set.rhs[slot] = row.rhs;
+            }
+        }
+        self.solves += 1;
+        self.policy.solve(QpSolver::Clarabel)
+    }
+
+    /// The solution of one outcome, named by the solver's rows.
+    fn solution(&self, out: Outcome) -> CentralSolution {
         let m = self.kinds.len();
         let failing = out
             .failing
@@ -170,7 +255,7 @@ impl CentralQp {
             ),
             None => (Vec::new(), Vec::new()),
         };
-        Ok(CentralSolution {
+        CentralSolution {
             u: (0..self.n)
                 .map(|i| DVec2::new(out.x[2 * i], out.x[2 * i + 1]))
                 .collect(),
@@ -178,7 +263,7 @@ impl CentralQp {
             failing,
             row_duals,
             box_duals,
-        })
+        }
     }
 }
 
@@ -186,23 +271,72 @@ impl CentralQp {
 mod tests {
     use super::*;
 
-    /// The rows follow the pairs in range: their slots, then every agent's obstacle rows, the
-    /// connectivity row and the CLF row.
+    /// The rows come in the order of `central_rows`, the connectivity and CLF rows last.
     #[test]
-    fn rows_follow_the_pairs_in_range() {
+    fn rows_keep_the_order_of_the_central_rows() {
         let mut qp = CentralQp::new(5, 2, 1.0, 1000.0);
         assert_eq!(qp.kinds.len(), 5 * 2 + 2);
-        let pairs = vec![(0, 3), (1, 2), (2, 4)];
-        qp.rows_for(pairs.clone());
-        for (s, &(i, j)) in pairs.iter().enumerate() {
-            assert_eq!(qp.slot(CentralKind::Pair(i, j)), s);
-            assert_eq!(qp.kinds[s], CentralKind::Pair(i, j));
-        }
-        assert_eq!(
-            qp.kinds[qp.slot(CentralKind::Obstacle(3, 1))],
-            CentralKind::Obstacle(3, 1)
-        );
-        assert_eq!(qp.kinds[qp.slot(CentralKind::Clf)], CentralKind::Clf);
-        assert_eq!(qp.kinds.len(), 3 + 5 * 2 + 2);
+        assert_eq!(qp.kinds[3], CentralKind::Obstacle(1, 1));
+        let mut kinds = vec![
+            CentralKind::Pair(0, 3),
+            CentralKind::Pair(1, 2),
+            CentralKind::Obstacle(4, 0),
+        ];
+        kinds.extend([CentralKind::Connectivity, CentralKind::Clf]);
+        qp.rows_for(kinds.clone());
+        assert_eq!(qp.kinds, kinds);
+        assert_eq!(qp.policy.rows.clf_row, Some(4));
+        assert_eq!(qp.policy.rows.cols[0], vec![0, 1, 6, 7]);
+        assert_eq!(qp.policy.rows.cols[2], vec![8, 9]);
+        assert_eq!(qp.policy.rows.cols[3].len(), 10);
+    }
+
+    /// Past the threshold the working set gives the answer of the whole problem. The grid is
+    /// packed to 0.29 apart, closer than d0 = 0.3, so that its pair rows ask neighbours to part
+    /// and bind at the answer; the set starts with
+    /// the connectivity and CLF rows alone (a last control of NaN, near binding nowhere), so the
+    /// pair rows that bind must join it as the answers of the smaller sets break them.
+    #[test]
+    fn the_working_set_gives_the_whole_problems_answer() {
+        use crate::generate::{Shape, generate};
+        let s = generate(Shape::Grid, 256, 0, 1).unwrap();
+        let model = Model::new(&s);
+        let x: Vec<DVec2> = s
+            .agents
+            .iter()
+            .map(|a| DVec2::from(a.position) * (0.29 / 0.5))
+            .collect();
+        let terms = Terms::evaluate(&model, &x);
+        let (n, rho) = (model.n, 1000.0);
+        let mut whole = CentralQp::new(n, model.k(), model.c, rho);
+        whole.working_from = usize::MAX;
+        let mut working = CentralQp::new(n, model.k(), model.c, rho);
+        working.working_from = 0;
+        let a = whole.solve(&model, &terms, &x).unwrap();
+        working.last = Some(vec![f64::NAN; 2 * n]);
+        let b = working.solve(&model, &terms, &x).unwrap();
+        assert_eq!(a.status, QpStatus::Solved);
+        assert_eq!(b.status, a.status);
+        assert!(working.solves > 1, "the set grew");
+        assert!(working.kinds.len() < whole.kinds.len() / 2);
+        // Both are Clarabel's answers to the same 1-strongly convex problem, each within
+        // √(2·1e-13) ≈ 4.5e-7 of its optimum (qp::settings).
+        let worst =
+            a.u.iter()
+                .zip(&b.u)
+                .map(|(p, q)| (*p - *q).abs().max_element())
+                .fold(0.0, f64::max);
+        assert!(worst < 1e-6, "controls differ by {worst}");
+        let active = |s: &CentralSolution| {
+            let mut k: Vec<String> = s
+                .row_duals
+                .iter()
+                .filter(|(_, d)| *d > 1e-7)
+                .map(|(k, _)| k.to_string())
+                .collect();
+            k.sort();
+            k
+        };
+        assert_eq!(active(&a), active(&b));
     }
 }
