@@ -51,60 +51,48 @@ pub struct CentralQp {
     /// What a QP infeasible with its CLF row relaxed gives up.
     infeasible: Infeasible,
     /// The last solve's control, from which a working set starts.
-    last: Option<Vec<f64>>,
+    last: Option<Vec<DVec2>>,
     /// Solves of the policy, over every step so far (one a step over every row).
     pub solves: usize,
     /// Above this many agents, the working set.
     working_from: usize,
 }
 
-/// One row of (16), unit-normalised as the solver takes it.
+/// One row of (16), unit-normalised as the solver takes it (an active row's coefficients have
+/// length 1, so its value is a distance in the space of controls).
 struct Row {
-    kind: CentralKind,
-    coeffs: Vec<(usize, DVec2)>,
-    rhs: f64,
+    row: CentralRow,
     state: RowState,
 }
 
 impl Row {
-    fn new(row: CentralRow) -> Row {
+    fn new(mut row: CentralRow) -> Row {
         let norm = row
             .coeffs
             .iter()
             .map(|(_, c)| c.length_squared())
             .sum::<f64>()
             .sqrt();
-        let (coeffs, rhs, state) = if norm > 0.0 && (row.rhs / norm).is_finite() {
-            let coeffs = row.coeffs.iter().map(|&(a, c)| (a, c / norm)).collect();
-            let state = RowState::Active {
+        let state = if norm > 0.0 && (row.rhs / norm).is_finite() {
+            row.coeffs.iter_mut().for_each(|(_, c)| *c /= norm);
+            row.rhs /= norm;
+            RowState::Active {
                 slack: 1.0 / norm,
                 dual_scale: norm,
-            };
-            (coeffs, row.rhs / norm, state)
+            }
         } else if row.rhs < 0.0 {
-            (Vec::new(), 0.0, RowState::Violated { value: -row.rhs })
+            RowState::Violated { value: -row.rhs }
         } else {
-            (Vec::new(), 0.0, RowState::Satisfied)
+            RowState::Satisfied
         };
-        Row {
-            kind: row.kind,
-            coeffs,
-            rhs,
-            state,
-        }
+        Row { row, state }
     }
 
-    /// coef·x − rhs at the stacked control `x` (a distance: the coefficients are unit), ≤ 0
-    /// where the row holds; +∞ for a violated constant row, −∞ for a satisfied one.
-    fn value(&self, x: &[f64]) -> f64 {
+    /// The row's value at the control `u` ([`CentralRow::value`]), ≤ 0 where it holds: +∞ for
+    /// a violated constant row, −∞ for a satisfied one.
+    fn value(&self, u: &[DVec2]) -> f64 {
         match self.state {
-            RowState::Active { .. } => {
-                self.coeffs
-                    .iter()
-                    .map(|(a, c)| c.x * x[2 * a] + c.y * x[2 * a + 1])
-                    .sum::<f64>()
-                    - self.rhs
-            }
+            RowState::Active { .. } => self.row.value(u),
             RowState::Violated { .. } => f64::INFINITY,
             RowState::Satisfied => f64::NEG_INFINITY,
         }
@@ -190,45 +178,46 @@ impl CentralQp {
             .iter()
             .map(|r| {
                 !working
-                    || matches!(r.kind, CentralKind::Connectivity | CentralKind::Clf)
+                    || matches!(r.row.kind, CentralKind::Connectivity | CentralKind::Clf)
                     || self.last.as_ref().is_none_or(|x| r.value(x) > -margin)
             })
             .collect();
         loop {
-            let out = self.solve_rows(&rows, &keep)?;
+            let sol = self.solve_rows(&rows, &keep)?;
             let mut grew = false;
             for (r, k) in rows.iter().zip(keep.iter_mut()) {
-                if !*k && r.value(&out.x) > 0.0 {
+                if !*k && r.value(&sol.u) > 0.0 {
                     *k = true;
                     grew = true;
                 }
             }
             if !grew {
-                self.last = Some(out.x.clone());
-                return Ok(self.solution(out));
+                self.last = Some(sol.u.clone());
+                return Ok(sol);
             }
         }
     }
 
-    /// The policy's outcome over the rows `keep` marks.
-    fn solve_rows(&mut self, rows: &[Row], keep: &[bool]) -> Result<Outcome> {
+    /// The policy's solution over the rows `keep` marks.
+    fn solve_rows(&mut self, rows: &[Row], keep: &[bool]) -> Result<CentralSolution> {
         let kept = || rows.iter().zip(keep).filter(|(_, k)| **k).map(|(r, _)| r);
-        if !kept().map(|r| r.kind).eq(self.kinds.iter().copied()) {
-            self.rows_for(kept().map(|r| r.kind).collect());
+        if !kept().map(|r| r.row.kind).eq(self.kinds.iter().copied()) {
+            self.rows_for(kept().map(|r| r.row.kind).collect());
         }
         let set = &mut self.policy.rows;
         for (slot, row) in kept().enumerate() {
             set.state[slot] = row.state;
             if let RowState::Active { .. } = row.state {
-                for (e, (_, c)) in row.coeffs.iter().enumerate() {
+                for (e, (_, c)) in row.row.coeffs.iter().enumerate() {
                     set.coef[slot][2 * e] = c.x;
                     set.coef[slot][2 * e + 1] = c.y;
                 }
-                set.rhs[slot] = row.rhs;
+                set.rhs[slot] = row.row.rhs;
             }
         }
         self.solves += 1;
-        self.policy.solve(QpSolver::Clarabel)
+        let out = self.policy.solve(QpSolver::Clarabel)?;
+        Ok(self.solution(out))
     }
 
     /// The solution of one outcome, named by the solver's rows.
@@ -313,7 +302,7 @@ mod tests {
         let mut working = CentralQp::new(n, model.k(), model.c, rho);
         working.working_from = 0;
         let a = whole.solve(&model, &terms, &x).unwrap();
-        working.last = Some(vec![f64::NAN; 2 * n]);
+        working.last = Some(vec![DVec2::NAN; n]);
         let b = working.solve(&model, &terms, &x).unwrap();
         assert_eq!(a.status, QpStatus::Solved);
         assert_eq!(b.status, a.status);
