@@ -53,7 +53,7 @@ pub struct CentralQp {
     /// The last solve's control, from which a working set starts.
     last: Option<Vec<DVec2>>,
     /// Solves of the policy, over every step so far (one a step over every row).
-    pub solves: usize,
+    solves: usize,
     /// Above this many agents, the working set.
     working_from: usize,
 }
