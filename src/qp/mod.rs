@@ -379,6 +379,9 @@ pub(crate) struct PolicySolver {
     /// half-plane: one solve makes a row's half-plane for up to three of its stages, and the
     /// re-solves of the clamp's cascade change only the rows whose terms a clamp moved.
     unit_planes: Vec<(DVec2, f64, exact::HalfPlane)>,
+    /// The rows `planes` leaves out as it stands, while the rows are those of the current solve
+    /// (`None` before its first half-planes are made).
+    planes_without: Option<[Option<usize>; 2]>,
 }
 
 impl PolicySolver {
@@ -392,6 +395,7 @@ impl PolicySolver {
             planes: Vec::new(),
             index: Vec::new(),
             unit_planes: Vec::new(),
+            planes_without: None,
         }
     }
 
@@ -564,6 +568,7 @@ impl PolicySolver {
     /// Solves the current rows through the policy with `solver` ([`QpSolver::Exact`] only for
     /// two variables; its all-rows-relaxed stage falls back on Clarabel where it gives no answer).
     pub fn solve(&mut self, solver: QpSolver) -> Result<Outcome> {
+        self.planes_without = None;
         let m = self.rows.m();
         let violated: Vec<usize> = (0..m)
             .filter(|&r| matches!(self.rows.state[r], RowState::Violated { .. }))
@@ -700,8 +705,29 @@ impl PolicySolver {
 
     /// The active rows as half-planes, the box first (for [`exact::min_norm`]), with each
     /// half-plane's row index in the outcome's numbering (non-box rows, then `m + k` for box k).
-    /// The rows `without` names are left out.
+    /// The rows `without` names are left out. Within one solve a later stage leaves out more
+    /// rows than an earlier one: the list it made is then thinned, in its order, rather than
+    /// made again.
     fn half_planes(&mut self, without: [Option<usize>; 2]) {
+        let left_out = |w: [Option<usize>; 2]| w.into_iter().flatten();
+        if let Some(made) = self.planes_without
+            && left_out(made).all(|r| without.contains(&Some(r)))
+        {
+            let (planes, index) = (&mut self.planes, &mut self.index);
+            let mut kept = 0;
+            for p in 0..planes.len() {
+                if !without.contains(&Some(index[p])) {
+                    planes[kept] = planes[p];
+                    index[kept] = index[p];
+                    kept += 1;
+                }
+            }
+            planes.truncate(kept);
+            index.truncate(kept);
+            self.planes_without = Some(without);
+            return;
+        }
+        self.planes_without = Some(without);
         let rs = &self.rows;
         debug_assert_eq!(rs.n_vars, 2, "the exact solver takes two-variable QPs");
         let m = rs.m();
