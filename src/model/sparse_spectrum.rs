@@ -161,6 +161,22 @@ impl SparseSpectrum {
         lap: &SparseLaplacian,
         op: impl Fn(ArrayView2<f64>) -> Array2<f64>,
     ) -> Spectrum {
+        self.solve_part(lap, op, true)
+    }
+
+    /// λ2 of `lap` alone, the same value [`SparseSpectrum::solve`] gives: its solve for λ_max,
+    /// which only scales the near-repeated flag, is left out.
+    pub fn lambda2(&mut self, lap: &SparseLaplacian) -> f64 {
+        self.solve_part(lap, |x| lap.apply(x), false).lambda2
+    }
+
+    /// The spectrum, λ_max solved for where `top` says so (else taken as the Gershgorin bound).
+    fn solve_part(
+        &mut self,
+        lap: &SparseLaplacian,
+        op: impl Fn(ArrayView2<f64>) -> Array2<f64>,
+        top: bool,
+    ) -> Spectrum {
         let n = lap.n;
         if n < SPARSE_FROM {
             return dense_spectrum(&lap.dense(), n);
@@ -216,6 +232,11 @@ impl SparseSpectrum {
             return dense_spectrum(&lap.dense(), n);
         };
         let bound = 2.0 * lap.degree.iter().fold(0.0f64, |m, d| m.max(*d));
+        if !top {
+            sign_fiedler(&mut fiedler);
+            self.low = Some(low.eigvecs);
+            return spectrum_of(low.eigvals[0], low.eigvals[1], bound, fiedler);
+        }
         let top = lobpcg(
             op,
             start(&self.top, 1, 3),
@@ -236,18 +257,22 @@ impl SparseSpectrum {
             Err((_, Some(t))) => t.eigvals[0],
             Err((_, None)) => bound,
         };
-        let (l2, l3) = (low.eigvals[0], low.eigvals[1]);
         sign_fiedler(&mut fiedler);
         self.low = Some(low.eigvecs);
-        let gap = l2.min(l3 - l2);
-        Spectrum {
-            lambda2: l2,
-            lambda3: Some(l3),
-            lambda_max: lambda_max.max(l3),
-            fiedler,
-            gap,
-            repeated: gap <= LAMBDA2_REPEAT_TOL * lambda_max.max(1.0),
-        }
+        spectrum_of(low.eigvals[0], low.eigvals[1], lambda_max, fiedler)
+    }
+}
+
+/// The spectrum of λ2 = `l2`, λ3 = `l3` and λ_max = `lambda_max` with the Fiedler vector.
+fn spectrum_of(l2: f64, l3: f64, lambda_max: f64, fiedler: Vec<f64>) -> Spectrum {
+    let gap = l2.min(l3 - l2);
+    Spectrum {
+        lambda2: l2,
+        lambda3: Some(l3),
+        lambda_max: lambda_max.max(l3),
+        fiedler,
+        gap,
+        repeated: gap <= LAMBDA2_REPEAT_TOL * lambda_max.max(1.0),
     }
 }
 

@@ -134,16 +134,19 @@ pub fn spectrum_with(
     lap: &SparseLaplacian,
     warm: &mut SparseSpectrum,
 ) -> Spectrum {
-    let n = lap.n();
-    let sparse = match solver {
+    if is_sparse(solver, lap.n()) {
+        warm.solve(lap)
+    } else {
+        dense_spectrum(&lap.dense(), lap.n())
+    }
+}
+
+/// Whether `solver` takes the sparse solver for `n` agents.
+fn is_sparse(solver: Eigensolver, n: usize) -> bool {
+    match solver {
         Eigensolver::Auto => n > DENSE_UP_TO,
         Eigensolver::Dense => false,
         Eigensolver::Sparse => true,
-    };
-    if sparse {
-        warm.solve(lap)
-    } else {
-        dense_spectrum(&lap.dense(), n)
     }
 }
 
@@ -166,7 +169,11 @@ pub fn binary_lambda2_with(
     if !lap.is_connected() {
         return 0.0;
     }
-    spectrum_with(model.eigensolver, &lap, warm).lambda2
+    if is_sparse(model.eigensolver, n) {
+        warm.lambda2(&lap)
+    } else {
+        dense_spectrum(&lap.dense(), n).lambda2
+    }
 }
 
 /// The CLF terms of one agent at x: (V_i, h_i, hV_i, ∇(hV_i)) with V_i = eᵀΣe − 1 + eps,
