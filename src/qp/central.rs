@@ -183,7 +183,7 @@ impl CentralQp {
             })
             .collect();
         loop {
-            let sol = self.solve_rows(&rows, &keep)?;
+            let sol = self.solve_rows(&rows, &keep, &terms.nominal)?;
             let mut grew = false;
             for (r, k) in rows.iter().zip(keep.iter_mut()) {
                 if !*k && r.value(&sol.u) > 0.0 {
@@ -198,13 +198,21 @@ impl CentralQp {
         }
     }
 
-    /// The policy's solution over the rows `keep` marks.
-    fn solve_rows(&mut self, rows: &[Row], keep: &[bool]) -> Result<CentralSolution> {
+    /// The policy's solution over the rows `keep` marks, with every agent's nominal control.
+    fn solve_rows(
+        &mut self,
+        rows: &[Row],
+        keep: &[bool],
+        nominal: &[DVec2],
+    ) -> Result<CentralSolution> {
         let kept = || rows.iter().zip(keep).filter(|(_, k)| **k).map(|(r, _)| r);
         if !kept().map(|r| r.row.kind).eq(self.kinds.iter().copied()) {
             self.rows_for(kept().map(|r| r.row.kind).collect());
         }
         let set = &mut self.policy.rows;
+        for (i, p) in nominal.iter().enumerate() {
+            set.nominal[2 * i..2 * i + 2].copy_from_slice(&[p.x, p.y]);
+        }
         for (slot, row) in kept().enumerate() {
             set.state[slot] = row.state;
             if let RowState::Active { .. } = row.state {
