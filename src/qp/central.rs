@@ -288,34 +288,26 @@ mod tests {
         assert_eq!(qp.policy.rows.cols[3].len(), 10);
     }
 
-    /// Past the threshold the working set gives the answer of the whole problem. The grid is
-    /// packed to 0.29 apart, closer than d0 = 0.3, so that its pair rows ask neighbours to part
-    /// and bind at the answer; the set starts with
-    /// the connectivity and CLF rows alone (a last control of NaN, near binding nowhere), so the
-    /// pair rows that bind must join it as the answers of the smaller sets break them.
-    #[test]
-    fn the_working_set_gives_the_whole_problems_answer() {
-        use crate::generate::{Shape, generate};
-        let s = generate(Shape::Grid, 256, 0, 1).unwrap();
-        let model = Model::new(&s);
-        let x: Vec<DVec2> = s
-            .agents
-            .iter()
-            .map(|a| DVec2::from(a.position) * (0.29 / 0.5))
-            .collect();
-        let terms = Terms::evaluate(&model, &x);
+    /// Solves (16) at `x` over every row and over a working set that starts with the
+    /// connectivity and CLF rows alone (a last control of NaN, near binding nowhere), and checks
+    /// that both give the same answer. Returns the working set's solves and rows, the whole
+    /// problem's rows, and how many agents' controls are their nominal ones.
+    fn working_against_whole(
+        s: &crate::scenario::Scenario,
+        x: &[DVec2],
+    ) -> (usize, usize, usize, usize) {
+        let model = Model::new(s);
+        let terms = Terms::evaluate(&model, x);
         let (n, rho) = (model.n, 1000.0);
         let mut whole = CentralQp::new(n, model.k(), model.c, rho);
         whole.working_from = usize::MAX;
         let mut working = CentralQp::new(n, model.k(), model.c, rho);
         working.working_from = 0;
-        let a = whole.solve(&model, &terms, &x).unwrap();
         working.last = Some(vec![DVec2::NAN; n]);
-        let b = working.solve(&model, &terms, &x).unwrap();
+        let a = whole.solve(&model, &terms, x).unwrap();
+        let b = working.solve(&model, &terms, x).unwrap();
         assert_eq!(a.status, QpStatus::Solved);
         assert_eq!(b.status, a.status);
-        assert!(working.solves > 1, "the set grew");
-        assert!(working.kinds.len() < whole.kinds.len() / 2);
         // Both are Clarabel's answers to the same 1-strongly convex problem, each within
         // √(2·1e-13) ≈ 4.5e-7 of its optimum (qp::settings).
         let worst =
@@ -335,5 +327,47 @@ mod tests {
             k
         };
         assert_eq!(active(&a), active(&b));
+        let nominal =
+            b.u.iter()
+                .zip(&terms.nominal)
+                .filter(|(u, p)| u.distance(**p) < 1e-6)
+                .count();
+        (
+            working.solves,
+            working.kinds.len(),
+            whole.kinds.len(),
+            nominal,
+        )
+    }
+
+    /// Past the threshold the working set gives the answer of the whole problem. A grid packed
+    /// to 0.29 apart, closer than d0 = 0.3, has pair rows that ask neighbours to part and bind at
+    /// the answer, so they must join the set as the smaller sets' answers break them.
+    #[test]
+    fn the_working_set_gives_the_whole_problems_answer() {
+        use crate::generate::{Shape, generate};
+        let s = generate(Shape::Grid, 256, 0, 1).unwrap();
+        let x: Vec<DVec2> = s
+            .agents
+            .iter()
+            .map(|a| DVec2::from(a.position) * (0.29 / 0.5))
+            .collect();
+        let (solves, rows, all, _) = working_against_whole(&s, &x);
+        assert!(solves > 1, "the set grew");
+        assert!(rows < all / 2, "{rows} of {all} rows");
+    }
+
+    /// The same with a nominal control of the user's: the ring of 256 agents sent to their
+    /// antipodal goals, each agent's nominal control pointing across the ring. At the start no
+    /// row holds most agents back, so most controls are the nominal ones (the objective is
+    /// ½‖u − u_nom‖²).
+    #[test]
+    fn the_working_set_takes_the_nominal_control() {
+        use crate::generate::{Shape, generate};
+        let s = generate(Shape::Swap, 256, 0, 1).unwrap();
+        assert!(s.nominal.is_some());
+        let x: Vec<DVec2> = s.agents.iter().map(|a| DVec2::from(a.position)).collect();
+        let (_, _, _, nominal) = working_against_whole(&s, &x);
+        assert!(nominal > 128, "{nominal} of 256 controls nominal");
     }
 }
