@@ -52,8 +52,6 @@ pub struct CentralQp {
     infeasible: Infeasible,
     /// The last solve's control, from which a working set starts.
     last: Option<Vec<DVec2>>,
-    /// Solves of the policy, over every step so far (one a step over every row).
-    solves: usize,
     /// Above this many agents, the working set.
     working_from: usize,
 }
@@ -110,7 +108,6 @@ impl CentralQp {
             policy: PolicySolver::new(RowSet::new(2 * n, c, Vec::new(), None), rho),
             infeasible: Infeasible::Relax,
             last: None,
-            solves: 0,
             working_from: WORKING_SET_FROM,
         };
         let mut kinds: Vec<CentralKind> = (0..n)
@@ -223,7 +220,6 @@ impl CentralQp {
                 set.rhs[slot] = row.row.rhs;
             }
         }
-        self.solves += 1;
         let out = self.policy.solve(QpSolver::Clarabel)?;
         Ok(self.solution(out))
     }
@@ -290,12 +286,9 @@ mod tests {
 
     /// Solves (16) at `x` over every row and over a working set that starts with the
     /// connectivity and CLF rows alone (a last control of NaN, near binding nowhere), and checks
-    /// that both give the same answer. Returns the working set's solves and rows, the whole
-    /// problem's rows, and how many agents' controls are their nominal ones.
-    fn working_against_whole(
-        s: &crate::scenario::Scenario,
-        x: &[DVec2],
-    ) -> (usize, usize, usize, usize) {
+    /// that both give the same answer. Returns the working set's rows, the whole problem's rows,
+    /// and how many agents' controls are their nominal ones.
+    fn working_against_whole(s: &crate::scenario::Scenario, x: &[DVec2]) -> (usize, usize, usize) {
         let model = Model::new(s);
         let terms = Terms::evaluate(&model, x);
         let (n, rho) = (model.n, 1000.0);
@@ -332,12 +325,7 @@ mod tests {
                 .zip(&terms.nominal)
                 .filter(|(u, p)| u.distance(**p) < 1e-6)
                 .count();
-        (
-            working.solves,
-            working.kinds.len(),
-            whole.kinds.len(),
-            nominal,
-        )
+        (working.kinds.len(), whole.kinds.len(), nominal)
     }
 
     /// Past the threshold the working set gives the answer of the whole problem. A grid packed
@@ -352,8 +340,8 @@ mod tests {
             .iter()
             .map(|a| DVec2::from(a.position) * (0.29 / 0.5))
             .collect();
-        let (solves, rows, all, _) = working_against_whole(&s, &x);
-        assert!(solves > 1, "the set grew");
+        let (rows, all, _) = working_against_whole(&s, &x);
+        assert!(rows > 2, "the set grew past the connectivity and CLF rows");
         assert!(rows < all / 2, "{rows} of {all} rows");
     }
 
@@ -367,7 +355,7 @@ mod tests {
         let s = generate(Shape::Swap, 256, 0, 1).unwrap();
         assert!(s.nominal.is_some());
         let x: Vec<DVec2> = s.agents.iter().map(|a| DVec2::from(a.position)).collect();
-        let (_, _, _, nominal) = working_against_whole(&s, &x);
+        let (_, _, nominal) = working_against_whole(&s, &x);
         assert!(nominal > 128, "{nominal} of 256 controls nominal");
     }
 }

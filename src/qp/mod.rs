@@ -713,17 +713,12 @@ impl PolicySolver {
         if let Some(made) = self.planes_without
             && left_out(made).all(|r| without.contains(&Some(r)))
         {
-            let (planes, index) = (&mut self.planes, &mut self.index);
-            let mut kept = 0;
-            for p in 0..planes.len() {
-                if !without.contains(&Some(index[p])) {
-                    planes[kept] = planes[p];
-                    index[kept] = index[p];
-                    kept += 1;
-                }
-            }
-            planes.truncate(kept);
-            index.truncate(kept);
+            let kept = |r: &usize| !without.contains(&Some(*r));
+            // `retain` visits the elements once each, in order: the planes follow their indices.
+            let mut keep = self.index.iter().map(kept);
+            self.planes
+                .retain(|_| keep.next().expect("one index a plane"));
+            self.index.retain(kept);
             self.planes_without = Some(without);
             return;
         }
