@@ -4,6 +4,23 @@
 
 use std::path::PathBuf;
 
+/// A number as a message shows it: the shortest form that reads back exactly, in exponent form
+/// where that would spell out more than 16 digits (|v| ≥ 1e16, or below 1e-5 and not zero), so
+/// that a field set to 1e300 reads `1e300` in its error line rather than 301 digits.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Shown(pub f64);
+
+impl std::fmt::Display for Shown {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let a = self.0.abs();
+        if a.is_finite() && a != 0.0 && !(1e-5..1e16).contains(&a) {
+            write!(f, "{:e}", self.0)
+        } else {
+            write!(f, "{}", self.0)
+        }
+    }
+}
+
 /// Everything that can go wrong in loading, simulating or writing a scenario.
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
@@ -144,3 +161,34 @@ impl Error {
 
 /// Result with the library's [`Error`].
 pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+#[cfg(test)]
+mod tests {
+    use super::Shown;
+
+    #[test]
+    fn numbers_are_shown_short_and_exact() {
+        for (v, shown) in [
+            (0.05, "0.05"),
+            (5.0, "5"),
+            (0.0, "0"),
+            (-1.0, "-1"),
+            (123456.5, "123456.5"),
+            (1e-5, "0.00001"),
+            (1e300, "1e300"),
+            (-1e300, "-1e300"),
+            (5e298, "5e298"),
+            (1e16, "1e16"),
+            (1e-300, "1e-300"),
+            (2.5e-7, "2.5e-7"),
+            (f64::INFINITY, "inf"),
+            (f64::NAN, "NaN"),
+        ] {
+            assert_eq!(Shown(v).to_string(), shown, "{v:e}");
+            // The shown text reads back as the same number.
+            if v.is_finite() {
+                assert_eq!(shown.parse::<f64>().unwrap(), v);
+            }
+        }
+    }
+}

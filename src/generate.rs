@@ -25,7 +25,7 @@
 //! Ω stays in the file (the format requires it; a `goal` run does not use it): the disc over
 //! the goals.
 
-use crate::error::{Error, Result};
+use crate::error::{Error, Result, Shown};
 use crate::model::terms::Terms;
 use crate::model::{Model, positions};
 use crate::scenario::{AgentSpec, NominalKind, NominalSpec, ObstacleSpec, Scenario, Target};
@@ -169,14 +169,14 @@ pub fn generate_in(
                  grid or a random tree takes up to {MAX_AGENTS}"
             )
         } else {
-            format!("must be from 2 to {most}, got {n}")
+            format!("the number of agents must be from 2 to {most}, got {n}")
         };
         return Err(bad("--agents", why));
     }
     if k > 10 * n {
         return Err(bad(
             "--obstacles",
-            format!("at most 10 per agent ({}), got {k}", 10 * n),
+            format!("at most 10 obstacles per agent ({}), got {k}", 10 * n),
         ));
     }
     if shape == Shape::Navigate {
@@ -337,7 +337,10 @@ fn tree_in_square(rng: &mut ChaCha8Rng, n: usize, d0: f64, l: f64) -> Option<Vec
 /// The `navigate` scenario: see the module documentation.
 fn navigate(n: usize, k: usize, seed: u64, l: f64) -> Result<Scenario> {
     if !(l.is_finite() && l > 0.0) {
-        return Err(bad("--area", format!("must be a positive number, got {l}")));
+        return Err(bad(
+            "--area",
+            format!("must be a positive number, got {}", Shown(l)),
+        ));
     }
     let mut s = Scenario::paper();
     let d0 = s.params.d0;

@@ -3,7 +3,7 @@
 //! A scenario is parsed into [`Scenario`] with unknown fields rejected, then [`Scenario::validate`]
 //! checks every value once and names the first bad field. Nothing downstream re-validates.
 
-use crate::error::{Error, Result};
+use crate::error::{Error, Result, Shown};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
@@ -716,7 +716,10 @@ impl Scenario {
         ];
         for (field, v) in positive {
             if v <= 0.0 {
-                return Err(Error::bad(field, format!("must be positive, got {v}")));
+                return Err(Error::bad(
+                    field,
+                    format!("must be positive, got {}", Shown(v)),
+                ));
             }
         }
         if s.infeasible == Infeasible::Clamp {
@@ -728,9 +731,10 @@ impl Scenario {
                         field,
                         format!(
                             "times sim.dt must be at most 1 with sim.infeasible = \"clamp\", got \
-                             {g} × {} = {}",
-                            s.dt,
-                            g * s.dt
+                             {} × {} = {}",
+                            Shown(g),
+                            Shown(s.dt),
+                            Shown(g * s.dt)
                         ),
                     ));
                 }
@@ -739,43 +743,51 @@ impl Scenario {
         if let Some(w) = p.weight_scale.filter(|w| *w <= 0.0) {
             return Err(Error::bad(
                 "params.weight_scale",
-                format!("must be positive, got {w}"),
+                format!("must be positive, got {}", Shown(w)),
             ));
         }
         if let Some(w) = s.clf_slack_weight.filter(|w| *w <= 0.0) {
             return Err(Error::bad(
                 "sim.clf_slack_weight",
-                format!("must be positive, got {w}"),
+                format!("must be positive, got {}", Shown(w)),
             ));
         }
         if p.eps_c < 0.0 {
             return Err(Error::bad(
                 "params.eps_c",
-                format!("must be non-negative, got {}", p.eps_c),
+                format!("must be non-negative, got {}", Shown(p.eps_c)),
             ));
         }
         if p.eps_c >= p.d_c {
             return Err(Error::bad(
                 "params.eps_c",
-                format!("must be less than d_c = {}, got {}", p.d_c, p.eps_c),
+                format!(
+                    "must be less than d_c = {}, got {}",
+                    Shown(p.d_c),
+                    Shown(p.eps_c)
+                ),
             ));
         }
         if p.d0 < 0.0 {
             return Err(Error::bad(
                 "params.d0",
-                format!("must be non-negative, got {}", p.d0),
+                format!("must be non-negative, got {}", Shown(p.d0)),
             ));
         }
         if p.d0 >= p.d_c {
             return Err(Error::bad(
                 "params.d0",
-                format!("must be less than d_c = {}, got {}", p.d_c, p.d0),
+                format!(
+                    "must be less than d_c = {}, got {}",
+                    Shown(p.d_c),
+                    Shown(p.d0)
+                ),
             ));
         }
         if p.chi < 0.0 {
             return Err(Error::bad(
                 "params.chi",
-                format!("must be non-negative, got {}", p.chi),
+                format!("must be non-negative, got {}", Shown(p.chi)),
             ));
         }
         if !(p.eps > 0.0 && p.eps < 1.0) {
@@ -783,7 +795,7 @@ impl Scenario {
                 "params.eps",
                 format!(
                     "must lie in (0, 1) so that Ω^ε is a non-empty part of Ω, got {}",
-                    p.eps
+                    Shown(p.eps)
                 ),
             ));
         }
@@ -852,7 +864,8 @@ impl Scenario {
                 "sampler",
                 format!(
                     "the box is too wide: box_max[{k}] − box_min[{k}] = {} − ({}) overflows",
-                    b.box_max[k], b.box_min[k]
+                    Shown(b.box_max[k]),
+                    Shown(b.box_min[k])
                 ),
             ));
         }
@@ -860,7 +873,7 @@ impl Scenario {
             if o.radius <= 0.0 {
                 return Err(Error::bad(
                     format!("obstacles[{i}].radius"),
-                    format!("must be positive, got {}", o.radius),
+                    format!("must be positive, got {}", Shown(o.radius)),
                 ));
             }
         }
@@ -912,14 +925,18 @@ impl Scenario {
             if let Some(v) = v.filter(|v| *v <= 0.0) {
                 return Err(Error::bad(
                     format!("nominal.{f}"),
-                    format!("must be positive, got {v}"),
+                    format!("must be positive, got {}", Shown(v)),
                 ));
             }
         }
         if let Some(v) = n.max_speed.filter(|v| !(*v > 0.0 && *v <= c)) {
             return Err(Error::bad(
                 "nominal.max_speed",
-                format!("must lie in (0, c = {c}] (the box bounds the control anyway), got {v}"),
+                format!(
+                    "must lie in (0, c = {}] (the box bounds the control anyway), got {}",
+                    Shown(c),
+                    Shown(v)
+                ),
             ));
         }
         Ok(())
@@ -961,13 +978,16 @@ impl Scenario {
             ("kI", e.ki),
         ] {
             if !(v.is_finite() && v > 0.0) {
-                return Err(Error::bad(field(f), format!("must be positive, got {v}")));
+                return Err(Error::bad(
+                    field(f),
+                    format!("must be positive, got {}", Shown(v)),
+                ));
             }
         }
         if !(e.warmup.is_finite() && e.warmup >= 0.0 && e.warmup <= 1e7) {
             return Err(Error::bad(
                 field("warmup"),
-                format!("must lie in [0, 1e7] (fast time), got {}", e.warmup),
+                format!("must lie in [0, 1e7] (fast time), got {}", Shown(e.warmup)),
             ));
         }
         let n = self.agents.len();
@@ -1013,7 +1033,9 @@ impl Scenario {
             return Err(Error::bad(
                 field,
                 format!(
-                    "the weight scale sigma = (d_c − eps_c)^4/ln 2 = {sigma} is not a positive finite number"
+                    "the weight scale sigma = (d_c − eps_c)^4/ln 2 = {} is not a positive finite \
+                     number",
+                    Shown(sigma)
                 ),
             ));
         }
@@ -1025,7 +1047,8 @@ impl Scenario {
                 field,
                 format!(
                     "the Laplacian weight exp((R² − d²)²/sigma) − 1 overflows: R⁴/sigma = {exponent:e} \
-                     with R = d_c − eps_c = {r} and sigma = {sigma:e} (it must stay below 700)"
+                     with R = d_c − eps_c = {} and sigma = {sigma:e} (it must stay below 700)",
+                    Shown(r)
                 ),
             ));
         }
@@ -1036,9 +1059,10 @@ impl Scenario {
             return Err(Error::bad(
                 "params.xi",
                 format!(
-                    "eta·xi = {:e} (with the substep eta = {eta}) must be below 2, or the mismatch \
+                    "eta·xi = {:e} (with the substep eta = {}) must be below 2, or the mismatch \
                      variables diverge",
-                    eta * p.xi
+                    eta * p.xi,
+                    Shown(eta)
                 ),
             ));
         }

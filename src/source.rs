@@ -77,9 +77,20 @@ impl Generator {
         }
     }
 
+    /// The generator as it is written on the command line: `grid:100`, `grid:100:5`,
+    /// `random:200:0:7` (`grid:N` for a bare shape).
+    pub fn spelled(&self) -> String {
+        self.parts().join(":")
+    }
+
     /// The scenario's name, and the default output directories' stem: the generator's parts
     /// joined by `-` (`grid-100`, `grid-100-5`, `random-200-0-7`).
     pub fn name(&self) -> String {
+        self.parts().join("-")
+    }
+
+    /// The shape, N, and K and the seed where they are not zero (K where the seed is not).
+    fn parts(&self) -> Vec<String> {
         let mut parts = vec![
             self.shape.name().to_string(),
             self.agents.map_or("N".into(), |n| n.to_string()),
@@ -90,7 +101,7 @@ impl Generator {
         if self.seed > 0 {
             parts.push(self.seed.to_string());
         }
-        parts.join("-")
+        parts
     }
 
     /// The generated scenario with `overrides` applied, validated.
@@ -103,7 +114,14 @@ impl Generator {
                 self.shape.name()
             ),
         })?;
-        let mut s = generate(self.shape, n, self.obstacles, self.seed)?;
+        // The generator's checks name `generate`'s options; here the user wrote the generator.
+        let mut s = generate(self.shape, n, self.obstacles, self.seed).map_err(|e| match e {
+            Error::BadOption { why, .. } => Error::BadOption {
+                option: "--scenario".into(),
+                why: format!("`{}`: {why}", self.spelled()),
+            },
+            e => e,
+        })?;
         s.name = self.name();
         let text = to_file_text(&s, self.shape, self.seed, None);
         Scenario::from_toml_str(&text, &s.name, overrides)

@@ -373,6 +373,52 @@ pub fn agents_scenario(source: &str, n: &str, overrides: &[String]) -> Result<Sc
     generator.with_agents(n).load(overrides)
 }
 
+/// An input error of the scenario made from a cell's `values` (`agents=10 params.xi=0.2`) blamed
+/// on `--grid`, naming them; any other error as it is.
+pub fn blame_cell(values: &str, e: Error) -> Error {
+    if e.is_input_error() {
+        bad_grid(format!("{values}: {e}"))
+    } else {
+        e
+    }
+}
+
+/// The scenario of one cell: `source` with `set`, then the cell's values, then its
+/// controller, validated; an error of the cell's values is blamed on `--grid`, naming them.
+pub fn cell_scenario(cell: &Cell, source: &str, set: &[String]) -> Result<Scenario> {
+    let mut overrides = set.to_vec();
+    let mut agents = None;
+    for (k, v) in &cell.values {
+        match k.as_str() {
+            AGENTS => agents = Some(v.as_str()),
+            _ => overrides.push(format!("{k}={v}")),
+        }
+    }
+    let loaded = match agents {
+        None => crate::source::load(source, &overrides),
+        Some(n) => agents_scenario(source, n, &overrides),
+    };
+    let mut s = loaded.map_err(|e| blame_cell(&cell.describe(), e))?;
+    // A grid over `sim.controller` names each cell's controller itself.
+    if !cell.values.iter().any(|(k, _)| k == "sim.controller") {
+        s.sim.controller = cell.controller;
+    }
+    Ok(s)
+}
+
+/// Every cell of `axes` × `controllers` checked before anything runs: the grid's own checks
+/// ([`cell_count`]) and each cell's scenario ([`cell_scenario`]), so that a command refuses a
+/// bad value of any cell with its one error line before it says what it will run.
+pub fn check_cells(
+    axes: &[Axis],
+    controllers: &[ControllerKind],
+    source: &str,
+    set: &[String],
+) -> Result<()> {
+    cell_count(axes, controllers)?;
+    cells(axes, controllers).try_for_each(|cell| cell_scenario(&cell, source, set).map(drop))
+}
+
 /// A sweep: its grid, controllers and the batch every cell runs.
 pub struct Sweep {
     /// The axes.
@@ -386,35 +432,6 @@ pub struct Sweep {
 }
 
 impl Sweep {
-    /// The scenario of one cell: `source` with `set`, then the cell's values, then its
-    /// controller, validated; an error of the cell's values is blamed on `--grid`, naming them.
-    pub fn scenario(&self, cell: &Cell, source: &str, set: &[String]) -> Result<Scenario> {
-        let mut overrides = set.to_vec();
-        let mut agents = None;
-        for (k, v) in &cell.values {
-            match k.as_str() {
-                AGENTS => agents = Some(v.as_str()),
-                _ => overrides.push(format!("{k}={v}")),
-            }
-        }
-        let loaded = match agents {
-            None => crate::source::load(source, &overrides),
-            Some(n) => agents_scenario(source, n, &overrides),
-        };
-        let mut s = loaded.map_err(|e| {
-            if e.is_input_error() {
-                bad_grid(format!("{}: {e}", cell.describe()))
-            } else {
-                e
-            }
-        })?;
-        // A grid over `sim.controller` names each cell's controller itself.
-        if !cell.values.iter().any(|(k, _)| k == "sim.controller") {
-            s.sim.controller = cell.controller;
-        }
-        Ok(s)
-    }
-
     /// The number of cells, after the grid's own checks ([`cell_count`]).
     pub fn count(&self) -> Result<usize> {
         cell_count(&self.axes, &self.controllers)
@@ -485,7 +502,7 @@ impl Sweep {
         }
         let cell_dir = |cell: &Cell| dir.join("cells").join(cell.name(both));
         for cell in cells(&self.axes, &self.controllers) {
-            let scenario = self.scenario(&cell, source, set)?;
+            let scenario = cell_scenario(&cell, source, set)?;
             let d = cell_dir(&cell);
             if d.exists() {
                 let want = mc::spec_of(backend(&scenario), &scenario, &self.batch);
@@ -504,7 +521,7 @@ impl Sweep {
         // others still run, and sweep.csv says why these have no runs.
         let mut undrawn: Vec<(String, String)> = Vec::new();
         for (k, cell) in cells(&self.axes, &self.controllers).enumerate() {
-            let scenario = self.scenario(&cell, source, set)?;
+            let scenario = cell_scenario(&cell, source, set)?;
             let name = cell.name(both);
             let mut report: Box<Progress<'_>> =
                 Box::new(|done, owned| progress(k, count, &name, done, owned));

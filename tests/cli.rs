@@ -140,6 +140,84 @@ fn bad_values_are_refused_naming_the_field() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("/no/such/file.toml"));
 }
 
+/// `args` refused with exit code 2 and the one line `line` on stderr, leaving no `--out`.
+#[track_caller]
+fn assert_refused_args(args: &[&str], line: &str) {
+    let d = tmp();
+    let out = d.path().join("out");
+    let o = bin().args(args).arg("--out").arg(&out).output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{args:?}: {err}");
+    assert_eq!(err.trim(), line, "{args:?}");
+    assert!(!out.exists(), "output written for {args:?}");
+}
+
+#[test]
+fn a_generator_out_of_range_is_blamed_on_what_the_user_wrote() {
+    // `generate`'s own checks name its options; through --scenario they name the generator, and
+    // through a sweep's `agents` axis the cell as well, for its first value as for any other.
+    assert_refused_args(
+        &["run", "--scenario", "grid:0"],
+        "error: option --scenario: `grid:0`: the number of agents must be from 2 to 20000, got 0",
+    );
+    assert_refused_args(
+        &["batch", "--scenario", "grid:4:41", "--runs", "1"],
+        "error: option --scenario: `grid:4:41`: at most 10 obstacles per agent (40), got 41",
+    );
+    assert_refused_args(
+        &["generate", "ring", "--agents", "1"],
+        "error: option --agents: the number of agents must be from 2 to 1000, got 1",
+    );
+    for axis in ["agents=1,5", "agents=5,20001"] {
+        let n = if axis.ends_with('5') { "1" } else { "20001" };
+        assert_refused_args(
+            &["sweep", "--scenario", "grid", "--runs", "1", "--grid", axis],
+            &format!(
+                "error: option --grid: agents={n}: option --scenario: `grid:{n}`: the number of \
+                 agents must be from 2 to 20000, got {n}"
+            ),
+        );
+    }
+}
+
+#[test]
+fn a_sweep_refuses_a_bad_cell_before_it_says_what_it_will_run() {
+    // The second cell's value is checked before the sweep's plan line (and the adapter's note).
+    assert_refused_args(
+        &[
+            "sweep",
+            "--scenario",
+            "paper",
+            "--runs",
+            "1",
+            "--grid",
+            "params.d0=0.3,-1",
+        ],
+        "error: option --grid: params.d0=-1: scenario field `params.d0`: must be non-negative, \
+         got -1",
+    );
+}
+
+#[test]
+fn numbers_in_error_lines_are_written_short() {
+    // A value far out of range is shown as 1e300, not as its 301 digits.
+    assert_refused_args(
+        &[
+            "run",
+            "--set",
+            "params.gamma1=1e300",
+            "--set",
+            "sim.infeasible=clamp",
+        ],
+        "error: scenario field `params.gamma1`: times sim.dt must be at most 1 with \
+         sim.infeasible = \"clamp\", got 1e300 × 0.05 = 5e298",
+    );
+    assert_refused_args(
+        &["run", "--set", "params.tau=-1e-300"],
+        "error: scenario field `params.tau`: must be positive, got -1e-300",
+    );
+}
+
 #[test]
 fn invalid_starts_are_refused_unless_allowed() {
     let close = edited("position = [-2.0, 0.0]", "position = [-1.9, -0.3]");

@@ -163,7 +163,8 @@ pub fn sweep(args: SweepArgs) -> Result<(), Error> {
     // With an `agents` axis the scenario is a generator, its first size standing for the rest.
     let agents = axes.iter().find(|a| a.key == distcbf::sweep::AGENTS);
     let mut base = match agents {
-        Some(a) => distcbf::sweep::agents_scenario(&c.scenario, &a.values[0], &set)?,
+        Some(a) => distcbf::sweep::agents_scenario(&c.scenario, &a.values[0], &set)
+            .map_err(|e| distcbf::sweep::blame_cell(&format!("{}={}", a.key, a.values[0]), e))?,
         None => load_scenario(&c.scenario, &set)?,
     };
     if agents.is_some()
@@ -188,6 +189,7 @@ pub fn sweep(args: SweepArgs) -> Result<(), Error> {
                 .into(),
         });
     }
+    distcbf::sweep::check_cells(&axes, &controllers, &c.scenario, &set)?;
     // A GPU only for distributed cells; the centralized ones run on the CPU.
     let (opts, chosen) = c.setup(&base, controllers[0])?;
     let sweep = Sweep {

@@ -1,6 +1,7 @@
 //! `distcbf run`: one scenario simulated, its files and figures written.
 
 use super::{GpuArgs, SamplerArg, load_scenario};
+use distcbf::error::Shown;
 use distcbf::figures::{self, animation, or_note};
 use distcbf::model::Model;
 use distcbf::qp::QpSolver;
@@ -175,14 +176,19 @@ fn print_summary(s: &Scenario, r: &RunResult, dir: &Path) {
     }
     println!(
         "  closest pair {:.6} (d0 = {}), safe: {}",
-        m.min_pair_distance, s.params.d0, m.safe
+        m.min_pair_distance,
+        Shown(s.params.d0),
+        m.safe
     );
     if let Some(c) = m.min_obstacle_clearance {
         println!("  obstacle clearance min {c:.3e}");
     }
     println!(
         "  λ2 min: binary {:.4}, weighted {:.4} (chi = {}), connected: {}",
-        m.min_lambda2_binary, m.min_lambda2_weighted, s.params.chi, m.connected
+        m.min_lambda2_binary,
+        m.min_lambda2_weighted,
+        Shown(s.params.chi),
+        m.connected
     );
     println!("  edge events {}", m.edge_events);
     println!(

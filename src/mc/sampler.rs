@@ -1,6 +1,6 @@
 //! Seeded start samplers: run i's start from (seed, i) and the sampler options alone.
 
-use crate::error::{Error, Result};
+use crate::error::{Error, Result, Shown};
 use crate::model::{Model, StartFault, positions};
 use crate::scenario::Scenario;
 use glam::DVec2;
@@ -74,7 +74,7 @@ pub fn draw_start(scenario: &Scenario, sampler: Sampler, seed: u64, index: u64) 
         Sampler::Perturb { radius } if !(radius.is_finite() && radius >= 0.0) => {
             return Err(Error::BadOption {
                 option: "--perturb".into(),
-                why: format!("must be a non-negative number, got {radius}"),
+                why: format!("must be a non-negative number, got {}", Shown(radius)),
             });
         }
         Sampler::Perturb { .. } => None,
