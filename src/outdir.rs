@@ -85,12 +85,14 @@ pub fn resolve(path: &Path, option: &str) -> Result<PathBuf> {
             ));
         }
     }
-    Ok(absolute(&parent)?.join(name))
+    Ok(absolute(&parent, path, option)?.join(name))
 }
 
 /// `path` made absolute without creating anything (a refused writer must leave no trace): its
-/// longest existing ancestor resolved through its links, the names below it appended.
-fn absolute(path: &Path) -> Result<PathBuf> {
+/// longest existing ancestor resolved through its links, the names below it appended. A `..`
+/// below a directory that does not exist cannot be resolved without creating it: refused,
+/// naming `option` and the `given` path.
+fn absolute(path: &Path, given: &Path, option: &str) -> Result<PathBuf> {
     let mut existing = path.to_path_buf();
     let mut rest = Vec::new();
     while !existing.exists() {
@@ -103,8 +105,22 @@ fn absolute(path: &Path) -> Result<PathBuf> {
                     p.to_path_buf()
                 };
             }
-            // Only `..` and `.` ends are left, or a root that is not there.
-            _ => break,
+            // A `..` or `.` end below a missing directory, or a root that is not there.
+            _ => {
+                return Err(refuse(
+                    option,
+                    format!(
+                        "`{}` goes up (`..`) out of `{}`, which does not exist; give a path \
+                         without `..` below a missing directory",
+                        given.display(),
+                        path.ancestors()
+                            .filter(|a| !a.as_os_str().is_empty() && !a.exists())
+                            .last()
+                            .unwrap_or(path)
+                            .display()
+                    ),
+                ));
+            }
         }
     }
     let mut out = std::fs::canonicalize(&existing).map_err(|e| write_err(&existing, e))?;

@@ -199,6 +199,57 @@ fn a_sweep_refuses_a_bad_cell_before_it_says_what_it_will_run() {
 }
 
 #[test]
+fn a_batch_refuses_an_empty_chunk_and_a_negative_radius() {
+    assert_refused_args(
+        &["batch", "--runs", "2", "--chunk", "0"],
+        "error: option --chunk: must be at least 1 (runs per saved chunk)",
+    );
+    assert_refused_args(
+        &["batch", "--runs", "2", "--perturb", "-1"],
+        "error: option --perturb: must be a non-negative number, got -1",
+    );
+}
+
+#[test]
+fn a_bad_out_is_refused_in_one_line_before_a_device_is_opened() {
+    let d = tmp();
+    std::fs::write(d.path().join("afile"), "x").unwrap();
+    for cmd in [
+        &["run", "--set", "sim.horizon=1"][..],
+        &["batch", "--runs", "1"],
+        &["sweep", "--runs", "1", "--grid", "params.d0=0.3"],
+    ] {
+        for (out, line) in [
+            (
+                "afile",
+                "error: option --out: `afile` exists and is not a directory",
+            ),
+            (
+                "q/../x",
+                "error: option --out: `q/../x` goes up (`..`) out of `q`, which does not exist; \
+                 give a path without `..` below a missing directory",
+            ),
+        ] {
+            let o = bin()
+                .current_dir(d.path())
+                .args(cmd)
+                .args(["--out", out])
+                .output()
+                .unwrap();
+            let err = String::from_utf8_lossy(&o.stderr);
+            assert_eq!(o.status.code(), Some(2), "{cmd:?} --out {out}: {err}");
+            assert_eq!(err.trim(), line, "{cmd:?} --out {out}");
+        }
+    }
+    let mut left: Vec<_> = std::fs::read_dir(d.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
+    left.sort();
+    assert_eq!(left, ["afile"], "nothing created beside the file");
+}
+
+#[test]
 fn numbers_in_error_lines_are_written_short() {
     // A value far out of range is shown as 1e300, not as its 301 digits.
     assert_refused_args(

@@ -144,6 +144,8 @@ def test_errors_name_the_python_arguments():
 
 def test_batch_columns_are_typed_for_any_rows():
     empty = distcbf.batch(short(horizon=1), runs=0)
+    with pytest.raises(ValueError, match=r"^argument chunk: must be at least 1 \(runs per saved chunk\)$"):
+        distcbf.batch(short(horizon=1), runs=1, chunk=0)
     assert empty["index"].dtype == np.int64 and len(empty["index"]) == 0
     assert empty["seed"].dtype == np.uint64
     assert empty["safe"].dtype == bool and empty["reach_time"].dtype == np.float64

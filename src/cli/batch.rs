@@ -27,8 +27,9 @@ pub struct CampaignArgs {
     /// How starts are drawn.
     #[arg(long, value_enum, default_value_t = SamplerArg::Perturb)]
     sampler: SamplerArg,
-    /// Radius of the perturb sampler.
-    #[arg(long, default_value_t = 0.05)]
+    /// Radius of the perturb sampler (a negative one is refused by its check, not taken for an
+    /// option).
+    #[arg(long, default_value_t = 0.05, allow_negative_numbers = true)]
     perturb: f64,
     #[command(flatten)]
     gpu: GpuArgs,
@@ -69,6 +70,7 @@ impl CampaignArgs {
         controller: ControllerKind,
     ) -> Result<(CampaignOptions, Chosen), Error> {
         let shard = distcbf::mc::shard_from(self.shard.as_deref())?;
+        self.chunk.map(distcbf::mc::check_chunk).transpose()?;
         let sampler = self.sampler.sampler(self.perturb);
         // Fail on a sampler that cannot work before opening a device.
         distcbf::mc::draw_start(s, sampler, self.seed, 0)?;
@@ -103,11 +105,13 @@ pub fn batch(args: BatchArgs) -> Result<(), Error> {
     if let Some(controller) = args.controller {
         s.sim.controller = controller;
     }
-    let (opts, chosen) = c.setup(&s, s.sim.controller)?;
     let dir = c
         .out
         .clone()
         .unwrap_or_else(|| PathBuf::from("out").join(format!("{}-batch", s.name)));
+    // A bad --out before a device is opened (nothing is created by the check).
+    distcbf::outdir::resolve(&dir, "--out")?;
+    let (opts, chosen) = c.setup(&s, s.sim.controller)?;
     let mut report = progress_reporter();
     let rows = distcbf::mc::run_campaign(
         chosen.backend(),
@@ -190,6 +194,11 @@ pub fn sweep(args: SweepArgs) -> Result<(), Error> {
         });
     }
     distcbf::sweep::check_cells(&axes, &controllers, &c.scenario, &set)?;
+    let dir = c
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from("out").join(format!("{}-sweep", base.name)));
+    distcbf::outdir::resolve(&dir, "--out")?;
     // A GPU only for distributed cells; the centralized ones run on the CPU.
     let (opts, chosen) = c.setup(&base, controllers[0])?;
     let sweep = Sweep {
@@ -201,10 +210,6 @@ pub fn sweep(args: SweepArgs) -> Result<(), Error> {
             ..RunOptions::default()
         },
     };
-    let dir = c
-        .out
-        .clone()
-        .unwrap_or_else(|| PathBuf::from("out").join(format!("{}-sweep", base.name)));
     let count = sweep.count()?;
     eprintln!(
         "sweep: {count} cells ({}{}), {} runs each, into {}",

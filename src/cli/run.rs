@@ -98,6 +98,7 @@ pub fn run(args: RunArgs) -> Result<(), Error> {
     });
     // The run's own checks (its options, the start) before a device is opened.
     distcbf::Simulation::new(s.clone(), opts.clone())?;
+    distcbf::outdir::resolve(&dir, "--out")?;
     let chosen = args.gpu.chosen(s.sim.controller)?;
     let model = Model::new(&s);
     if opts.allow_invalid_start {

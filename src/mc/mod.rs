@@ -132,6 +132,17 @@ pub fn open_dir(dir: &Path, spec: &CampaignSpec, n: usize) -> Result<Rows> {
     Ok(rows)
 }
 
+/// A chunk (runs simulated and saved together) of at least one run.
+pub fn check_chunk(chunk: usize) -> Result<()> {
+    if chunk == 0 {
+        return Err(Error::BadOption {
+            option: "--chunk".into(),
+            why: "must be at least 1 (runs per saved chunk)".into(),
+        });
+    }
+    Ok(())
+}
+
 /// Runs (or resumes) a batch into `dir`; returns its rows. The directory's lock is held
 /// throughout (see [`crate::outdir`]), and everything in it is checked before anything is written.
 pub fn run_campaign(
@@ -142,6 +153,7 @@ pub fn run_campaign(
     dir: &Path,
     progress: &mut Progress<'_>,
 ) -> Result<Rows> {
+    check_chunk(opts.chunk)?;
     let spec = spec_of(backend, scenario, opts);
     // The directory's runs, their rows held until the batch ends, and a chunk of simulations
     // at a time: refused up front when the machine cannot hold them.
@@ -203,7 +215,7 @@ pub fn run_campaign(
     };
     let mut done = owned.len() - todo.len();
     progress(done, owned.len());
-    for chunk in todo.chunks(opts.chunk.max(1)) {
+    for chunk in todo.chunks(opts.chunk) {
         let draws = chunk
             .iter()
             .map(|&i| draw_start(scenario, opts.sampler, opts.seed, i as u64))

@@ -273,14 +273,15 @@ impl Summary {
         let pct = |r: Option<f64>| r.map_or("-".to_string(), |r| format!("{:.1}%", 100.0 * r));
         let num = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.4}"));
         let mut s = format!("runs {}\n", self.runs);
-        let (lo, hi) = self.success_wilson95.unwrap_or((f64::NAN, f64::NAN));
+        // No runs, no interval: `-` as for the other rates.
+        let wilson = self.success_wilson95.map_or("-".to_string(), |(lo, hi)| {
+            format!("{}–{}", pct(Some(lo)), pct(Some(hi)))
+        });
         s += &format!(
-            "success (reached, safe, connected)  {} of {} = {}  (Wilson 95%: {:.1}%–{:.1}%)\n",
+            "success (reached, safe, connected)  {} of {} = {}  (Wilson 95%: {wilson})\n",
             self.successes,
             self.runs,
             pct(self.success_rate),
-            100.0 * lo,
-            100.0 * hi
         );
         s += &format!(
             "failures: unsafe {}, disconnected {}, not reached {}; runs with relaxed QPs {} (safety {})\n",
@@ -450,5 +451,17 @@ mod tests {
         assert_eq!(s.redraws, 4);
         let (lo, hi) = s.success_wilson95.unwrap();
         assert!(lo < 0.5 && hi > 0.5);
+        assert!(
+            s.table()
+                .contains("2 of 4 = 50.0%  (Wilson 95%: 15.0%–85.0%)")
+        );
+    }
+
+    #[test]
+    fn a_batch_without_runs_prints_no_interval() {
+        // A batch of no runs (`--runs 0`, or a shard that owns none) has no rate to bound.
+        let table = Summary::of(&Rows::default()).table();
+        assert!(table.contains("0 of 0 = -  (Wilson 95%: -)"), "{table}");
+        assert!(!table.contains("NaN"), "{table}");
     }
 }
