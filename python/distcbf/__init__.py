@@ -228,8 +228,10 @@ class SafetyFilter:
     where there is no adapter, and ``ValueError`` for the other controllers.
 
     Errors: ``ValueError`` naming the argument (type, dtype, shape, a non-finite value, B or N
-    other than the filter's); ``RuntimeError`` where the fast variables diverge. The GIL is
-    released during a call.
+    other than the filter's); ``RuntimeError`` where the fast variables diverge, after which the
+    team that diverged starts afresh at the next call (as after ``reset_team``) and the others go
+    on. Nominal controls far outside the box make the QPs fail (status ``failed``, u = 0 held)
+    and the fast variables diverge: bound them. The GIL is released during a call.
     """
 
     def __init__(

@@ -432,10 +432,15 @@ impl Filter {
                  before a call with another B or N"
             )));
         }
+        let held: Vec<bool> = self.teams.iter().map(Option::is_some).collect();
         let (scenario, clf) = (&self.scenario, self.clf);
         let (teams, device) = (&mut self.teams, &mut self.device);
-        let reports = py.detach(|| match device {
-            Some(gpu) => step_on_device(gpu, teams, &xs, &us, (scenario, clf)),
+        // Each team's outcome; on the device one outcome stands for every team.
+        let outcomes: Vec<Result<StepReport, Error>> = py.detach(|| match device {
+            Some(gpu) => match step_on_device(gpu, teams, &xs, &us, (scenario, clf)) {
+                Ok(reports) => reports.into_iter().map(Ok).collect(),
+                Err(e) => vec![Err(e)],
+            },
             None => teams
                 .par_iter_mut()
                 .zip(&xs)
@@ -445,18 +450,54 @@ impl Filter {
                         .filter_step(x, u)
                         .cloned()
                 })
-                .collect::<Result<Vec<StepReport>, Error>>(),
+                .collect(),
         });
-        let reports = match reports {
-            Ok(r) => r,
-            Err(e) => {
-                // A team that failed to start leaves the filter as it was before the call.
-                if self.teams.iter().all(Option::is_none) {
-                    self.reset();
-                }
-                return Err(py_err(e));
-            }
+        let failed: Vec<usize> = match self.device {
+            Some(_) if outcomes.iter().any(Result::is_err) => (0..b).collect(),
+            _ => (0..outcomes.len())
+                .filter(|&k| outcomes[k].is_err())
+                .collect(),
         };
+        let mut reports = Vec::with_capacity(b);
+        let mut first = None;
+        for outcome in outcomes {
+            match outcome {
+                Ok(r) => reports.push(r),
+                Err(e) => {
+                    first.get_or_insert(e);
+                }
+            }
+        }
+        if let Some(e) = first {
+            // A failed team's fast variables are of no further use (a diverged step leaves them
+            // past the bound): it starts afresh from its states at the next call, as after
+            // reset_team. A filter left with no team is as it was before its first call.
+            for &k in &failed {
+                self.teams[k] = None;
+            }
+            if self.teams.iter().all(Option::is_none) {
+                self.reset();
+            }
+            // Said where a team that was running is restarted (one that failed to start was
+            // never there).
+            let restarted: Vec<usize> = failed.into_iter().filter(|&k| held[k]).collect();
+            let note = match restarted.as_slice() {
+                [] => return Err(py_err(e)),
+                _ if restarted.len() == b && b > 1 => {
+                    "every team starts afresh at the next call".to_string()
+                }
+                [_] if b == 1 => "the filter starts afresh at the next call".to_string(),
+                [k] => format!("team {k} starts afresh at the next call"),
+                ks => format!("teams {ks:?} start afresh at the next call"),
+            };
+            let err = py_err(e);
+            let text = format!("{} ({note})", err.value(py));
+            return Err(if err.is_instance_of::<PyValueError>(py) {
+                PyValueError::new_err(text)
+            } else {
+                PyRuntimeError::new_err(text)
+            });
+        }
         let u: Vec<f64> = reports
             .iter()
             .flat_map(|r| r.u.iter().flat_map(|p| [p.x, p.y]))

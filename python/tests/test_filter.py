@@ -104,6 +104,34 @@ def test_bad_calls_name_the_argument():
         distcbf.SafetyFilter(s, controller="centralized", backend="gpu")
 
 
+def test_a_team_whose_step_diverges_starts_afresh():
+    # A nominal control of 1e300 drives the distributed filter's fast variables past their
+    # divergence bound (1e12). The team that diverged is restarted at the next call, as after
+    # reset_team; a team beside it goes on with its own fast variables (its step in the failed
+    # call was an ordinary one). With the CLF row the controls depend on the fast variables.
+    s = distcbf.load_scenario("paper")
+    x0 = np.array([a["position"] for a in s["agents"]])
+    zero = np.zeros_like(x0)
+    fresh = distcbf.SafetyFilter(s, clf=True)
+    calls = [fresh(x0, zero).copy() for _ in range(3)]
+    assert np.abs(calls[0]).max() > 1e-3 and not np.array_equal(calls[0], calls[2])
+
+    f = distcbf.SafetyFilter(s, clf=True)
+    f(x0, zero)
+    with pytest.raises(RuntimeError, match=r"diverged.*\(the filter starts afresh at the next call\)$"):
+        f(x0, np.full_like(x0, 1e300))
+    np.testing.assert_array_equal(f(x0, zero), calls[0])
+
+    teams = distcbf.SafetyFilter(s, clf=True)
+    both = np.stack([x0, x0])
+    teams(both, np.zeros_like(both))
+    with pytest.raises(RuntimeError, match=r"\(team 1 starts afresh at the next call\)$"):
+        teams(both, np.stack([zero, np.full_like(x0, 1e300)]))
+    u = teams(both, np.zeros_like(both))
+    np.testing.assert_array_equal(u[0], calls[2])
+    np.testing.assert_array_equal(u[1], calls[0])
+
+
 def gpu_filter(s, **kw):
     """The GPU filter, or a skip where there is no adapter (a failure with DISTCBF_REQUIRE_GPU=1,
     as in CI on Mesa's software driver)."""
