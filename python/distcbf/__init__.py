@@ -19,6 +19,7 @@ step; a stopped batch keeps the chunks it saved, so that calling it again resume
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 from dataclasses import dataclass
@@ -67,7 +68,7 @@ class Scenario:
             value = value.item()
         if isinstance(value, np.ndarray):
             value = value.tolist()
-        overrides = self._overrides + [f"{key}={json.dumps(value)}"]
+        overrides = self._overrides + [f"{key}={_override_text(value)}"]
         self._table = _native.scenario(self._source, overrides)
         self._overrides = overrides
 
@@ -129,6 +130,28 @@ def _with(scenario: Scenario, **fields: Optional[str]) -> Scenario:
     return s
 
 
+def _override_text(value: Any) -> str:
+    """``value`` as the text of a ``--set`` override: JSON, but for non-finite floats, which are
+    written as TOML writes them (``nan``, ``inf``, ``-inf``), so that the scenario's own check
+    names the field ("must be a finite number") rather than the parser a string."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return "nan" if math.isnan(value) else ("inf" if value > 0 else "-inf")
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_override_text(v) for v in value) + "]"
+    return json.dumps(value)
+
+
+def _whole(name: str, value: Any, most: int = 2**64 - 1) -> int:
+    """``value`` as a whole number from 0 to ``most`` (what the native functions take), or a
+    ``ValueError`` naming the argument: a negative count or seed is the caller's error, not an
+    ``OverflowError``."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise ValueError(f"argument {name}: expected a whole number, got {value!r}")
+    if not 0 <= int(value) <= most:
+        raise ValueError(f"argument {name}: must be a whole number from 0 to {most}, got {value}")
+    return int(value)
+
+
 def run(
     scenario: Scenario,
     controller: Optional[str] = None,
@@ -145,7 +168,9 @@ def run(
     ``max_gap_to_centralized``; ``allow_invalid_start`` runs from a start that breaks a safety
     condition or has λ2 < chi."""
     s = _with(scenario, **{"sim.controller": controller, "sim.qp": qp})
-    d = _native.run(s._source, s._overrides, record_every, gap, allow_invalid_start)
+    d = _native.run(
+        s._source, s._overrides, _whole("record_every", record_every), gap, allow_invalid_start
+    )
     d["metrics"] = json.loads(d["metrics"])
     return RunResult(**d)
 
@@ -169,6 +194,8 @@ def batch(
     batch), else it is temporary. ``chunk`` runs are saved at a time (the command line's default:
     64 on a GPU, 8 per CPU thread); it never changes a row."""
     s = _with(scenario, **{"sim.controller": controller, "sim.qp": qp})
+    runs, seed = _whole("runs", runs), _whole("seed", seed)
+    chunk = None if chunk is None else _whole("chunk", chunk)
 
     def into(directory: str) -> Dict[str, Any]:
         return _native.batch(
@@ -263,7 +290,7 @@ class SafetyFilter:
     def reset_team(self, b: int) -> None:
         """Forgets team ``b``'s fast variables alone: it starts afresh from its states at the
         next call, the other teams go on."""
-        self._native.reset_team(int(b))
+        self._native.reset_team(_whole("b", b))
 
     def __call__(self, x: np.ndarray, u_nom: np.ndarray) -> np.ndarray:
         x = _states("x", x)

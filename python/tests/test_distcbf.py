@@ -126,6 +126,23 @@ def test_runs_release_the_gil():
 def test_errors_name_the_python_arguments():
     with pytest.raises(ValueError, match=r"^argument record_every: must be at least 1$"):
         distcbf.run(short(horizon=1), record_every=0)
+    # A non-finite float is checked as the scenario checks any number, not refused as a string.
+    s = short(horizon=1)
+    with pytest.raises(ValueError, match=r"^scenario field `params.d0`: must be a finite number, got NaN$"):
+        s["params.d0"] = float("nan")
+    with pytest.raises(ValueError, match=r"^scenario field `target.center\[1\]`: must be a finite number, got -inf$"):
+        s["target.center"] = [0.0, float("-inf")]
+    # A negative count or seed is a ValueError naming it, not an OverflowError.
+    with pytest.raises(ValueError, match=r"^argument record_every: must be a whole number from 0 "):
+        distcbf.run(short(horizon=1), record_every=-1)
+    with pytest.raises(ValueError, match=r"^argument runs: must be a whole number from 0 to \d+, got -1$"):
+        distcbf.batch(short(horizon=1), runs=-1)
+    with pytest.raises(ValueError, match=r"^argument seed: must be a whole number from 0 to \d+, got 18446744073709551616$"):
+        distcbf.batch(short(horizon=1), runs=1, seed=2**64)
+    with pytest.raises(ValueError, match=r"^argument chunk: expected a whole number, got 1.5$"):
+        distcbf.batch(short(horizon=1), runs=1, chunk=1.5)
+    with pytest.raises(ValueError, match=r"^argument b: must be a whole number from 0 "):
+        distcbf.SafetyFilter(short(horizon=1)).reset_team(-1)
     with pytest.raises(ValueError, match=r"^argument gap: .*centralized controller has no gap"):
         distcbf.run(short(horizon=1), controller="centralized", gap=True)
     s = short(horizon=1)
