@@ -2,7 +2,7 @@
 //! the same rows. A resumed batch with another local-QP solver is refused naming the field; a
 //! user's own dot-files in the directory survive the clean-up of temporary files; `merge`
 //! refuses to write into one of its inputs or over a directory that holds another batch, and
-//! leaves that directory exactly as it was.
+//! leaves that directory exactly as it was; it checks each shard's rows as a resume does.
 
 mod common;
 
@@ -99,6 +99,49 @@ fn merge_refuses_its_inputs_and_other_batches_as_output() {
     for _ in 0..2 {
         let o = merge(&all);
         assert!(o.status.success(), "{}", stderr(&o));
+    }
+}
+
+#[test]
+fn merge_checks_each_shard_as_a_resume_does() {
+    // A shard's runs.csv edited by hand is refused by merge as by the resume of that shard,
+    // naming the file, line and column; nothing is written.
+    let d = tempfile::tempdir().unwrap();
+    let s0 = d.path().join("s0");
+    let o = batch(&s0, &["--runs", "4", "--shard", "0/2"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let runs = s0.join("runs.csv");
+    let text = std::fs::read_to_string(&runs).unwrap();
+    for (edited, why) in [
+        (
+            text.replacen("index,", "idx,", 1),
+            "line 1: the header differs from this batch's at column 1: `idx` where `index` is \
+             expected",
+        ),
+        (
+            text.replacen("\n2,", "\n1,", 1),
+            "line 3: run 1 is not in this directory's shard",
+        ),
+    ] {
+        std::fs::write(&runs, &edited).unwrap();
+        let out = d.path().join("all");
+        let o = bin()
+            .arg("merge")
+            .arg(&s0)
+            .arg("--out")
+            .arg(&out)
+            .arg("--allow-partial")
+            .output()
+            .unwrap();
+        assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+        assert_eq!(
+            stderr(&o).trim(),
+            format!("error: {}: {why}", runs.display()),
+        );
+        assert!(!out.exists(), "a refused merge wrote its output");
+        let o = batch(&s0, &["--runs", "4", "--shard", "0/2"]);
+        assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+        assert!(stderr(&o).contains(why), "{}", stderr(&o));
     }
 }
 

@@ -70,6 +70,11 @@ pub fn merged_rows(
         ..spec0.clone()
     };
     refuse_merge_target(dirs, out, &merged_spec)?;
+    // Each directory's rows are checked as a resume checks them: the batch's header for its N
+    // agents, every row's fields, index, shard and seed, and the files against each other.
+    let n = Scenario::from_toml_str(&spec0.scenario_toml, &spec0.scenario, &[])?
+        .agents
+        .len();
     let mut merged = Rows::default();
     for d in dirs {
         let spec = read_spec(&d.join("batch.json"))?;
@@ -83,19 +88,8 @@ pub fn merged_rows(
                 ),
             });
         }
-        let rows = Rows::read(d)?;
-        rows.check_consistent(d)?;
-        if merged.header.is_empty() {
-            merged.header = rows.header.clone();
-        } else if rows.header != merged.header && !rows.header.is_empty() {
-            return Err(Error::BadOption {
-                option: "merge".into(),
-                why: format!(
-                    "{} has other columns (a scenario of another size)",
-                    d.display()
-                ),
-            });
-        }
+        let rows = super::open_dir(d, &spec, n)?;
+        merged.header = rows.header;
         for (i, r) in rows.runs {
             if merged.runs.insert(i, r).is_some() {
                 return Err(Error::BadOption {
