@@ -348,7 +348,11 @@ fn navigate(n: usize, k: usize, seed: u64, l: f64) -> Result<Scenario> {
     let no_room = || {
         bad(
             "--area",
-            format!("could not place {n} agents as a random tree inside a {l}×{l} square"),
+            format!(
+                "could not place {n} agents as a random tree inside a {}×{} square",
+                Shown(l),
+                Shown(l)
+            ),
         )
     };
     let x = tree_in_square(&mut rng, n, d0, l).ok_or_else(no_room)?;
@@ -360,8 +364,10 @@ fn navigate(n: usize, k: usize, seed: u64, l: f64) -> Result<Scenario> {
             bad(
                 "--obstacles",
                 format!(
-                    "could place only {placed} of {k} obstacles in the {l}×{l} square clear of the \
-                 starts and the goals"
+                    "could place only {placed} of {k} obstacles in the {}×{} square clear of the \
+                 starts and the goals",
+                    Shown(l),
+                    Shown(l)
                 ),
             )
         })?;

@@ -72,6 +72,16 @@ fn sizes_it_cannot_make_are_refused_naming_the_option() {
             vec!["random", "--agents", "3", "--obstacles", "100"],
             "option --obstacles",
         ),
+        // A negative side is the option's value, refused by its check; a tiny one is written
+        // short in the message.
+        (
+            vec!["navigate", "--agents", "5", "--area", "-1"],
+            "option --area: must be a positive number, got -1",
+        ),
+        (
+            vec!["navigate", "--agents", "5", "--area", "1e-300"],
+            "inside a 1e-300×1e-300 square",
+        ),
     ] {
         let o = bin()
             .arg("generate")
