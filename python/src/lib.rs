@@ -452,10 +452,13 @@ impl Filter {
                 })
                 .collect(),
         });
+        // The teams whose step failed as a run (a diverged step); a refused input (a nominal
+        // control past the bound) leaves its team as it was.
+        let broke = |r: &Result<StepReport, Error>| r.as_ref().is_err_and(|e| !e.is_input_error());
         let failed: Vec<usize> = match self.device {
-            Some(_) if outcomes.iter().any(Result::is_err) => (0..b).collect(),
+            Some(_) if outcomes.iter().any(broke) => (0..b).collect(),
             _ => (0..outcomes.len())
-                .filter(|&k| outcomes[k].is_err())
+                .filter(|&k| broke(&outcomes[k]))
                 .collect(),
         };
         let mut reports = Vec::with_capacity(b);

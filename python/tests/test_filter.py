@@ -105,12 +105,14 @@ def test_bad_calls_name_the_argument():
 
 
 def test_a_team_whose_step_diverges_starts_afresh():
-    # A nominal control of 1e300 drives the distributed filter's fast variables past their
-    # divergence bound (1e12). The team that diverged is restarted at the next call, as after
+    # With the CLF row, agents 1,000 units from Ω make the CLF row's coefficient so large that
+    # the fast substeps diverge. The team that diverged is restarted at the next call, as after
     # reset_team; a team beside it goes on with its own fast variables (its step in the failed
-    # call was an ordinary one). With the CLF row the controls depend on the fast variables.
+    # call was an ordinary one). A nominal control past the divergence bound is refused before
+    # the step, and its team goes on as if the call had not been made.
     s = distcbf.load_scenario("paper")
     x0 = np.array([a["position"] for a in s["agents"]])
+    far = x0 + np.array([1000.0, 0.0])
     zero = np.zeros_like(x0)
     fresh = distcbf.SafetyFilter(s, clf=True)
     calls = [fresh(x0, zero).copy() for _ in range(3)]
@@ -119,14 +121,21 @@ def test_a_team_whose_step_diverges_starts_afresh():
     f = distcbf.SafetyFilter(s, clf=True)
     f(x0, zero)
     with pytest.raises(RuntimeError, match=r"diverged.*\(the filter starts afresh at the next call\)$"):
-        f(x0, np.full_like(x0, 1e300))
+        f(far, zero)
     np.testing.assert_array_equal(f(x0, zero), calls[0])
+    with pytest.raises(
+        ValueError,
+        match=r"^argument u_nom: agent 0's nominal control \(1e300, 1e300\) is past 1e12, the fast "
+        r"variables' divergence bound; bound the nominal controls$",
+    ):
+        f(x0, np.full_like(x0, 1e300))
+    np.testing.assert_array_equal(f(x0, zero), calls[1])
 
     teams = distcbf.SafetyFilter(s, clf=True)
     both = np.stack([x0, x0])
     teams(both, np.zeros_like(both))
     with pytest.raises(RuntimeError, match=r"\(team 1 starts afresh at the next call\)$"):
-        teams(both, np.stack([zero, np.full_like(x0, 1e300)]))
+        teams(np.stack([x0, far]), np.zeros_like(both))
     u = teams(both, np.zeros_like(both))
     np.testing.assert_array_equal(u[0], calls[2])
     np.testing.assert_array_equal(u[1], calls[0])

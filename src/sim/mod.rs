@@ -392,6 +392,28 @@ impl Simulation {
                 ),
             });
         }
+        // Past the fast variables' divergence bound a nominal control can only make the QPs fail
+        // and the fast variables diverge: the caller's to bound.
+        let bound = crate::model::fast::DIVERGENCE_BOUND;
+        if let Some((i, u)) = nominal
+            .iter()
+            .enumerate()
+            .find(|(_, u)| !u.is_finite() || u.abs().max_element() > bound)
+        {
+            let (ux, uy) = (crate::error::Shown(u.x), crate::error::Shown(u.y));
+            let why = if u.is_finite() {
+                format!(
+                    "agent {i}'s nominal control ({ux}, {uy}) is past {bound:e}, the fast \
+                     variables' divergence bound; bound the nominal controls"
+                )
+            } else {
+                format!("agent {i}'s nominal control ({ux}, {uy}) is not finite")
+            };
+            return Err(Error::BadOption {
+                option: "u_nom".into(),
+                why,
+            });
+        }
         self.x.copy_from_slice(x);
         let f = self.filter.get_or_insert_with(FilterState::default);
         f.nominal.clear();
@@ -1037,6 +1059,39 @@ mod tests {
         }
         assert_eq!(spread.final_positions, turn.positions());
         assert_eq!(spread.metrics.steps, 400);
+    }
+
+    /// A filter refuses a nominal control that is not finite or past the divergence bound before
+    /// anything changes: the next step is the one it would have been.
+    #[test]
+    fn a_filter_refuses_a_nominal_control_it_cannot_take() {
+        let s = Scenario::load("paper", &[]).unwrap();
+        let x = crate::model::positions(&s);
+        let zero = vec![DVec2::ZERO; x.len()];
+        let mut fresh = Simulation::filter(s.clone(), &x, true).unwrap();
+        let first = fresh.filter_step(&x, &zero).unwrap().u.clone();
+        let mut f = Simulation::filter(s, &x, true).unwrap();
+        for (bad, why) in [
+            (
+                DVec2::new(f64::NAN, 0.0),
+                "agent 2's nominal control (NaN, 0) is not finite",
+            ),
+            (
+                DVec2::new(0.0, -2e12),
+                "agent 2's nominal control (0, -2000000000000) is past 1e12, the fast variables' \
+                 divergence bound; bound the nominal controls",
+            ),
+        ] {
+            let mut u = zero.clone();
+            u[2] = bad;
+            match f.filter_step(&x, &u) {
+                Err(Error::BadOption { option, why: got }) => {
+                    assert_eq!((option.as_str(), got.as_str()), ("u_nom", why));
+                }
+                other => panic!("expected a refusal, got {other:?}"),
+            }
+        }
+        assert_eq!(f.filter_step(&x, &zero).unwrap().u, first);
     }
 
     /// A 30-agent swarm run with λ2 from the warm-started sparse solver follows the run with the
