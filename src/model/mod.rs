@@ -19,6 +19,7 @@ pub mod sparse_spectrum;
 pub mod spectrum;
 pub mod terms;
 
+use crate::error::Shown;
 use crate::scenario::{Eigensolver, GoalPlan, Scenario};
 use glam::{DMat2, DVec2};
 
@@ -205,15 +206,16 @@ impl Model {
             out.push(format!(
                 "agents {i} and {j} are {} apart, closer than d0 = {}",
                 below(d, self.d0),
-                self.d0
+                Shown(self.d0)
             ));
         }
         for (i, x) in positions.iter().enumerate() {
             for (k, d) in self.obstacles_containing(*x) {
                 let r = self.obstacles[k].radius;
                 out.push(format!(
-                    "agent {i} is inside obstacle {k} (distance {} < radius {r})",
+                    "agent {i} is inside obstacle {k} (distance {} < radius {})",
                     below(d, r),
+                    Shown(r)
                 ));
             }
         }
@@ -221,7 +223,7 @@ impl Model {
         if lambda2 - self.chi < 0.0 {
             out.push(format!(
                 "λ2 = {lambda2:.6} of the weighted graph is below chi = {} (h_c < 0)",
-                self.chi
+                Shown(self.chi)
             ));
         }
         out
