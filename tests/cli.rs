@@ -267,6 +267,11 @@ fn numbers_in_error_lines_are_written_short() {
         &["run", "--set", "params.tau=-1e-300"],
         "error: scenario field `params.tau`: must be positive, got -1e-300",
     );
+    assert_refused_args(
+        &["run", "--set", "params.chi=1e300"],
+        "error: invalid start: λ2 = 0.128080 of the weighted graph is below chi = 1e300 (h_c < 0) \
+         (use --allow-invalid-start to run anyway)",
+    );
 }
 
 #[test]
