@@ -641,6 +641,15 @@ pub fn merge(dirs: &[PathBuf], out: &Path, allow_partial: bool) -> Result<Vec<(C
                 },
                 e => e,
             })?;
+        // A cell is a batch of the sweep's runs and seed, as a resume of the sweep checks.
+        if let Some(what) = first_difference([
+            ("runs", spec.runs.to_string(), merged.runs.to_string()),
+            ("seed", spec.seed.to_string(), merged.seed.to_string()),
+        ]) {
+            return Err(refuse(format!(
+                "cell {name}: its batch.json and the sweep's sweep.json differ in {what}"
+            )));
+        }
         planned.push((cell, cell_out, spec, rows));
     }
     merged.write(out)?;

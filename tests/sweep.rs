@@ -242,6 +242,24 @@ fn sharded_sweeps_merge_into_the_unsharded_sweep() {
         &[],
     );
     assert_eq!(o.status.code(), Some(2));
+    // A sweep.json edited to another number of runs than its cells hold is refused, as its
+    // resume would refuse it, and nothing is written.
+    let spec = whole.join("sweep.json");
+    let text = std::fs::read_to_string(&spec).unwrap();
+    std::fs::write(&spec, text.replacen("\"runs\": 4", "\"runs\": 6", 1)).unwrap();
+    let edited = d.path().join("edited");
+    let o = merge(&[&whole], &edited, &[]);
+    assert_eq!(o.status.code(), Some(2));
+    assert_eq!(
+        String::from_utf8_lossy(&o.stderr).trim(),
+        "error: option merge: cell params.gamma3=0.05,params.xi=0.5: its batch.json and the \
+         sweep's sweep.json differ in runs (4 vs 6)"
+    );
+    assert!(
+        !edited.exists(),
+        "a refused merge wrote {}",
+        edited.display()
+    );
 }
 
 #[test]
