@@ -414,6 +414,21 @@ fn gpu_result(
     Ok(result)
 }
 
+/// Slow steps a benchmark times: from 1 to a run's most ([`crate::scenario::MAX_STEPS`]).
+fn check_steps(steps: usize) -> Result<()> {
+    let most = crate::scenario::MAX_STEPS;
+    if !(1..=most).contains(&steps) {
+        return Err(Error::BadOption {
+            option: "--steps".into(),
+            why: format!(
+                "must be from 1 to {:e} (a run's most), got {steps}",
+                most as f64
+            ),
+        });
+    }
+    Ok(())
+}
+
 /// Benchmarks every batch size with every local-QP solver on every backend of `backends` (the
 /// GPU with `ctx`, which `Gpu` requires, in every layout of `layouts`, or the one chosen by N
 /// when that is empty).
@@ -458,12 +473,7 @@ pub fn bench(
             why: format!("batch sizes must be at least 1, got {bad}"),
         });
     }
-    if steps == 0 {
-        return Err(Error::BadOption {
-            option: "--steps".into(),
-            why: "must be at least 1".into(),
-        });
-    }
+    check_steps(steps)?;
     let agents = scenario.agents.len() as u64;
     for &b in sizes {
         crate::resources::ensure_fits(
@@ -694,12 +704,7 @@ pub fn scaling(
             crate::generate::MAX_AGENTS
         )));
     }
-    if steps == 0 {
-        return Err(Error::BadOption {
-            option: "--steps".into(),
-            why: "must be at least 1".into(),
-        });
-    }
+    check_steps(steps)?;
     let mut rows = Vec::new();
     for &n in sizes {
         let mut s = crate::generate::generate(crate::generate::Shape::Grid, n, 0, 1)?;

@@ -456,6 +456,9 @@ fn validate_name(name: &str) -> Result<()> {
 /// The most fast substeps of one slow step (`sim.eta`), and of `inspect --fast-steps`.
 pub const MAX_SUBSTEPS: usize = 10_000_000;
 
+/// Most slow steps a run may take (horizon/dt), and a benchmark (`--steps`).
+pub const MAX_STEPS: usize = 1_000_000_000;
+
 /// Default rho of docs/maths.md §6.
 pub const DEFAULT_CLF_SLACK_WEIGHT: f64 = 1000.0;
 
@@ -810,8 +813,11 @@ impl Scenario {
                 ),
             ));
         }
-        if plan.steps > 1_000_000_000 {
-            return Err(Error::bad("sim.horizon", "horizon/dt exceeds 1e9 steps"));
+        if plan.steps > MAX_STEPS {
+            return Err(Error::bad(
+                "sim.horizon",
+                format!("horizon/dt exceeds {:e} steps", MAX_STEPS as f64),
+            ));
         }
         Ok(())
     }

@@ -250,6 +250,16 @@ fn a_bad_out_is_refused_in_one_line_before_a_device_is_opened() {
 }
 
 #[test]
+fn bench_refuses_steps_past_a_runs_most() {
+    for steps in ["0", "100000000000"] {
+        assert_refused_args(
+            &["bench", "--batch", "1", "--steps", steps],
+            &format!("error: option --steps: must be from 1 to 1e9 (a run's most), got {steps}"),
+        );
+    }
+}
+
+#[test]
 fn numbers_in_error_lines_are_written_short() {
     // A value far out of range is shown as 1e300, not as its 301 digits.
     assert_refused_args(
