@@ -189,6 +189,29 @@ pub fn multipliers(
 /// number ≥ 0. With kappa = 0 (a slack weight that underflowed: the soft row is free) the
 /// soft row is left out.
 pub fn min_relaxed(hard: &[HalfPlane], soft: HalfPlane, kappa: f64, margin: f64) -> Option<DVec2> {
+    relaxed(hard, soft, kappa, margin, true)
+}
+
+/// [`min_relaxed`] where the rows `hard` then `soft`, all hard, are known to have no common
+/// point within `margin` ([`min_norm`] found so, on that very list): the side soft.value(u) ≤ 0,
+/// that list's problem, is not solved again. The answer is [`min_relaxed`]'s, bit for bit.
+pub fn min_relaxed_past(
+    hard: &[HalfPlane],
+    soft: HalfPlane,
+    kappa: f64,
+    margin: f64,
+) -> Option<DVec2> {
+    relaxed(hard, soft, kappa, margin, false)
+}
+
+/// [`min_relaxed`], the side soft.value(u) ≤ 0 solved only where `inside` says it may hold.
+fn relaxed(
+    hard: &[HalfPlane],
+    soft: HalfPlane,
+    kappa: f64,
+    margin: f64,
+    inside: bool,
+) -> Option<DVec2> {
     if !(kappa.is_finite() && kappa >= 0.0) {
         return None;
     }
@@ -204,9 +227,9 @@ pub fn min_relaxed(hard: &[HalfPlane], soft: HalfPlane, kappa: f64, margin: f64)
     let mut rows = Vec::with_capacity(hard.len() + 1);
     rows.extend_from_slice(hard);
     rows.push(soft);
-    let inside = match min_norm(&rows, margin) {
-        MinNorm::Solved { u, .. } => Some(u),
-        MinNorm::Infeasible { .. } => None,
+    let inside = match inside.then(|| min_norm(&rows, margin)) {
+        Some(MinNorm::Solved { u, .. }) => Some(u),
+        Some(MinNorm::Infeasible { .. }) | None => None,
     };
     // The side soft.value(u) ≥ 0. With u = α·a + β·a⊥ (a = soft.dir) the cost is
     // ½α² + ½β² + ½kappa(α − b)², which in v = (s·α − kappa·b/s, β), s = √(1 + kappa), is
@@ -717,6 +740,51 @@ mod tests {
                 ),
             }
         }
+    }
+
+    /// Where the rows with the soft one hard (hard, then soft) are infeasible, as the policy's
+    /// stated stage finds them before it relaxes the CLF row, [`min_relaxed_past`] gives
+    /// [`min_relaxed`]'s answer bit for bit without solving them again; on thousands of random
+    /// such problems, some with the soft row's side empty and some with none feasible at all.
+    #[test]
+    fn the_relaxation_past_an_infeasible_stated_stage_is_the_same() {
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let (mut compared, mut none) = (0, 0);
+        for _ in 0..20_000 {
+            let mut hard = box_rows(1.0).to_vec();
+            for _ in 0..rng.random_range(0..12) {
+                let ang: f64 = rng.random_range(0.0..std::f64::consts::TAU);
+                hard.push(HalfPlane {
+                    dir: DVec2::new(ang.cos(), ang.sin()),
+                    rhs: rng.random_range(-0.8..0.8),
+                });
+            }
+            let ang: f64 = rng.random_range(0.0..std::f64::consts::TAU);
+            let soft = HalfPlane {
+                dir: DVec2::new(ang.cos(), ang.sin()),
+                rhs: rng.random_range(-2.0..0.5),
+            };
+            let mut stated = hard.clone();
+            stated.push(soft);
+            if !matches!(
+                min_norm(&stated, FEASIBILITY_MARGIN),
+                MinNorm::Infeasible { .. }
+            ) {
+                continue;
+            }
+            let kappa = 10f64.powf(rng.random_range(-2.0..6.0));
+            let (want, got) = (
+                min_relaxed(&hard, soft, kappa, FEASIBILITY_MARGIN),
+                min_relaxed_past(&hard, soft, kappa, FEASIBILITY_MARGIN),
+            );
+            assert_eq!(
+                want.map(|u| [u.x.to_bits(), u.y.to_bits()]),
+                got.map(|u| [u.x.to_bits(), u.y.to_bits()])
+            );
+            compared += 1;
+            none += usize::from(want.is_none());
+        }
+        assert!(compared > 2_000 && none > 100, "{compared} {none}");
     }
 
     /// The all-rows-relaxed problem: its answer meets the box's optimality conditions on the

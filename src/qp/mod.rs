@@ -382,6 +382,10 @@ pub(crate) struct PolicySolver {
     /// The rows `planes` leaves out as it stands, while the rows are those of the current solve
     /// (`None` before its first half-planes are made).
     planes_without: Option<[Option<usize>; 2]>,
+    /// Whether the current solve's stated stage found its half-planes (every active row, the
+    /// CLF row last) infeasible with the exact solver: the CLF relaxation's side where the CLF
+    /// row holds is that same problem.
+    stated_infeasible: bool,
 }
 
 impl PolicySolver {
@@ -396,6 +400,7 @@ impl PolicySolver {
             index: Vec::new(),
             unit_planes: Vec::new(),
             planes_without: None,
+            stated_infeasible: false,
         }
     }
 
@@ -569,6 +574,7 @@ impl PolicySolver {
     /// two variables; its all-rows-relaxed stage falls back on Clarabel where it gives no answer).
     pub fn solve(&mut self, solver: QpSolver) -> Result<Outcome> {
         self.planes_without = None;
+        self.stated_infeasible = false;
         let m = self.rows.m();
         let violated: Vec<usize> = (0..m)
             .filter(|&r| matches!(self.rows.state[r], RowState::Violated { .. }))
@@ -771,6 +777,7 @@ impl PolicySolver {
             exact::MinNorm::Infeasible { rows } => {
                 let mut failing: Vec<usize> = rows.iter().flatten().map(|&p| index[p]).collect();
                 failing.sort_unstable();
+                self.stated_infeasible = true;
                 Stated::Infeasible(failing)
             }
         }
@@ -788,19 +795,28 @@ impl PolicySolver {
         }
         self.half_planes([Some(clf), None]);
         let (rs, hard) = (&self.rows, &self.planes);
+        // The stated stage's half-planes were these with the CLF row's last (it is the last
+        // row), so where they were infeasible that side need not be solved again.
+        let known = self.stated_infeasible && clf + 1 == rs.m();
         let u = match rs.state[clf] {
             RowState::Active { slack, .. } => {
                 let mut soft = unit_row(&mut self.unit_planes, rs, clf);
                 if let Some(p) = rs.shift() {
                     soft.rhs -= soft.dir.dot(p);
                 }
-                exact::min_relaxed(
+                let solve = match known {
+                    true => exact::min_relaxed_past,
+                    false => exact::min_relaxed,
+                };
+                solve(
                     hard,
                     soft,
                     self.rho / (slack * slack),
                     exact::FEASIBILITY_MARGIN,
                 )?
             }
+            // Without an active CLF row these are the stated stage's half-planes.
+            _ if known => return None,
             _ => match exact::min_norm(hard, exact::FEASIBILITY_MARGIN) {
                 exact::MinNorm::Solved { u, .. } => u,
                 exact::MinNorm::Infeasible { .. } => return None,
