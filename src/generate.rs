@@ -345,14 +345,11 @@ fn navigate(n: usize, k: usize, seed: u64, l: f64) -> Result<Scenario> {
     let mut s = Scenario::paper();
     let d0 = s.params.d0;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let side = Shown(l);
     let no_room = || {
         bad(
             "--area",
-            format!(
-                "could not place {n} agents as a random tree inside a {}×{} square",
-                Shown(l),
-                Shown(l)
-            ),
+            format!("could not place {n} agents as a random tree inside a {side}×{side} square"),
         )
     };
     let x = tree_in_square(&mut rng, n, d0, l).ok_or_else(no_room)?;
@@ -364,10 +361,8 @@ fn navigate(n: usize, k: usize, seed: u64, l: f64) -> Result<Scenario> {
             bad(
                 "--obstacles",
                 format!(
-                    "could place only {placed} of {k} obstacles in the {}×{} square clear of the \
-                 starts and the goals",
-                    Shown(l),
-                    Shown(l)
+                    "could place only {placed} of {k} obstacles in the {side}×{side} square clear \
+                     of the starts and the goals"
                 ),
             )
         })?;

@@ -5,7 +5,7 @@
 //! batch row for row, and merge refuses shards of different batches or overlapping runs.
 
 mod common;
-use common::bin;
+use common::{bin, merge};
 use std::path::Path;
 use std::process::Output;
 
@@ -203,13 +203,7 @@ fn four_shards_merged_equal_the_unsharded_batch() {
         shards.push(s);
     }
     let merged = d.path().join("merged");
-    let o = bin()
-        .arg("merge")
-        .args(&shards)
-        .arg("--out")
-        .arg(&merged)
-        .output()
-        .unwrap();
+    let o = merge(&shards, &merged, &[]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert_eq!(
         read(&merged.join("runs.csv")),
@@ -221,26 +215,12 @@ fn four_shards_merged_equal_the_unsharded_batch() {
     );
 
     // Overlapping shards, and a shard of another seed, are refused.
-    let o = bin()
-        .arg("merge")
-        .arg(&shards[0])
-        .arg(&shards[0])
-        .arg("--out")
-        .arg(d.path().join("m2"))
-        .output()
-        .unwrap();
+    let o = merge(&[&shards[0], &shards[0]], &d.path().join("m2"), &[]);
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("more than one directory"));
     let other = d.path().join("other");
     batch(&other, &["--runs", "10", "--seed", "10", "--shard", "1/4"]);
-    let o = bin()
-        .arg("merge")
-        .arg(&shards[0])
-        .arg(&other)
-        .arg("--out")
-        .arg(d.path().join("m3"))
-        .output()
-        .unwrap();
+    let o = merge(&[&shards[0], &other], &d.path().join("m3"), &[]);
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("different batch"));
 

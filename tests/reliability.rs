@@ -6,7 +6,7 @@
 
 mod common;
 
-use common::{batch, bin, snapshot, stderr};
+use common::{batch, bin, merge, snapshot, stderr};
 use std::path::Path;
 use std::process::Output;
 
@@ -69,22 +69,13 @@ fn merge_refuses_its_inputs_and_other_batches_as_output() {
     let other = d.path().join("other");
     let o = batch(&other, &["--runs", "3", "--seed", "5"]);
     assert!(o.status.success(), "{}", stderr(&o));
-    let merge = |out: &Path| {
-        bin()
-            .arg("merge")
-            .arg(&s0)
-            .arg(&s1)
-            .arg("--out")
-            .arg(out)
-            .output()
-            .unwrap()
-    };
+    let merge_into = |out: &Path| merge(&[&s0, &s1], out, &[]);
     for (target, what) in [
         (&s0, "one of the directories being merged"),
         (&other, "holds a different batch"),
     ] {
         let before = snapshot(target);
-        let o = merge(target);
+        let o = merge_into(target);
         assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
         assert!(stderr(&o).contains(what), "{}", stderr(&o));
         assert_eq!(
@@ -97,7 +88,7 @@ fn merge_refuses_its_inputs_and_other_batches_as_output() {
     // A fresh directory, and the same merged batch again, are fine.
     let all = d.path().join("all");
     for _ in 0..2 {
-        let o = merge(&all);
+        let o = merge_into(&all);
         assert!(o.status.success(), "{}", stderr(&o));
     }
 }
@@ -125,14 +116,7 @@ fn merge_checks_each_shard_as_a_resume_does() {
     ] {
         std::fs::write(&runs, &edited).unwrap();
         let out = d.path().join("all");
-        let o = bin()
-            .arg("merge")
-            .arg(&s0)
-            .arg("--out")
-            .arg(&out)
-            .arg("--allow-partial")
-            .output()
-            .unwrap();
+        let o = merge(&[&s0], &out, &["--allow-partial"]);
         assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
         assert_eq!(
             stderr(&o).trim(),
@@ -506,18 +490,9 @@ fn partial_merges_and_slurm_arrays_are_reported_truthfully() {
         let o = batch(s, &["--runs", "8", "--shard", &format!("{k}/3")]);
         assert!(o.status.success(), "{}", stderr(&o));
     }
-    let merge = |out: &Path, extra: &[&str]| {
-        bin()
-            .arg("merge")
-            .args(&shards[..2])
-            .arg("--out")
-            .arg(out)
-            .args(extra)
-            .output()
-            .unwrap()
-    };
+    let merge_two = |out: &Path, extra: &[&str]| merge(&shards[..2], out, extra);
     let out = d.path().join("all");
-    let o = merge(&out, &[]);
+    let o = merge_two(&out, &[]);
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     assert!(
         stderr(&o).contains("6 of the batch's 8 runs; missing: 2, 5"),
@@ -525,7 +500,7 @@ fn partial_merges_and_slurm_arrays_are_reported_truthfully() {
         stderr(&o)
     );
     assert!(!out.exists(), "a refused merge wrote {}", out.display());
-    let o = merge(&out, &["--allow-partial"]);
+    let o = merge_two(&out, &["--allow-partial"]);
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(String::from_utf8_lossy(&o.stdout).contains("INCOMPLETE"));
     let summary: serde_json::Value =

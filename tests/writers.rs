@@ -10,7 +10,7 @@
 
 mod common;
 
-use common::{assert_refused, batch, bin, snapshot, stderr};
+use common::{assert_refused, batch, bin, merge, snapshot, stderr};
 use std::path::{Path, PathBuf};
 use std::process::Child;
 use std::time::{Duration, Instant};
@@ -147,24 +147,11 @@ fn a_merge_refuses_a_shard_being_written() {
     }
     let held = hold_lock(&s1);
     let m = d.path().join("m");
-    let o = bin()
-        .arg("merge")
-        .args([&s0, &s1])
-        .arg("--out")
-        .arg(&m)
-        .arg("--allow-partial")
-        .output()
-        .unwrap();
+    let o = merge(&[&s0, &s1], &m, &["--allow-partial"]);
     assert_refused(&o, "is being written by distcbf pid 1");
     assert!(!m.exists());
     drop(held);
-    let o = bin()
-        .arg("merge")
-        .args([&s0, &s1])
-        .arg("--out")
-        .arg(&m)
-        .output()
-        .unwrap();
+    let o = merge(&[&s0, &s1], &m, &[]);
     assert!(o.status.success(), "{}", stderr(&o));
     let runs = std::fs::read_to_string(m.join("runs.csv")).unwrap();
     assert_eq!(runs.lines().count(), 5);
@@ -363,13 +350,7 @@ fn a_refused_sweep_changes_nothing() {
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     assert!(stderr(&o).contains("runs (4 vs 6)"), "{}", stderr(&o));
     assert_eq!(snapshot(&s0), before);
-    let o = bin()
-        .arg("merge")
-        .args([s0, d.path().join("s1")])
-        .arg("--out")
-        .arg(d.path().join("all"))
-        .output()
-        .unwrap();
+    let o = merge(&[s0, d.path().join("s1")], &d.path().join("all"), &[]);
     assert!(o.status.success(), "{}", stderr(&o));
 }
 

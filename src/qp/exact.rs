@@ -526,6 +526,16 @@ mod tests {
         }
     }
 
+    /// A half-plane of uniformly random direction with its right-hand side drawn from `rhs`
+    /// (the direction first).
+    fn random_plane(rng: &mut ChaCha8Rng, rhs: std::ops::Range<f64>) -> HalfPlane {
+        let ang: f64 = rng.random_range(0.0..std::f64::consts::TAU);
+        HalfPlane {
+            dir: DVec2::new(ang.cos(), ang.sin()),
+            rhs: rng.random_range(rhs),
+        }
+    }
+
     fn with_box(rows: &[HalfPlane], c: f64) -> Vec<HalfPlane> {
         box_rows(c).iter().chain(rows).copied().collect()
     }
@@ -638,12 +648,7 @@ mod tests {
             let m = rng.random_range(1..12);
             let mut rows = Vec::new();
             for _ in 0..m {
-                let ang: f64 = rng.random_range(0.0..std::f64::consts::TAU);
-                let rhs: f64 = rng.random_range(-1.2..0.8);
-                rows.push(HalfPlane {
-                    dir: DVec2::new(ang.cos(), ang.sin()),
-                    rhs,
-                });
+                rows.push(random_plane(&mut rng, -1.2..0.8));
                 if rng.random_bool(0.1) {
                     rows.push(*rows.last().unwrap());
                 }
@@ -693,17 +698,9 @@ mod tests {
         for _ in 0..300 {
             let mut hard = box_rows(1.0).to_vec();
             for _ in 0..rng.random_range(0..4) {
-                let ang: f64 = rng.random_range(0.0..std::f64::consts::TAU);
-                hard.push(HalfPlane {
-                    dir: DVec2::new(ang.cos(), ang.sin()),
-                    rhs: rng.random_range(-0.5..0.8),
-                });
+                hard.push(random_plane(&mut rng, -0.5..0.8));
             }
-            let ang: f64 = rng.random_range(0.0..std::f64::consts::TAU);
-            let soft = HalfPlane {
-                dir: DVec2::new(ang.cos(), ang.sin()),
-                rhs: rng.random_range(-2.0..0.0),
-            };
+            let soft = random_plane(&mut rng, -2.0..0.0);
             let kappa = 10f64.powf(rng.random_range(-2.0..3.0));
             let cost =
                 |u: DVec2| 0.5 * u.length_squared() + 0.5 * kappa * soft.value(u).max(0.0).powi(2);
@@ -753,17 +750,9 @@ mod tests {
         for _ in 0..20_000 {
             let mut hard = box_rows(1.0).to_vec();
             for _ in 0..rng.random_range(0..12) {
-                let ang: f64 = rng.random_range(0.0..std::f64::consts::TAU);
-                hard.push(HalfPlane {
-                    dir: DVec2::new(ang.cos(), ang.sin()),
-                    rhs: rng.random_range(-0.8..0.8),
-                });
+                hard.push(random_plane(&mut rng, -0.8..0.8));
             }
-            let ang: f64 = rng.random_range(0.0..std::f64::consts::TAU);
-            let soft = HalfPlane {
-                dir: DVec2::new(ang.cos(), ang.sin()),
-                rhs: rng.random_range(-2.0..0.5),
-            };
+            let soft = random_plane(&mut rng, -2.0..0.5);
             let mut stated = hard.clone();
             stated.push(soft);
             if !matches!(
@@ -795,15 +784,9 @@ mod tests {
         let c = 1.0;
         for case in 0..400 {
             let penalties: Vec<Penalty> = (0..rng.random_range(0..16))
-                .map(|_| {
-                    let ang: f64 = rng.random_range(0.0..std::f64::consts::TAU);
-                    Penalty {
-                        row: HalfPlane {
-                            dir: DVec2::new(ang.cos(), ang.sin()),
-                            rhs: rng.random_range(-3.0..0.5),
-                        },
-                        kappa: 10f64.powf(rng.random_range(-2.0..12.0)),
-                    }
+                .map(|_| Penalty {
+                    row: random_plane(&mut rng, -3.0..0.5),
+                    kappa: 10f64.powf(rng.random_range(-2.0..12.0)),
                 })
                 .collect();
             let cost = |u: DVec2| {

@@ -14,7 +14,7 @@
 
 pub mod fast;
 
-use crate::error::{Error, Result};
+use crate::error::{Error, Result, Shown};
 pub use crate::metrics::TrajectorySample;
 use crate::metrics::{EdgeEvent, GraphSample, Metrics, Recorder, max_abs_gap};
 use crate::model::clamp::{Clamp, RelaxCause};
@@ -400,7 +400,7 @@ impl Simulation {
             .enumerate()
             .find(|(_, u)| !u.is_finite() || u.abs().max_element() > bound)
         {
-            let (ux, uy) = (crate::error::Shown(u.x), crate::error::Shown(u.y));
+            let (ux, uy) = (Shown(u.x), Shown(u.y));
             let why = if u.is_finite() {
                 format!(
                     "agent {i}'s nominal control ({ux}, {uy}) is past {bound:e}, the fast \

@@ -98,6 +98,22 @@ pub fn bin() -> std::process::Command {
     c
 }
 
+/// `distcbf merge DIRS --out OUT` with `extra` options, run to its end.
+pub fn merge<P: AsRef<std::ffi::OsStr>>(
+    dirs: &[P],
+    out: &std::path::Path,
+    extra: &[&str],
+) -> std::process::Output {
+    bin()
+        .arg("merge")
+        .args(dirs)
+        .arg("--out")
+        .arg(out)
+        .args(extra)
+        .output()
+        .unwrap()
+}
+
 /// A short batch (`--backend cpu`, horizon 1) into `dir` with `extra` options.
 pub fn batch(dir: &std::path::Path, extra: &[&str]) -> std::process::Output {
     bin()
