@@ -130,10 +130,13 @@ fn absolute(path: &Path, given: &Path, option: &str) -> Result<PathBuf> {
     Ok(out)
 }
 
+/// How a lock file's name begins.
+const LOCK_PREFIX: &str = ".distcbf-lock-";
+
 /// The lock file of `dir`: `.distcbf-lock-NAME` in its parent.
 fn lock_path(dir: &Path) -> Option<PathBuf> {
     Some(dir.parent()?.join(format!(
-        ".distcbf-lock-{}",
+        "{LOCK_PREFIX}{}",
         dir.file_name()?.to_string_lossy()
     )))
 }
@@ -158,22 +161,43 @@ fn ours(text: &str) -> bool {
         == Some(std::process::id())
 }
 
-/// Who holds the lock of `dir` other than this process, if anyone (`None` also where it has no
-/// lock file).
-pub fn held_by_other(dir: &Path) -> Option<String> {
-    let path = lock_path(dir)?;
-    let mut file = std::fs::OpenOptions::new().read(true).open(&path).ok()?;
+/// The lock file at `path`, open, where a process holds it (`None` where it is free or absent).
+fn held(path: &Path) -> Option<std::fs::File> {
+    let file = std::fs::OpenOptions::new().read(true).open(path).ok()?;
     match file.try_lock_shared() {
         Ok(()) => {
             let _ = file.unlock();
             None
         }
-        Err(_) => {
-            let mut text = String::new();
-            let _ = file.read_to_string(&mut text);
-            (!ours(text.trim())).then(|| holder(&mut file))
+        Err(_) => Some(file),
+    }
+}
+
+/// Who holds the lock of `dir` other than this process, if anyone (`None` also where it has no
+/// lock file).
+pub fn held_by_other(dir: &Path) -> Option<String> {
+    let mut file = held(&lock_path(dir)?)?;
+    let mut text = String::new();
+    let _ = file.read_to_string(&mut text);
+    (!ours(text.trim())).then(|| holder(&mut file))
+}
+
+/// The first directory above `dir` that another process is writing, refused as `option`.
+fn check_above(dir: &Path, option: &str) -> Result<()> {
+    for above in dir.ancestors().skip(1) {
+        if let Some(who) = held_by_other(above) {
+            return Err(refuse(
+                option,
+                format!(
+                    "{} lies inside {}, which {who} is writing; wait for it to finish or write \
+                     elsewhere",
+                    dir.display(),
+                    above.display()
+                ),
+            ));
         }
     }
+    Ok(())
 }
 
 /// The lock of one output directory, held until dropped.
@@ -187,19 +211,12 @@ impl DirLock {
     /// checking that no directory above it is being written by another process. Refused, naming
     /// who holds it, where another process writes `dir` or a directory it lies in.
     pub fn take(dir: &Path, option: &str) -> Result<DirLock> {
-        for above in dir.ancestors().skip(1) {
-            if let Some(who) = held_by_other(above) {
-                return Err(refuse(
-                    option,
-                    format!(
-                        "{} lies inside {}, which {who} is writing; wait for it to finish or \
-                         write elsewhere",
-                        dir.display(),
-                        above.display()
-                    ),
-                ));
-            }
-        }
+        // Checked before anything is created, so that a refused writer leaves no trace, and again
+        // once the lock is held: a writer of a directory above that took its lock in between
+        // either saw this lock (and refused) or is seen here. What a writer refused at the second
+        // check leaves (its lock file, free, and the directories made for it) is a trace that a
+        // run's commit may replace.
+        check_above(dir, option)?;
         let path = lock_path(dir).ok_or_else(|| {
             refuse(
                 option,
@@ -235,6 +252,7 @@ impl DirLock {
             .and_then(|_| file.rewind())
             .and_then(|_| file.write_all(text.as_bytes()))
             .map_err(|e| write_err(&path, e))?;
+        check_above(dir, option)?;
         Ok(DirLock { _file: file })
     }
 }
@@ -301,16 +319,61 @@ pub const RUN_FILES: [&str; 11] = [
     "trajectories.html",
 ];
 
-/// The entries of `dir` that a run does not write (none where `dir` does not exist).
+/// How long a lock found inside a directory being taken may take to be let go: the time a writer
+/// that took it needs for its second check above ([`DirLock::take`]). Two writers that take their
+/// locks at the same moment, one inside the other's directory, then end with the outer one
+/// writing and the inner one refused, rather than both refused.
+const SECOND_CHECK: std::time::Duration = std::time::Duration::from_millis(100);
+
+/// Waits until the lock file at `path` is free, or [`SECOND_CHECK`] has passed.
+fn wait_for_second_check(path: &Path) {
+    let start = std::time::Instant::now();
+    while held(path).is_some() && start.elapsed() < SECOND_CHECK {
+        std::thread::sleep(std::time::Duration::from_millis(2));
+    }
+}
+
+/// Whether `path` is all that a writer refused after taking its lock left (see
+/// [`DirLock::take`]): a lock file that no process holds, or a directory holding such traces
+/// and nothing else.
+fn is_trace(path: &Path) -> bool {
+    let Ok(meta) = std::fs::symlink_metadata(path) else {
+        return false;
+    };
+    if meta.is_file() {
+        let name = path.file_name().unwrap_or_default().to_string_lossy();
+        return name.starts_with(LOCK_PREFIX) && held(path).is_none();
+    }
+    meta.is_dir()
+        && std::fs::read_dir(path).is_ok_and(|entries| {
+            let mut any = false;
+            entries.flatten().all(|e| {
+                any = true;
+                is_trace(&e.path())
+            }) && any
+        })
+}
+
+/// The entries of `dir` that a run does not write, traces of refused writers aside (none where
+/// `dir` does not exist).
 fn foreign_files(dir: &Path) -> Result<Vec<String>> {
     if !dir.exists() {
         return Ok(Vec::new());
+    }
+    // The locks held here are given their writers' second check first, and the directory read
+    // again after: a writer inside that finished meanwhile has left its files.
+    let entries = std::fs::read_dir(dir).map_err(|e| write_err(dir, e))?;
+    for e in entries.flatten() {
+        if e.file_name().to_string_lossy().starts_with(LOCK_PREFIX) {
+            wait_for_second_check(&e.path());
+        }
     }
     let entries = std::fs::read_dir(dir).map_err(|e| write_err(dir, e))?;
     Ok(entries
         .flatten()
         .map(|e| e.file_name().to_string_lossy().into_owned())
         .filter(|n| !RUN_FILES.contains(&n.as_str()) && !n.starts_with(TEMP_PREFIX))
+        .filter(|n| !is_trace(&dir.join(n)))
         .collect())
 }
 
@@ -367,6 +430,21 @@ impl StagedDir {
             }
         }
         let foreign = foreign_files(&target)?;
+        // A writer inside: its lock file lies here.
+        for name in &foreign {
+            if let Some(inner) = name.strip_prefix(LOCK_PREFIX)
+                && let Some(who) = held_by_other(&target.join(inner))
+            {
+                return Err(refuse(
+                    "--out",
+                    format!(
+                        "{} is being written by {who}, and a run replaces its directory whole; \
+                         wait for it to finish or write elsewhere",
+                        target.join(inner).display()
+                    ),
+                ));
+            }
+        }
         if !foreign.is_empty() {
             return Err(refuse(
                 "--out",
@@ -494,5 +572,32 @@ mod tests {
         assert!(e.contains("is being written by distcbf pid"), "{e}");
         drop(lock);
         DirLock::take(&dir, "--out").unwrap();
+    }
+
+    #[test]
+    fn a_run_replaces_what_refused_writers_left_but_not_a_live_writer_inside() {
+        let d = tempfile::tempdir().unwrap();
+        let x = resolve(&d.path().join("x"), "--out").unwrap();
+        std::fs::create_dir_all(x.join("a/b")).unwrap();
+        // Free lock files, one in a directory made for it: what a writer refused after taking its
+        // lock leaves.
+        std::fs::write(x.join(".distcbf-lock-sub"), "pid 1: distcbf run\n").unwrap();
+        std::fs::write(x.join("a/b/.distcbf-lock-c"), "").unwrap();
+        assert!(foreign_files(&x).unwrap().is_empty());
+        // A lock that is held is a live writer, and an empty directory is not a trace.
+        let live = DirLock::take(&x.join("sub"), "--out").unwrap();
+        assert_eq!(foreign_files(&x).unwrap(), [".distcbf-lock-sub"]);
+        drop(live);
+        std::fs::create_dir(x.join("empty")).unwrap();
+        assert_eq!(foreign_files(&x).unwrap(), ["empty"]);
+        std::fs::remove_dir(x.join("empty")).unwrap();
+        let staged = StagedDir::new(&x).unwrap();
+        std::fs::write(staged.path().join("metrics.json"), "{}").unwrap();
+        staged.commit().unwrap();
+        let names: Vec<_> = std::fs::read_dir(&x)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().into_string().unwrap())
+            .collect();
+        assert_eq!(names, ["metrics.json"]);
     }
 }
