@@ -429,9 +429,20 @@ fn check_steps(steps: usize) -> Result<()> {
     Ok(())
 }
 
+/// `values` in their order, each once.
+fn distinct<T: PartialEq + Copy>(values: &[T]) -> Vec<T> {
+    let mut out = Vec::with_capacity(values.len());
+    for &v in values {
+        if !out.contains(&v) {
+            out.push(v);
+        }
+    }
+    out
+}
+
 /// Benchmarks every batch size with every local-QP solver on every backend of `backends` (the
 /// GPU with `ctx`, which `Gpu` requires, in every layout of `layouts`, or the one chosen by N
-/// when that is empty).
+/// when that is empty); a value named twice is benchmarked once.
 #[allow(clippy::too_many_arguments)]
 pub fn bench(
     ctx: Option<&GpuContext>,
@@ -449,6 +460,14 @@ pub fn bench(
     } else {
         layouts
     };
+    // A value named twice (`--batch 64,64`) is one row, not two.
+    let (sizes, solvers, backends, layouts, controllers) = (
+        &distinct(sizes),
+        &distinct(solvers),
+        &distinct(backends),
+        &distinct(layouts),
+        &distinct(controllers),
+    );
     if backends.contains(&BackendKind::Auto) {
         return Err(Error::BadOption {
             option: "--backend".into(),
@@ -706,7 +725,7 @@ pub fn scaling(
     }
     check_steps(steps)?;
     let mut rows = Vec::new();
-    for &n in sizes {
+    for n in distinct(sizes) {
         let mut s = crate::generate::generate(crate::generate::Shape::Grid, n, 0, 1)?;
         s.sim.qp = QpSolver::Exact;
         let mut sim = Simulation::new(s, RunOptions::default())?;

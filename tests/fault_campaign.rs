@@ -609,13 +609,13 @@ proptest! {
         }
     }
 
-    /// Two writers started together, into one directory or one inside the other: each exits 0 or
-    /// 2 (a refusal naming who holds the directory), never 1, and whatever exited 0 has all its
-    /// files in place at the end.
+    /// Two writers (`run`, `batch`, `sweep`, `bench`) started together, into one directory or one
+    /// inside the other: each exits 0 or 2 (a refusal naming who holds the directory), never 1,
+    /// and whatever exited 0 has all its files in place at the end.
     #[test]
     fn two_writers_never_delete_each_others_files(
-        first in 0usize..3,
-        second in 0usize..3,
+        first in 0usize..4,
+        second in 0usize..4,
         nesting in 0usize..3,
     ) {
         let d = tempfile::tempdir().unwrap();
@@ -625,8 +625,9 @@ proptest! {
                 0 => c.args(["run", "--set", "sim.horizon=5"]),
                 1 => c.args(["batch", "--runs", "3", "--chunk", "1", "--backend", "cpu",
                              "--set", "sim.horizon=2"]),
-                _ => c.args(["sweep", "--grid", "params.xi=0.3,0.5", "--runs", "1",
+                2 => c.args(["sweep", "--grid", "params.xi=0.3,0.5", "--runs", "1",
                              "--backend", "cpu", "--set", "sim.horizon=2"]),
+                _ => c.args(["bench", "--batch", "1,2", "--steps", "40", "--backend", "cpu"]),
             };
             c.arg("--out").arg(out).stdout(std::process::Stdio::null())
                 .stderr(std::process::Stdio::piped());
@@ -647,7 +648,7 @@ proptest! {
             prop_assert!(matches!(o.status.code(), Some(0) | Some(2)), "{}: {}", case, err);
             prop_assert!(!err.contains("panicked"), "{}: {}", case, err);
             if o.status.success() {
-                let want = ["metrics.json", "runs.csv", "sweep.csv"][kind];
+                let want = ["metrics.json", "runs.csv", "sweep.csv", "bench.json"][kind];
                 prop_assert!(out.join(want).is_file(), "{}: {} lost its {}", case, out.display(), want);
             } else {
                 prop_assert!(err.contains("is being written by") || err.contains("lies inside")

@@ -317,7 +317,7 @@ fn the_gpu_neighbour_layout_clamps() {
 
 /// `bench --controller` puts a row per controller beside the others; the decentralized and
 /// centralized rows have no fast phase (null), and the GPU rows are the distributed
-/// controller's only.
+/// controller's only. A value named twice is one row.
 #[test]
 fn bench_times_each_controller() {
     let dir = tempfile::tempdir().unwrap();
@@ -326,18 +326,19 @@ fn bench_times_each_controller() {
             .args([
                 "bench",
                 "--batch",
-                "2",
+                "2,2",
                 "--steps",
                 "2",
                 "--qp",
-                "exact",
+                "exact,exact",
                 "--cpu-only",
             ])
+            // Values named twice are benchmarked once.
             .args([
                 "--backend",
-                "reference,cpu",
+                "reference,cpu,reference",
                 "--controller",
-                "distributed,decentralized,centralized",
+                "distributed,decentralized,centralized,decentralized",
             ])
             .args(["--set", "sim.infeasible=clamp", "--out"])
             .arg(dir.path()),

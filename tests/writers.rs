@@ -102,8 +102,8 @@ fn a_second_writer_of_a_batch_is_refused() {
     let runs = std::fs::read_to_string(b.join("runs.csv")).unwrap();
     assert_eq!(runs.lines().count(), 7, "{runs}");
 
-    // Another process holds the lock of `w`: run, batch, sweep and merge into it are refused,
-    // and none of them creates `w`.
+    // Another process holds the lock of `w`: run, batch, sweep, merge and bench into it are
+    // refused, and none of them creates `w`.
     let w = d.path().join("w");
     let _held = hold_lock(&w);
     let refused = [
@@ -125,6 +125,19 @@ fn a_second_writer_of_a_batch_is_refused() {
             .arg(&w)
             .output(),
         bin().arg("merge").arg(&b).arg("--out").arg(&w).output(),
+        bin()
+            .args([
+                "bench",
+                "--batch",
+                "1",
+                "--steps",
+                "1",
+                "--backend",
+                "cpu",
+                "--out",
+            ])
+            .arg(&w)
+            .output(),
     ];
     for o in refused
         .into_iter()

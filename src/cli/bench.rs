@@ -65,8 +65,10 @@ pub struct BenchArgs {
 }
 
 pub fn bench(args: BenchArgs) -> Result<(), Error> {
-    // Where bench.json goes is checked before anything is timed.
-    distcbf::outdir::resolve(&args.out, "--out")?;
+    // Where bench.json goes is checked, and held as every writer holds its directory, before
+    // anything is timed.
+    let dir = distcbf::outdir::resolve(&args.out, "--out")?;
+    let _lock = distcbf::outdir::DirLock::take(&dir, "--out")?;
     if let Some(sizes) = &args.scaling {
         let ctx = if args.gpu_lambda2 {
             Some(GpuContext::new(args.adapter.as_deref())?)
@@ -80,7 +82,7 @@ pub fn bench(args: BenchArgs) -> Result<(), Error> {
             "scaling": rows,
             "exponent": exponent,
         });
-        return write_bench(&args.out, &json);
+        return write_bench(&dir, &args.out, &json);
     }
     let s = load_scenario(&args.scenario, &args.set)?;
     let controllers = match args.controller.is_empty() {
@@ -118,18 +120,18 @@ pub fn bench(args: BenchArgs) -> Result<(), Error> {
         "results": results,
         "device_limits": limits,
     });
-    write_bench(&args.out, &json)
+    write_bench(&dir, &args.out, &json)
 }
 
-/// Writes `json` as `out/bench.json` (atomically) and says so.
-fn write_bench(out: &Path, json: &serde_json::Value) -> Result<(), Error> {
-    let resolved = distcbf::outdir::resolve(out, "--out")?;
-    std::fs::create_dir_all(&resolved).map_err(|e| Error::Write {
+/// Writes `json` as `bench.json` in `dir` (`out` resolved, its lock held), atomically, and says
+/// so.
+fn write_bench(dir: &Path, out: &Path, json: &serde_json::Value) -> Result<(), Error> {
+    std::fs::create_dir_all(dir).map_err(|e| Error::Write {
         path: out.to_path_buf(),
         why: e.to_string(),
     })?;
     let text = serde_json::to_string_pretty(json).expect("json serializes");
-    output::write_atomic(&resolved.join("bench.json"), (text + "\n").as_bytes())?;
+    output::write_atomic(&dir.join("bench.json"), (text + "\n").as_bytes())?;
     println!("wrote {}", out.join("bench.json").display());
     Ok(())
 }
