@@ -344,6 +344,22 @@ fn navigate(n: usize, k: usize, seed: u64, l: f64) -> Result<Scenario> {
     }
     let mut s = Scenario::paper();
     let d0 = s.params.d0;
+    // A coordinate up to l carries a rounding of up to l·ε: at this side 2.2e-7, within a
+    // millionth of the spacing d0 = 0.3 that the starts and the goals are checked against
+    // (1e-6·d0/ε = 1.35e9).
+    const WIDEST: f64 = 1e9;
+    if l > WIDEST {
+        return Err(bad(
+            "--area",
+            format!(
+                "must be at most {} (coordinates beyond it are rounded by more than a millionth \
+                 of the agents' spacing d0 = {}), got {}",
+                Shown(WIDEST),
+                Shown(d0),
+                Shown(l)
+            ),
+        ));
+    }
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let side = Shown(l);
     let no_room = || {

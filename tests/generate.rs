@@ -82,6 +82,11 @@ fn sizes_it_cannot_make_are_refused_naming_the_option() {
             vec!["navigate", "--agents", "5", "--area", "1e-300"],
             "inside a 1e-300×1e-300 square",
         ),
+        // A side whose coordinates cannot resolve d0 (ε·L > 1e-6·d0 past 1.35e9).
+        (
+            vec!["navigate", "--agents", "5", "--area", "1e20"],
+            "option --area: must be at most 1000000000 (coordinates beyond it",
+        ),
     ] {
         let o = bin()
             .arg("generate")

@@ -20,7 +20,8 @@ pub struct GenerateArgs {
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// `navigate` only: the side L of the square the starts, goals and obstacles lie in
-    /// (default max(4, √N)); a negative one is refused by its check, not taken for an option.
+    /// (default max(4, √N), at most 1e9); a negative one is refused by its check, not taken for
+    /// an option.
     #[arg(long, allow_negative_numbers = true)]
     area: Option<f64>,
     /// Output file (default `SHAPE-N.toml`).
