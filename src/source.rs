@@ -47,8 +47,12 @@ impl Generator {
             return Some(Err(bad("too many parts".into())));
         }
         let whole = |s: &str, what: &str| {
-            s.parse::<u64>()
-                .map_err(|_| bad(format!("{what} `{s}` is not a whole number")))
+            s.parse::<u64>().map_err(|_| {
+                bad(format!(
+                    "{what} `{s}` is not a whole number from 0 to {}",
+                    u64::MAX
+                ))
+            })
         };
         let parsed = (|| {
             let agents = rest.first().map(|s| whole(s, "N")).transpose()?;
@@ -133,6 +137,14 @@ impl Generator {
 pub fn load(name: &str, overrides: &[String]) -> Result<Scenario> {
     match Generator::parse(name, false) {
         Some(g) => g?.load(overrides),
+        // A bare shape where no file is so named: the agent count is missing, not a file.
+        None if !std::path::Path::new(name).exists()
+            && matches!(Generator::parse(name, true), Some(Ok(_))) =>
+        {
+            Generator::parse(name, true)
+                .expect("a shape")?
+                .load(overrides)
+        }
         None => Scenario::load(name, overrides),
     }
 }
@@ -177,9 +189,11 @@ mod tests {
         assert_eq!(s.agents, g.agents);
         assert_eq!(s.params, g.params);
         assert_eq!(s.sim.horizon, 5.0);
-        assert!(
-            load("grid", &[]).is_err(),
-            "a bare shape is a file outside a sweep"
+        // A bare shape is a file outside a sweep; where there is none, the count is missing.
+        assert_eq!(
+            load("grid", &[]).unwrap_err().to_string(),
+            "option --scenario: `grid` names no agent count: write grid:N, or sweep it with \
+             --grid agents=…"
         );
     }
 }

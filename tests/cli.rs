@@ -160,6 +160,12 @@ fn a_generator_out_of_range_is_blamed_on_what_the_user_wrote() {
         &["run", "--scenario", "grid:0"],
         "error: option --scenario: `grid:0`: the number of agents must be from 2 to 20000, got 0",
     );
+    // A part that is not a count says what it must be.
+    assert_refused_args(
+        &["run", "--scenario", "random:5:0:-1"],
+        "error: option --scenario: `random:5:0:-1`: SEED `-1` is not a whole number from 0 to \
+         18446744073709551615 (SHAPE:N[:K[:SEED]], or ./random:5:0:-1 for a file)",
+    );
     assert_refused_args(
         &["batch", "--scenario", "grid:4:41", "--runs", "1"],
         "error: option --scenario: `grid:4:41`: at most 10 obstacles per agent (40), got 41",
