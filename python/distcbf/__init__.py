@@ -43,6 +43,11 @@ class Scenario:
 
     def __init__(self, source: str = "paper", overrides: Optional[List[str]] = None):
         self._source = os.fspath(source)
+        if isinstance(overrides, (str, bytes)):
+            raise ValueError(
+                f"argument overrides: expected a list of SECTION.KEY=VALUE strings, got the "
+                f"string {overrides!r} (write [{overrides!r}])"
+            )
         self._overrides = list(overrides or [])
         self._table = _native.scenario(self._source, self._overrides)
 
@@ -150,6 +155,19 @@ def _whole(name: str, value: Any, most: int = 2**64 - 1) -> int:
     if not 0 <= int(value) <= most:
         raise ValueError(f"argument {name}: must be a whole number from 0 to {most}, got {value}")
     return int(value)
+
+
+def _number(name: str, value: Any, least: Optional[float] = None) -> float:
+    """``value`` as a finite float, at least ``least`` where given, or a ``ValueError`` naming
+    the argument."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ValueError(f"argument {name}: expected a number, got {value!r}")
+    v = float(value)
+    if not math.isfinite(v):
+        raise ValueError(f"argument {name}: must be a finite number, got {v}")
+    if least is not None and v < least:
+        raise ValueError(f"argument {name}: must be at least {least:g}, got {v:g}")
+    return v
 
 
 def run(
@@ -270,10 +288,10 @@ class SafetyFilter:
     ):
         if controller not in _CONTROLLERS:
             raise ValueError(
-                f"controller: expected one of {', '.join(_CONTROLLERS)}, got {controller!r}"
+                f"argument controller: expected one of {', '.join(_CONTROLLERS)}, got {controller!r}"
             )
         if backend not in ("cpu", "gpu"):
-            raise ValueError(f"backend: expected cpu or gpu, got {backend!r}")
+            raise ValueError(f"argument backend: expected cpu or gpu, got {backend!r}")
         overrides = scenario.overrides + [f"sim.controller={json.dumps(controller)}"]
         self._native = _native.Filter(scenario._source, overrides, bool(clf), backend)
         self.backend = backend

@@ -22,7 +22,7 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 
-from . import SafetyFilter, Scenario, load_scenario
+from . import SafetyFilter, Scenario, _number, _whole, load_scenario
 
 __all__ = ["SafeTeamEnv", "SafeTeamVectorEnv"]
 
@@ -32,6 +32,14 @@ def _info(f: SafetyFilter, u: np.ndarray) -> Dict[str, Any]:
     info = dict(f.info, u=u)
     info["status"] = info["status"].tolist()
     return info
+
+
+def _steps(max_steps: Any) -> int:
+    """``max_steps`` checked: a whole number of at least 1."""
+    n = _whole("max_steps", max_steps)
+    if n < 1:
+        raise ValueError(f"argument max_steps: must be at least 1, got {n}")
+    return n
 
 
 class _Team:
@@ -51,7 +59,7 @@ class _Team:
             self.sigma = np.array(scenario["target.sigma"], dtype=np.float64)
         self.c = float(scenario["params.c"])
         self.dt = float(scenario["sim.dt"])
-        self.perturb = float(perturb)
+        self.perturb = _number("perturb", perturb, least=0.0)
         self.n = len(agents)
 
     def arrived(self, x: np.ndarray) -> np.ndarray:
@@ -86,11 +94,11 @@ class SafeTeamEnv(gymnasium.Env):
         perturb: float = 0.0,
         unsafe_penalty: float = 1.0,
     ):
+        self.max_steps = _steps(max_steps)
+        self.unsafe_penalty = _number("unsafe_penalty", unsafe_penalty)
         self.scenario = scenario if scenario is not None else load_scenario("swap:8")
         self.team = _Team(self.scenario, perturb)
         self.filter = SafetyFilter(self.scenario, controller=controller, clf=clf)
-        self.max_steps = int(max_steps)
-        self.unsafe_penalty = float(unsafe_penalty)
         n, c = self.team.n, self.team.c
         self.observation_space = spaces.Box(-np.inf, np.inf, (n, 2), np.float64)
         self.action_space = spaces.Box(-c, c, (n, 2), np.float64)
@@ -138,16 +146,17 @@ class SafeTeamVectorEnv(VectorEnv):
         unsafe_penalty: float = 1.0,
         backend: str = "cpu",
     ):
+        num_envs = _whole("num_envs", num_envs)
         if num_envs < 1:
-            raise ValueError(f"num_envs: must be at least 1, got {num_envs}")
+            raise ValueError(f"argument num_envs: must be at least 1, got {num_envs}")
+        self.max_steps = _steps(max_steps)
+        self.unsafe_penalty = _number("unsafe_penalty", unsafe_penalty)
         self.scenario = scenario if scenario is not None else load_scenario("swap:8")
         self.team = _Team(self.scenario, perturb)
         self.filter = SafetyFilter(
             self.scenario, controller=controller, clf=clf, backend=backend
         )
-        self.num_envs = int(num_envs)
-        self.max_steps = int(max_steps)
-        self.unsafe_penalty = float(unsafe_penalty)
+        self.num_envs = num_envs
         n, c = self.team.n, self.team.c
         self.single_observation_space = spaces.Box(-np.inf, np.inf, (n, 2), np.float64)
         self.single_action_space = spaces.Box(-c, c, (n, 2), np.float64)

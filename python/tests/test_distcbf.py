@@ -143,6 +143,9 @@ def test_errors_name_the_python_arguments():
         distcbf.batch(short(horizon=1), runs=1, chunk=1.5)
     with pytest.raises(ValueError, match=r"^argument b: must be a whole number from 0 "):
         distcbf.SafetyFilter(short(horizon=1)).reset_team(-1)
+    # Overrides are a list: one string is not taken for its characters.
+    with pytest.raises(ValueError, match=r"^argument overrides: expected a list of SECTION.KEY=VALUE strings"):
+        distcbf.Scenario("paper", "sim.dt=0.1")
     with pytest.raises(ValueError, match=r"^argument gap: .*centralized controller has no gap"):
         distcbf.run(short(horizon=1), controller="centralized", gap=True)
     s = short(horizon=1)

@@ -68,3 +68,19 @@ def test_the_vector_env_runs_on_the_gpu_filter():
         xc, rc, tc, uc, _ = cpu.step(action)
         np.testing.assert_allclose(xg, xc, rtol=0, atol=(step + 1) * s["sim.dt"] * 1e-4)
         assert (ug == uc).all() and (tg == tc).all()
+
+
+def test_bad_arguments_are_value_errors_naming_them():
+    s = distcbf.load_scenario("swap:4")
+    for make, pattern in [
+        (lambda: SafeTeamVectorEnv(s, num_envs=2.5), r"^argument num_envs: expected a whole number, got 2.5$"),
+        (lambda: SafeTeamVectorEnv(s, num_envs=0), r"^argument num_envs: must be at least 1, got 0$"),
+        (lambda: SafeTeamEnv(s, max_steps=0), r"^argument max_steps: must be at least 1, got 0$"),
+        (lambda: SafeTeamEnv(s, max_steps=-1), r"^argument max_steps: must be a whole number from 0 "),
+        (lambda: SafeTeamEnv(s, perturb=-0.1), r"^argument perturb: must be at least 0, got -0.1$"),
+        (lambda: SafeTeamEnv(s, perturb=float("nan")), r"^argument perturb: must be a finite number, got nan$"),
+        (lambda: SafeTeamVectorEnv(s, unsafe_penalty=float("inf")), r"^argument unsafe_penalty: must be a finite number, got inf$"),
+        (lambda: SafeTeamEnv(s, unsafe_penalty="1"), r"^argument unsafe_penalty: expected a number, got '1'$"),
+    ]:
+        with pytest.raises(ValueError, match=pattern):
+            make()
