@@ -275,8 +275,9 @@ class SafetyFilter:
     Errors: ``ValueError`` naming the argument (type, dtype, shape, a non-finite value, B or N
     other than the filter's); ``RuntimeError`` where the fast variables diverge, after which the
     team that diverged starts afresh at the next call (as after ``reset_team``) and the others go
-    on. Nominal controls far outside the box make the QPs fail (status ``failed``, u = 0 held)
-    and the fast variables diverge: bound them. The GIL is released during a call.
+    on. Nominal controls far outside the box (past 1e7 on the swap of eight) make Clarabel's
+    QPs fail (status ``failed``, u = 0 held): bound them, or set
+    ``sim.qp = "exact"``, whose QPs held up to 1e11 there. The GIL is released during a call.
     """
 
     def __init__(
