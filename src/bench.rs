@@ -429,6 +429,52 @@ fn check_steps(steps: usize) -> Result<()> {
     Ok(())
 }
 
+/// The checks of [`bench`]'s arguments, before anything is timed: a caller may make them before
+/// it takes its output directory.
+pub fn check(
+    scenario: &Scenario,
+    sizes: &[usize],
+    steps: usize,
+    solvers: &[QpSolver],
+    backends: &[BackendKind],
+) -> Result<()> {
+    if backends.contains(&BackendKind::Auto) {
+        return Err(Error::BadOption {
+            option: "--backend".into(),
+            why: "bench times named backends: give reference, cpu or gpu, not auto".into(),
+        });
+    }
+    if backends.is_empty() {
+        return Err(Error::BadOption {
+            option: "--backend".into(),
+            why: "name at least one backend".into(),
+        });
+    }
+    if solvers.is_empty() {
+        return Err(Error::BadOption {
+            option: "--qp".into(),
+            why: "name at least one solver".into(),
+        });
+    }
+    if let Some(bad) = sizes.iter().find(|b| **b == 0) {
+        return Err(Error::BadOption {
+            option: "--batch".into(),
+            why: format!("batch sizes must be at least 1, got {bad}"),
+        });
+    }
+    check_steps(steps)?;
+    let agents = scenario.agents.len() as u64;
+    for &b in sizes {
+        crate::resources::ensure_fits(
+            "--batch",
+            "scenarios",
+            b,
+            agents * crate::resources::SCENARIO_BYTES_PER_AGENT,
+        )?;
+    }
+    Ok(())
+}
+
 /// `values` in their order, each once.
 fn distinct<T: PartialEq + Copy>(values: &[T]) -> Vec<T> {
     let mut out = Vec::with_capacity(values.len());
@@ -468,40 +514,7 @@ pub fn bench(
         &distinct(layouts),
         &distinct(controllers),
     );
-    if backends.contains(&BackendKind::Auto) {
-        return Err(Error::BadOption {
-            option: "--backend".into(),
-            why: "bench times named backends: give reference, cpu or gpu, not auto".into(),
-        });
-    }
-    if backends.is_empty() {
-        return Err(Error::BadOption {
-            option: "--backend".into(),
-            why: "name at least one backend".into(),
-        });
-    }
-    if solvers.is_empty() {
-        return Err(Error::BadOption {
-            option: "--qp".into(),
-            why: "name at least one solver".into(),
-        });
-    }
-    if let Some(bad) = sizes.iter().find(|b| **b == 0) {
-        return Err(Error::BadOption {
-            option: "--batch".into(),
-            why: format!("batch sizes must be at least 1, got {bad}"),
-        });
-    }
-    check_steps(steps)?;
-    let agents = scenario.agents.len() as u64;
-    for &b in sizes {
-        crate::resources::ensure_fits(
-            "--batch",
-            "scenarios",
-            b,
-            agents * crate::resources::SCENARIO_BYTES_PER_AGENT,
-        )?;
-    }
+    check(scenario, sizes, steps, solvers, backends)?;
     let mut out = Vec::new();
     for &b in sizes {
         for (&qp, &controller) in solvers
@@ -702,11 +715,8 @@ fn peak_memory() -> Option<u64> {
 /// logarithms (none with fewer than two sizes). With `device`, each step's weighted λ2 is also
 /// solved again, outside the step's time, with L·X on the CPU and on the device
 /// ([`Lambda2Timing`]).
-pub fn scaling(
-    sizes: &[usize],
-    steps: usize,
-    device: Option<&GpuContext>,
-) -> Result<(Vec<ScalingRow>, Option<f64>)> {
+/// The checks of [`scaling`]'s arguments, before anything is timed.
+pub fn check_scaling(sizes: &[usize], steps: usize) -> Result<()> {
     let bad = |why: String| Error::BadOption {
         option: "--scaling".into(),
         why,
@@ -723,7 +733,15 @@ pub fn scaling(
             crate::generate::MAX_AGENTS
         )));
     }
-    check_steps(steps)?;
+    check_steps(steps)
+}
+
+pub fn scaling(
+    sizes: &[usize],
+    steps: usize,
+    device: Option<&GpuContext>,
+) -> Result<(Vec<ScalingRow>, Option<f64>)> {
+    check_scaling(sizes, steps)?;
     let mut rows = Vec::new();
     for n in distinct(sizes) {
         let mut s = crate::generate::generate(crate::generate::Shape::Grid, n, 0, 1)?;

@@ -65,16 +65,17 @@ pub struct BenchArgs {
 }
 
 pub fn bench(args: BenchArgs) -> Result<(), Error> {
-    // Where bench.json goes is checked, and held as every writer holds its directory, before
-    // anything is timed.
+    // Where bench.json goes is checked before anything else; once the arguments are checked
+    // and the device is open, it is held as every writer holds its directory.
     let dir = distcbf::outdir::resolve(&args.out, "--out")?;
-    let _lock = distcbf::outdir::DirLock::take(&dir, "--out")?;
     if let Some(sizes) = &args.scaling {
+        distcbf::bench::check_scaling(sizes, args.steps)?;
         let ctx = if args.gpu_lambda2 {
             Some(GpuContext::new(args.adapter.as_deref())?)
         } else {
             None
         };
+        let _lock = distcbf::outdir::DirLock::take(&dir, "--out")?;
         let (rows, exponent) = distcbf::bench::scaling(sizes, args.steps, ctx.as_ref())?;
         print!("{}", distcbf::bench::scaling_table(&rows, exponent));
         let json = serde_json::json!({
@@ -95,11 +96,13 @@ pub fn bench(args: BenchArgs) -> Result<(), Error> {
         .copied()
         .filter(|b| !(args.cpu_only && *b == BackendKind::Gpu))
         .collect();
+    distcbf::bench::check(&s, &args.sizes, args.steps, &args.qp, &backend)?;
     let ctx = if args.cpu_only || !backend.contains(&BackendKind::Gpu) {
         None
     } else {
         Some(gpu_context(args.adapter.as_deref())?)
     };
+    let _lock = distcbf::outdir::DirLock::take(&dir, "--out")?;
     let results = distcbf::bench::bench(
         ctx.as_ref(),
         &s,
