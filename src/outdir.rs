@@ -200,6 +200,20 @@ fn check_above(dir: &Path, option: &str) -> Result<()> {
     Ok(())
 }
 
+/// Refuses (naming `option`) a file `path` to be written where another process is writing its
+/// directory or one above it: the file would appear among that writer's results, and a run
+/// would not replace its directory over it. Nothing is created.
+pub fn check_file_free(path: &Path, option: &str) -> Result<()> {
+    let parent = match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p,
+        _ => Path::new("."),
+    };
+    let Some(name) = path.file_name() else {
+        return Ok(());
+    };
+    check_above(&absolute(parent, path, option)?.join(name), option)
+}
+
 /// The lock of one output directory, held until dropped.
 #[derive(Debug)]
 pub struct DirLock {

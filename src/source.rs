@@ -8,6 +8,15 @@ use crate::error::{Error, Result};
 use crate::generate::{Shape, generate, to_file_text};
 use crate::scenario::Scenario;
 
+/// `s` as a count: digits only (`+5` would parse, and name a scenario `grid-5` that the user did
+/// not write), within a u64.
+pub fn count(s: &str) -> Option<u64> {
+    s.bytes()
+        .all(|b| b.is_ascii_digit())
+        .then(|| s.parse().ok())
+        .flatten()
+}
+
 /// A generator named on the command line.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Generator {
@@ -47,7 +56,7 @@ impl Generator {
             return Some(Err(bad("too many parts".into())));
         }
         let whole = |s: &str, what: &str| {
-            s.parse::<u64>().map_err(|_| {
+            count(s).ok_or_else(|| {
                 bad(format!(
                     "{what} `{s}` is not a whole number from 0 to {}",
                     u64::MAX
@@ -174,7 +183,7 @@ mod tests {
             Generator::parse("grid", true).unwrap().unwrap().agents,
             None
         );
-        for bad in ["grid:x", "grid:10:1:2:3", "ring:-4", "grid:"] {
+        for bad in ["grid:x", "grid:10:1:2:3", "ring:-4", "grid:", "grid:+5"] {
             let e = Generator::parse(bad, false).unwrap().unwrap_err();
             assert!(e.to_string().contains("--scenario"), "{bad}: {e}");
         }

@@ -162,6 +162,11 @@ fn a_generator_out_of_range_is_blamed_on_what_the_user_wrote() {
     );
     // A part that is not a count says what it must be.
     assert_refused_args(
+        &["run", "--scenario", "grid:+5"],
+        "error: option --scenario: `grid:+5`: N `+5` is not a whole number from 0 to \
+         18446744073709551615 (SHAPE:N[:K[:SEED]], or ./grid:+5 for a file)",
+    );
+    assert_refused_args(
         &["run", "--scenario", "random:5:0:-1"],
         "error: option --scenario: `random:5:0:-1`: SEED `-1` is not a whole number from 0 to \
          18446744073709551615 (SHAPE:N[:K[:SEED]], or ./random:5:0:-1 for a file)",

@@ -102,8 +102,8 @@ fn a_second_writer_of_a_batch_is_refused() {
     let runs = std::fs::read_to_string(b.join("runs.csv")).unwrap();
     assert_eq!(runs.lines().count(), 7, "{runs}");
 
-    // Another process holds the lock of `w`: run, batch, sweep, merge and bench into it are
-    // refused, and none of them creates `w`.
+    // Another process holds the lock of `w`: run, batch, sweep, merge and bench into it, and
+    // generate into a file inside it, are refused, and none of them creates `w`.
     let w = d.path().join("w");
     let _held = hold_lock(&w);
     let refused = [
@@ -146,6 +146,18 @@ fn a_second_writer_of_a_batch_is_refused() {
     {
         assert_refused(&o, "is being written by distcbf pid 1: ");
     }
+    // A scenario file is not written into it either: it would appear among its results.
+    let o = bin()
+        .args(["generate", "grid", "--agents", "4", "--out"])
+        .arg(w.join("g.toml"))
+        .output()
+        .unwrap();
+    assert_refused(&o, "lies inside");
+    assert!(
+        stderr(&o).contains("which distcbf pid 1: "),
+        "{}",
+        stderr(&o)
+    );
     assert!(!w.exists());
 }
 

@@ -40,6 +40,7 @@ pub fn write_swarm(args: GenerateArgs) -> Result<(), Error> {
     let path = args
         .out
         .unwrap_or_else(|| PathBuf::from(format!("{}.toml", s.name)));
+    distcbf::outdir::check_file_free(&path, "--out")?;
     let text = to_file_text(&s, args.shape, args.seed, args.area);
     distcbf::output::write_atomic(&path, text.as_bytes())?;
     println!(
