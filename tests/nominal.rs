@@ -303,3 +303,78 @@ fn generated_goal_scenarios_run_and_draw_their_goals() {
         assert!(page.contains("\"omega\":[]"), "{shape:?}");
     }
 }
+
+/// Goals that cannot all be held with every row kept (two closer than d0, one inside an
+/// obstacle) are named, and a run of them goes ahead with a warning a line each: conflicting
+/// goals are a test a user may mean to run.
+#[test]
+fn conflicting_goals_are_warned_of_and_run() {
+    let far = [[-1.0, 0.0], [1.0, 0.0], [0.0, 1.0]];
+    let model = |goals: &[[f64; 2]]| distcbf::model::Model::new(&goal_scenario(&far, goals, 1.0));
+    assert!(
+        model(&[[1.0, 0.0], [-1.0, 0.0], [0.0, -1.0]])
+            .goal_conflicts()
+            .is_empty()
+    );
+    assert_eq!(
+        model(&[[1.0, 0.0], [1.1, 0.0], [0.0, -1.0]]).goal_conflicts(),
+        ["agents 0 and 1 are 0.100000 apart, closer than d0 = 0.3"]
+    );
+    let mut s = goal_scenario(&far, &[[1.0, 0.0], [-1.0, 0.0], [0.0, -1.0]], 1.0);
+    s.obstacles = vec![distcbf::scenario::ObstacleSpec {
+        center: [0.0, -1.1],
+        radius: 0.2,
+    }];
+    let conflicts = distcbf::model::Model::new(&s).goal_conflicts();
+    assert_eq!(conflicts.len(), 1);
+    assert!(
+        conflicts[0].starts_with("agent 2 is inside obstacle 0"),
+        "{conflicts:?}"
+    );
+
+    // On the command line: the swap of four, agent 0's goal moved onto agent 2's.
+    let d = tempfile::tempdir().unwrap();
+    let file = d.path().join("swap.toml");
+    assert!(
+        common::bin()
+            .args(["generate", "swap", "--agents", "4", "--out"])
+            .arg(&file)
+            .output()
+            .unwrap()
+            .status
+            .success()
+    );
+    let text = std::fs::read_to_string(&file).unwrap();
+    let goals: Vec<&str> = text.lines().filter(|l| l.starts_with("goal = ")).collect();
+    let run = |text: &str| {
+        std::fs::write(&file, text).unwrap();
+        common::bin()
+            .args(["run", "--set", "sim.horizon=0.1", "--scenario"])
+            .arg(&file)
+            .arg("--out")
+            .arg(d.path().join("out"))
+            .output()
+            .unwrap()
+    };
+    let o = run(&text);
+    assert!(o.status.success());
+    assert!(
+        !common::stderr(&o).contains("warning"),
+        "{}",
+        common::stderr(&o)
+    );
+    let o = run(&text.replacen(goals[0], goals[2], 1));
+    assert!(o.status.success(), "{}", common::stderr(&o));
+    let warnings: Vec<String> = common::stderr(&o)
+        .lines()
+        .filter(|l| l.starts_with("warning"))
+        .map(String::from)
+        .collect();
+    assert_eq!(
+        warnings,
+        [
+            "warning: at the goals, agents 0 and 2 are 0.000000 apart, closer than d0 = 0.3: they \
+          cannot all be reached"
+        ]
+    );
+}

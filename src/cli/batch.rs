@@ -112,6 +112,7 @@ pub fn batch(args: BatchArgs) -> Result<(), Error> {
     // A bad --out before a device is opened (nothing is created by the check).
     distcbf::outdir::resolve(&dir, "--out")?;
     let (opts, chosen) = c.setup(&s, s.sim.controller)?;
+    super::warn_goal_conflicts(&distcbf::model::Model::new(&s));
     let mut report = progress_reporter();
     let rows = distcbf::mc::run_campaign(
         chosen.backend(),

@@ -77,6 +77,15 @@ pub fn load_scenario(name: &str, set: &[String]) -> Result<Scenario, Error> {
     distcbf::source::load(name, set)
 }
 
+/// Warns, a line each, of what makes the scenario's goals impossible to reach with every row
+/// kept (two goals closer than d0, a goal inside an obstacle): such a run is allowed, a test of
+/// conflicting goals, but it cannot succeed.
+pub fn warn_goal_conflicts(model: &distcbf::model::Model) {
+    for w in model.goal_conflicts() {
+        eprintln!("warning: at the goals, {w}: they cannot all be reached");
+    }
+}
+
 /// Progress of a batch: a bar on a terminal, a line per saved chunk otherwise.
 pub fn progress_reporter() -> impl FnMut(usize, usize) {
     use std::io::IsTerminal;

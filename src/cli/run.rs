@@ -101,15 +101,17 @@ pub fn run(args: RunArgs) -> Result<(), Error> {
     distcbf::outdir::resolve(&dir, "--out")?;
     let chosen = args.gpu.chosen(s.sim.controller)?;
     let model = Model::new(&s);
+    // Every input is checked: take the directory (its lock, and a staging directory that is
+    // swapped in whole at the end, or removed if the run fails). trajectory.csv is written into
+    // it as the run goes, so that memory does not grow with the horizon.
+    let staged = distcbf::outdir::StagedDir::new(&dir)?;
+    // What will run but cannot end well, once nothing is refused.
     if opts.allow_invalid_start {
         for w in model.start_violations(&distcbf::model::positions(&s)) {
             eprintln!("warning: {w}");
         }
     }
-    // Every input is checked: take the directory (its lock, and a staging directory that is
-    // swapped in whole at the end, or removed if the run fails). trajectory.csv is written into
-    // it as the run goes, so that memory does not grow with the horizon.
-    let staged = distcbf::outdir::StagedDir::new(&dir)?;
+    super::warn_goal_conflicts(&model);
     let opts = RunOptions {
         trajectory_file: Some(staged.path().join("trajectory.csv")),
         ..opts

@@ -200,6 +200,29 @@ impl Model {
     /// [`Model::start_violations`] with the terms of `positions` already evaluated (their λ2 is
     /// the costly part, and does not depend on chi).
     pub fn start_violations_with(&self, positions: &[DVec2], terms: &terms::Terms) -> Vec<String> {
+        let mut out = self.place_violations(positions);
+        let lambda2 = terms.lambda2();
+        if lambda2 - self.chi < 0.0 {
+            out.push(format!(
+                "λ2 = {lambda2:.6} of the weighted graph is below chi = {} (h_c < 0)",
+                Shown(self.chi)
+            ));
+        }
+        out
+    }
+
+    /// What makes the agents' goals impossible to reach, every row kept: two goals closer than
+    /// d0, a goal inside an obstacle (the cheap conditions of a valid start, at the goals). Empty
+    /// without goals, or where they can all be held at once as far as those go.
+    pub fn goal_conflicts(&self) -> Vec<String> {
+        self.goals
+            .as_ref()
+            .map_or_else(Vec::new, |g| self.place_violations(&g.at))
+    }
+
+    /// The start conditions that do not need λ2: a pair closer than d0, an agent inside an
+    /// obstacle.
+    fn place_violations(&self, positions: &[DVec2]) -> Vec<String> {
         let mut out = Vec::new();
         for (i, j) in neighbours::pairs_within(positions, self.d0) {
             let d = positions[i].distance(positions[j]);
@@ -218,13 +241,6 @@ impl Model {
                     Shown(r)
                 ));
             }
-        }
-        let lambda2 = terms.lambda2();
-        if lambda2 - self.chi < 0.0 {
-            out.push(format!(
-                "λ2 = {lambda2:.6} of the weighted graph is below chi = {} (h_c < 0)",
-                Shown(self.chi)
-            ));
         }
         out
     }
