@@ -318,7 +318,10 @@ fn conflicting_goals_are_warned_of_and_run() {
     );
     assert_eq!(
         model(&[[1.0, 0.0], [1.1, 0.0], [0.0, -1.0]]).goal_conflicts(),
-        ["agents 0 and 1 are 0.100000 apart, closer than d0 = 0.3"]
+        [
+            "at the goals, agents 0 and 1 are 0.100000 apart, closer than d0 = 0.3: they cannot \
+          all be reached"
+        ]
     );
     let mut s = goal_scenario(&far, &[[1.0, 0.0], [-1.0, 0.0], [0.0, -1.0]], 1.0);
     s.obstacles = vec![distcbf::scenario::ObstacleSpec {
@@ -328,7 +331,7 @@ fn conflicting_goals_are_warned_of_and_run() {
     let conflicts = distcbf::model::Model::new(&s).goal_conflicts();
     assert_eq!(conflicts.len(), 1);
     assert!(
-        conflicts[0].starts_with("agent 2 is inside obstacle 0"),
+        conflicts[0].starts_with("at the goals, agent 2 is inside obstacle 0"),
         "{conflicts:?}"
     );
 

@@ -152,6 +152,7 @@ fn run<'py>(
     allow_invalid_start: bool,
 ) -> PyResult<Bound<'py, PyDict>> {
     let s = load(source, &overrides)?;
+    warn_goal_conflicts(py, &s)?;
     let opts = RunOptions {
         record_every,
         gap,
@@ -226,6 +227,17 @@ fn column<'py>(py: Python<'py>, name: &str, values: &[&str]) -> PyResult<Bound<'
     })
 }
 
+/// Warns (a `UserWarning` each, at the caller's line) of goals that cannot all be reached with
+/// every row kept, as `run` and `batch` do on the command line; the call goes ahead.
+fn warn_goal_conflicts(py: Python<'_>, s: &Scenario) -> PyResult<()> {
+    let category = py.get_type::<pyo3::exceptions::PyUserWarning>();
+    for w in distcbf::model::Model::new(s).goal_conflicts() {
+        let text = std::ffi::CString::new(w).expect("a message holds no NUL");
+        PyErr::warn(py, &category, &text, 2)?;
+    }
+    Ok(())
+}
+
 /// A Monte-Carlo batch into `out` (resumed if it holds this batch), as the columns of its
 /// `runs.csv`, one entry per run in index order.
 #[pyfunction]
@@ -244,6 +256,7 @@ fn batch<'py>(
     chunk: Option<usize>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let s = load(source, &overrides)?;
+    warn_goal_conflicts(py, &s)?;
     let bad = |option: &str, why: String| {
         py_err(Error::BadOption {
             option: option.into(),

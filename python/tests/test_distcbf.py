@@ -253,3 +253,15 @@ def test_a_generator_is_a_scenario_and_runs_every_controller_and_policy():
     assert (m["agents_safe"], m["agents_reached"]) == (1.0, 0.0)
     with pytest.raises(ValueError, match="grid:x"):
         distcbf.load_scenario("grid:x")
+
+
+def test_goals_that_cannot_all_be_reached_are_warned_of(tmp_path):
+    # The swap of four with agent 0's goal moved onto agent 2's: it runs, with a UserWarning.
+    text = distcbf.load_scenario("swap:4").to_toml()
+    goals = [line for line in text.splitlines() if line.startswith("goal = ")]
+    path = tmp_path / "same-goal.toml"
+    path.write_text(text.replace(goals[0], goals[2], 1))
+    s = distcbf.Scenario(str(path), ["sim.horizon=0.1"])
+    with pytest.warns(UserWarning, match=r"^at the goals, agents 0 and 2 are 0\.000000 apart, closer than d0 = 0\.3: they cannot all be reached$"):
+        r = distcbf.run(s)
+    assert not r.metrics["reached"]

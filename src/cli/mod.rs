@@ -82,7 +82,7 @@ pub fn load_scenario(name: &str, set: &[String]) -> Result<Scenario, Error> {
 /// conflicting goals, but it cannot succeed.
 pub fn warn_goal_conflicts(model: &distcbf::model::Model) {
     for w in model.goal_conflicts() {
-        eprintln!("warning: at the goals, {w}: they cannot all be reached");
+        eprintln!("warning: {w}");
     }
 }
 

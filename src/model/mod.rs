@@ -211,13 +211,16 @@ impl Model {
         out
     }
 
-    /// What makes the agents' goals impossible to reach, every row kept: two goals closer than
-    /// d0, a goal inside an obstacle (the cheap conditions of a valid start, at the goals). Empty
-    /// without goals, or where they can all be held at once as far as those go.
+    /// What makes the agents' goals impossible to reach, every row kept, a sentence each: two
+    /// goals closer than d0, a goal inside an obstacle (the cheap conditions of a valid start, at
+    /// the goals). Empty without goals, or where they can all be held at once as far as those go.
     pub fn goal_conflicts(&self) -> Vec<String> {
-        self.goals
-            .as_ref()
-            .map_or_else(Vec::new, |g| self.place_violations(&g.at))
+        self.goals.as_ref().map_or_else(Vec::new, |g| {
+            self.place_violations(&g.at)
+                .into_iter()
+                .map(|v| format!("at the goals, {v}: they cannot all be reached"))
+                .collect()
+        })
     }
 
     /// The start conditions that do not need λ2: a pair closer than d0, an agent inside an
