@@ -3,7 +3,7 @@
 
 mod cli;
 
-use clap::{Parser, Subcommand};
+use clap::{CommandFactory, FromArgMatches, Parser, Subcommand};
 use cli::batch::{BatchArgs, MergeArgs, SweepArgs};
 use cli::bench::BenchArgs;
 use cli::check::CheckArgs;
@@ -62,6 +62,16 @@ fn run(command: Command) -> Result<(), Error> {
     }
 }
 
+/// Every option of every command takes a negative number as its value, so that `--runs -1` is
+/// refused by the option's own check, naming it, rather than taken for an unknown flag.
+fn negatives_are_values(cmd: clap::Command) -> clap::Command {
+    cmd.mut_args(|a| {
+        let takes = a.get_action().takes_values();
+        a.allow_negative_numbers(takes)
+    })
+    .mut_subcommands(negatives_are_values)
+}
+
 fn main() -> ExitCode {
     // Mesa's drivers print two `error:` lines about XDG_RUNTIME_DIR when it is unset, which would
     // drown this program's own one-line errors; any directory silences them.
@@ -69,7 +79,8 @@ fn main() -> ExitCode {
         // SAFETY: the first statement of main, before this process starts any other thread.
         unsafe { std::env::set_var("XDG_RUNTIME_DIR", std::env::temp_dir()) };
     }
-    let cli = Cli::parse();
+    let cli = Cli::from_arg_matches(&negatives_are_values(Cli::command()).get_matches())
+        .unwrap_or_else(|e| e.exit());
     match run(cli.command) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

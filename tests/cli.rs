@@ -260,6 +260,35 @@ fn a_bad_out_is_refused_in_one_line_before_a_device_is_opened() {
     assert_eq!(left, ["afile"], "nothing created beside the file");
 }
 
+/// A negative number given to any option is that option's value, refused by its own parse or
+/// check naming it, not taken for an unknown flag (`unexpected argument '-1'`).
+#[test]
+fn negative_numbers_are_values_of_every_option() {
+    for (args, line) in [
+        (
+            &["batch", "--runs", "-1"][..],
+            "error: invalid value '-1' for '--runs <RUNS>': invalid digit found in string",
+        ),
+        (
+            &["inspect", "--state", "s.json", "--fast-steps", "-2"][..],
+            "error: invalid value '-2' for '--fast-steps <FAST_STEPS>': invalid digit found in \
+             string",
+        ),
+        (
+            &["batch", "--runs", "2", "--perturb", "-1"][..],
+            "error: option --perturb: must be a non-negative number, got -1",
+        ),
+    ] {
+        let d = tmp();
+        let o = bin().current_dir(d.path()).args(args).output().unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {err}");
+        let first = err.lines().find(|l| l.starts_with("error")).unwrap();
+        assert_eq!(first, line, "{args:?}");
+        assert_eq!(std::fs::read_dir(d.path()).unwrap().count(), 0, "{args:?}");
+    }
+}
+
 #[test]
 fn bench_refuses_steps_past_a_runs_most() {
     for steps in ["0", "100000000000"] {

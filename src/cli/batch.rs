@@ -29,7 +29,7 @@ pub struct CampaignArgs {
     sampler: SamplerArg,
     /// Radius of the perturb sampler (a negative one is refused by its check, not taken for an
     /// option).
-    #[arg(long, default_value_t = 0.05, allow_negative_numbers = true)]
+    #[arg(long, default_value_t = 0.05)]
     perturb: f64,
     #[command(flatten)]
     gpu: GpuArgs,

@@ -22,7 +22,7 @@ pub struct GenerateArgs {
     /// `navigate` only: the side L of the square the starts, goals and obstacles lie in
     /// (default max(4, √N), at most 1e9); a negative one is refused by its check, not taken for
     /// an option.
-    #[arg(long, allow_negative_numbers = true)]
+    #[arg(long)]
     area: Option<f64>,
     /// Output file (default `SHAPE-N.toml`).
     #[arg(long)]
