@@ -708,13 +708,6 @@ fn peak_memory() -> Option<u64> {
     Some(kib * 1024)
 }
 
-/// The slow-step cost of the distributed controller against N: a grid of each size of `sizes`
-/// (`generate grid`, no obstacles, the exact local-QP solver) run `steps` slow steps on the
-/// reference path after one untimed step (whose λ2 solves start cold, where every later one
-/// starts from the last), and the exponent x of time ∝ N^x fitted by least squares on the
-/// logarithms (none with fewer than two sizes). With `device`, each step's weighted λ2 is also
-/// solved again, outside the step's time, with L·X on the CPU and on the device
-/// ([`Lambda2Timing`]).
 /// The checks of [`scaling`]'s arguments, before anything is timed.
 pub fn check_scaling(sizes: &[usize], steps: usize) -> Result<()> {
     let bad = |why: String| Error::BadOption {
@@ -736,6 +729,13 @@ pub fn check_scaling(sizes: &[usize], steps: usize) -> Result<()> {
     check_steps(steps)
 }
 
+/// The slow-step cost of the distributed controller against N: a grid of each size of `sizes`
+/// (`generate grid`, no obstacles, the exact local-QP solver) run `steps` slow steps on the
+/// reference path after one untimed step (whose λ2 solves start cold, where every later one
+/// starts from the last), and the exponent x of time ∝ N^x fitted by least squares on the
+/// logarithms (none with fewer than two sizes). With `device`, each step's weighted λ2 is also
+/// solved again, outside the step's time, with L·X on the CPU and on the device
+/// ([`Lambda2Timing`]).
 pub fn scaling(
     sizes: &[usize],
     steps: usize,

@@ -360,11 +360,8 @@ fn is_trace(path: &Path) -> bool {
     }
     meta.is_dir()
         && std::fs::read_dir(path).is_ok_and(|entries| {
-            let mut any = false;
-            entries.flatten().all(|e| {
-                any = true;
-                is_trace(&e.path())
-            }) && any
+            let mut entries = entries.flatten().peekable();
+            entries.peek().is_some() && entries.all(|e| is_trace(&e.path()))
         })
 }
 

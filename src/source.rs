@@ -146,15 +146,11 @@ impl Generator {
 pub fn load(name: &str, overrides: &[String]) -> Result<Scenario> {
     match Generator::parse(name, false) {
         Some(g) => g?.load(overrides),
-        // A bare shape where no file is so named: the agent count is missing, not a file.
-        None if !std::path::Path::new(name).exists()
-            && matches!(Generator::parse(name, true), Some(Ok(_))) =>
-        {
-            Generator::parse(name, true)
-                .expect("a shape")?
-                .load(overrides)
-        }
-        None => Scenario::load(name, overrides),
+        None => match Generator::parse(name, true) {
+            // A bare shape where no file is so named: the agent count is missing, not a file.
+            Some(Ok(bare)) if !std::path::Path::new(name).exists() => bare.load(overrides),
+            _ => Scenario::load(name, overrides),
+        },
     }
 }
 

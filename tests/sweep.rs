@@ -6,18 +6,18 @@
 //! Runs use the exact local-QP solver on the CPU backend and a horizon of 200 (4,000 steps) so
 //! that a cell of four runs takes about a second.
 
+mod common;
+
+use common::merge;
 use std::path::Path;
-use std::process::{Command, Output};
+use std::process::Output;
 
 fn sweep(dir: &Path, extra: &[&str]) -> Output {
     sweep_of(4, dir, extra)
 }
 
 fn sweep_of(runs: usize, dir: &Path, extra: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_distcbf"))
-        .env_remove("SLURM_ARRAY_TASK_ID")
-        .env_remove("SLURM_ARRAY_TASK_COUNT")
-        .env_remove("SLURM_ARRAY_TASK_MIN")
+    common::bin()
         .args(["sweep", "--runs", &runs.to_string()])
         .args(["--qp", "exact", "--backend", "cpu"])
         .args(["--set", "sim.horizon=200", "--out"])
@@ -187,16 +187,6 @@ fn sharded_sweeps_merge_into_the_unsharded_sweep() {
         dir
     };
     let (a, b) = (shard(0), shard(1));
-    let merge = |dirs: &[&Path], out: &Path, extra: &[&str]| {
-        Command::new(env!("CARGO_BIN_EXE_distcbf"))
-            .arg("merge")
-            .args(dirs)
-            .arg("--out")
-            .arg(out)
-            .args(extra)
-            .output()
-            .unwrap()
-    };
     // One shard alone lacks runs 1 and 3 of every cell.
     let partial = d.path().join("partial");
     let o = merge(&[&a], &partial, &[]);
