@@ -3,7 +3,7 @@
 //! controller's pair, obstacle and connectivity constraints (§4), which the local rows sum to.
 
 use distcbf::generate::{Shape, generate};
-use distcbf::model::clamp::RelaxCause;
+use distcbf::model::clamp::{Clamp, RelaxCause};
 use distcbf::model::rows::{CentralKind, central_rows};
 use distcbf::model::terms::Terms;
 use distcbf::model::{Model, positions};
@@ -36,6 +36,18 @@ fn solve(
     z: &[f64],
     policy: Infeasible,
 ) -> (Vec<LocalSolution>, Option<Cascade>) {
+    solve_after(model, terms, x, z, policy, None)
+}
+
+/// As [`solve`], the cascade starting from `carried`, the clamp a previous step's ended with.
+fn solve_after(
+    model: &Model,
+    terms: &Terms,
+    x: &[glam::DVec2],
+    z: &[f64],
+    policy: Infeasible,
+    carried: Option<Clamp>,
+) -> (Vec<LocalSolution>, Option<Cascade>) {
     let n = model.n;
     let layout = distcbf::model::rows::RowIndex { n, k: model.k() };
     let mut fast = DenseFast::zeros(layout);
@@ -47,7 +59,7 @@ fn solve(
     let mut local: Vec<LocalQp> = (0..n)
         .map(|i| LocalQp::new(layout, i, model.c, 1000.0, QpSolver::Exact).with_policy(policy))
         .collect();
-    solve_local_qps(&fast, &mut local, policy, false).unwrap()
+    solve_local_qps(&fast, &mut local, policy, false, carried).unwrap()
 }
 
 /// A mismatch value of any size up to the divergence bound: ±10^e, e uniform in [−6, 12].
@@ -81,40 +93,47 @@ proptest! {
         let z: Vec<f64> = (0..n * n + 2 * n)
             .map(|v| if zero[v] { 0.0 } else { draws[v] })
             .collect();
-        let (sols, _) = solve(&model, &terms, &x, &z, Infeasible::Clamp);
-        for (i, s) in sols.iter().enumerate() {
-            prop_assert!(
-                matches!(s.status, QpStatus::Solved | QpStatus::ClfRelaxed),
-                "agent {i} of {n} ended {:?} ({:?})", s.status, s.failing
-            );
-        }
-        let u: Vec<glam::DVec2> = sols.iter().map(|s| s.u).collect();
-        // The sum of the local rows' z terms is zero in exact arithmetic; in f64 the
-        // connectivity terms of unclamped edges cancel to within a few ulps of their sizes.
-        let h = terms.h_matrix();
-        let edge_sizes: f64 = (0..n)
-            .flat_map(|i| (0..n).map(move |j| (i, j)))
-            .map(|(i, j)| (h[i * n + j] * (z[n * n + i] - z[n * n + j])).abs())
-            .sum();
-        for row in central_rows(&model, &terms, &x) {
-            let scale: f64 = row.coeffs.iter().map(|(_, c)| c.length()).sum::<f64>() + row.rhs.abs();
-            // Each local row holds to the exact solver's margin 1e-9 in its normalised units;
-            // summed over at most N rows of scale `scale`, 1e-8·scale bounds that.
-            let tol = match row.kind {
-                CentralKind::Clf => continue,
-                CentralKind::Connectivity => 1e-8 * scale + 8.0 * f64::EPSILON * edge_sizes,
-                _ => 1e-8 * scale,
-            };
-            // The local pair rows carry the factor h_ij: they sum to h_ij times the pair's
-            // constraint, and a pair whose h_ij underflows to 0 just inside d_c (d_c − d below
-            // about 1/745) has no row. Such a pair is too far apart to close to d0 in a step.
-            if let CentralKind::Pair(i, j) = row.kind
-                && h[i * n + j] == 0.0
-            {
-                continue;
+        // Then again from the clamp that cascade ended with, at the variables negated: the
+        // first round of a step starts from the last step's clamp, whatever it was.
+        let (first, cascade) = solve(&model, &terms, &x, &z, Infeasible::Clamp);
+        let negated: Vec<f64> = z.iter().map(|v| -v).collect();
+        let carried = cascade.map(|c| c.clamp);
+        let (second, _) = solve_after(&model, &terms, &x, &negated, Infeasible::Clamp, carried);
+        for (z, sols) in [(&z, first), (&negated, second)] {
+            for (i, s) in sols.iter().enumerate() {
+                prop_assert!(
+                    matches!(s.status, QpStatus::Solved | QpStatus::ClfRelaxed),
+                    "agent {i} of {n} ended {:?} ({:?})", s.status, s.failing
+                );
             }
-            let v = row.value(&u);
-            prop_assert!(v <= tol, "{} broken by {v:e} (tolerance {tol:e})", row.kind);
+            let u: Vec<glam::DVec2> = sols.iter().map(|s| s.u).collect();
+            // The sum of the local rows' z terms is zero in exact arithmetic; in f64 the
+            // connectivity terms of unclamped edges cancel to within a few ulps of their sizes.
+            let h = terms.h_matrix();
+            let edge_sizes: f64 = (0..n)
+                .flat_map(|i| (0..n).map(move |j| (i, j)))
+                .map(|(i, j)| (h[i * n + j] * (z[n * n + i] - z[n * n + j])).abs())
+                .sum();
+            for row in central_rows(&model, &terms, &x) {
+                let scale: f64 = row.coeffs.iter().map(|(_, c)| c.length()).sum::<f64>() + row.rhs.abs();
+                // Each local row holds to the exact solver's margin 1e-9 in its normalised units;
+                // summed over at most N rows of scale `scale`, 1e-8·scale bounds that.
+                let tol = match row.kind {
+                    CentralKind::Clf => continue,
+                    CentralKind::Connectivity => 1e-8 * scale + 8.0 * f64::EPSILON * edge_sizes,
+                    _ => 1e-8 * scale,
+                };
+                // The local pair rows carry the factor h_ij: they sum to h_ij times the pair's
+                // constraint, and a pair whose h_ij underflows to 0 just inside d_c (d_c − d below
+                // about 1/745) has no row. Such a pair is too far apart to close to d0 in a step.
+                if let CentralKind::Pair(i, j) = row.kind
+                    && h[i * n + j] == 0.0
+                {
+                    continue;
+                }
+                let v = row.value(&u);
+                prop_assert!(v <= tol, "{} broken by {v:e} (tolerance {tol:e})", row.kind);
+            }
         }
     }
 }
@@ -151,6 +170,27 @@ fn a_pair_term_over_budget_is_the_cause_and_the_clamp_cures_it() {
     for s in &clamped {
         assert!(matches!(s.status, QpStatus::Solved | QpStatus::ClfRelaxed));
     }
+    // The next step at the same variables starts from that clamp: agent i, still infeasible
+    // without one, keeps the pair's shift and starts a rung looser (rung 0), so its first round
+    // solves it shifted and the second puts it back on rung 1. Nothing else is clamped.
+    let (again, resumed) = solve_after(
+        &model,
+        &terms,
+        &x,
+        &z,
+        Infeasible::Clamp,
+        Some(cascade.clamp),
+    );
+    let resumed = resumed.expect("the clamp ran");
+    assert_eq!(resumed.rounds, 2);
+    assert!(resumed.clamp.shifted(i, j) && resumed.clamp.pair(i, j));
+    assert_eq!(resumed.clamp.marked(), 1);
+    assert!(
+        again
+            .iter()
+            .zip(&clamped)
+            .all(|(p, q)| p.status == q.status)
+    );
     // Zero mismatch: the two policies solve the same QPs.
     let z0 = vec![0.0; z.len()];
     let (a, _) = solve(&model, &terms, &x, &z0, Infeasible::Relax);

@@ -76,10 +76,11 @@ fn clamp_keeps_the_10_agent_grid_safe_and_reaching() {
     // deadlock by the progress rule is counted whenever it happens, not only at the end.
     let cascades = clamp.clamp.expect("clamp stats under clamp");
     assert!(cascades.steps > 0 && cascades.clamped_pairs > 0);
-    // Each round gives one agent one of its remedies at least (its shifts, then the rungs): at
-    // most (shifts + rungs + 1)·N rounds.
+    // Each round after the first (which starts from the last step's clamp) gives one agent one
+    // of its remedies at least (its shifts, then the rungs): at most (shifts + rungs + 1)·N + 1
+    // rounds.
     use distcbf::model::clamp::{BORROW_RUNGS, SHIFT_ROUNDS};
-    let most = (usize::from(SHIFT_ROUNDS) + usize::from(BORROW_RUNGS) + 1) * 10;
+    let most = (usize::from(SHIFT_ROUNDS) + usize::from(BORROW_RUNGS) + 1) * 10 + 1;
     assert!((1..=most).contains(&cascades.rounds_max));
     assert!(cascades.rounds_mean >= 1.0 && cascades.rounds_mean <= cascades.rounds_max as f64);
 

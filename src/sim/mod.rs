@@ -133,6 +133,9 @@ enum Controller {
         estimator: Option<Box<(Estimator, EstimatorPlan)>>,
         /// Only with `--gap`.
         central: Option<CentralQp>,
+        /// Under `clamp`: the clamp the last step's cascade ended with, where one ran, from
+        /// which the next step's cascade starts.
+        carried: Option<Clamp>,
     },
     Centralized {
         central: CentralQp,
@@ -305,6 +308,7 @@ impl Simulation {
                     central: opts
                         .gap
                         .then(|| CentralQp::new(model.n, model.k(), model.c, rho)),
+                    carried: None,
                 }
             }
             ControllerKind::Centralized => Controller::Centralized {
@@ -560,6 +564,7 @@ impl Simulation {
                 fast,
                 local,
                 mismatch,
+                carried,
                 ..
             } => {
                 if let Some((agent, variable, value)) = fast.divergence() {
@@ -573,10 +578,11 @@ impl Simulation {
                 }
                 let spread = self.scenario.sim.qp == QpSolver::Clarabel;
                 let fast: &dyn FastModel = fast.as_ref();
-                let (sols, cascade) = solve_local_qps(fast, local, policy, spread)?;
+                let (sols, cascade) = solve_local_qps(fast, local, policy, spread, carried.take())?;
                 if let Some(c) = &cascade {
                     self.recorder.observer.clamp(c.rounds, c.pairs);
                 }
+                *carried = cascade.map(|c| c.clamp);
                 let w = mismatch.then(|| fast.w().to_vec());
                 self.seconds.qp += t0.elapsed().as_secs_f64();
                 self.close_local(sols, w.as_deref(), Some(&stage.terms), None)
@@ -786,13 +792,15 @@ pub struct Cascade {
 
 /// Every agent's local QP at the fast model's rows and mismatch variables through the
 /// infeasibility policy `policy` (docs/maths.md §6): the solutions in agent order, each
-/// safety-relaxed one with its cause, and the clamp's cascade where one ran. With `spread` the
+/// safety-relaxed one with its cause, and the clamp's cascade where one ran, started from
+/// `carried`, the clamp of the previous step's cascade, where there was one. With `spread` the
 /// first solves are spread over rayon's pool (see [`solve_spread`]).
 pub fn solve_local_qps(
     fast: &dyn FastModel,
     local: &mut [LocalQp],
     policy: Infeasible,
     spread: bool,
+    carried: Option<Clamp>,
 ) -> Result<(Vec<LocalSolution>, Option<Cascade>)> {
     // Under `clamp` the first solves go through every stage of the policy: an infeasible
     // agent's first remedy shifts the pair rows its relaxed control breaks.
@@ -800,7 +808,9 @@ pub fn solve_local_qps(
     let sols = solve_spread(local, spread, &|qp| fast.solve(qp, None));
     let sols = sols.into_iter().collect::<Result<Vec<_>>>();
     let cascade = match (sols, clamp) {
-        (Ok(mut sols), Some(c)) => clamp_cascade(fast, local, &mut sols, c).map(|c| (sols, c)),
+        (Ok(mut sols), Some(c)) => {
+            clamp_cascade(fast, local, &mut sols, c, carried.as_ref()).map(|c| (sols, c))
+        }
         (sols, _) => sols.map(|sols| (sols, None)),
     };
     local.iter_mut().for_each(|qp| qp.set_probe(false));
@@ -821,14 +831,18 @@ pub fn solve_local_qps(
 /// (every such agent from its last solve, at the round's clamp, then the shifts in agent
 /// order); after that, or where no pair row is broken, its pair and
 /// connectivity-edge terms are clamped one rung of the ladder tighter (at its partners too).
-/// Each round an agent takes one of its SHIFT_ROUNDS + BORROW_RUNGS + 1 remedies, so it ends
-/// within that many times N rounds; with every term clipped to its budget, u_i = 0 meets every
-/// pair and obstacle row at a safe state. `None` where no QP needed it.
+/// With `carried`, the clamp the previous step's cascade ended with, a first round solves the
+/// agents still infeasible without a clamp, and their partners, from what of it they keep
+/// ([`Clamp::resume`]). Each later round an agent takes one of its remedies, SHIFT_ROUNDS +
+/// BORROW_RUNGS + 1 of them, so the cascade ends within that many times N rounds and one; with
+/// every term clipped to its budget, u_i = 0 meets every pair and obstacle row at a safe state.
+/// `None` where no QP needed it.
 fn clamp_cascade(
     fast: &dyn FastModel,
     local: &mut [LocalQp],
     sols: &mut [LocalSolution],
     mut c: Clamp,
+    carried: Option<&Clamp>,
 ) -> Result<Option<Cascade>> {
     // Past the CLF relaxation; a failed solve holds the agent (u = 0), which its rows' clamped
     // terms let meet them.
@@ -849,49 +863,33 @@ fn clamp_cascade(
     // was without the clamp, so a first clamped solve always runs).
     let mut seen: Vec<LastSolve> = vec![None; sols.len()];
     let mut rounds = 0;
-    while sols.iter().any(beyond) {
-        let newly: Vec<usize> = (0..sols.len())
-            .filter(|&i| wants(i, &sols[i], &c))
-            .collect();
-        if newly.is_empty() {
-            break;
+    // The first round starts from the clamp the last step ended with, for the agents still past
+    // the CLF relaxation without one (their rungs one looser) and their pairs' shifts.
+    let held: Vec<bool> = sols.iter().map(beyond).collect();
+    let mut resumed = carried.is_some_and(|last| c.resume(last, &held));
+    loop {
+        let mut affected = vec![false; sols.len()];
+        if resumed {
+            resumed = false;
+            for i in (0..sols.len()).filter(|&i| c.holds(i)) {
+                affected[i] = true;
+                for j in fast.partners(i) {
+                    affected[j] = true;
+                }
+            }
+        } else {
+            if !sols.iter().any(beyond) {
+                break;
+            }
+            let newly: Vec<usize> = (0..sols.len())
+                .filter(|&i| wants(i, &sols[i], &c))
+                .collect();
+            if newly.is_empty() {
+                break;
+            }
+            remedies(fast, sols, &mut c, &newly, &mut affected);
         }
         rounds += 1;
-        let mut affected = vec![false; sols.len()];
-        // The pair rows each agent with shifts left breaks, all at the round's clamp (each agent
-        // acts on what its neighbours sent it last round: its last solve, through every stage of
-        // the policy, was at that clamp), then shifted in agent order.
-        let mut shifting = vec![false; sols.len()];
-        for &i in newly.iter().filter(|&&i| c.may_shift(i)) {
-            shifting[i] = sols[i].status == QpStatus::SafetyRelaxed;
-        }
-        let broken = (0..sols.len())
-            .filter(|&i| shifting[i])
-            .map(|i| {
-                let mut pairs = Vec::new();
-                fast.pair_violations(i, &c, sols[i].u, &mut pairs);
-                (i, pairs)
-            })
-            .collect::<Vec<_>>();
-        for (i, pairs) in broken {
-            shifting[i] = !pairs.is_empty();
-            for (j, v, scale) in pairs {
-                c.shift(i, j, v * (1.0 + SHIFT_MARGIN) + SHIFT_ROOM * scale);
-                affected[j] = true;
-            }
-        }
-        for &i in &newly {
-            if shifting[i] {
-                c.count_shift(i);
-                affected[i] = true;
-                continue;
-            }
-            c.tighten(i);
-            affected[i] = true;
-            for j in fast.partners(i) {
-                affected[j] = true;
-            }
-        }
         // Each affected agent compares its terms under the round's clamp with those of its last
         // solve and solves again where they differ. The agents are independent (each solves its
         // own QP at the round's clamp): on a thread of rayon's pool they are spread over it in
@@ -957,6 +955,50 @@ fn clamp_cascade(
             pairs,
         }
     }))
+}
+
+/// One round's remedies for the agents `newly` still infeasible (see [`clamp_cascade`]), each
+/// agent they touch marked in `affected`. The pair rows each agent with shifts left breaks are
+/// found first, all at the round's clamp (each agent acts on what its neighbours sent it last
+/// round: its last solve, through every stage of the policy, was at that clamp), then shifted in
+/// agent order; an agent that shifts nothing moves one rung up the ladder, its partners with it.
+fn remedies(
+    fast: &dyn FastModel,
+    sols: &[LocalSolution],
+    c: &mut Clamp,
+    newly: &[usize],
+    affected: &mut [bool],
+) {
+    let mut shifting = vec![false; sols.len()];
+    for &i in newly.iter().filter(|&&i| c.may_shift(i)) {
+        shifting[i] = sols[i].status == QpStatus::SafetyRelaxed;
+    }
+    let broken = (0..sols.len())
+        .filter(|&i| shifting[i])
+        .map(|i| {
+            let mut pairs = Vec::new();
+            fast.pair_violations(i, c, sols[i].u, &mut pairs);
+            (i, pairs)
+        })
+        .collect::<Vec<_>>();
+    for (i, pairs) in broken {
+        shifting[i] = !pairs.is_empty();
+        for (j, v, scale) in pairs {
+            c.shift(i, j, v * (1.0 + SHIFT_MARGIN) + SHIFT_ROOM * scale);
+            affected[j] = true;
+        }
+    }
+    for &i in newly {
+        affected[i] = true;
+        if shifting[i] {
+            c.count_shift(i);
+            continue;
+        }
+        c.tighten(i);
+        for j in fast.partners(i) {
+            affected[j] = true;
+        }
+    }
 }
 
 /// The probe flag and terms ([`FastModel::clamped_terms`]) of an agent's last solve under the
