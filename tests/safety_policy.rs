@@ -37,9 +37,9 @@ fn opts() -> RunOptions {
 
 /// On the 10-agent grid (T = 800) `relax` gives up pair rows, every one of them for a pair
 /// term over its budget, and ends closer than d0; `clamp` gives up none, stays safe and reaches
-/// Ω with every agent, no later than the centralized controller on the same start (521.5
-/// against 646.2, `relax` 507.6; the ladder alone, before the shifts, took 695.4:
-/// docs/maths.md §6).
+/// Ω with every agent, no later than the centralized controller on the same start (509.85
+/// against 646.2, `relax` 507.6; with every clamp released at the next step 521.5, and the
+/// ladder alone, before the shifts, 695.4: docs/maths.md §6).
 #[test]
 fn clamp_keeps_the_10_agent_grid_safe_and_reaching() {
     let scenarios = [
@@ -427,4 +427,40 @@ fn inspect_takes_the_policy_and_names_the_cause() {
             .iter()
             .all(|s| s == "solved")
     );
+}
+
+/// The exactly symmetric swap of eight (`generate swap --agents 8`): the agents meet at the
+/// centre, and under `clamp` they pass and reach their goals at t = 28.2, the centralized
+/// controller at 27.9, every pair row kept. Each step's cascade starts from the clamp the last
+/// step's ended with, an agent still stuck a rung looser; when every clamp was released at the
+/// next step they stood at the centre until t = 124.55 (docs/maths.md §6). T = 40 tells the two
+/// apart with room either side.
+#[test]
+fn clamp_lets_the_symmetric_swap_pass_at_the_centre() {
+    let load = |controller| {
+        let mut s = generate(Shape::Swap, 8, 0, 0).unwrap();
+        s.sim.qp = QpSolver::Exact;
+        s.sim.infeasible = Infeasible::Clamp;
+        s.sim.controller = controller;
+        s.sim.horizon = 40.0;
+        s
+    };
+    let scenarios = [
+        load(ControllerKind::Distributed),
+        load(ControllerKind::Centralized),
+    ];
+    let results = runner::run_each(Backend::Reference, &scenarios, &opts()).unwrap();
+    let [clamp, central] = [0, 1].map(|b| results[b].as_ref().unwrap().metrics.clone());
+    assert_eq!(clamp.safety_relaxed, 0);
+    assert!(clamp.safe, "closest pair {}", clamp.min_pair_distance);
+    assert!(
+        clamp.clamp.expect("clamp stats").steps > 0,
+        "the clamp fired"
+    );
+    let tc = clamp.reach_time.expect("clamp reaches by T = 40");
+    let tr = central
+        .reach_time
+        .expect("the centralized controller reaches");
+    // Both pass the centre within a few time units of each other (28.2 and 27.9).
+    assert!((tc - tr).abs() < 5.0, "clamp {tc}, centralized {tr}");
 }

@@ -253,8 +253,9 @@ class SafetyFilter:
     (N, 2) — or (B, N, 2) for B independent teams at once, stepped side by side and equal to B
     separate filters — returns the safe controls: each agent's QP minimises ½‖u_i − u_nom,i‖²
     under the CBF rows (pairs, obstacles, connectivity), with the paper's CLF row only if
-    ``clf=True``. A call is one slow step: the distributed controller's fast variables carry over
-    from call to call, and the safety argument assumes you integrate x ← x + dt·u with the
+    ``clf=True``. A call is one slow step: the distributed controller's fast variables (under
+    ``sim.infeasible = "clamp"``, the last call's clamp too) carry over from call to call, and
+    the safety argument assumes you integrate x ← x + dt·u with the
     scenario's ``sim.dt``. ``f.reset()`` forgets the teams (required before a call with another
     B or N). ``f.info`` describes the last call as numpy arrays: ``status`` (each agent's QP:
     ``solved``, ``clf_relaxed``, ``connectivity_relaxed``, ``safety_relaxed``, ``failed``),

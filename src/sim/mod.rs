@@ -349,8 +349,8 @@ impl Simulation {
 
     /// A safety filter (docs/maths.md §11) for the agents at `x` with the parameters, obstacles
     /// and controller of `scenario`: each [`Self::filter_step`] takes the caller's state and
-    /// nominal controls and returns the safe controls, the fast variables carried over between
-    /// calls. The CLF row (the paper's objective) is kept only with `clf`. Any state is taken,
+    /// nominal controls and returns the safe controls, the fast variables (and under `clamp` the
+    /// last step's clamp) carried over between calls. The CLF row (the paper's objective) is kept only with `clf`. Any state is taken,
     /// an unsafe one reported ([`StepReport::violations`]).
     pub fn filter(mut scenario: Scenario, x: &[DVec2], clf: bool) -> Result<Simulation> {
         scenario.agents = x
