@@ -82,22 +82,18 @@ impl Clamp {
     /// (docs/maths.md §6): an agent that `held` marks (its QP, solved without a clamp, still
     /// needs more than its CLF row relaxed) starts one rung looser than it ended, and each pair
     /// with such an agent at either end keeps its shift; every agent's shifts are counted afresh
-    /// and the rest is released. Whether anything was kept.
-    pub fn resume(&mut self, last: &Clamp, held: &[bool]) -> bool {
-        let mut kept = false;
+    /// and the rest is released ([`Self::holds`] says what was kept).
+    pub fn resume(&mut self, last: &Clamp, held: &[bool]) {
         for (i, (&h, &r)) in held.iter().zip(&last.rung).enumerate() {
             if h {
                 self.rung[i] = r.saturating_sub(1);
-                kept |= self.rung[i] > 0;
             }
             for &(j, s) in &last.shift[i] {
                 if h || held.get(j).copied().unwrap_or(false) {
                     self.shift[i].push((j, s));
-                    kept = true;
                 }
             }
         }
-        kept
     }
 
     /// Whether agent `i`'s terms are clamped: on a rung or with a shifted pair.

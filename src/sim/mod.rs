@@ -350,8 +350,9 @@ impl Simulation {
     /// A safety filter (docs/maths.md §11) for the agents at `x` with the parameters, obstacles
     /// and controller of `scenario`: each [`Self::filter_step`] takes the caller's state and
     /// nominal controls and returns the safe controls, the fast variables (and under `clamp` the
-    /// last step's clamp) carried over between calls. The CLF row (the paper's objective) is kept only with `clf`. Any state is taken,
-    /// an unsafe one reported ([`StepReport::violations`]).
+    /// last step's clamp) carried over between calls. The CLF row (the paper's objective) is
+    /// kept only with `clf`. Any state is taken, an unsafe one reported
+    /// ([`StepReport::violations`]).
     pub fn filter(mut scenario: Scenario, x: &[DVec2], clf: bool) -> Result<Simulation> {
         scenario.agents = x
             .iter()
@@ -864,20 +865,22 @@ fn clamp_cascade(
     let mut seen: Vec<LastSolve> = vec![None; sols.len()];
     let mut rounds = 0;
     // The first round starts from the clamp the last step ended with, for the agents still past
-    // the CLF relaxation without one (their rungs one looser) and their pairs' shifts.
-    let held: Vec<bool> = sols.iter().map(beyond).collect();
-    let mut resumed = carried.is_some_and(|last| c.resume(last, &held));
-    loop {
-        let mut affected = vec![false; sols.len()];
-        if resumed {
-            resumed = false;
-            for i in (0..sols.len()).filter(|&i| c.holds(i)) {
-                affected[i] = true;
-                for j in fast.partners(i) {
-                    affected[j] = true;
-                }
+    // the CLF relaxation without one (their rungs one looser) and their pairs' shifts: those it
+    // clamps and their partners solve again.
+    let mut affected = vec![false; sols.len()];
+    if let Some(last) = carried {
+        c.resume(last, &sols.iter().map(beyond).collect::<Vec<_>>());
+        for i in (0..sols.len()).filter(|&i| c.holds(i)) {
+            affected[i] = true;
+            for j in fast.partners(i) {
+                affected[j] = true;
             }
-        } else {
+        }
+    }
+    loop {
+        // Every later round (or the first, where nothing was resumed) gives the agents still
+        // infeasible their remedies.
+        if !affected.contains(&true) {
             if !sols.iter().any(beyond) {
                 break;
             }
@@ -939,6 +942,7 @@ fn clamp_cascade(
         for (i, sol) in solved {
             sols[i] = sol?;
         }
+        affected.fill(false);
     }
     Ok((rounds > 0).then(|| {
         let pairs = (0..sols.len())
