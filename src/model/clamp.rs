@@ -139,6 +139,12 @@ impl Clamp {
         tighter
     }
 
+    /// Whether pair {i, j} is clamped on agent `j`'s rung and not on a tighter one of agent
+    /// `i`'s: where `j` just moved up, whether the pair's terms moved with it.
+    pub fn takes_rung_of(&self, i: usize, j: usize) -> bool {
+        self.rung[i] < self.rung[j]
+    }
+
     /// Whether agent `i`'s own terms are clipped to the budget itself, the last rung.
     pub fn is_strict(&self, i: usize) -> bool {
         self.rung[i] == STRICT
@@ -309,7 +315,9 @@ mod tests {
             0.25 + 0.4,
             "the pair takes the higher rung"
         );
+        assert!(!c.takes_rung_of(0, 1), "agent 0's terms stay as they were");
         assert!(c.tighten(1));
+        assert!(c.takes_rung_of(0, 1));
         assert_eq!(c.pair_term(0, 1, 5.0, 0.25, d), 0.25 + 0.1);
         let mut rungs = 2;
         while c.tighten(1) {

@@ -999,7 +999,13 @@ fn remedies(
             continue;
         }
         c.tighten(i);
-        for j in fast.partners(i) {
+        // A partner's terms change only where the pair now takes i's rung: one already as
+        // tight keeps its terms, and its last solve stands.
+        for j in fast
+            .partners(i)
+            .into_iter()
+            .filter(|&j| c.takes_rung_of(j, i))
+        {
             affected[j] = true;
         }
     }
