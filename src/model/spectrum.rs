@@ -27,8 +27,8 @@ pub struct Spectrum {
     pub repeated: bool,
 }
 
-/// The spectrum from the full eigen-decomposition of the Laplacian (O(N³)).
-pub fn dense_spectrum(a: &[f64], n: usize) -> Spectrum {
+/// The Laplacian L = diag(A·1) − A of the weighted adjacency `a` (row-major, N×N).
+fn laplacian(a: &[f64], n: usize) -> DMatrix<f64> {
     let mut lap = DMatrix::<f64>::zeros(n, n);
     for i in 0..n {
         let mut deg = 0.0;
@@ -40,6 +40,25 @@ pub fn dense_spectrum(a: &[f64], n: usize) -> Spectrum {
         }
         lap[(i, i)] = deg;
     }
+    lap
+}
+
+/// λ2 alone from the dense decomposition, its eigenvectors not formed: the eigenvalues are
+/// those [`dense_spectrum`] finds, bit for bit (the same reduction and rotations, which
+/// accumulate the vectors only beside them), at about a quarter of its work.
+pub fn dense_lambda2(a: &[f64], n: usize) -> f64 {
+    let mut values: Vec<f64> = laplacian(a, n)
+        .symmetric_eigenvalues()
+        .iter()
+        .copied()
+        .collect();
+    values.sort_by(f64::total_cmp);
+    values[1]
+}
+
+/// The spectrum from the full eigen-decomposition of the Laplacian (O(N³)).
+pub fn dense_spectrum(a: &[f64], n: usize) -> Spectrum {
+    let lap = laplacian(a, n);
     let eig = SymmetricEigen::new(lap);
     let mut order: Vec<usize> = (0..n).collect();
     order.sort_by(|&p, &q| eig.eigenvalues[p].total_cmp(&eig.eigenvalues[q]));
@@ -71,5 +90,34 @@ pub fn sign_fiedler(v: &mut [f64]) {
         .fold(0.0f64, |m, x| if x.abs() > m.abs() + 1e-12 { x } else { m });
     if big < 0.0 {
         v.iter_mut().for_each(|x| *x = -*x);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// λ2 alone is dense_spectrum's λ2 bit for bit, on weighted graphs of 2 to 40 agents.
+    #[test]
+    fn lambda2_alone_is_the_full_decompositions() {
+        let mut seed = 7u64;
+        let mut next = || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (seed >> 11) as f64 / (1u64 << 53) as f64
+        };
+        for n in [2, 3, 5, 12, 40] {
+            let mut a = vec![0.0; n * n];
+            for i in 0..n {
+                for j in i + 1..n {
+                    let w = if next() < 0.4 { next() * 3.0 } else { 0.0 };
+                    a[i * n + j] = w;
+                    a[j * n + i] = w;
+                }
+            }
+            let full = dense_spectrum(&a, n).lambda2;
+            assert_eq!(dense_lambda2(&a, n).to_bits(), full.to_bits(), "N = {n}");
+        }
     }
 }

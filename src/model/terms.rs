@@ -7,7 +7,7 @@
 use super::Model;
 use super::neighbours::{Partners, pairs_within};
 use super::sparse_spectrum::{SparseLaplacian, SparseSpectrum};
-use super::spectrum::{Spectrum, dense_spectrum};
+use super::spectrum::{Spectrum, dense_lambda2, dense_spectrum};
 use crate::scenario::Eigensolver;
 use glam::DVec2;
 
@@ -172,7 +172,7 @@ pub fn binary_lambda2_with(
     if is_sparse(model.eigensolver, n) {
         warm.lambda2(&lap)
     } else {
-        dense_spectrum(&lap.dense(), n).lambda2
+        dense_lambda2(&lap.dense(), n)
     }
 }
 
