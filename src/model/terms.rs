@@ -192,13 +192,25 @@ pub fn clf(model: &Model, x: DVec2) -> (f64, f64, f64, DVec2) {
 
 /// The warm states of a state's two sparse λ2 solves (used past [`DENSE_UP_TO`] agents): the
 /// weighted Laplacian's, which the controller takes, and the binary graph's, which the metrics
-/// take. Each starts from the vectors of its last solve.
+/// take. Each starts from the vectors of its last solve. The binary graph changes only when an
+/// edge does, so its λ2 is kept with the edges it was solved for and solved again only when they
+/// differ (in a packed swarm most steps change no edge).
 #[derive(Debug, Clone, Default)]
 pub struct Spectra {
     /// The weighted Laplacian's solver.
     pub weighted: SparseSpectrum,
     /// The binary graph's solver.
     pub binary: SparseSpectrum,
+    /// The binary graph last solved.
+    binary_last: Option<BinaryGraph>,
+}
+
+/// A binary graph's agent count and edges, in increasing (i, j), and its λ2.
+#[derive(Debug, Clone)]
+struct BinaryGraph {
+    n: usize,
+    edges: Vec<(usize, usize)>,
+    lambda2: f64,
 }
 
 /// Every term of docs/maths.md §3 at one frozen state, the pair terms for the pairs closer than
@@ -244,7 +256,21 @@ impl Terms {
         let partners = Partners::new(n, pairs.iter().map(|p| (p.i, p.j)));
         let lap = weighted_laplacian(n, &pairs);
         let mut weighted = || spectrum_with(model.eigensolver, &lap, &mut warm.weighted);
-        let mut binary = || binary_lambda2_with(model, n, &pairs, &mut warm.binary);
+        let mut binary = || {
+            let edges = || pairs.iter().map(|p| (p.i, p.j));
+            match &warm.binary_last {
+                Some(g) if g.n == n && g.edges.iter().copied().eq(edges()) => g.lambda2,
+                _ => {
+                    let lambda2 = binary_lambda2_with(model, n, &pairs, &mut warm.binary);
+                    warm.binary_last = Some(BinaryGraph {
+                        n,
+                        edges: edges().collect(),
+                        lambda2,
+                    });
+                    lambda2
+                }
+            }
+        };
         let (spectrum, lambda2_binary) = if n > DENSE_UP_TO {
             rayon::join(weighted, binary)
         } else {
@@ -371,5 +397,31 @@ mod tests {
         let s = laplacian_spectrum(&a, 4);
         assert!((s.lambda2 - 4.0).abs() < 1e-12);
         assert!(s.repeated);
+    }
+
+    /// A simulation's warm state keeps the binary λ2 while no edge changes and solves it again
+    /// when one does: each value is the one a fresh evaluation gives, bit for bit.
+    #[test]
+    fn kept_while_the_edges_stay_and_solved_again_when_one_changes() {
+        let m = Model::new(&Scenario::paper());
+        let d = m.d_c;
+        // A path 0 – 1 – 2 with its gaps 0.6·d_c, then the middle agent moved (no edge changes),
+        // then the last one moved into range of the first (an edge appears).
+        let states = [[0.0, 0.6, 1.2], [0.0, 0.62, 1.2], [0.0, 0.62, 0.9]]
+            .map(|xs| xs.map(|x| DVec2::new(x * d, 0.0)).to_vec());
+        let mut warm = Spectra::default();
+        let mut seen = Vec::new();
+        for x in &states {
+            let kept = Terms::evaluate_with(&m, x, &mut warm).lambda2_binary;
+            let fresh = Terms::evaluate(&m, x).lambda2_binary;
+            assert_eq!(kept.to_bits(), fresh.to_bits());
+            seen.push(kept);
+        }
+        // Path P3 has λ2 = 1, the triangle K3 has 3.
+        assert_eq!(seen[0], seen[1]);
+        assert!(
+            (seen[0] - 1.0).abs() < 1e-12 && (seen[2] - 3.0).abs() < 1e-12,
+            "{seen:?}"
+        );
     }
 }
