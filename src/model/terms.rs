@@ -156,23 +156,40 @@ pub fn weighted_laplacian(n: usize, pairs: &[Pair]) -> SparseLaplacian {
     SparseLaplacian::from_pairs(n, pairs.iter().map(|p| (p.i, p.j, p.a)))
 }
 
-/// λ2 of the binary graph of `pairs` (its edges: every pair closer than d_c), with the sparse
-/// solver `warm` past [`DENSE_UP_TO`] agents. It is set to exactly 0 when the graph is
-/// disconnected (checked by search), so that `> 0` means connected without round-off.
-pub fn binary_lambda2_with(
-    model: &Model,
-    n: usize,
-    pairs: &[Pair],
-    warm: &mut SparseSpectrum,
-) -> f64 {
-    let lap = SparseLaplacian::from_pairs(n, pairs.iter().map(|p| (p.i, p.j, 1.0)));
-    if !lap.is_connected() {
-        return 0.0;
-    }
-    if is_sparse(model.eigensolver, n) {
-        warm.lambda2(&lap)
-    } else {
-        dense_lambda2(&lap.dense(), n)
+/// λ2 of the binary graph (its edges: every pair closer than d_c) for the metrics, kept with
+/// the graph it was solved for: the graph changes only when an edge does (in a packed swarm most
+/// steps change none), and only then is it solved again, by the sparse solver (from its last
+/// vectors) past [`DENSE_UP_TO`] agents.
+#[derive(Debug, Clone, Default)]
+pub struct BinaryLambda2 {
+    warm: SparseSpectrum,
+    /// The graph last solved (none before the first): its agent count and its edges in
+    /// increasing (i, j); and its λ2.
+    graph: Option<(usize, Vec<(usize, usize)>)>,
+    lambda2: f64,
+}
+
+impl BinaryLambda2 {
+    /// λ2 of the binary graph of `pairs` among `n` agents. It is set to exactly 0 when the graph
+    /// is disconnected (checked by search), so that `> 0` means connected without round-off.
+    pub fn solve(&mut self, model: &Model, n: usize, pairs: &[Pair]) -> f64 {
+        let edges = || pairs.iter().map(|p| (p.i, p.j));
+        if let Some((m, last)) = &self.graph
+            && *m == n
+            && last.iter().copied().eq(edges())
+        {
+            return self.lambda2;
+        }
+        let lap = SparseLaplacian::from_pairs(n, pairs.iter().map(|p| (p.i, p.j, 1.0)));
+        self.lambda2 = if !lap.is_connected() {
+            0.0
+        } else if is_sparse(model.eigensolver, n) {
+            self.warm.lambda2(&lap)
+        } else {
+            dense_lambda2(&lap.dense(), n)
+        };
+        self.graph = Some((n, edges().collect()));
+        self.lambda2
     }
 }
 
@@ -190,27 +207,15 @@ pub fn clf(model: &Model, x: DVec2) -> (f64, f64, f64, DVec2) {
     }
 }
 
-/// The warm states of a state's two sparse λ2 solves (used past [`DENSE_UP_TO`] agents): the
-/// weighted Laplacian's, which the controller takes, and the binary graph's, which the metrics
-/// take. Each starts from the vectors of its last solve. The binary graph changes only when an
-/// edge does, so its λ2 is kept with the edges it was solved for and solved again only when they
-/// differ (in a packed swarm most steps change no edge).
+/// The warm states of a state's two λ2 solves: the weighted Laplacian's, which the controller
+/// takes (sparse past [`DENSE_UP_TO`] agents, from the vectors of its last solve), and the binary
+/// graph's, which the metrics take.
 #[derive(Debug, Clone, Default)]
 pub struct Spectra {
     /// The weighted Laplacian's solver.
     pub weighted: SparseSpectrum,
-    /// The binary graph's solver.
-    pub binary: SparseSpectrum,
-    /// The binary graph last solved.
-    binary_last: Option<BinaryGraph>,
-}
-
-/// A binary graph's agent count and edges, in increasing (i, j), and its λ2.
-#[derive(Debug, Clone)]
-struct BinaryGraph {
-    n: usize,
-    edges: Vec<(usize, usize)>,
-    lambda2: f64,
+    /// The binary graph's.
+    pub binary: BinaryLambda2,
 }
 
 /// Every term of docs/maths.md §3 at one frozen state, the pair terms for the pairs closer than
@@ -256,21 +261,7 @@ impl Terms {
         let partners = Partners::new(n, pairs.iter().map(|p| (p.i, p.j)));
         let lap = weighted_laplacian(n, &pairs);
         let mut weighted = || spectrum_with(model.eigensolver, &lap, &mut warm.weighted);
-        let mut binary = || {
-            let edges = || pairs.iter().map(|p| (p.i, p.j));
-            match &warm.binary_last {
-                Some(g) if g.n == n && g.edges.iter().copied().eq(edges()) => g.lambda2,
-                _ => {
-                    let lambda2 = binary_lambda2_with(model, n, &pairs, &mut warm.binary);
-                    warm.binary_last = Some(BinaryGraph {
-                        n,
-                        edges: edges().collect(),
-                        lambda2,
-                    });
-                    lambda2
-                }
-            }
-        };
+        let mut binary = || warm.binary.solve(model, n, &pairs);
         let (spectrum, lambda2_binary) = if n > DENSE_UP_TO {
             rayon::join(weighted, binary)
         } else {
