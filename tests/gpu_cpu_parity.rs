@@ -27,18 +27,19 @@ fn assert_check_passes(ctx: &GpuContext, s: &Scenario, states: usize, steps: usi
     assert!(report.pass(), "parity failed:\n{}", report.table());
     assert_eq!(
         report.rows.len(),
-        28 + position_kinds(ctx).len() + if ctx.adapter.f64 { 2 } else { 0 },
+        31 + position_kinds(ctx).len() + if ctx.adapter.f64 { 2 } else { 0 },
         "every quantity is compared (the fast ones in both dense layouts, the λ2 estimator, the \
          closed loop with the QPs on the CPU and on the device, the neighbour layout's fast \
-         variables, controls and closed loop, and the sparse λ2 with L·X on the device where the \
-         adapter has f64)"
+         variables, controls and closed loop, its `clamp` runs, and the sparse λ2 with L·X on \
+         the device where the adapter has f64)"
     );
     let neighbour = report
         .rows
         .iter()
         .filter(|r| r.quantity.starts_with("neighbour layout"))
         .count();
-    assert_eq!(neighbour, 5);
+    // Five of its fast variables, controls and closed loop, three of its `clamp` runs.
+    assert_eq!(neighbour, 8);
     let flags = report
         .rows
         .iter()
@@ -644,8 +645,9 @@ fn a_thousand_agent_grid_runs_on_the_neighbour_layout() {
 
 /// `check` on a scenario past the dense layouts' 16 agents (a generated 40-agent grid) checks
 /// the one layout that runs it, the neighbour layout, on that scenario itself, rather than
-/// refusing it on the dense limits: its five rows and, where the adapter has f64, the sparse λ2
-/// with its products on the device, each within tolerance.
+/// refusing it on the dense limits: its five rows, its three `clamp` rows (on the generated
+/// 10-agent grid) and, where the adapter has f64, the sparse λ2 with its products on the device,
+/// each within tolerance.
 #[test]
 fn check_takes_a_scenario_past_the_dense_limits() {
     let Some(ctx) = gpu() else { return };
@@ -660,10 +662,10 @@ fn check_takes_a_scenario_past_the_dense_limits() {
         .iter()
         .filter(|r| r.quantity.starts_with("neighbour layout") && r.count > 0)
         .count();
-    assert_eq!(neighbour, 5, "{}", report.table());
+    assert_eq!(neighbour, 8, "{}", report.table());
     assert_eq!(
         report.rows.len(),
-        5 + if ctx.adapter.f64 { 2 } else { 0 },
+        8 + if ctx.adapter.f64 { 2 } else { 0 },
         "{}",
         report.table()
     );
