@@ -181,33 +181,47 @@ import signal, sys, distcbf
 # this child takes Ctrl-C as a terminal's user would, however the tests were started.
 signal.signal(signal.SIGINT, signal.default_int_handler)
 s = distcbf.load_scenario("paper")
-kind, out = sys.argv[1], sys.argv[2]
+kind, out, horizon, runs = sys.argv[1], sys.argv[2], float(sys.argv[3]), int(sys.argv[4])
 print("started", flush=True)
 try:
     if kind == "run":
-        distcbf.run(s)
+        # 250 paper horizons, every 10,000th step kept: minutes on any machine this runs on.
+        s["sim.horizon"] = 200000
+        distcbf.run(s, record_every=10000)
     else:
-        s["sim.horizon"] = 40
-        distcbf.batch(s, runs=12, chunk=2, out=out)
+        s["sim.horizon"] = horizon
+        distcbf.batch(s, runs=runs, chunk=1, out=out)
 except KeyboardInterrupt:
     print("interrupted", flush=True)
     sys.exit(3)
 """
 
+# The batch the test interrupts: one run a chunk, so that a chunk is saved early and the signal,
+# sent once one is, finds most of the batch still to run.
+BATCH_HORIZON, BATCH_RUNS = 100, 12
+
 
 @pytest.mark.parametrize("kind", ["run", "batch"])
 def test_ctrl_c_stops_a_long_call_promptly(tmp_path, kind):
-    # A full paper run takes over ten seconds here, a 12-run batch of horizon 40 several: SIGINT
-    # a second and a half in must end either within a few seconds with KeyboardInterrupt.
+    # SIGINT lands inside the call however fast the machine: the run is far longer than the
+    # 1.5 s before it, and the batch is signalled once its first chunk is saved, with eleven of
+    # its twelve runs left. Either must then end within a few seconds with KeyboardInterrupt.
     out = tmp_path / "b"
+    runs_csv = out / "runs.csv"
     p = subprocess.Popen(
-        [sys.executable, "-c", SLOW, kind, str(out)],
+        [sys.executable, "-c", SLOW, kind, str(out), str(BATCH_HORIZON), str(BATCH_RUNS)],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
     )
     assert p.stdout.readline().strip() == "started"
-    time.sleep(1.5)
+    if kind == "run":
+        time.sleep(1.5)
+    else:
+        deadline = time.monotonic() + 60
+        while not (runs_csv.exists() and runs_csv.read_text().count("\n") >= 2):
+            assert p.poll() is None and time.monotonic() < deadline, "no chunk was saved"
+            time.sleep(0.02)
     sent = time.monotonic()
     p.send_signal(signal.SIGINT)
     stdout, stderr = p.communicate(timeout=60)
@@ -217,14 +231,13 @@ def test_ctrl_c_stops_a_long_call_promptly(tmp_path, kind):
     assert "PanicException" not in stderr, stderr
     assert waited < 5.0, f"{waited:.1f} s from SIGINT to KeyboardInterrupt"
     if kind == "batch":
-        # Some chunks were saved, and the directory resumes into the whole batch.
+        # The chunks saved before the signal stay, and the directory resumes into the whole batch.
         s = distcbf.load_scenario("paper")
-        s["sim.horizon"] = 40
-        runs_csv = out / "runs.csv"
-        saved = runs_csv.read_text().count("\n") - 1 if runs_csv.exists() else 0
-        assert 0 <= saved < 12
-        b = distcbf.batch(s, runs=12, chunk=2, out=out)
-        assert list(b["index"]) == list(range(12)) and b["status"] == ["ok"] * 12
+        s["sim.horizon"] = BATCH_HORIZON
+        saved = runs_csv.read_text().count("\n") - 1
+        assert 1 <= saved < BATCH_RUNS
+        b = distcbf.batch(s, runs=BATCH_RUNS, chunk=1, out=out)
+        assert list(b["index"]) == list(range(BATCH_RUNS)) and b["status"] == ["ok"] * BATCH_RUNS
 
 
 def test_the_backend_is_chosen_as_the_command_line_chooses_it():
