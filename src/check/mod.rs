@@ -1048,7 +1048,7 @@ fn check_neighbours(
         0.0,
         pos,
     );
-    check_neighbours_clamp(ctx, t)
+    check_neighbours_clamp(ctx, neighbours, t)
 }
 
 /// Where the neighbour layout's `clamp` rows start: t = 80 of the generated 10-agent grid's
@@ -1069,7 +1069,8 @@ const CLAMP_CHECK_FOR: f64 = 10.0;
 /// `safe` is judged by. Positions are not compared: the cascade's choices are discrete, so one
 /// QP that f32 rounding tips across its margin parts the two trajectories; what the policy
 /// guarantees (docs/maths.md §6) is compared instead.
-fn check_neighbours_clamp(ctx: &GpuContext, t: &mut Table) -> Result<()> {
+/// `neighbours`: the neighbour layout's GPU options, those of the rows above.
+fn check_neighbours_clamp(ctx: &GpuContext, neighbours: GpuOptions, t: &mut Table) -> Result<()> {
     let mut s = crate::generate::generate(crate::generate::Shape::Grid, 10, 0, 0)?;
     s.sim.qp = QpSolver::Exact;
     s.sim.infeasible = crate::scenario::Infeasible::Clamp;
@@ -1091,10 +1092,6 @@ fn check_neighbours_clamp(ctx: &GpuContext, t: &mut Table) -> Result<()> {
         a.position = [x.x, x.y];
     }
     s.sim.horizon = CLAMP_CHECK_FOR;
-    let neighbours = GpuOptions {
-        layout: Some(GpuLayout::Neighbours),
-        ..GpuOptions::default()
-    };
     let cpu = crate::runner::run_one(Backend::Reference, &s, &opts)?.metrics;
     let gpu = crate::runner::run_one(Backend::Gpu(ctx, neighbours), &s, &opts)?.metrics;
     let clamping = |m: &crate::metrics::Metrics| m.clamp.map_or(0, |c| c.steps);
