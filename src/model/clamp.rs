@@ -145,6 +145,11 @@ impl Clamp {
         self.rung[i] < self.rung[j]
     }
 
+    /// Whether agent `i` is on a rung of the ladder.
+    pub fn on_ladder(&self, i: usize) -> bool {
+        self.rung[i] > 0
+    }
+
     /// Whether agent `i`'s own terms are clipped to the budget itself, the last rung.
     pub fn is_strict(&self, i: usize) -> bool {
         self.rung[i] == STRICT

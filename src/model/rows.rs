@@ -463,7 +463,24 @@ impl LocalRows {
                 .filter(|&j| j != i)
                 .map(|j| self.pair_term(i, j, z, Some(clamp))),
         );
-        out.push(self.conn_term(i, &z.zc, Some(clamp)));
+        out.push(self.clamped_conn_term(i, z, clamp));
+    }
+
+    /// The term of agent i's pair row with `j` under `clamp` and its place in
+    /// [`Self::clamped_terms`].
+    pub fn clamped_pair_term(
+        &self,
+        i: usize,
+        j: usize,
+        z: &Mismatch,
+        clamp: &Clamp,
+    ) -> (usize, f64) {
+        (j - usize::from(j > i), self.pair_term(i, j, z, Some(clamp)))
+    }
+
+    /// Agent i's connectivity term under `clamp`, the last of [`Self::clamped_terms`].
+    pub fn clamped_conn_term(&self, i: usize, z: &Mismatch, clamp: &Clamp) -> f64 {
+        self.conn_term(i, &z.zc, Some(clamp))
     }
 
     /// Why agent i's QP needed its safety rows relaxed (see [`relax_cause`]), its terms as its

@@ -651,7 +651,21 @@ impl SparseFast {
     /// under `clamp`, appended to `out`: all that a clamp changes in its QP.
     pub fn clamped_terms(&self, i: usize, clamp: &Clamp, out: &mut Vec<f64>) {
         out.extend(self.nb.slots(i).map(|s| self.pair_term(i, s, Some(clamp))));
-        out.push(self.conn_term(i, Some(clamp)));
+        out.push(self.clamped_conn_term(i, clamp));
+    }
+
+    /// The term of agent i's pair row with partner `j` under `clamp` and its place in
+    /// [`Self::clamped_terms`]; `None` where `j` is not a partner.
+    pub fn clamped_pair_term(&self, i: usize, j: usize, clamp: &Clamp) -> Option<(usize, f64)> {
+        let slots = self.nb.slots(i);
+        // A slot's partners are in increasing order.
+        let r = self.nb.partner[slots.clone()].binary_search(&j).ok()?;
+        Some((r, self.pair_term(i, slots.start + r, Some(clamp))))
+    }
+
+    /// Agent i's connectivity term under `clamp`, the last of [`Self::clamped_terms`].
+    pub fn clamped_conn_term(&self, i: usize, clamp: &Clamp) -> f64 {
+        self.conn_term(i, Some(clamp))
     }
 
     /// Why agent i's QP needed its safety rows relaxed (see [`relax_cause`]), its terms as its

@@ -39,6 +39,13 @@ pub trait FastModel: Send + Sync {
     /// `out`: two solves of its QP under clamps with equal terms give the same solution.
     fn clamped_terms(&self, i: usize, clamp: &Clamp, out: &mut Vec<f64>);
 
+    /// The term of agent `i`'s pair row with partner `j` under `clamp` and its place in
+    /// [`Self::clamped_terms`]; `None` where `j` is not a partner.
+    fn clamped_pair_term(&self, i: usize, j: usize, clamp: &Clamp) -> Option<(usize, f64)>;
+
+    /// Agent `i`'s connectivity term under `clamp`, the last of [`Self::clamped_terms`].
+    fn clamped_conn_term(&self, i: usize, clamp: &Clamp) -> f64;
+
     /// Agent `i`'s pair rows violated by the control `u`, each as (partner, violation in the
     /// units of the pair's term), its terms as `clamp` has them.
     fn pair_violations(&self, i: usize, clamp: &Clamp, u: DVec2, out: &mut Vec<(usize, f64, f64)>);
@@ -133,6 +140,15 @@ impl FastModel for DenseFast {
         self.rows().clamped_terms(i, &self.state.z, clamp, out);
     }
 
+    fn clamped_pair_term(&self, i: usize, j: usize, clamp: &Clamp) -> Option<(usize, f64)> {
+        (j != i && j < self.state.layout.n)
+            .then(|| self.rows().clamped_pair_term(i, j, &self.state.z, clamp))
+    }
+
+    fn clamped_conn_term(&self, i: usize, clamp: &Clamp) -> f64 {
+        self.rows().clamped_conn_term(i, &self.state.z, clamp)
+    }
+
     fn partners(&self, i: usize) -> Vec<usize> {
         self.rows().partners(i).collect()
     }
@@ -184,6 +200,14 @@ impl FastModel for SparseFast {
 
     fn clamped_terms(&self, i: usize, clamp: &Clamp, out: &mut Vec<f64>) {
         SparseFast::clamped_terms(self, i, clamp, out);
+    }
+
+    fn clamped_pair_term(&self, i: usize, j: usize, clamp: &Clamp) -> Option<(usize, f64)> {
+        SparseFast::clamped_pair_term(self, i, j, clamp)
+    }
+
+    fn clamped_conn_term(&self, i: usize, clamp: &Clamp) -> f64 {
+        SparseFast::clamped_conn_term(self, i, clamp)
     }
 
     fn partners(&self, i: usize) -> Vec<usize> {

@@ -867,20 +867,20 @@ fn clamp_cascade(
     // The first round starts from the clamp the last step ended with, for the agents still past
     // the CLF relaxation without one (their rungs one looser) and their pairs' shifts: those it
     // clamps and their partners solve again.
-    let mut affected = vec![false; sols.len()];
+    let mut stale = vec![Stale::default(); sols.len()];
     if let Some(last) = carried {
         c.resume(last, &sols.iter().map(beyond).collect::<Vec<_>>());
         for i in (0..sols.len()).filter(|&i| c.holds(i)) {
-            affected[i] = true;
+            stale[i].all();
             for j in fast.partners(i) {
-                affected[j] = true;
+                stale[j].all();
             }
         }
     }
     loop {
         // Every later round (or the first, where nothing was resumed) gives the agents still
         // infeasible their remedies.
-        if !affected.contains(&true) {
+        if !stale.iter().any(|s| s.affected) {
             if !sols.iter().any(beyond) {
                 break;
             }
@@ -890,42 +890,41 @@ fn clamp_cascade(
             if newly.is_empty() {
                 break;
             }
-            remedies(fast, sols, &mut c, &newly, &mut affected);
+            remedies(fast, sols, &mut c, &newly, &mut stale);
         }
         rounds += 1;
-        // Each affected agent compares its terms under the round's clamp with those of its last
-        // solve and solves again where they differ. The agents are independent (each solves its
-        // own QP at the round's clamp): on a thread of rayon's pool they are spread over it in
-        // pieces of CASCADE_PIECE. At a clamping 1,000-agent state that took `clamp`'s step from
-        // 1.29× `relax`'s to 1.15× (two threads).
-        let todo: Vec<(usize, &mut LocalQp, &mut LastSolve)> = local
+        // Each affected agent brings its terms under the round's clamp up to date from those of
+        // its last solve and solves again where they differ. The agents are independent (each
+        // solves its own QP at the round's clamp): on a thread of rayon's pool they are spread
+        // over it in pieces of CASCADE_PIECE. At a clamping 1,000-agent state that took
+        // `clamp`'s step from 1.29× `relax`'s to 1.15× (two threads).
+        let todo: Vec<(usize, &mut LocalQp, &mut LastSolve, &Stale)> = local
             .iter_mut()
             .zip(seen.iter_mut())
+            .zip(&stale)
             .enumerate()
-            .filter(|(i, _)| affected[*i])
-            .map(|(i, (qp, last))| (i, qp, last))
+            .filter(|(_, (_, s))| s.affected)
+            .map(|(i, ((qp, last), s))| (i, qp, last, s))
             .collect();
         let c = &c;
-        // `terms` is scratch room (one for each piece of the pool's work), swapped with the last
-        // solve's terms where the QP is solved again: those are then the terms it took.
-        let resolve = |terms: &mut Vec<f64>,
-                       (i, qp, last): (usize, &mut LocalQp, &mut LastSolve)| {
-            let probe = c.probes(i);
-            terms.clear();
-            fast.clamped_terms(i, c, terms);
-            if let Some((p, t)) = last
-                && *p == probe
-                && bitwise_equal(t, terms)
-            {
-                return None;
-            }
-            qp.set_probe(probe);
-            let sol = fast.solve(qp, Some(terms));
-            let (p, t) = last.get_or_insert_with(|| (probe, Vec::new()));
-            *p = probe;
-            std::mem::swap(t, terms);
-            Some((i, sol))
-        };
+        // `terms` is scratch room (one for each piece of the pool's work) for computing every
+        // term of an agent again; the last solve's terms, brought up to date, are those a QP
+        // solved again takes.
+        let resolve =
+            |terms: &mut Vec<f64>,
+             (i, qp, last, stale): (usize, &mut LocalQp, &mut LastSolve, &Stale)| {
+                let probe = c.probes(i);
+                // Before the agent's first solve under the clamp its terms are empty, and every
+                // one is computed.
+                let (p, t) = last.get_or_insert_with(|| (probe, Vec::new()));
+                let changed = stale.update(fast, i, c, t, terms) | (*p != probe);
+                *p = probe;
+                if !changed {
+                    return None;
+                }
+                qp.set_probe(probe);
+                Some((i, fast.solve(qp, Some(t))))
+            };
         let solved: Vec<(usize, Result<LocalSolution>)> =
             if todo.len() > CASCADE_PIECE && rayon::current_thread_index().is_some() {
                 todo.into_par_iter()
@@ -942,7 +941,7 @@ fn clamp_cascade(
         for (i, sol) in solved {
             sols[i] = sol?;
         }
-        affected.fill(false);
+        stale.iter_mut().for_each(Stale::clear);
     }
     Ok((rounds > 0).then(|| {
         let pairs = (0..sols.len())
@@ -971,7 +970,7 @@ fn remedies(
     sols: &[LocalSolution],
     c: &mut Clamp,
     newly: &[usize],
-    affected: &mut [bool],
+    stale: &mut [Stale],
 ) {
     let mut shifting = vec![false; sols.len()];
     for &i in newly.iter().filter(|&&i| c.may_shift(i)) {
@@ -989,16 +988,21 @@ fn remedies(
         shifting[i] = !pairs.is_empty();
         for (j, v, scale) in pairs {
             c.shift(i, j, v * (1.0 + SHIFT_MARGIN) + SHIFT_ROOM * scale);
-            affected[j] = true;
+            stale[i].pair(j);
+            stale[j].pair(i);
         }
     }
     for &i in newly {
-        affected[i] = true;
+        stale[i].affected = true;
         if shifting[i] {
             c.count_shift(i);
             continue;
         }
+        // The pairs' edges come onto the ladder with agent i's first rung, where neither end
+        // was on it.
+        let edges = !c.on_ladder(i);
         c.tighten(i);
+        stale[i].all();
         // A partner's terms change only where the pair now takes i's rung: one already as
         // tight keeps its terms, and its last solve stands.
         for j in fast
@@ -1006,8 +1010,99 @@ fn remedies(
             .into_iter()
             .filter(|&j| c.takes_rung_of(j, i))
         {
-            affected[j] = true;
+            stale[j].pair(i);
+            if edges && !c.on_ladder(j) {
+                stale[j].connectivity();
+            }
         }
+    }
+}
+
+/// Which of an agent's clamped terms ([`FastModel::clamped_terms`]) a round's remedies changed,
+/// and whether it is solved again that round (its terms compared with its last solve's). A term
+/// of a pair with h_ij = 0 is not followed: its row holds whatever the term.
+#[derive(Debug, Clone, Default)]
+struct Stale {
+    /// Whether the agent solves again this round where its terms or probe flag changed.
+    affected: bool,
+    /// Every term (the agent moved up the ladder, or the cascade resumed a clamp).
+    every: bool,
+    /// The connectivity term (an edge of it came onto the ladder).
+    conn: bool,
+    /// The partners whose pair terms changed.
+    pairs: Vec<usize>,
+}
+
+impl Stale {
+    fn all(&mut self) {
+        self.affected = true;
+        self.every = true;
+    }
+
+    fn pair(&mut self, j: usize) {
+        self.affected = true;
+        self.pairs.push(j);
+    }
+
+    fn connectivity(&mut self) {
+        self.affected = true;
+        self.conn = true;
+    }
+
+    fn clear(&mut self) {
+        self.affected = false;
+        self.every = false;
+        self.conn = false;
+        self.pairs.clear();
+    }
+
+    /// Brings agent `i`'s terms `t` (empty before its first solve under the clamp) up to date
+    /// under clamp `c`; whether any changed. `scratch` is room for computing every term.
+    fn update(
+        &self,
+        fast: &dyn FastModel,
+        i: usize,
+        c: &Clamp,
+        t: &mut Vec<f64>,
+        scratch: &mut Vec<f64>,
+    ) -> bool {
+        let every = |t: &mut Vec<f64>, scratch: &mut Vec<f64>| {
+            scratch.clear();
+            fast.clamped_terms(i, c, scratch);
+            let changed = !bitwise_equal(t, scratch);
+            if changed {
+                std::mem::swap(t, scratch);
+            }
+            changed
+        };
+        if self.every || t.is_empty() {
+            return every(t, scratch);
+        }
+        let mut changed = false;
+        let mut set = |t: &mut Vec<f64>, r: usize, v: f64| {
+            if t[r].to_bits() != v.to_bits() {
+                t[r] = v;
+                changed = true;
+            }
+        };
+        for &j in &self.pairs {
+            match fast.clamped_pair_term(i, j, c) {
+                Some((r, v)) if r + 1 < t.len() => set(t, r, v),
+                _ => return every(t, scratch),
+            }
+        }
+        if self.conn {
+            let last = t.len() - 1;
+            set(t, last, fast.clamped_conn_term(i, c));
+        }
+        debug_assert!(
+            fast.partners(i).into_iter().all(|j| {
+                fast.clamped_pair_term(i, j, c)
+                    .is_some_and(|(r, v)| t[r].to_bits() == v.to_bits())
+            }) && t[t.len() - 1].to_bits() == fast.clamped_conn_term(i, c).to_bits(),
+            "agent {i}'s terms brought up to date differ from its terms computed again"
+        );
+        changed
     }
 }
 
