@@ -423,19 +423,19 @@ impl LocalRows {
     }
 
     /// Agent i's pair rows violated by `u` as (partner, violation, 2‖D_ij‖), in the units of
-    /// the pair's term: −2D_ij·u − ½gamma1(‖D_ij‖² − d0²) + term.
+    /// the pair's term: −2D_ij·u − ½gamma1(‖D_ij‖² − d0²) + term, each term taken from `terms`
+    /// (laid out as [`Self::clamped_terms`] lays them out).
     pub fn pair_violations(
         &self,
         i: usize,
-        z: &Mismatch,
-        clamp: &Clamp,
+        terms: &[f64],
         u: DVec2,
         out: &mut Vec<(usize, f64, f64)>,
     ) {
         let n = self.layout.n;
         for j in self.partners(i) {
             let d = self.diff[i * n + j];
-            let term = self.pair_term(i, j, z, Some(clamp));
+            let term = terms[j - usize::from(j > i)];
             let v = pair_violation(d, self.pair_const[i * n + j], term, u);
             if v > 0.0 {
                 out.push((j, v, 2.0 * d.length()));

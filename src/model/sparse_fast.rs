@@ -618,17 +618,19 @@ impl SparseFast {
     }
 
     /// Agent i's pair rows violated by `u` as (partner, violation, 2‖D_ij‖), in the units of
-    /// the pair's term: −2D_ij·u − ½gamma1(‖D_ij‖² − d0²) + term.
+    /// the pair's term: −2D_ij·u − ½gamma1(‖D_ij‖² − d0²) + term, each term taken from `terms`
+    /// (laid out as [`Self::clamped_terms`] lays them out).
     pub fn pair_violations(
         &self,
         i: usize,
-        clamp: &Clamp,
+        terms: &[f64],
         u: DVec2,
         out: &mut Vec<(usize, f64, f64)>,
     ) {
+        let start = self.nb.slots(i).start;
         for s in self.nb.slots(i).filter(|&s| self.h[s] > 0.0) {
             let d = self.diff[s];
-            let v = pair_violation(d, self.pair_const[s], self.pair_term(i, s, Some(clamp)), u);
+            let v = pair_violation(d, self.pair_const[s], terms[s - start], u);
             if v > 0.0 {
                 out.push((self.nb.partner[s], v, 2.0 * d.length()));
             }

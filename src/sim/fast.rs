@@ -47,8 +47,9 @@ pub trait FastModel: Send + Sync {
     fn clamped_conn_term(&self, i: usize, clamp: &Clamp) -> f64;
 
     /// Agent `i`'s pair rows violated by the control `u`, each as (partner, violation in the
-    /// units of the pair's term), its terms as `clamp` has them.
-    fn pair_violations(&self, i: usize, clamp: &Clamp, u: DVec2, out: &mut Vec<(usize, f64, f64)>);
+    /// units of the pair's term, 2‖D_ij‖), its terms `terms` as [`Self::clamped_terms`] lays
+    /// them out.
+    fn pair_violations(&self, i: usize, terms: &[f64], u: DVec2, out: &mut Vec<(usize, f64, f64)>);
 
     /// Agent `i`'s partners at the loaded rows (h_ij > 0), whose rows share its pair and edge
     /// terms.
@@ -153,8 +154,8 @@ impl FastModel for DenseFast {
         self.rows().partners(i).collect()
     }
 
-    fn pair_violations(&self, i: usize, clamp: &Clamp, u: DVec2, out: &mut Vec<(usize, f64, f64)>) {
-        self.rows().pair_violations(i, &self.state.z, clamp, u, out);
+    fn pair_violations(&self, i: usize, terms: &[f64], u: DVec2, out: &mut Vec<(usize, f64, f64)>) {
+        self.rows().pair_violations(i, terms, u, out);
     }
 
     fn relax_cause(&self, i: usize, clamp: Option<&Clamp>) -> RelaxCause {
@@ -214,8 +215,8 @@ impl FastModel for SparseFast {
         SparseFast::partners(self, i).collect()
     }
 
-    fn pair_violations(&self, i: usize, clamp: &Clamp, u: DVec2, out: &mut Vec<(usize, f64, f64)>) {
-        SparseFast::pair_violations(self, i, clamp, u, out);
+    fn pair_violations(&self, i: usize, terms: &[f64], u: DVec2, out: &mut Vec<(usize, f64, f64)>) {
+        SparseFast::pair_violations(self, i, terms, u, out);
     }
 
     fn relax_cause(&self, i: usize, clamp: Option<&Clamp>) -> RelaxCause {

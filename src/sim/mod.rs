@@ -890,7 +890,7 @@ fn clamp_cascade(
             if newly.is_empty() {
                 break;
             }
-            remedies(fast, sols, &mut c, &newly, &mut stale);
+            remedies(fast, sols, &seen, &mut c, &newly, &mut stale);
         }
         rounds += 1;
         // Each affected agent brings its terms under the round's clamp up to date from those of
@@ -968,6 +968,7 @@ fn clamp_cascade(
 fn remedies(
     fast: &dyn FastModel,
     sols: &[LocalSolution],
+    seen: &[LastSolve],
     c: &mut Clamp,
     newly: &[usize],
     stale: &mut [Stale],
@@ -976,14 +977,27 @@ fn remedies(
     for &i in newly.iter().filter(|&&i| c.may_shift(i)) {
         shifting[i] = sols[i].status == QpStatus::SafetyRelaxed;
     }
-    let broken = (0..sols.len())
-        .filter(|&i| shifting[i])
-        .map(|i| {
-            let mut pairs = Vec::new();
-            fast.pair_violations(i, c, sols[i].u, &mut pairs);
-            (i, pairs)
-        })
-        .collect::<Vec<_>>();
+    // An agent's terms at the round's clamp are those its last solve under the clamp took (a
+    // remedy that changes them marks it to solve again), or, before one, computed here.
+    let mut computed = Vec::new();
+    let mut broken = Vec::new();
+    for i in (0..sols.len()).filter(|&i| shifting[i]) {
+        let terms = match &seen[i] {
+            Some((_, t)) => t,
+            None => {
+                computed.clear();
+                fast.clamped_terms(i, c, &mut computed);
+                &computed
+            }
+        };
+        debug_assert!(
+            terms_current(fast, i, c, terms),
+            "agent {i}'s terms are stale"
+        );
+        let mut pairs = Vec::new();
+        fast.pair_violations(i, terms, sols[i].u, &mut pairs);
+        broken.push((i, pairs));
+    }
     for (i, pairs) in broken {
         shifting[i] = !pairs.is_empty();
         for (j, v, scale) in pairs {
@@ -1096,14 +1110,21 @@ impl Stale {
             set(t, last, fast.clamped_conn_term(i, c));
         }
         debug_assert!(
-            fast.partners(i).into_iter().all(|j| {
-                fast.clamped_pair_term(i, j, c)
-                    .is_some_and(|(r, v)| t[r].to_bits() == v.to_bits())
-            }) && t[t.len() - 1].to_bits() == fast.clamped_conn_term(i, c).to_bits(),
+            terms_current(fast, i, c, t),
             "agent {i}'s terms brought up to date differ from its terms computed again"
         );
         changed
     }
+}
+
+/// Whether agent `i`'s terms `t` are those of clamp `c` bit for bit, for its partners' pair
+/// rows and its connectivity row (the rows of pairs with h_ij = 0 hold whatever their terms).
+fn terms_current(fast: &dyn FastModel, i: usize, c: &Clamp, t: &[f64]) -> bool {
+    let same = |a: f64, b: f64| a.to_bits() == b.to_bits();
+    fast.partners(i).into_iter().all(|j| {
+        fast.clamped_pair_term(i, j, c)
+            .is_some_and(|(r, v)| same(t[r], v))
+    }) && same(t[t.len() - 1], fast.clamped_conn_term(i, c))
 }
 
 /// The probe flag and terms ([`FastModel::clamped_terms`]) of an agent's last solve under the
