@@ -320,7 +320,8 @@ pub fn min_penalised_in(penalties: &[Penalty], lo: DVec2, hi: DVec2) -> Option<D
             f + 0.5 * p.kappa * p.row.value(u).max(0.0).powi(2)
         })
     };
-    let u = newton(penalties)?;
+    let mut room = LineRoom::default();
+    let u = newton(penalties, &mut room)?;
     if lo.cmple(u).all() && u.cmple(hi).all() {
         return Some(u);
     }
@@ -336,7 +337,7 @@ pub fn min_penalised_in(penalties: &[Penalty], lo: DVec2, hi: DVec2) -> Option<D
         .into_iter()
         .map(|(dir, rhs, t0, t1)| {
             let (from, along) = (rhs * dir, dir.perp());
-            from + line_min(penalties, from, along, t0, t1) * along
+            from + line_min(penalties, from, along, t0, t1, &mut room) * along
         })
         .min_by(|a, b| cost(*a).total_cmp(&cost(*b)))
 }
@@ -344,7 +345,7 @@ pub fn min_penalised_in(penalties: &[Penalty], lo: DVec2, hi: DVec2) -> Option<D
 /// The unconstrained minimiser of the cost of [`min_penalised`] by Newton's method with exact
 /// line searches from the origin; `None` if it has not ended within [`NEWTON_ITER`] steps or
 /// left the finite numbers.
-fn newton(penalties: &[Penalty]) -> Option<DVec2> {
+fn newton(penalties: &[Penalty], room: &mut LineRoom) -> Option<DVec2> {
     let mut u = DVec2::ZERO;
     let mut pulled = Vec::with_capacity(penalties.len());
     for _ in 0..NEWTON_ITER {
@@ -377,7 +378,7 @@ fn newton(penalties: &[Penalty]) -> Option<DVec2> {
             // The last step stays in u's cell and lands on its minimiser, up to rounding.
             return Some(u + d).filter(|u| u.is_finite());
         }
-        let next = u + line_min(penalties, u, d, 0.0, f64::INFINITY) * d;
+        let next = u + line_min(penalties, u, d, 0.0, f64::INFINITY, room) * d;
         if next == u {
             // The exact line search along a descent direction stays at u only where the
             // gradient is zero up to rounding.
@@ -388,6 +389,14 @@ fn newton(penalties: &[Penalty]) -> Option<DVec2> {
     None
 }
 
+/// Room for [`line_min`]'s rows and breaks, kept from one line search of a problem to the
+/// next.
+#[derive(Default)]
+struct LineRoom {
+    rows: Vec<(f64, f64, f64)>,
+    breaks: Vec<f64>,
+}
+
 /// The exact minimiser over t ∈ [lo, hi] (lo finite) of φ(t) = f(u + t·d), f the cost of
 /// [`min_penalised`].
 ///
@@ -395,23 +404,33 @@ fn newton(penalties: &[Penalty]) -> Option<DVec2> {
 /// linear and non-decreasing, with breaks where a row's line is crossed. The breaks are sorted,
 /// the one interval where φ′ changes sign is found, and on it φ′ is linear, so its zero is
 /// exact. d = 0 gives t = 0.
-fn line_min(penalties: &[Penalty], u: DVec2, d: DVec2, lo: f64, hi: f64) -> f64 {
+fn line_min(
+    penalties: &[Penalty],
+    u: DVec2,
+    d: DVec2,
+    lo: f64,
+    hi: f64,
+    room: &mut LineRoom,
+) -> f64 {
     let dd = d.length_squared();
     if dd == 0.0 {
         return lo.max(0.0).min(hi);
     }
+    let LineRoom { rows, breaks } = room;
     // Each row's (kappa, α, β), computed once for every evaluation of φ′ below.
-    let rows: Vec<(f64, f64, f64)> = penalties
-        .iter()
-        .map(|p| (p.kappa, p.row.value(u), p.row.dir.dot(d)))
-        .collect();
+    rows.clear();
+    rows.extend(
+        penalties
+            .iter()
+            .map(|p| (p.kappa, p.row.value(u), p.row.dir.dot(d))),
+    );
     let ud = u.dot(d);
     let slope_at = |t: f64| {
         rows.iter().fold(ud + t * dd, |s, &(kappa, alpha, beta)| {
             s + kappa * beta * (alpha + t * beta).max(0.0)
         })
     };
-    let mut breaks = Vec::with_capacity(rows.len());
+    breaks.clear();
     breaks.extend(
         rows.iter()
             .filter(|&&(kappa, _, beta)| beta != 0.0 && kappa > 0.0)

@@ -80,13 +80,16 @@ impl LocalQp {
         RowSet::new(2, c, vec![vec![0, 1]; pairs + k + 2], Some(pairs + k + 1))
     }
 
-    /// Room for at least `pairs` pair rows. The solvers built so far stay: a stated problem's
-    /// solver depends only on how many rows are active.
-    pub fn reserve_pairs(&mut self, pairs: usize) {
-        if pairs > self.pairs {
+    /// Room for at least `pairs` pair rows; whether the rows were laid out again for it. The
+    /// solvers built so far stay: a stated problem's solver depends only on how many rows are
+    /// active.
+    pub fn reserve_pairs(&mut self, pairs: usize) -> bool {
+        let grows = pairs > self.pairs;
+        if grows {
             self.pairs = pairs;
             self.policy.rows = Self::row_set(pairs, self.k, self.policy.rows.bound);
         }
+        grows
     }
 
     /// Whether the next solves stop where the QP is infeasible with its CLF row relaxed
@@ -119,7 +122,20 @@ impl LocalQp {
         z: &Mismatch,
         terms: Option<&[f64]>,
     ) -> Result<LocalSolution> {
-        self.solve_dense(rows, z, terms, |_| false)
+        self.solve_dense(rows, z, terms, None, |_| false)
+    }
+
+    /// [`Self::solve_clamped`] where only the terms `changed` (indices into `terms`) differ from
+    /// those of this QP's last solve, at the same rows and mismatch variables: only their rows
+    /// are made again.
+    pub fn solve_clamped_changed(
+        &mut self,
+        rows: &LocalRows,
+        z: &Mismatch,
+        terms: &[f64],
+        changed: &[usize],
+    ) -> Result<LocalSolution> {
+        self.solve_dense(rows, z, Some(terms), Some(changed), |_| false)
     }
 
     /// Solves (19) at the neighbour-sparse model's current rows and mismatch variables
@@ -131,13 +147,38 @@ impl LocalQp {
         fast: &SparseFast,
         terms: Option<&[f64]>,
     ) -> Result<LocalSolution> {
+        self.sparse(fast, terms, None)
+    }
+
+    /// [`Self::solve_sparse`] where only the terms `changed` (indices into `terms`) differ from
+    /// those of this QP's last solve, at the same rows and mismatch variables: only their rows
+    /// are made again.
+    pub fn solve_sparse_changed(
+        &mut self,
+        fast: &SparseFast,
+        terms: &[f64],
+        changed: &[usize],
+    ) -> Result<LocalSolution> {
+        self.sparse(fast, Some(terms), Some(changed))
+    }
+
+    fn sparse(
+        &mut self,
+        fast: &SparseFast,
+        terms: Option<&[f64]>,
+        changed: Option<&[usize]>,
+    ) -> Result<LocalSolution> {
         let i = self.agent;
-        self.reserve_pairs(fast.degree(i));
+        let degree = fast.degree(i);
+        // Rows laid out again are all made again.
+        let laid_out = self.reserve_pairs(degree);
+        let changed = changed.filter(|_| !laid_out).map(|c| (c, degree));
         let m = self.m_nonbox();
         self.solve_rows(
             fast.nominal(i),
             |r| fast.qp_row_with(i, r, m, terms),
             |r| fast.partner(i, r),
+            changed,
         )
     }
 
@@ -149,7 +190,7 @@ impl LocalQp {
         z: &Mismatch,
         held: impl Fn(usize) -> bool,
     ) -> Result<LocalSolution> {
-        self.solve_dense(rows, z, None, held)
+        self.solve_dense(rows, z, None, None, held)
     }
 
     fn solve_dense(
@@ -157,12 +198,13 @@ impl LocalQp {
         rows: &LocalRows,
         z: &Mismatch,
         terms: Option<&[f64]>,
+        changed: Option<&[usize]>,
         held: impl Fn(usize) -> bool,
     ) -> Result<LocalSolution> {
         let i = self.agent;
         let layout = rows.layout;
         let n = layout.n;
-        self.solve_normalised(rows.nominal[i], |r| {
+        let row = |r| {
             // Pair rows' natural units are the CBF row without the factor h_ij.
             let natural = match layout.kind(i, r) {
                 RowKind::Pair(j) => rows.h[i * n + j],
@@ -174,7 +216,9 @@ impl LocalQp {
                 rows.qp_row_with(i, r, z, terms)
             };
             (row, natural)
-        })
+        };
+        let changed = changed.map(|c| (c, n - 1));
+        self.solve_rows(rows.nominal[i], row, |s| other(i, s), changed)
     }
 
     /// Solves (19) from its non-box rows already normalised: `row(r)` gives row r and the factor
@@ -187,21 +231,27 @@ impl LocalQp {
         row: impl Fn(usize) -> (QpRow, f64),
     ) -> Result<LocalSolution> {
         let i = self.agent;
-        self.solve_rows(nominal, row, |s| if s < i { s } else { s + 1 })
+        self.solve_rows(nominal, row, |s| other(i, s), None)
     }
 
     /// [`Self::solve_normalised`] for rows whose pair row s is that of the partner `partner(s)`.
-    pub fn solve_rows(
+    /// With `changed` = (the indices of the terms that alone differ from this QP's last solve,
+    /// the number of pair terms), the terms laid out as [`SparseFast::clamped_terms`] lays them
+    /// out (the pair rows' in order, then the connectivity row's), only their rows are made
+    /// again.
+    fn solve_rows(
         &mut self,
         nominal: DVec2,
         row: impl Fn(usize) -> (QpRow, f64),
         partner: impl Fn(usize) -> usize,
+        changed: Option<(&[usize], usize)>,
     ) -> Result<LocalSolution> {
         let m = self.m_nonbox();
+        let connectivity = self.pairs + self.k;
         let set = &mut self.policy.rows;
         set.nominal.copy_from_slice(&[nominal.x, nominal.y]);
         let c = set.bound;
-        for r in 0..m {
+        let mut make = |r: usize| {
             let (q, natural) = row(r);
             match decide(q, c) {
                 QpRow::Active { dir, rhs, scale } => {
@@ -218,6 +268,15 @@ impl LocalQp {
                     set.state[r] = RowState::Violated {
                         value: value / natural,
                     }
+                }
+            }
+        };
+        match changed {
+            None => (0..m).for_each(&mut make),
+            // The terms are the pair rows' in order, then the connectivity row's.
+            Some((terms, pairs)) => {
+                for &t in terms {
+                    make(if t < pairs { t } else { connectivity });
                 }
             }
         }
@@ -245,4 +304,9 @@ impl LocalQp {
             cause: None,
         })
     }
+}
+
+/// The partner of pair row `s` of agent `i` in the dense layout: every other agent in order.
+fn other(i: usize, s: usize) -> usize {
+    if s < i { s } else { s + 1 }
 }

@@ -32,6 +32,15 @@ pub trait FastModel: Send + Sync {
     /// ([`Self::clamped_terms`]).
     fn solve(&self, qp: &mut LocalQp, terms: Option<&[f64]>) -> Result<LocalSolution>;
 
+    /// [`Self::solve`] with the terms `terms` where only those at the indices `changed` differ
+    /// from the terms of the QP's last solve at the loaded rows: only their rows are made again.
+    fn solve_changed(
+        &self,
+        qp: &mut LocalQp,
+        terms: &[f64],
+        changed: &[usize],
+    ) -> Result<LocalSolution>;
+
     /// Nothing clamped yet, with what the loaded rows' edge budgets need.
     fn clamp(&self) -> Clamp;
 
@@ -133,6 +142,15 @@ impl FastModel for DenseFast {
         qp.solve_clamped(self.rows(), &self.state.z, terms)
     }
 
+    fn solve_changed(
+        &self,
+        qp: &mut LocalQp,
+        terms: &[f64],
+        changed: &[usize],
+    ) -> Result<LocalSolution> {
+        qp.solve_clamped_changed(self.rows(), &self.state.z, terms, changed)
+    }
+
     fn clamp(&self) -> Clamp {
         self.rows().clamp()
     }
@@ -195,6 +213,15 @@ impl FastModel for SparseFast {
         qp.solve_sparse(self, terms)
     }
 
+    fn solve_changed(
+        &self,
+        qp: &mut LocalQp,
+        terms: &[f64],
+        changed: &[usize],
+    ) -> Result<LocalSolution> {
+        qp.solve_sparse_changed(self, terms, changed)
+    }
+
     fn clamp(&self) -> Clamp {
         SparseFast::clamp(self)
     }
@@ -212,7 +239,9 @@ impl FastModel for SparseFast {
     }
 
     fn partners(&self, i: usize) -> Vec<usize> {
-        SparseFast::partners(self, i).collect()
+        let mut partners = Vec::with_capacity(self.degree(i));
+        partners.extend(SparseFast::partners(self, i));
+        partners
     }
 
     fn pair_violations(&self, i: usize, terms: &[f64], u: DVec2, out: &mut Vec<(usize, f64, f64)>) {

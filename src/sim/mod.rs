@@ -907,35 +907,43 @@ fn clamp_cascade(
             .map(|(i, ((qp, last), s))| (i, qp, last, s))
             .collect();
         let c = &c;
-        // `terms` is scratch room (one for each piece of the pool's work) for computing every
-        // term of an agent again; the last solve's terms, brought up to date, are those a QP
-        // solved again takes.
+        // `scratch` is room (one for each piece of the pool's work) for computing every term of
+        // an agent again and for the indices of the terms that changed; the last solve's terms,
+        // brought up to date, are those a QP solved again takes, and where only some changed
+        // only their rows are made again.
         let resolve =
-            |terms: &mut Vec<f64>,
+            |scratch: &mut (Vec<f64>, Vec<usize>),
              (i, qp, last, stale): (usize, &mut LocalQp, &mut LastSolve, &Stale)| {
                 let probe = c.probes(i);
                 // Before the agent's first solve under the clamp its terms are empty, and every
                 // one is computed.
                 let (p, t) = last.get_or_insert_with(|| (probe, Vec::new()));
-                let changed = stale.update(fast, i, c, t, terms) | (*p != probe);
-                *p = probe;
-                if !changed {
+                let (terms, changed) = scratch;
+                let update = stale.update(fast, i, c, t, terms, changed);
+                if update == Update::Same && *p == probe {
                     return None;
                 }
+                *p = probe;
                 qp.set_probe(probe);
-                Some((i, fast.solve(qp, Some(t))))
+                Some((
+                    i,
+                    match update {
+                        Update::Every => fast.solve(qp, Some(t)),
+                        Update::Same | Update::Some => fast.solve_changed(qp, t, changed),
+                    },
+                ))
             };
         let solved: Vec<(usize, Result<LocalSolution>)> =
             if todo.len() > CASCADE_PIECE && rayon::current_thread_index().is_some() {
                 todo.into_par_iter()
                     .with_min_len(CASCADE_PIECE)
-                    .map_init(Vec::new, resolve)
+                    .map_init(<(Vec<f64>, Vec<usize>)>::default, resolve)
                     .flatten()
                     .collect()
             } else {
-                let mut terms = Vec::new();
+                let mut scratch = Default::default();
                 todo.into_iter()
-                    .filter_map(|t| resolve(&mut terms, t))
+                    .filter_map(|t| resolve(&mut scratch, t))
                     .collect()
             };
         for (i, sol) in solved {
@@ -1071,7 +1079,8 @@ impl Stale {
     }
 
     /// Brings agent `i`'s terms `t` (empty before its first solve under the clamp) up to date
-    /// under clamp `c`; whether any changed. `scratch` is room for computing every term.
+    /// under clamp `c`, the indices of those that changed in `changed` where not every term was
+    /// computed again. `scratch` is room for computing every term.
     fn update(
         &self,
         fast: &dyn FastModel,
@@ -1079,24 +1088,25 @@ impl Stale {
         c: &Clamp,
         t: &mut Vec<f64>,
         scratch: &mut Vec<f64>,
-    ) -> bool {
+        changed: &mut Vec<usize>,
+    ) -> Update {
+        changed.clear();
         let every = |t: &mut Vec<f64>, scratch: &mut Vec<f64>| {
             scratch.clear();
             fast.clamped_terms(i, c, scratch);
-            let changed = !bitwise_equal(t, scratch);
-            if changed {
-                std::mem::swap(t, scratch);
+            if bitwise_equal(t, scratch) {
+                return Update::Same;
             }
-            changed
+            std::mem::swap(t, scratch);
+            Update::Every
         };
         if self.every || t.is_empty() {
             return every(t, scratch);
         }
-        let mut changed = false;
         let mut set = |t: &mut Vec<f64>, r: usize, v: f64| {
             if t[r].to_bits() != v.to_bits() {
                 t[r] = v;
-                changed = true;
+                changed.push(r);
             }
         };
         for &j in &self.pairs {
@@ -1113,8 +1123,22 @@ impl Stale {
             terms_current(fast, i, c, t),
             "agent {i}'s terms brought up to date differ from its terms computed again"
         );
-        changed
+        match changed.is_empty() {
+            true => Update::Same,
+            false => Update::Some,
+        }
     }
+}
+
+/// What [`Stale::update`] changed of an agent's terms.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Update {
+    /// Nothing.
+    Same,
+    /// The terms it lists.
+    Some,
+    /// Some, every term computed again: its rows are all made again.
+    Every,
 }
 
 /// Whether agent `i`'s terms `t` are those of clamp `c` bit for bit, for its partners' pair
