@@ -59,7 +59,23 @@ fn solve_after(
     let mut local: Vec<LocalQp> = (0..n)
         .map(|i| LocalQp::new(layout, i, model.c, 1000.0, QpSolver::Exact).with_policy(policy))
         .collect();
-    solve_local_qps(&fast, &mut local, policy, false, carried).unwrap()
+    let (sols, cascade) = solve_local_qps(&fast, &mut local, policy, false, carried).unwrap();
+    // Each agent's answer is its QP's at the terms of the clamp the cascade ended with, computed
+    // afresh: the cascade kept every agent's terms up to date, computing only those a round
+    // moved. Bit for bit (the same QP, the same answer).
+    if let Some(c) = &cascade {
+        for (i, (qp, sol)) in local.iter_mut().zip(&sols).enumerate() {
+            let mut terms = Vec::new();
+            fast.clamped_terms(i, &c.clamp, &mut terms);
+            let again = fast.solve(qp, Some(&terms)).unwrap();
+            assert_eq!(
+                (again.u.to_array().map(f64::to_bits), again.status),
+                (sol.u.to_array().map(f64::to_bits), sol.status),
+                "agent {i} of {n}: the cascade's answer is not its QP's at the final clamp"
+            );
+        }
+    }
+    (sols, cascade)
 }
 
 /// A mismatch value of any size up to the divergence bound: ±10^e, e uniform in [−6, 12].

@@ -950,6 +950,18 @@ fn clamp_cascade(
             sols[i] = sol?;
         }
         stale.iter_mut().for_each(Stale::clear);
+        // Every agent's terms of its last solve are the round's clamp's: what the next round
+        // compares with, and finds broken rows from. Checked in tests and debug builds.
+        if cfg!(any(test, debug_assertions)) {
+            for (i, last) in seen.iter().enumerate() {
+                if let Some((_, t)) = last {
+                    assert!(
+                        terms_current(fast, i, c, t),
+                        "agent {i}'s terms of its last solve differ from the clamp's"
+                    );
+                }
+            }
+        }
     }
     Ok((rounds > 0).then(|| {
         let pairs = (0..sols.len())
@@ -998,10 +1010,6 @@ fn remedies(
                 &computed
             }
         };
-        debug_assert!(
-            terms_current(fast, i, c, terms),
-            "agent {i}'s terms are stale"
-        );
         let mut pairs = Vec::new();
         fast.pair_violations(i, terms, sols[i].u, &mut pairs);
         broken.push((i, pairs));
@@ -1119,10 +1127,6 @@ impl Stale {
             let last = t.len() - 1;
             set(t, last, fast.clamped_conn_term(i, c));
         }
-        debug_assert!(
-            terms_current(fast, i, c, t),
-            "agent {i}'s terms brought up to date differ from its terms computed again"
-        );
         match changed.is_empty() {
             true => Update::Same,
             false => Update::Some,
@@ -1284,6 +1288,24 @@ mod tests {
             }
         }
         assert_eq!(f.filter_step(&x, &zero).unwrap().u, first);
+    }
+
+    /// On a 10-agent grid whose cascade runs for hundreds of steps (the neighbour-sparse model;
+    /// tests/clamp_policy.rs takes the dense one over random states), every agent's terms as the
+    /// cascade brought them up to date are the clamp's, computed again, after every round (the
+    /// check inside the cascade).
+    #[test]
+    fn the_cascade_keeps_every_agents_terms_current() {
+        use crate::generate::{Shape, generate};
+        let mut s = generate(Shape::Grid, 10, 0, 0).unwrap();
+        s.sim.horizon = 120.0;
+        s.sim.qp = QpSolver::Exact;
+        s.sim.infeasible = Infeasible::Clamp;
+        let reference = crate::runner::Backend::Reference;
+        let run = crate::runner::run_one(reference, &s, &RunOptions::default()).unwrap();
+        let clamp = run.metrics.clamp.expect("the clamp's cascade ran");
+        // Many steps and rounds past one make the check see shifts, rungs and resumed clamps.
+        assert!(clamp.steps > 100 && clamp.rounds_max > 3, "{clamp:?}");
     }
 
     /// A 30-agent swarm run with λ2 from the warm-started sparse solver follows the run with the
