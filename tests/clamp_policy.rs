@@ -67,7 +67,7 @@ fn solve_after(
         for (i, (qp, sol)) in local.iter_mut().zip(&sols).enumerate() {
             let mut terms = Vec::new();
             fast.clamped_terms(i, &c.clamp, &mut terms);
-            let again = fast.solve(qp, Some(&terms)).unwrap();
+            let again = fast.solve(qp, Some(&terms), None).unwrap();
             assert_eq!(
                 (again.u.to_array().map(f64::to_bits), again.status),
                 (sol.u.to_array().map(f64::to_bits), sol.status),

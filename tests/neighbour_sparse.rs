@@ -58,7 +58,7 @@ fn schedule(away: usize) -> (f64, f64) {
         sparse.advance(model.xi, plan.eta, plan.substeps);
         assert_eq!(sparse.w, dense.w, "w at step {step}");
         for i in 0..3 {
-            let a = qps[i].solve_sparse(&sparse, None).unwrap();
+            let a = qps[i].solve_sparse(&sparse, None, None).unwrap();
             let b = dense_qps[i].solve(&rows, &dense.z).unwrap();
             assert_eq!(
                 (a.u, a.status),

@@ -1017,8 +1017,8 @@ fn check_neighbours(
     for i in 0..agents {
         let mut qp = LocalQp::with_pairs(0, model.k(), i, model.c, rho, QpSolver::Exact);
         let (g, c) = (
-            qp.solve_sparse(&gpu, None)?.u,
-            qp.solve_sparse(&cpu, None)?.u,
+            qp.solve_sparse(&gpu, None, None)?.u,
+            qp.solve_sparse(&cpu, None, None)?.u,
         );
         controls.extend([(g.x, c.x, place("agent", i)), (g.y, c.y, place("agent", i))]);
     }

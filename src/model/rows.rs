@@ -435,7 +435,7 @@ impl LocalRows {
         let n = self.layout.n;
         for j in self.partners(i) {
             let d = self.diff[i * n + j];
-            let term = terms[j - usize::from(j > i)];
+            let term = terms[self.layout.pair(i, j)];
             let v = pair_violation(d, self.pair_const[i * n + j], term, u);
             if v > 0.0 {
                 out.push((j, v, 2.0 * d.length()));
@@ -475,7 +475,7 @@ impl LocalRows {
         z: &Mismatch,
         clamp: &Clamp,
     ) -> (usize, f64) {
-        (j - usize::from(j > i), self.pair_term(i, j, z, Some(clamp)))
+        (self.layout.pair(i, j), self.pair_term(i, j, z, Some(clamp)))
     }
 
     /// Agent i's connectivity term under `clamp`, the last of [`Self::clamped_terms`].

@@ -111,58 +111,30 @@ impl LocalQp {
 
     /// Solves (19) for mismatch variables `z` at the rows of the current state.
     pub fn solve(&mut self, rows: &LocalRows, z: &Mismatch) -> Result<LocalSolution> {
-        self.solve_clamped(rows, z, None)
+        self.solve_clamped(rows, z, None, None)
     }
 
     /// [`Self::solve`] with the pair and connectivity terms `terms` as a clamp has them
-    /// ([`LocalRows::clamped_terms`]).
+    /// ([`LocalRows::clamped_terms`]). With `changed` (indices into `terms`), only those terms
+    /// differ from this QP's last solve, at the same rows and mismatch variables, and only their
+    /// rows are made again.
     pub fn solve_clamped(
         &mut self,
         rows: &LocalRows,
         z: &Mismatch,
         terms: Option<&[f64]>,
+        changed: Option<&[usize]>,
     ) -> Result<LocalSolution> {
-        self.solve_dense(rows, z, terms, None, |_| false)
-    }
-
-    /// [`Self::solve_clamped`] where only the terms `changed` (indices into `terms`) differ from
-    /// those of this QP's last solve, at the same rows and mismatch variables: only their rows
-    /// are made again.
-    pub fn solve_clamped_changed(
-        &mut self,
-        rows: &LocalRows,
-        z: &Mismatch,
-        terms: &[f64],
-        changed: &[usize],
-    ) -> Result<LocalSolution> {
-        self.solve_dense(rows, z, Some(terms), Some(changed), |_| false)
+        self.solve_dense(rows, z, terms, changed, |_| false)
     }
 
     /// Solves (19) at the neighbour-sparse model's current rows and mismatch variables
     /// ([`SparseFast::qp_row`]), its pair rows those of the agent's partners in increasing order,
     /// with the pair and connectivity terms `terms` as a clamp has them
-    /// ([`SparseFast::clamped_terms`]).
+    /// ([`SparseFast::clamped_terms`]). With `changed` (indices into `terms`), only those terms
+    /// differ from this QP's last solve, at the same rows and mismatch variables, and only their
+    /// rows are made again.
     pub fn solve_sparse(
-        &mut self,
-        fast: &SparseFast,
-        terms: Option<&[f64]>,
-    ) -> Result<LocalSolution> {
-        self.sparse(fast, terms, None)
-    }
-
-    /// [`Self::solve_sparse`] where only the terms `changed` (indices into `terms`) differ from
-    /// those of this QP's last solve, at the same rows and mismatch variables: only their rows
-    /// are made again.
-    pub fn solve_sparse_changed(
-        &mut self,
-        fast: &SparseFast,
-        terms: &[f64],
-        changed: &[usize],
-    ) -> Result<LocalSolution> {
-        self.sparse(fast, Some(terms), Some(changed))
-    }
-
-    fn sparse(
         &mut self,
         fast: &SparseFast,
         terms: Option<&[f64]>,
@@ -281,7 +253,7 @@ impl LocalQp {
             }
         }
         self.policy.clamp_connectivity =
-            (self.infeasible == Infeasible::Clamp).then_some(self.pairs + self.k);
+            (self.infeasible == Infeasible::Clamp).then_some(connectivity);
         let out = self.policy.solve(self.solver)?;
         // Outcome rows are the non-box rows, then the box rows +x, +y, −x, −y: the layout order.
         let (pairs, k) = (self.pairs, self.k);

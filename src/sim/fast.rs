@@ -29,16 +29,13 @@ pub trait FastModel: Send + Sync {
 
     /// Agent `qp.agent()`'s local QP at the loaded rows and the current mismatch variables,
     /// with its pair and connectivity terms `terms` as a clamp has them
-    /// ([`Self::clamped_terms`]).
-    fn solve(&self, qp: &mut LocalQp, terms: Option<&[f64]>) -> Result<LocalSolution>;
-
-    /// [`Self::solve`] with the terms `terms` where only those at the indices `changed` differ
-    /// from the terms of the QP's last solve at the loaded rows: only their rows are made again.
-    fn solve_changed(
+    /// ([`Self::clamped_terms`]). With `changed`, only the terms at those indices differ from
+    /// the QP's last solve at the loaded rows, and only their rows are made again.
+    fn solve(
         &self,
         qp: &mut LocalQp,
-        terms: &[f64],
-        changed: &[usize],
+        terms: Option<&[f64]>,
+        changed: Option<&[usize]>,
     ) -> Result<LocalSolution>;
 
     /// Nothing clamped yet, with what the loaded rows' edge budgets need.
@@ -48,8 +45,8 @@ pub trait FastModel: Send + Sync {
     /// `out`: two solves of its QP under clamps with equal terms give the same solution.
     fn clamped_terms(&self, i: usize, clamp: &Clamp, out: &mut Vec<f64>);
 
-    /// The term of agent `i`'s pair row with partner `j` under `clamp` and its place in
-    /// [`Self::clamped_terms`]; `None` where `j` is not a partner.
+    /// The term of agent `i`'s pair row with `j` under `clamp` and its place in
+    /// [`Self::clamped_terms`]; `None` where those terms have no pair row with `j`.
     fn clamped_pair_term(&self, i: usize, j: usize, clamp: &Clamp) -> Option<(usize, f64)>;
 
     /// Agent `i`'s connectivity term under `clamp`, the last of [`Self::clamped_terms`].
@@ -138,17 +135,13 @@ impl FastModel for DenseFast {
         self.state.divergence()
     }
 
-    fn solve(&self, qp: &mut LocalQp, terms: Option<&[f64]>) -> Result<LocalSolution> {
-        qp.solve_clamped(self.rows(), &self.state.z, terms)
-    }
-
-    fn solve_changed(
+    fn solve(
         &self,
         qp: &mut LocalQp,
-        terms: &[f64],
-        changed: &[usize],
+        terms: Option<&[f64]>,
+        changed: Option<&[usize]>,
     ) -> Result<LocalSolution> {
-        qp.solve_clamped_changed(self.rows(), &self.state.z, terms, changed)
+        qp.solve_clamped(self.rows(), &self.state.z, terms, changed)
     }
 
     fn clamp(&self) -> Clamp {
@@ -209,17 +202,13 @@ impl FastModel for SparseFast {
         SparseFast::divergence(self)
     }
 
-    fn solve(&self, qp: &mut LocalQp, terms: Option<&[f64]>) -> Result<LocalSolution> {
-        qp.solve_sparse(self, terms)
-    }
-
-    fn solve_changed(
+    fn solve(
         &self,
         qp: &mut LocalQp,
-        terms: &[f64],
-        changed: &[usize],
+        terms: Option<&[f64]>,
+        changed: Option<&[usize]>,
     ) -> Result<LocalSolution> {
-        qp.solve_sparse_changed(self, terms, changed)
+        qp.solve_sparse(self, terms, changed)
     }
 
     fn clamp(&self) -> Clamp {

@@ -806,7 +806,7 @@ pub fn solve_local_qps(
     // Under `clamp` the first solves go through every stage of the policy: an infeasible
     // agent's first remedy shifts the pair rows its relaxed control breaks.
     let clamp = (policy == Infeasible::Clamp).then(|| fast.clamp());
-    let sols = solve_spread(local, spread, &|qp| fast.solve(qp, None));
+    let sols = solve_spread(local, spread, &|qp| fast.solve(qp, None, None));
     let sols = sols.into_iter().collect::<Result<Vec<_>>>();
     let cascade = match (sols, clamp) {
         (Ok(mut sols), Some(c)) => {
@@ -925,13 +925,8 @@ fn clamp_cascade(
                 }
                 *p = probe;
                 qp.set_probe(probe);
-                Some((
-                    i,
-                    match update {
-                        Update::Every => fast.solve(qp, Some(t)),
-                        Update::Same | Update::Some => fast.solve_changed(qp, t, changed),
-                    },
-                ))
+                let changed = (update != Update::Every).then_some(changed.as_slice());
+                Some((i, fast.solve(qp, Some(t), changed)))
             };
         let solved: Vec<(usize, Result<LocalSolution>)> =
             if todo.len() > CASCADE_PIECE && rayon::current_thread_index().is_some() {
