@@ -441,4 +441,63 @@ mod tests {
             "the cold solve's answer"
         );
     }
+
+    /// The triangular solve LOBPCG orthonormalises its blocks with (linfa-linalg's, patched in
+    /// `vendor/linfa-linalg`) is the released one's arithmetic bit for bit: per entry, a column
+    /// slice of the right-hand side updated by `scaled_add` with the slice of the factor below
+    /// (above) the diagonal, written out here as that release did it. Blocks of the shapes LOBPCG
+    /// passes (k × n with k up to 6, n up to 1,000) and square ones, both triangles.
+    #[test]
+    fn the_patched_triangular_solve_is_the_released_arithmetic() {
+        use linfa_linalg::triangular::{SolveTriangular, UPLO};
+        use ndarray::s;
+        let released = |a: &Array2<f64>, b: &Array2<f64>, uplo: UPLO| {
+            let mut b = b.clone();
+            let rows = a.nrows();
+            for k in 0..b.ncols() {
+                let order: Vec<usize> = match uplo {
+                    UPLO::Upper => (0..rows).rev().collect(),
+                    UPLO::Lower => (0..rows).collect(),
+                };
+                for i in order {
+                    let coeff = b[(i, k)] / a[(i, i)];
+                    b[(i, k)] = coeff;
+                    match uplo {
+                        UPLO::Upper => b
+                            .slice_mut(s![..i, k])
+                            .scaled_add(-coeff, &a.slice(s![..i, i])),
+                        UPLO::Lower => b
+                            .slice_mut(s![i + 1.., k])
+                            .scaled_add(-coeff, &a.slice(s![i + 1.., i])),
+                    }
+                }
+            }
+            b
+        };
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        for (k, n) in [(1, 7), (2, 1000), (3, 64), (6, 1000), (8, 8)] {
+            for uplo in [UPLO::Lower, UPLO::Upper] {
+                let a = Array2::from_shape_fn((k, k), |(i, j)| {
+                    let kept = match uplo {
+                        UPLO::Lower => j <= i,
+                        UPLO::Upper => j >= i,
+                    };
+                    match (kept, i == j) {
+                        (false, _) => 0.0,
+                        (true, true) => rng.random_range(0.5..2.0),
+                        (true, false) => rng.random_range(-1.0..1.0),
+                    }
+                });
+                let b = Array2::from_shape_fn((k, n), |_| rng.random_range(-1e3..1e3));
+                let ours = a.solve_triangular(&b, uplo).expect("a square factor");
+                let theirs = released(&a, &b, uplo);
+                assert!(
+                    ours.iter()
+                        .zip(&theirs)
+                        .all(|(x, y)| x.to_bits() == y.to_bits()),
+                    "k = {k}, n = {n}, {uplo:?}"
+                );
+            }
+        }
+    }
 }
