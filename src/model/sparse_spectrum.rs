@@ -454,12 +454,12 @@ mod tests {
         let released = |a: &Array2<f64>, b: &Array2<f64>, uplo: UPLO| {
             let mut b = b.clone();
             let rows = a.nrows();
+            let order: Vec<usize> = match uplo {
+                UPLO::Upper => (0..rows).rev().collect(),
+                UPLO::Lower => (0..rows).collect(),
+            };
             for k in 0..b.ncols() {
-                let order: Vec<usize> = match uplo {
-                    UPLO::Upper => (0..rows).rev().collect(),
-                    UPLO::Lower => (0..rows).collect(),
-                };
-                for i in order {
+                for &i in &order {
                     let coeff = b[(i, k)] / a[(i, i)];
                     b[(i, k)] = coeff;
                     match uplo {
