@@ -128,7 +128,7 @@ pub fn inspect(
                 LocalQp::new(rows.layout, i, model.c, rho, scenario.sim.qp).with_policy(policy)
             })
             .collect();
-        Ok(crate::sim::solve_local_qps(&fast, &mut qps, policy, false, None)?.0)
+        Ok(crate::sim::solve_local_qps(&fast, &mut qps, policy, None, None)?.0)
     };
     let local = local_solve(z)?;
     let mut out = json!({

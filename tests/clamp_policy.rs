@@ -59,7 +59,7 @@ fn solve_after(
     let mut local: Vec<LocalQp> = (0..n)
         .map(|i| LocalQp::new(layout, i, model.c, 1000.0, QpSolver::Exact).with_policy(policy))
         .collect();
-    let (sols, cascade) = solve_local_qps(&fast, &mut local, policy, false, carried).unwrap();
+    let (sols, cascade) = solve_local_qps(&fast, &mut local, policy, None, carried).unwrap();
     // Each agent's answer is its QP's at the terms of the clamp the cascade ended with, computed
     // afresh: the cascade kept every agent's terms up to date, computing only those a round
     // moved. Bit for bit (the same QP, the same answer).

@@ -577,9 +577,15 @@ impl Simulation {
                         value,
                     });
                 }
-                let spread = self.scenario.sim.qp == QpSolver::Clarabel;
+                // A Clarabel QP (tens of microseconds) pays for a hand-off to another thread on
+                // its own; exact ones (about a microsecond) in pieces.
+                let piece = match self.scenario.sim.qp {
+                    QpSolver::Clarabel => 1,
+                    QpSolver::Exact => QP_PIECE,
+                };
                 let fast: &dyn FastModel = fast.as_ref();
-                let (sols, cascade) = solve_local_qps(fast, local, policy, spread, carried.take())?;
+                let (sols, cascade) =
+                    solve_local_qps(fast, local, policy, Some(piece), carried.take())?;
                 if let Some(c) = &cascade {
                     self.recorder.observer.clamp(c.rounds, c.pairs);
                 }
@@ -795,12 +801,13 @@ pub struct Cascade {
 /// infeasibility policy `policy` (docs/maths.md §6): the solutions in agent order, each
 /// safety-relaxed one with its cause, and the clamp's cascade where one ran, started from
 /// `carried`, the clamp of the previous step's cascade, where there was one. With `spread` the
-/// first solves are spread over rayon's pool (see [`solve_spread`]).
+/// first solves are spread over rayon's pool in pieces of at least that many QPs (see
+/// [`solve_spread`]).
 pub fn solve_local_qps(
     fast: &dyn FastModel,
     local: &mut [LocalQp],
     policy: Infeasible,
-    spread: bool,
+    spread: Option<usize>,
     carried: Option<Clamp>,
 ) -> Result<(Vec<LocalSolution>, Option<Cascade>)> {
     // Under `clamp` the first solves go through every stage of the policy: an infeasible
@@ -896,7 +903,7 @@ fn clamp_cascade(
         // Each affected agent brings its terms under the round's clamp up to date from those of
         // its last solve and solves again where they differ. The agents are independent (each
         // solves its own QP at the round's clamp): on a thread of rayon's pool they are spread
-        // over it in pieces of CASCADE_PIECE. At a clamping 1,000-agent state that took
+        // over it in pieces of QP_PIECE. At a clamping 1,000-agent state that took
         // `clamp`'s step from 1.29× `relax`'s to 1.15× (two threads).
         let todo: Vec<(usize, &mut LocalQp, &mut LastSolve, &Stale)> = local
             .iter_mut()
@@ -929,9 +936,9 @@ fn clamp_cascade(
                 Some((i, fast.solve(qp, Some(t), changed)))
             };
         let solved: Vec<(usize, Result<LocalSolution>)> =
-            if todo.len() > CASCADE_PIECE && rayon::current_thread_index().is_some() {
+            if todo.len() > QP_PIECE && rayon::current_thread_index().is_some() {
                 todo.into_par_iter()
-                    .with_min_len(CASCADE_PIECE)
+                    .with_min_len(QP_PIECE)
                     .map_init(<(Vec<f64>, Vec<usize>)>::default, resolve)
                     .flatten()
                     .collect()
@@ -1162,10 +1169,11 @@ const SHIFT_MARGIN: f64 = 1e-6;
 /// See [`SHIFT_MARGIN`].
 const SHIFT_ROOM: f64 = 1e-8;
 
-/// The fewest re-solves of a cascade round that a thread of rayon's pool takes as one piece, so
-/// that a hand-off to another thread (microseconds) is paid for by many QPs (an exact one takes
-/// about a microsecond as stated, more through the relaxed stages).
-const CASCADE_PIECE: usize = 32;
+/// The fewest exact QPs (a step's first solves, or the re-solves of a cascade round) that a
+/// thread of rayon's pool takes as one piece, so that a hand-off to another thread
+/// (microseconds) is paid for by many QPs (an exact one takes about a microsecond as stated,
+/// more through the relaxed stages).
+const QP_PIECE: usize = 32;
 
 /// Whether two lists of numbers are the same bit for bit.
 fn bitwise_equal(a: &[f64], b: &[f64]) -> bool {
@@ -1205,24 +1213,25 @@ fn central_active_rows(sol: &crate::qp::central::CentralSolution) -> Vec<Option<
 }
 
 /// Every agent's local QP solved with `solve`, in agent order. The QPs are independent (each
-/// agent solves its own), so with `spread`, on a thread of rayon's pool, they are cut into
-/// halves, this thread keeping the larger one and offering the other to an idle thread: a
-/// thread that has to be woken starts late, and if none takes the offer this thread solves it
-/// itself. Otherwise they are solved here in turn: outside the pool a hand-off costs more than
-/// a QP, and so it does for the exact solver's QPs (well under a microsecond against Clarabel's
-/// tens), the caller's choice.
+/// agent solves its own), so with `spread = Some(piece)`, on a thread of rayon's pool, they are
+/// cut into halves down to pieces of at least `piece` QPs, this thread keeping the larger half
+/// and offering the other to an idle thread: a thread that has to be woken starts late, and if
+/// none takes the offer this thread solves it itself. Otherwise they are solved here in turn:
+/// outside the pool a hand-off costs more than a QP, and so it does for fewer exact QPs than a
+/// piece (a microsecond each against Clarabel's tens), the caller's choice.
 fn solve_spread<T: Send>(
     local: &mut [LocalQp],
-    spread: bool,
+    spread: Option<usize>,
     solve: &(dyn Fn(&mut LocalQp) -> T + Sync),
 ) -> Vec<T> {
-    if !spread || local.len() < 2 || rayon::current_thread_index().is_none() {
+    let piece = spread.unwrap_or(usize::MAX).max(1);
+    if local.len() < piece.saturating_mul(2) || rayon::current_thread_index().is_none() {
         return local.iter_mut().map(solve).collect();
     }
     let (mine, offered) = local.split_at_mut(local.len().div_ceil(2));
     let (mut done, rest) = rayon::join(
-        || solve_spread(mine, true, solve),
-        || solve_spread(offered, true, solve),
+        || solve_spread(mine, spread, solve),
+        || solve_spread(offered, spread, solve),
     );
     done.extend(rest);
     done
@@ -1237,19 +1246,26 @@ mod tests {
     /// who solves a QP, never its answer.
     #[test]
     fn spread_qps_give_the_sequential_run_bit_for_bit() {
-        let s = Scenario::load("paper", &["sim.horizon=20".into()]).unwrap();
-        let reference = crate::runner::Backend::Reference;
-        let spread = crate::runner::run_one(reference, &s, &RunOptions::default()).unwrap();
-        assert!(
-            rayon::current_thread_index().is_none(),
-            "a test thread is not rayon's"
-        );
-        let mut turn = Simulation::new(s, RunOptions::default()).unwrap();
-        while turn.progress().0 < turn.progress().1 {
-            turn.step().unwrap();
+        // The paper's Clarabel QPs, spread one by one, and a 100-agent grid's exact ones, in
+        // pieces of QP_PIECE (fewer than two pieces are not spread).
+        for (source, qp, horizon, steps) in
+            [("paper", "clarabel", 20, 400), ("grid:100", "exact", 2, 40)]
+        {
+            let set = [format!("sim.horizon={horizon}"), format!("sim.qp={qp}")];
+            let s = crate::source::load(source, &set).unwrap();
+            let reference = crate::runner::Backend::Reference;
+            let spread = crate::runner::run_one(reference, &s, &RunOptions::default()).unwrap();
+            assert!(
+                rayon::current_thread_index().is_none(),
+                "a test thread is not rayon's"
+            );
+            let mut turn = Simulation::new(s, RunOptions::default()).unwrap();
+            while turn.progress().0 < turn.progress().1 {
+                turn.step().unwrap();
+            }
+            assert_eq!(spread.final_positions, turn.positions(), "{source}");
+            assert_eq!(spread.metrics.steps, steps, "{source}");
         }
-        assert_eq!(spread.final_positions, turn.positions());
-        assert_eq!(spread.metrics.steps, 400);
     }
 
     /// A filter refuses a nominal control that is not finite or past the divergence bound before
