@@ -177,15 +177,60 @@ impl BenchResult {
     }
 }
 
-/// `b` copies of `s` with every agent moved uniformly within a disc of radius 0.01, drawn as a
-/// Monte-Carlo batch draws its starts (run `idx` of `seed`, a draw that breaks the start
-/// conditions redrawn), horizon `steps`·dt.
-pub fn perturbed_copies(s: &Scenario, b: usize, steps: usize, seed: u64) -> Result<Vec<Scenario>> {
-    let sampler = Sampler::Perturb { radius: 0.01 };
+/// Where a bench's instances start (`--perturb`, `--allow-invalid-start`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Starts {
+    /// Every agent moved uniformly within a disc of this radius (0: the scenario's own start).
+    pub perturb: f64,
+    /// Run from a start that breaks the start conditions (with `perturb` 0 only: a perturbed
+    /// copy is redrawn until it meets them).
+    pub allow_invalid: bool,
+}
+
+impl Default for Starts {
+    fn default() -> Starts {
+        Starts {
+            perturb: BENCH_PERTURB,
+            allow_invalid: false,
+        }
+    }
+}
+
+/// The default radius of a bench's perturbed copies.
+pub const BENCH_PERTURB: f64 = 0.01;
+
+/// The seed of a bench's perturbed copies.
+const BENCH_SEED: u64 = 7;
+
+/// `b` copies of `s` with every agent moved uniformly within a disc of radius `radius`, drawn as
+/// a Monte-Carlo batch draws its starts (run `idx` of `seed`, a draw that breaks the start
+/// conditions redrawn), horizon `steps`·dt; with `radius` 0, `b` copies of its own start.
+pub fn perturbed_copies(
+    s: &Scenario,
+    b: usize,
+    steps: usize,
+    seed: u64,
+    radius: f64,
+) -> Result<Vec<Scenario>> {
+    let sampler = Sampler::Perturb { radius };
     (0..b)
         .map(|idx| {
-            let draw = draw_start(s, sampler, seed, idx as u64)?;
-            let mut c = with_start(s, &draw.positions);
+            let mut c = match radius == 0.0 {
+                true => s.clone(),
+                false => {
+                    let draw = draw_start(s, sampler, seed, idx as u64).map_err(|e| match e {
+                        Error::BadOption { why, .. } => Error::BadOption {
+                            option: "--perturb".into(),
+                            why: format!(
+                                "{why}; --perturb 0 times every instance from the scenario's \
+                                 own start"
+                            ),
+                        },
+                        e => e,
+                    })?;
+                    with_start(s, &draw.positions)
+                }
+            };
             c.name = format!("{}#{idx}", s.name);
             c.sim.horizon = steps as f64 * s.sim.dt;
             Ok(c)
@@ -211,12 +256,17 @@ fn timed(mut runner: Runner<'_>, steps: usize) -> Result<(f64, PhaseSeconds)> {
 
 /// The closed loop of a controller without a fast phase (decentralized, centralized) on a CPU
 /// backend; the fast phase's throughputs are NaN (null in bench.json).
-fn loop_result(backend: BackendKind, scenarios: &[Scenario], steps: usize) -> Result<BenchResult> {
+fn loop_result(
+    backend: BackendKind,
+    scenarios: &[Scenario],
+    steps: usize,
+    opts: &RunOptions,
+) -> Result<BenchResult> {
     let (name, runner_backend) = match backend {
         BackendKind::Cpu => ("cpu", Backend::Cpu),
         _ => ("reference", Backend::Reference),
     };
-    let runner = Runner::new(runner_backend, scenarios, &RunOptions::default())?;
+    let runner = Runner::new(runner_backend, scenarios, opts)?;
     let (wall, seconds) = timed(runner, steps)?;
     let s0 = &scenarios[0];
     let mut result = BenchResult::new(
@@ -240,8 +290,8 @@ fn loop_result(backend: BackendKind, scenarios: &[Scenario], steps: usize) -> Re
 
 /// The batch-major CPU path: the closed loop on the runner's lanes backend, and the fast phase
 /// alone in lanes of the start rows.
-fn lanes_result(scenarios: &[Scenario], steps: usize) -> Result<BenchResult> {
-    let runner = Runner::new(Backend::Cpu, scenarios, &RunOptions::default())?;
+fn lanes_result(scenarios: &[Scenario], steps: usize, opts: &RunOptions) -> Result<BenchResult> {
+    let runner = Runner::new(Backend::Cpu, scenarios, opts)?;
     let (wall, seconds) = timed(runner, steps)?;
     let phases = scaled_phases(seconds, wall);
 
@@ -290,9 +340,9 @@ fn start_rows(scenarios: &[Scenario]) -> (Model, RunPlan, Vec<LocalRows>) {
 }
 
 /// The per-scenario reference path.
-fn cpu_result(scenarios: &[Scenario], steps: usize) -> Result<BenchResult> {
+fn cpu_result(scenarios: &[Scenario], steps: usize, opts: &RunOptions) -> Result<BenchResult> {
     let b = scenarios.len();
-    let runner = Runner::new(Backend::Reference, scenarios, &RunOptions::default())?;
+    let runner = Runner::new(Backend::Reference, scenarios, opts)?;
     let (wall, seconds) = timed(runner, steps)?;
     let phases = scaled_phases(seconds, wall);
 
@@ -334,12 +384,17 @@ fn cpu_result(scenarios: &[Scenario], steps: usize) -> Result<BenchResult> {
 /// The GPU's neighbour layout: the closed loop on the runner (terms, λ2, QPs and metrics
 /// on the CPU), its fast phase the device's substeps with their upload and readback, timed
 /// within it; operations and bytes counted at the start's pairs.
-fn neighbour_result(ctx: &GpuContext, scenarios: &[Scenario], steps: usize) -> Result<BenchResult> {
+fn neighbour_result(
+    ctx: &GpuContext,
+    scenarios: &[Scenario],
+    steps: usize,
+    opts: &RunOptions,
+) -> Result<BenchResult> {
     let gpu = GpuOptions {
         layout: Some(GpuLayout::Neighbours),
         ..GpuOptions::default()
     };
-    let runner = Runner::new(Backend::Gpu(ctx, gpu), scenarios, &RunOptions::default())?;
+    let runner = Runner::new(Backend::Gpu(ctx, gpu), scenarios, opts)?;
     let (wall, phases) = timed(runner, steps)?;
     let s0 = &scenarios[0];
     let mut result = BenchResult::new(
@@ -362,21 +417,18 @@ fn gpu_result(
     scenarios: &[Scenario],
     steps: usize,
     layout: GpuLayout,
+    opts: &RunOptions,
 ) -> Result<BenchResult> {
     if layout == GpuLayout::Neighbours {
-        return neighbour_result(ctx, scenarios, steps);
+        return neighbour_result(ctx, scenarios, steps, opts);
     }
     let b = scenarios.len();
-    let opts = RunOptions::default();
     let gpu = GpuOptions {
         layout: Some(layout),
         ..GpuOptions::default()
     };
-    let (wall, _) = timed(
-        Runner::new(Backend::Gpu(ctx, gpu), scenarios, &opts)?,
-        steps,
-    )?;
-    let mut split = GpuDense::new(ctx, scenarios, &opts, layout, None)?;
+    let (wall, _) = timed(Runner::new(Backend::Gpu(ctx, gpu), scenarios, opts)?, steps)?;
+    let mut split = GpuDense::new(ctx, scenarios, opts, layout, None)?;
     split.split_timing(true);
     let split = Runner::with(Box::new(split), Failures::new(b));
     let (sequential_wall, split_phases) = timed(split, steps)?;
@@ -437,7 +489,23 @@ pub fn check(
     steps: usize,
     solvers: &[QpSolver],
     backends: &[BackendKind],
+    starts: Starts,
 ) -> Result<()> {
+    crate::mc::check_perturb(starts.perturb)?;
+    if starts.allow_invalid && starts.perturb != 0.0 {
+        return Err(Error::BadOption {
+            option: "--allow-invalid-start".into(),
+            why: "only with --perturb 0: a perturbed copy is redrawn until it meets the start \
+                  conditions"
+                .into(),
+        });
+    }
+    if starts.perturb == 0.0 && !starts.allow_invalid {
+        let invalid = Model::new(scenario).start_violations(&positions(scenario));
+        if let Some(first) = invalid.into_iter().next() {
+            return Err(Error::InvalidStart { why: first });
+        }
+    }
     if backends.contains(&BackendKind::Auto) {
         return Err(Error::BadOption {
             option: "--backend".into(),
@@ -499,6 +567,7 @@ pub fn bench(
     backends: &[BackendKind],
     layouts: &[GpuLayout],
     controllers: &[ControllerKind],
+    starts: Starts,
 ) -> Result<Vec<BenchResult>> {
     let chosen = [GpuLayout::chosen(scenario.agents.len())];
     let layouts = if layouts.is_empty() {
@@ -514,14 +583,18 @@ pub fn bench(
         &distinct(layouts),
         &distinct(controllers),
     );
-    check(scenario, sizes, steps, solvers, backends)?;
+    check(scenario, sizes, steps, solvers, backends, starts)?;
+    let opts = RunOptions {
+        allow_invalid_start: starts.allow_invalid,
+        ..RunOptions::default()
+    };
     let mut out = Vec::new();
     for &b in sizes {
         for (&qp, &controller) in solvers
             .iter()
             .flat_map(|q| controllers.iter().map(move |c| (q, c)))
         {
-            let mut scenarios = perturbed_copies(scenario, b, steps, 7)?;
+            let mut scenarios = perturbed_copies(scenario, b, steps, BENCH_SEED, starts.perturb)?;
             for s in &mut scenarios {
                 s.sim.qp = qp;
                 s.sim.controller = controller;
@@ -534,14 +607,14 @@ pub fn bench(
                     // The other controllers have no fast phase to time apart, and run on the
                     // CPU only.
                     (BackendKind::Reference | BackendKind::Cpu, _) if !distributed => {
-                        out.push(loop_result(*backend, &scenarios, steps)?)
+                        out.push(loop_result(*backend, &scenarios, steps, &opts)?)
                     }
                     (BackendKind::Gpu, _) if !on_gpu => {}
-                    (BackendKind::Reference, _) => out.push(cpu_result(&scenarios, steps)?),
-                    (BackendKind::Cpu, _) => out.push(lanes_result(&scenarios, steps)?),
+                    (BackendKind::Reference, _) => out.push(cpu_result(&scenarios, steps, &opts)?),
+                    (BackendKind::Cpu, _) => out.push(lanes_result(&scenarios, steps, &opts)?),
                     (BackendKind::Gpu, Some(ctx)) => {
                         for &layout in layouts {
-                            out.push(gpu_result(ctx, &scenarios, steps, layout)?);
+                            out.push(gpu_result(ctx, &scenarios, steps, layout, &opts)?);
                         }
                     }
                     (BackendKind::Auto, _) => unreachable!("refused above"),

@@ -547,3 +547,86 @@ fn bench_scaling_fits_the_exponent_and_refuses_bad_sizes() {
     assert!(err.contains("--scaling"), "{err}");
     assert!(!out.exists());
 }
+
+/// `bench --perturb 0` times every instance from the scenario's own start, such as a state taken
+/// from a run: a 6 × 6 grid packed at d0 + 1e-9, where no copy perturbed within the default
+/// 0.01 can be drawn (each of its 60 pairs at that spacing breaks d0 in about half the draws:
+/// 2^-60 a draw), so the default bench is refused naming `--perturb`, and `--perturb 0` times
+/// it. A start closer than d0 is refused with `--perturb 0` unless `--allow-invalid-start` is
+/// given, which only `--perturb 0` takes; a negative radius is refused. Every refusal is one
+/// line, exit 2, nothing written.
+#[test]
+fn bench_times_a_given_start_with_perturb_zero() {
+    use distcbf::generate::{Shape, generate, to_file_text};
+    let packed = |gap: f64| {
+        let mut s = generate(Shape::Grid, 36, 0, 0).unwrap();
+        let d0 = s.params.d0;
+        for (k, a) in s.agents.iter_mut().enumerate() {
+            a.position = [(k % 6) as f64 * (d0 + 1e-9), (k / 6) as f64 * (d0 + 1e-9)];
+        }
+        s.agents[1].position[0] = s.agents[0].position[0] + gap;
+        to_file_text(&s, Shape::Grid, 0, None)
+    };
+    let d = tmp();
+    let valid = write(d.path(), "packed.toml", &packed(0.3 + 1e-9));
+    let close = write(d.path(), "close.toml", &packed(0.1));
+    let bench = |scenario: &Path, extra: &[&str], out: &Path| {
+        bin()
+            .args([
+                "bench",
+                "--batch",
+                "2",
+                "--steps",
+                "2",
+                "--backend",
+                "reference",
+            ])
+            .args(["--qp", "exact", "--scenario"])
+            .arg(scenario)
+            .args(extra)
+            .arg("--out")
+            .arg(out)
+            .output()
+            .unwrap()
+    };
+    let refused = |scenario: &Path, extra: &[&str], needle: &str| {
+        let out = d.path().join("refused");
+        let o = bench(scenario, extra, &out);
+        assert_eq!(o.status.code(), Some(2), "{extra:?}");
+        let err = String::from_utf8_lossy(&o.stderr);
+        let lines: Vec<&str> = err.lines().filter(|l| !l.starts_with("note:")).collect();
+        assert_eq!(lines.len(), 1, "{err}");
+        assert!(lines[0].contains(needle), "{extra:?}: {err}");
+        assert!(!out.join("bench.json").exists());
+    };
+    refused(&valid, &[], "option --perturb: no valid start");
+    refused(
+        &valid,
+        &["--perturb", "-1"],
+        "option --perturb: must be a non-negative",
+    );
+    refused(&close, &["--perturb", "0"], "use --allow-invalid-start");
+    refused(
+        &close,
+        &["--allow-invalid-start"],
+        "option --allow-invalid-start",
+    );
+    for (scenario, extra) in [
+        (&valid, &["--perturb", "0"][..]),
+        (&close, &["--perturb", "0", "--allow-invalid-start"][..]),
+    ] {
+        let out = d.path().join("timed");
+        let o = bench(scenario, extra, &out);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let v: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(out.join("bench.json")).unwrap()).unwrap();
+        let rows = v["results"].as_array().unwrap();
+        assert_eq!(rows.len(), 1, "{v}");
+        assert_eq!(
+            (rows[0]["B"].as_u64(), rows[0]["N"].as_u64()),
+            (Some(2), Some(36)),
+            "{v}"
+        );
+        assert!(rows[0]["scenario_steps_per_s"].as_f64().unwrap() > 0.0);
+    }
+}

@@ -110,7 +110,9 @@ fn paper_scenario_batched_on_the_gpu_matches_the_cpu_path() {
     // flags of the full run while saving a third of the software adapter's time.
     let s = Scenario::from_toml_str(PAPER_TOML, "paper", &["sim.horizon=520".into()]).unwrap();
     let copies: Vec<Scenario> = (0..16).map(|_| s.clone()).collect();
-    let perturbed = distcbf::bench::perturbed_copies(&s, 16, s.plan().steps, 11).unwrap();
+    let perturbed =
+        distcbf::bench::perturbed_copies(&s, 16, s.plan().steps, 11, distcbf::bench::BENCH_PERTURB)
+            .unwrap();
     let batch: Vec<Scenario> = copies.iter().chain(&perturbed).cloned().collect();
     let opts = RunOptions {
         record_every: 1000,
@@ -541,7 +543,16 @@ fn exact_gpu_runs_give_the_cpu_paths_metrics() {
         Scenario::from_toml_str(PAPER_TOML, "paper", &["sim.horizon=520".into()]).unwrap();
     paper.sim.qp = distcbf::qp::QpSolver::Exact;
     let mut batch = vec![paper.clone()];
-    batch.extend(distcbf::bench::perturbed_copies(&paper, 7, paper.plan().steps, 5).unwrap());
+    batch.extend(
+        distcbf::bench::perturbed_copies(
+            &paper,
+            7,
+            paper.plan().steps,
+            5,
+            distcbf::bench::BENCH_PERTURB,
+        )
+        .unwrap(),
+    );
     let mut tilted = Scenario::from_toml_str(
         PAPER_TOML,
         "tilted",

@@ -32,6 +32,15 @@ pub struct BenchArgs {
     /// Slow steps timed per batch size.
     #[arg(long, default_value_t = 20)]
     steps: usize,
+    /// Every instance's agents moved uniformly within this radius of the scenario's start (a
+    /// draw that breaks the start conditions redrawn); 0: every instance at the scenario's own
+    /// start, e.g. a state taken from a run.
+    #[arg(long, default_value_t = distcbf::bench::BENCH_PERTURB)]
+    perturb: f64,
+    /// With --perturb 0: time from a start that has a pair closer than d0, an agent inside an
+    /// obstacle, or λ2 < chi, as `run --allow-invalid-start` runs it.
+    #[arg(long)]
+    allow_invalid_start: bool,
     /// GPU adapter, by index or part of its name.
     #[arg(long)]
     adapter: Option<String>,
@@ -96,7 +105,11 @@ pub fn bench(args: BenchArgs) -> Result<(), Error> {
         .copied()
         .filter(|b| !(args.cpu_only && *b == BackendKind::Gpu))
         .collect();
-    distcbf::bench::check(&s, &args.sizes, args.steps, &args.qp, &backend)?;
+    let starts = distcbf::bench::Starts {
+        perturb: args.perturb,
+        allow_invalid: args.allow_invalid_start,
+    };
+    distcbf::bench::check(&s, &args.sizes, args.steps, &args.qp, &backend, starts)?;
     let ctx = if args.cpu_only || !backend.contains(&BackendKind::Gpu) {
         None
     } else {
@@ -112,6 +125,7 @@ pub fn bench(args: BenchArgs) -> Result<(), Error> {
         &backend,
         &args.gpu_layout,
         &controllers,
+        starts,
     )?;
     print!("{}", distcbf::bench::table(&results));
     let limits = ctx.as_ref().map(distcbf::bench::adapter_limits);

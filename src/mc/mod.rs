@@ -17,7 +17,7 @@ mod store;
 mod summary;
 
 pub use merge::{merge, merged_rows, write_merged};
-pub use sampler::{Draw, MAX_REDRAWS, Sampler, draw_start, with_start};
+pub use sampler::{Draw, MAX_REDRAWS, Sampler, check_perturb, draw_start, with_start};
 pub use slurm::shard_from;
 use store::read_spec;
 pub use store::{

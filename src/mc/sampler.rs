@@ -58,6 +58,17 @@ pub struct Draw {
     pub redraws: usize,
 }
 
+/// The radius of the perturb sampler (`--perturb`), refused unless a non-negative number.
+pub fn check_perturb(radius: f64) -> Result<()> {
+    match radius.is_finite() && radius >= 0.0 {
+        true => Ok(()),
+        false => Err(Error::BadOption {
+            option: "--perturb".into(),
+            why: format!("must be a non-negative number, got {}", Shown(radius)),
+        }),
+    }
+}
+
 /// The start of run `index` of a batch with `seed`.
 pub fn draw_start(scenario: &Scenario, sampler: Sampler, seed: u64, index: u64) -> Result<Draw> {
     let model = Model::new(scenario);
@@ -71,13 +82,10 @@ pub fn draw_start(scenario: &Scenario, sampler: Sampler, seed: u64, index: u64) 
                 "`--sampler box` needs a [sampler] table with box_min and box_max",
             )
         })?),
-        Sampler::Perturb { radius } if !(radius.is_finite() && radius >= 0.0) => {
-            return Err(Error::BadOption {
-                option: "--perturb".into(),
-                why: format!("must be a non-negative number, got {}", Shown(radius)),
-            });
+        Sampler::Perturb { radius } => {
+            check_perturb(radius)?;
+            None
         }
-        Sampler::Perturb { .. } => None,
     };
     // Spectral checks allowed: about 1e9·N⁻³ of them (a second or two of eigen-decompositions
     // on one core), at least 10; for the paper's N = 5 the redraw limit binds first.
