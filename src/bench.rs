@@ -187,15 +187,6 @@ pub struct Starts {
     pub allow_invalid: bool,
 }
 
-impl Default for Starts {
-    fn default() -> Starts {
-        Starts {
-            perturb: BENCH_PERTURB,
-            allow_invalid: false,
-        }
-    }
-}
-
 /// The default radius of a bench's perturbed copies.
 pub const BENCH_PERTURB: f64 = 0.01;
 
