@@ -124,6 +124,10 @@ pub struct ClampStats {
     pub rounds_mean: f64,
     /// Pairs clamped, summed over the steps.
     pub clamped_pairs: usize,
+    /// Local QPs the cascades solved again, summed over the steps: the policy's cost beyond the
+    /// one QP an agent a step that `relax` solves (each round solves an agent's QP again where
+    /// its clamped terms changed).
+    pub qps_solved_again: usize,
     #[serde(skip)]
     rounds_total: usize,
 }
@@ -451,13 +455,14 @@ impl Observer {
         self.clamp = Some(ClampStats::default());
     }
 
-    /// Records one step's cascade: its rounds and the pairs it clamped.
-    pub fn clamp(&mut self, rounds: usize, pairs: usize) {
+    /// Records one step's cascade: its rounds, the pairs it clamped and the QPs it solved again.
+    pub fn clamp(&mut self, rounds: usize, pairs: usize, solved: usize) {
         let c = self.clamp.get_or_insert_with(ClampStats::default);
         c.steps += 1;
         c.rounds_max = c.rounds_max.max(rounds);
         c.rounds_total += rounds;
         c.clamped_pairs += pairs;
+        c.qps_solved_again += solved;
     }
 
     /// Records one step's tracking error max_i ‖w_i − ū_i‖.

@@ -83,6 +83,16 @@ fn clamp_keeps_the_10_agent_grid_safe_and_reaching() {
     let most = (usize::from(SHIFT_ROUNDS) + usize::from(BORROW_RUNGS) + 1) * 10 + 1;
     assert!((1..=most).contains(&cascades.rounds_max));
     assert!(cascades.rounds_mean >= 1.0 && cascades.rounds_mean <= cascades.rounds_max as f64);
+    // A clamping step's first round solves again at least the agent that called for the clamp
+    // (its first solve under one; every agent of the grid has partners, so terms to clamp), and
+    // a round solves each of the 10 agents' QPs once at most. rounds_mean·steps is the rounds'
+    // sum, a whole number to f64's rounding: half a round of room.
+    let rounds = cascades.rounds_mean * cascades.steps as f64;
+    assert!(
+        cascades.qps_solved_again >= cascades.steps
+            && cascades.qps_solved_again as f64 <= 10.0 * (rounds + 0.5),
+        "{cascades:?}"
+    );
 
     assert!(central.reached && central.safety_relaxed == 0);
     let (tc, tr) = (
@@ -110,7 +120,10 @@ fn no_clamp_fires_on_the_paper_run() {
     let results = runner::run_each(Backend::Reference, &scenarios, &opts()).unwrap();
     let (relax, clamp) = (results[0].as_ref().unwrap(), results[1].as_ref().unwrap());
     let stats = clamp.metrics.clamp.expect("clamp stats");
-    assert_eq!((stats.steps, stats.clamped_pairs), (0, 0));
+    assert_eq!(
+        (stats.steps, stats.clamped_pairs, stats.qps_solved_again),
+        (0, 0, 0)
+    );
     assert_eq!(clamp.final_positions, relax.final_positions);
     assert_eq!(clamp.metrics.reach_time, Some(471.1));
     assert_eq!(clamp.metrics.reach_time, relax.metrics.reach_time);

@@ -257,7 +257,13 @@ def test_a_generator_is_a_scenario_and_runs_every_controller_and_policy():
     m = r.metrics
     assert r.positions.shape[1:] == (6, 2)
     assert m["controller"] == "decentralized" and m["max_tracking_error"] is None
-    assert m["clamp"] == {"steps": 0, "rounds_max": 0, "rounds_mean": 0.0, "clamped_pairs": 0}
+    assert m["clamp"] == {
+        "steps": 0,
+        "rounds_max": 0,
+        "rounds_mean": 0.0,
+        "clamped_pairs": 0,
+        "qps_solved_again": 0,
+    }
     assert m["safety_relaxed_causes"] == {
         "pair_mismatch": 0,
         "connectivity_mismatch": 0,

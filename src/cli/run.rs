@@ -212,8 +212,8 @@ fn print_summary(s: &Scenario, r: &RunResult, dir: &Path) {
     }
     if let Some(c) = m.clamp {
         println!(
-            "  clamp: {} steps, rounds max {} (mean {:.2}), {} pairs clamped",
-            c.steps, c.rounds_max, c.rounds_mean, c.clamped_pairs
+            "  clamp: {} steps, rounds max {} (mean {:.2}), {} pairs clamped, {} QPs solved again",
+            c.steps, c.rounds_max, c.rounds_mean, c.clamped_pairs, c.qps_solved_again
         );
     }
     println!(

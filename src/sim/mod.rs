@@ -587,7 +587,7 @@ impl Simulation {
                 let (sols, cascade) =
                     solve_local_qps(fast, local, policy, Some(piece), carried.take())?;
                 if let Some(c) = &cascade {
-                    self.recorder.observer.clamp(c.rounds, c.pairs);
+                    self.recorder.observer.clamp(c.rounds, c.pairs, c.solved);
                 }
                 *carried = cascade.map(|c| c.clamp);
                 let w = mismatch.then(|| fast.w().to_vec());
@@ -795,6 +795,8 @@ pub struct Cascade {
     pub rounds: usize,
     /// Pairs whose terms are clamped.
     pub pairs: usize,
+    /// Local QPs it solved again (an agent's QP once a round at most, where its terms changed).
+    pub solved: usize,
 }
 
 /// Every agent's local QP at the fast model's rows and mismatch variables through the
@@ -870,7 +872,7 @@ fn clamp_cascade(
     // round left as they were solves to the same answer and is not solved again (its first solve
     // was without the clamp, so a first clamped solve always runs).
     let mut seen: Vec<LastSolve> = vec![None; sols.len()];
-    let mut rounds = 0;
+    let (mut rounds, mut solved_again) = (0, 0);
     // The first round starts from the clamp the last step ended with, for the agents still past
     // the CLF relaxation without one (their rungs one looser) and their pairs' shifts: those it
     // clamps and their partners solve again.
@@ -948,6 +950,7 @@ fn clamp_cascade(
                     .filter_map(|t| resolve(&mut scratch, t))
                     .collect()
             };
+        solved_again += solved.len();
         for (i, sol) in solved {
             sols[i] = sol?;
         }
@@ -978,6 +981,7 @@ fn clamp_cascade(
             clamp: c,
             rounds,
             pairs,
+            solved: solved_again,
         }
     }))
 }
