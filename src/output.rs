@@ -223,7 +223,9 @@ pub fn write_run(
 /// 3: runs.csv and metrics.json gained the λ2 estimator's four metrics.
 /// 4: runs.csv and metrics.json gained the causes of safety-relaxed QPs, the connectivity-relaxed
 /// count, the states with λ2 below chi and the `clamp` policy's cascades.
-pub const SCHEMA_VERSION: u32 = 4;
+/// 5: runs.csv (`clamp_qps_solved_again`) and metrics.json (`clamp.qps_solved_again`) gained the
+/// local QPs the cascades solved again.
+pub const SCHEMA_VERSION: u32 = 5;
 
 /// Where a result comes from: the schema, the crate version, the git commit when built from a
 /// checkout, and the CPU features the build and this machine offer (the batch-major lanes use

@@ -228,10 +228,30 @@ fn the_lanes_clamp_as_the_reference_does() {
         "the cascade went past one round: {r:?}"
     );
     assert_eq!(
-        (r.steps, r.rounds_max, r.clamped_pairs),
-        (l.steps, l.rounds_max, l.clamped_pairs)
+        (r.steps, r.rounds_max, r.clamped_pairs, r.qps_solved_again),
+        (l.steps, l.rounds_max, l.clamped_pairs, l.qps_solved_again)
     );
     assert_eq!(lanes.final_positions, reference.final_positions);
+    // A batch's runs.csv carries the cascades' counts under their `clamp_` names.
+    let draw = distcbf::mc::Draw {
+        positions: s
+            .agents
+            .iter()
+            .map(|a| glam::DVec2::from(a.position))
+            .collect(),
+        redraws: 0,
+    };
+    let row = distcbf::mc::row(0, 7, &draw, &reference.metrics);
+    let header = distcbf::mc::header(s.agents.len());
+    let cell = |name: &str| &row[header.iter().position(|h| h == name).unwrap()];
+    for (name, want) in [
+        ("clamp_steps", r.steps),
+        ("clamp_rounds_max", r.rounds_max),
+        ("clamped_pairs", r.clamped_pairs),
+        ("clamp_qps_solved_again", r.qps_solved_again),
+    ] {
+        assert_eq!(cell(name), &want.to_string(), "{name}");
+    }
 }
 
 /// The decentralized controller has no fast variables and no tracking error; the batch-major

@@ -127,7 +127,7 @@ pub enum Kind {
 
 /// The metric columns of `runs.csv`, in order, after `index`, `seed`, `redraws` and the start,
 /// each with what it holds.
-pub const METRIC_COLUMNS: [(&str, Kind); 34] = [
+pub const METRIC_COLUMNS: [(&str, Kind); 35] = [
     ("min_pair_distance", Kind::Number),
     ("min_obstacle_clearance", Kind::OptNumber),
     ("min_lambda2_binary", Kind::Number),
@@ -157,6 +157,7 @@ pub const METRIC_COLUMNS: [(&str, Kind); 34] = [
     ("clamp_rounds_max", Kind::OptCount),
     ("clamp_rounds_mean", Kind::OptNumber),
     ("clamped_pairs", Kind::OptCount),
+    ("clamp_qps_solved_again", Kind::OptCount),
     ("agents_safe", Kind::Number),
     ("agents_reached", Kind::Number),
     ("agents_succeeded", Kind::Number),
@@ -243,6 +244,7 @@ pub fn row(index: usize, seed: u64, draw: &Draw, m: &Metrics) -> Vec<String> {
         count(m.clamp.map(|c| c.rounds_max)),
         opt(m.clamp.map(|c| c.rounds_mean)),
         count(m.clamp.map(|c| c.clamped_pairs)),
+        count(m.clamp.map(|c| c.qps_solved_again)),
         format!("{}", m.agents_safe),
         format!("{}", m.agents_reached),
         format!("{}", m.agents_succeeded),
