@@ -497,3 +497,57 @@ fn clamp_lets_the_symmetric_swap_pass_at_the_centre() {
     // Both pass the centre within a few time units of each other (28.2 and 27.9).
     assert!((tc - tr).abs() < 5.0, "clamp {tc}, centralized {tr}");
 }
+
+/// A batch's summary.json has the quantiles of the cascades' counts over its runs under `clamp`
+/// (each the same as the runs.csv column's), and none under `relax`.
+#[test]
+fn a_batch_summarises_the_cascades() {
+    for (policy, runs_with) in [("clamp", 3), ("relax", 0)] {
+        let d = tempfile::tempdir().unwrap();
+        let o = common::bin()
+            .args([
+                "batch",
+                "--scenario",
+                "grid:10",
+                "--runs",
+                "3",
+                "--backend",
+                "cpu",
+            ])
+            .args(["--qp", "exact", "--set", "sim.horizon=300", "--set"])
+            .arg(format!("sim.infeasible={policy}"))
+            .arg("--out")
+            .arg(d.path())
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", common::stderr(&o));
+        let summary: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(d.path().join("summary.json")).unwrap())
+                .unwrap();
+        let csv = std::fs::read_to_string(d.path().join("runs.csv")).unwrap();
+        let mut lines = csv.lines();
+        let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+        let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+        for name in [
+            "clamp_rounds_mean",
+            "clamp_rounds_max",
+            "clamp_qps_solved_again",
+        ] {
+            let q = &summary[name];
+            assert_eq!(q["count"], runs_with, "{name}: {q}");
+            if runs_with == 0 {
+                continue;
+            }
+            let k = header.iter().position(|h| *h == name).unwrap();
+            let mut v: Vec<f64> = rows.iter().map(|r| r[k].parse().unwrap()).collect();
+            v.sort_by(f64::total_cmp);
+            // Three runs: the median is the middle one, min and max the ends, exactly.
+            assert_eq!(
+                (q["min"].as_f64(), q["median"].as_f64(), q["max"].as_f64()),
+                (Some(v[0]), Some(v[1]), Some(v[2])),
+                "{name}"
+            );
+            assert!(v[0] > 0.0, "{name}: a clamp fired in every run by t = 300");
+        }
+    }
+}

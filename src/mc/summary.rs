@@ -178,6 +178,14 @@ pub struct Summary {
     pub lambda2_estimate_false_safe_runs: usize,
     /// The per-agent metrics (safe, reached, succeeded), per agent over all runs and per run.
     pub agents: AgentSummary,
+    /// The `clamp` policy's cascades over the runs under it (none under `relax`): each run's
+    /// mean rounds a clamping step, its most rounds in one step, and the local QPs it solved
+    /// again.
+    pub clamp_rounds_mean: Quantiles,
+    /// Each run's most rounds in one step.
+    pub clamp_rounds_max: Quantiles,
+    /// Each run's local QPs solved again by its cascades.
+    pub clamp_qps_solved_again: Quantiles,
     /// Runs in which some agent was deadlocked, and the deadlocked agents over all runs.
     pub deadlocked_runs: usize,
     /// Deadlocked agents summed over the runs.
@@ -256,6 +264,9 @@ impl Summary {
                 .filter(|c| **c > 0)
                 .count(),
             agents: AgentSummary::of(rows),
+            clamp_rounds_mean: Quantiles::of(&rows.column("clamp_rounds_mean")),
+            clamp_rounds_max: Quantiles::of(&rows.column("clamp_rounds_max")),
+            clamp_qps_solved_again: Quantiles::of(&rows.column("clamp_qps_solved_again")),
             deadlocked_runs: count("deadlocked_agents")
                 .iter()
                 .filter(|c| **c > 0)
