@@ -224,7 +224,8 @@ pub fn write_run(
 /// 4: runs.csv and metrics.json gained the causes of safety-relaxed QPs, the connectivity-relaxed
 /// count, the states with λ2 below chi and the `clamp` policy's cascades.
 /// 5: runs.csv (`clamp_qps_solved_again`) and metrics.json (`clamp.qps_solved_again`) gained the
-/// local QPs the cascades solved again; summary.json the cascades' quantiles over the runs.
+/// local QPs the cascades solved again; summary.json the cascades' quantiles over the runs, and
+/// sweep.csv `clamp_rounds_max` and `clamp_qps_solved_again_median`.
 pub const SCHEMA_VERSION: u32 = 5;
 
 /// Where a result comes from: the schema, the crate version, the git commit when built from a

@@ -680,7 +680,7 @@ fn opt(v: Option<f64>) -> String {
 
 /// The columns of `sweep.csv` after the axes' keys (and `controller`); `error` says why a cell
 /// has no runs.
-pub const SWEEP_COLUMNS: [&str; 24] = [
+pub const SWEEP_COLUMNS: [&str; 26] = [
     "runs",
     "successes",
     "success_rate",
@@ -703,6 +703,8 @@ pub const SWEEP_COLUMNS: [&str; 24] = [
     "agents_reached",
     "agents_succeeded",
     "deadlocked_runs",
+    "clamp_rounds_max",
+    "clamp_qps_solved_again_median",
     "complete",
     "error",
 ];
@@ -744,6 +746,8 @@ pub fn write_table(dir: &Path, axes: &[Axis], both: bool, cells: &[CellResult]) 
             opt(s.agents.pooled.map(|a| a.reached)),
             opt(s.agents.pooled.map(|a| a.succeeded)),
             s.deadlocked_runs.to_string(),
+            opt(s.clamp_rounds_max.max),
+            opt(s.clamp_qps_solved_again.median),
             s.complete.to_string(),
             error.clone(),
         ]);

@@ -498,48 +498,61 @@ fn clamp_lets_the_symmetric_swap_pass_at_the_centre() {
     assert!((tc - tr).abs() < 5.0, "clamp {tc}, centralized {tr}");
 }
 
-/// A batch's summary.json has the quantiles of the cascades' counts over its runs under `clamp`
-/// (each the same as the runs.csv column's), and none under `relax`.
+/// A sweep over the policy: each cell's summary.json has the quantiles of the cascades' counts
+/// over its runs under `clamp` (each the same as its runs.csv column's), and none under
+/// `relax`; sweep.csv carries the most rounds and the median of the QPs solved again.
 #[test]
-fn a_batch_summarises_the_cascades() {
-    for (policy, runs_with) in [("clamp", 3), ("relax", 0)] {
-        let d = tempfile::tempdir().unwrap();
-        let o = common::bin()
-            .args([
-                "batch",
-                "--scenario",
-                "grid:10",
-                "--runs",
-                "3",
-                "--backend",
-                "cpu",
-            ])
-            .args(["--qp", "exact", "--set", "sim.horizon=300", "--set"])
-            .arg(format!("sim.infeasible={policy}"))
-            .arg("--out")
-            .arg(d.path())
-            .output()
-            .unwrap();
-        assert!(o.status.success(), "{}", common::stderr(&o));
-        let summary: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(d.path().join("summary.json")).unwrap())
-                .unwrap();
-        let csv = std::fs::read_to_string(d.path().join("runs.csv")).unwrap();
-        let mut lines = csv.lines();
+fn a_sweep_summarises_the_cascades() {
+    let d = tempfile::tempdir().unwrap();
+    let o = common::bin()
+        .args([
+            "sweep",
+            "--scenario",
+            "grid:10",
+            "--grid",
+            "sim.infeasible=relax,clamp",
+        ])
+        .args(["--runs", "3", "--backend", "cpu", "--qp", "exact"])
+        .args(["--set", "sim.horizon=300", "--out"])
+        .arg(d.path())
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", common::stderr(&o));
+    let table = |text: &str| -> Vec<std::collections::HashMap<String, String>> {
+        let mut lines = text.lines();
         let header: Vec<&str> = lines.next().unwrap().split(',').collect();
-        let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+        lines
+            .map(|l| {
+                header
+                    .iter()
+                    .zip(l.split(','))
+                    .map(|(h, v)| (h.to_string(), v.to_string()))
+                    .collect()
+            })
+            .collect()
+    };
+    let sweep = table(&std::fs::read_to_string(d.path().join("sweep.csv")).unwrap());
+    for (policy, runs_with) in [("clamp", 3), ("relax", 0)] {
+        let cell = d.path().join(format!("cells/sim.infeasible={policy}"));
+        let summary: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(cell.join("summary.json")).unwrap())
+                .unwrap();
+        let runs = table(&std::fs::read_to_string(cell.join("runs.csv")).unwrap());
+        let row = sweep
+            .iter()
+            .find(|r| r["sim.infeasible"] == policy)
+            .unwrap();
         for name in [
             "clamp_rounds_mean",
             "clamp_rounds_max",
             "clamp_qps_solved_again",
         ] {
             let q = &summary[name];
-            assert_eq!(q["count"], runs_with, "{name}: {q}");
+            assert_eq!(q["count"], runs_with, "{policy} {name}: {q}");
             if runs_with == 0 {
                 continue;
             }
-            let k = header.iter().position(|h| *h == name).unwrap();
-            let mut v: Vec<f64> = rows.iter().map(|r| r[k].parse().unwrap()).collect();
+            let mut v: Vec<f64> = runs.iter().map(|r| r[name].parse().unwrap()).collect();
             v.sort_by(f64::total_cmp);
             // Three runs: the median is the middle one, min and max the ends, exactly.
             assert_eq!(
@@ -548,6 +561,22 @@ fn a_batch_summarises_the_cascades() {
                 "{name}"
             );
             assert!(v[0] > 0.0, "{name}: a clamp fired in every run by t = 300");
+        }
+        let (most, median) = (
+            &row["clamp_rounds_max"],
+            &row["clamp_qps_solved_again_median"],
+        );
+        if runs_with == 0 {
+            assert!(most.is_empty() && median.is_empty(), "{row:?}");
+        } else {
+            assert_eq!(
+                most.parse::<f64>().ok(),
+                summary["clamp_rounds_max"]["max"].as_f64()
+            );
+            assert_eq!(
+                median.parse::<f64>().ok(),
+                summary["clamp_qps_solved_again"]["median"].as_f64()
+            );
         }
     }
 }
