@@ -518,26 +518,13 @@ fn a_sweep_summarises_the_cascades() {
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", common::stderr(&o));
-    let table = |text: &str| -> Vec<std::collections::HashMap<String, String>> {
-        let mut lines = text.lines();
-        let header: Vec<&str> = lines.next().unwrap().split(',').collect();
-        lines
-            .map(|l| {
-                header
-                    .iter()
-                    .zip(l.split(','))
-                    .map(|(h, v)| (h.to_string(), v.to_string()))
-                    .collect()
-            })
-            .collect()
-    };
-    let sweep = table(&std::fs::read_to_string(d.path().join("sweep.csv")).unwrap());
+    let sweep = common::csv_rows(&d.path().join("sweep.csv"));
     for (policy, runs_with) in [("clamp", 3), ("relax", 0)] {
         let cell = d.path().join(format!("cells/sim.infeasible={policy}"));
         let summary: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(cell.join("summary.json")).unwrap())
                 .unwrap();
-        let runs = table(&std::fs::read_to_string(cell.join("runs.csv")).unwrap());
+        let runs = common::csv_rows(&cell.join("runs.csv"));
         let row = sweep
             .iter()
             .find(|r| r["sim.infeasible"] == policy)

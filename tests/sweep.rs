@@ -33,18 +33,7 @@ fn ok(o: &Output) {
 
 /// `sweep.csv` as its header and rows, each a map from column to value.
 fn table(dir: &Path) -> Vec<std::collections::BTreeMap<String, String>> {
-    let text = std::fs::read_to_string(dir.join("sweep.csv")).unwrap();
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
-    lines
-        .map(|l| {
-            header
-                .iter()
-                .zip(l.split(','))
-                .map(|(h, v)| (h.to_string(), v.to_string()))
-                .collect()
-        })
-        .collect()
+    common::csv_rows(&dir.join("sweep.csv"))
 }
 
 /// The start columns (x0, y0, …) of a cell's `runs.csv`, one line per run.

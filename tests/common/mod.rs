@@ -184,3 +184,20 @@ pub fn gpu_or_skip<T>(made: distcbf::Result<T>) -> Option<T> {
         }
     }
 }
+
+/// A CSV file of distcbf's (runs.csv, sweep.csv: no quoted fields) as its rows, each a map from
+/// column to value.
+pub fn csv_rows(path: &std::path::Path) -> Vec<std::collections::BTreeMap<String, String>> {
+    let text = std::fs::read_to_string(path).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    lines
+        .map(|l| {
+            header
+                .iter()
+                .zip(l.split(','))
+                .map(|(h, v)| (h.to_string(), v.to_string()))
+                .collect()
+        })
+        .collect()
+}
