@@ -492,10 +492,7 @@ pub fn check(
         });
     }
     if starts.perturb == 0.0 && !starts.allow_invalid {
-        let invalid = Model::new(scenario).start_violations(&positions(scenario));
-        if let Some(first) = invalid.into_iter().next() {
-            return Err(Error::InvalidStart { why: first });
-        }
+        crate::sim::checked_start(&Model::new(scenario), &positions(scenario), false)?;
     }
     if backends.contains(&BackendKind::Auto) {
         return Err(Error::BadOption {

@@ -178,9 +178,8 @@ pub struct Summary {
     pub lambda2_estimate_false_safe_runs: usize,
     /// The per-agent metrics (safe, reached, succeeded), per agent over all runs and per run.
     pub agents: AgentSummary,
-    /// The `clamp` policy's cascades over the runs under it (none under `relax`): each run's
-    /// mean rounds a clamping step, its most rounds in one step, and the local QPs it solved
-    /// again.
+    /// Each run's mean rounds a clamping step, over the runs under `clamp` (none under
+    /// `relax`), as the two below.
     pub clamp_rounds_mean: Quantiles,
     /// Each run's most rounds in one step.
     pub clamp_rounds_max: Quantiles,

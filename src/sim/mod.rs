@@ -254,10 +254,7 @@ impl Simulation {
     fn build(scenario: Scenario, opts: RunOptions, dense: bool) -> Result<Simulation> {
         let model = Model::new(&scenario);
         let x = positions(&scenario);
-        let invalid_start = model.start_violations(&x);
-        if let Some(first) = invalid_start.first().filter(|_| !opts.allow_invalid_start) {
-            return Err(Error::InvalidStart { why: first.clone() });
-        }
+        let invalid_start = checked_start(&model, &x, opts.allow_invalid_start)?;
         if opts.gap && scenario.sim.controller == ControllerKind::Centralized {
             return Err(Error::BadOption {
                 option: "--gap".into(),
@@ -784,6 +781,16 @@ impl Simulation {
             self.invalid_start,
             self.x,
         )
+    }
+}
+
+/// The conditions the start `x` breaks ([`Model::start_violations`]), the first refused as an
+/// invalid start unless `allow` (`--allow-invalid-start`).
+pub(crate) fn checked_start(model: &Model, x: &[DVec2], allow: bool) -> Result<Vec<String>> {
+    let invalid = model.start_violations(x);
+    match invalid.first().filter(|_| !allow) {
+        Some(first) => Err(Error::InvalidStart { why: first.clone() }),
+        None => Ok(invalid),
     }
 }
 
