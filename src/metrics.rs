@@ -57,10 +57,11 @@ pub struct Metrics {
     /// The safety-relaxed QPs by what made them infeasible (docs/maths.md §6); null where one
     /// was not attributed.
     pub safety_relaxed_causes: Option<RelaxCauses>,
-    /// QPs solved with the CLF and connectivity rows relaxed, pair and obstacle rows hard (the
-    /// `clamp` policy).
+    /// QPs solved with the CLF and connectivity rows relaxed and the pair rows at d0 and the
+    /// obstacle rows hard: the `clamp` policy's connectivity stage, and the `floor` policy's
+    /// floor stage, which also softens the pair rows down to their floor rows at d0.
     pub connectivity_relaxed: usize,
-    /// The `clamp` policy's cascades (null under `relax`).
+    /// The `clamp` policy's cascades (null under `relax` and `floor`).
     pub clamp: Option<ClampStats>,
     /// Sampled states whose weighted λ2 was below chi.
     pub lambda2_below_chi: usize,

@@ -118,7 +118,14 @@ pub struct SimSettings {
     /// `relax`.
     #[serde(default, skip_serializing_if = "Infeasible::is_relax")]
     pub infeasible: Infeasible,
+    /// How far beyond d0 the local pair rows are written under `sim.infeasible = "floor"`,
+    /// whose floor rows stay at d0 (docs/maths.md §6); default [`DEFAULT_BUFFER`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub buffer: Option<f64>,
 }
+
+/// `sim.buffer`'s default: the pair rows 0.01 beyond d0, a thirtieth of the paper's d0.
+pub const DEFAULT_BUFFER: f64 = 0.01;
 
 /// The infeasibility policy of the local QPs (docs/maths.md §6).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -133,6 +140,10 @@ pub enum Infeasible {
     /// then the budgets themselves), until every local QP is feasible with its pair and obstacle
     /// rows hard (§6, the clamp).
     Clamp,
+    /// The pair rows are written `sim.buffer` beyond d0 and may be given up only down to a floor
+    /// row at d0 that stays hard, its mismatch term clipped to the clamp's budget; no cascade
+    /// (§6, the floor).
+    Floor,
 }
 
 impl Infeasible {
@@ -145,7 +156,14 @@ impl Infeasible {
         match self {
             Infeasible::Relax => "relax",
             Infeasible::Clamp => "clamp",
+            Infeasible::Floor => "floor",
         }
+    }
+
+    /// Whether the policy never gives up a pair or obstacle row at a safe state, which needs
+    /// each barrier's decay within one plant step (docs/maths.md §6).
+    pub fn is_safe_first(self) -> bool {
+        self != Infeasible::Relax
     }
 }
 
@@ -653,6 +671,9 @@ impl Scenario {
         if let Some(w) = s.clf_slack_weight {
             floats.push(("sim.clf_slack_weight".into(), w));
         }
+        if let Some(b) = s.buffer {
+            floats.push(("sim.buffer".into(), b));
+        }
         for (r, row) in self.target.sigma.iter().enumerate() {
             for (c, v) in row.iter().enumerate() {
                 floats.push((format!("target.sigma[{r}][{c}]"), *v));
@@ -725,22 +746,51 @@ impl Scenario {
                 ));
             }
         }
-        if s.infeasible == Infeasible::Clamp {
-            // The clamp's guarantee through the plant step (docs/maths.md §6) needs each
-            // barrier's decay within one step: gamma·dt ≤ 1.
+        if s.infeasible.is_safe_first() {
+            // The guarantee of `clamp` and `floor` through the plant step (docs/maths.md §6)
+            // needs each barrier's decay within one step: gamma·dt ≤ 1.
             for (field, g) in [("params.gamma1", p.gamma1), ("params.gamma2", p.gamma2)] {
                 if g * s.dt > 1.0 {
                     return Err(Error::bad(
                         field,
                         format!(
-                            "times sim.dt must be at most 1 with sim.infeasible = \"clamp\", got \
+                            "times sim.dt must be at most 1 with sim.infeasible = \"{}\", got \
                              {} × {} = {}",
+                            s.infeasible.name(),
                             Shown(g),
                             Shown(s.dt),
                             Shown(g * s.dt)
                         ),
                     ));
                 }
+            }
+        }
+        if let Some(b) = s.buffer {
+            if s.infeasible != Infeasible::Floor {
+                return Err(Error::bad(
+                    "sim.buffer",
+                    format!(
+                        "applies only with sim.infeasible = \"floor\", which this scenario \
+                         does not set (it sets \"{}\")",
+                        s.infeasible.name()
+                    ),
+                ));
+            }
+            if b < 0.0 {
+                return Err(Error::bad(
+                    "sim.buffer",
+                    format!("must be non-negative, got {}", Shown(b)),
+                ));
+            }
+            if p.d0 + b >= p.d_c {
+                return Err(Error::bad(
+                    "sim.buffer",
+                    format!(
+                        "puts the pair rows at d0 + buffer = {}, which must be less than d_c = {}",
+                        Shown(p.d0 + b),
+                        Shown(p.d_c)
+                    ),
+                ));
             }
         }
         if let Some(w) = p.weight_scale.filter(|w| *w <= 0.0) {

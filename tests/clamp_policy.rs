@@ -1,6 +1,7 @@
-//! The `clamp` infeasibility policy (docs/maths.md §6) at safe states with mismatch variables
-//! of any size: it ends with no safety row relaxed, and the controls meet the centralized
-//! controller's pair, obstacle and connectivity constraints (§4), which the local rows sum to.
+//! The `clamp` and `floor` infeasibility policies (docs/maths.md §6) at safe states with
+//! mismatch variables of any size: they end with no pair or obstacle row relaxed, and the
+//! controls meet the centralized controller's pair and obstacle constraints at d0 (§4), which
+//! the local rows (`floor`'s floor rows) sum to; `clamp`'s meet its connectivity constraint too.
 
 use distcbf::generate::{Shape, generate};
 use distcbf::model::clamp::{Clamp, RelaxCause};
@@ -17,7 +18,19 @@ use proptest::prelude::*;
 /// A generated start (connected, pairs at least d0 apart, clear of every obstacle, chi below its
 /// λ2: a safe state) with its model and terms.
 fn safe_state(n: usize, k: usize, seed: u64) -> Option<(Model, Terms, Vec<glam::DVec2>)> {
-    let s = generate(Shape::Random, n, k, seed).ok()?;
+    safe_state_under(n, k, seed, Infeasible::Clamp)
+}
+
+/// [`safe_state`] with the model of a scenario that sets `policy` (`floor` writes its pair rows
+/// beyond d0).
+fn safe_state_under(
+    n: usize,
+    k: usize,
+    seed: u64,
+    policy: Infeasible,
+) -> Option<(Model, Terms, Vec<glam::DVec2>)> {
+    let mut s = generate(Shape::Random, n, k, seed).ok()?;
+    s.sim.infeasible = policy;
     let model = Model::new(&s);
     let x = positions(&s);
     assert!(
@@ -150,6 +163,53 @@ proptest! {
                 let v = row.value(&u);
                 prop_assert!(v <= tol, "{} broken by {v:e} (tolerance {tol:e})", row.kind);
             }
+        }
+    }
+}
+
+proptest! {
+    #![proptest_config(config())]
+
+    #[test]
+    fn floor_keeps_every_pair_and_obstacle_row_at_d0(
+        n in 2usize..=60,
+        k in 0usize..=3,
+        seed in any::<u64>(),
+        draws in proptest::collection::vec(value(), 60 * 60 + 120),
+        zero in proptest::collection::vec(any::<bool>(), 60 * 60 + 120),
+    ) {
+        let Some((model, terms, x)) = safe_state_under(n, k, seed, Infeasible::Floor) else {
+            return Err(TestCaseError::reject("no start for these sizes"));
+        };
+        prop_assert!(model.pair_d0 > model.d0, "the pair rows lie beyond d0");
+        let z: Vec<f64> = (0..n * n + 2 * n)
+            .map(|v| if zero[v] { 0.0 } else { draws[v] })
+            .collect();
+        let (sols, cascade) = solve(&model, &terms, &x, &z, Infeasible::Floor);
+        prop_assert!(cascade.is_none(), "`floor` runs no cascade");
+        for (i, s) in sols.iter().enumerate() {
+            prop_assert!(
+                matches!(
+                    s.status,
+                    QpStatus::Solved | QpStatus::ClfRelaxed | QpStatus::ConnectivityRelaxed
+                ),
+                "agent {i} of {n} ended {:?} ({:?})", s.status, s.failing
+            );
+        }
+        let u: Vec<glam::DVec2> = sols.iter().map(|s| s.u).collect();
+        let h = terms.h_matrix();
+        for row in central_rows(&model, &terms, &x) {
+            let scale: f64 = row.coeffs.iter().map(|(_, c)| c.length()).sum::<f64>() + row.rhs.abs();
+            // As for `clamp`: each floor and obstacle row holds to the exact solver's margin
+            // 1e-9 in its normalised units, at most N of them summed.
+            match row.kind {
+                CentralKind::Clf | CentralKind::Connectivity => continue,
+                CentralKind::Pair(i, j) if h[i * n + j] == 0.0 => continue,
+                _ => {}
+            }
+            let v = row.value(&u);
+            let tol = 1e-8 * scale;
+            prop_assert!(v <= tol, "{} broken by {v:e} (tolerance {tol:e})", row.kind);
         }
     }
 }

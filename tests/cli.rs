@@ -325,6 +325,47 @@ fn numbers_in_error_lines_are_written_short() {
 }
 
 #[test]
+fn the_floor_policy_s_buffer_is_checked() {
+    assert_refused_args(
+        &["run", "--set", "sim.buffer=0.02"],
+        "error: scenario field `sim.buffer`: applies only with sim.infeasible = \"floor\", which \
+         this scenario does not set (it sets \"relax\")",
+    );
+    assert_refused_args(
+        &[
+            "run",
+            "--set",
+            "sim.infeasible=floor",
+            "--set",
+            "sim.buffer=-0.01",
+        ],
+        "error: scenario field `sim.buffer`: must be non-negative, got -0.01",
+    );
+    assert_refused_args(
+        &[
+            "run",
+            "--set",
+            "sim.infeasible=floor",
+            "--set",
+            "sim.buffer=0.7",
+        ],
+        "error: scenario field `sim.buffer`: puts the pair rows at d0 + buffer = 1, which must \
+         be less than d_c = 0.9",
+    );
+    assert_refused_args(
+        &[
+            "run",
+            "--set",
+            "sim.infeasible=floor",
+            "--set",
+            "params.gamma2=40",
+        ],
+        "error: scenario field `params.gamma2`: times sim.dt must be at most 1 with \
+         sim.infeasible = \"floor\", got 40 × 0.05 = 2",
+    );
+}
+
+#[test]
 fn invalid_starts_are_refused_unless_allowed() {
     let close = edited("position = [-2.0, 0.0]", "position = [-1.9, -0.3]");
     let inside = edited("position = [-2.0, 0.0]", "position = [-1.25, 0.0]");

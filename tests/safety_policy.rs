@@ -39,16 +39,39 @@ fn opts() -> RunOptions {
 /// term over its budget, and ends closer than d0; `clamp` gives up none, stays safe and reaches
 /// Ω with every agent, no later than the centralized controller on the same start (509.85
 /// against 646.2, `relax` 507.6; with every clamp released at the next step 521.5, and the
-/// ladder alone, before the shifts, 695.4: docs/maths.md §6).
+/// ladder alone, before the shifts, 695.4: docs/maths.md §6). `floor` softens pair rows (its
+/// floor stage runs) but gives up no floor, stays safe and reaches no later than `clamp`
+/// (506.8).
 #[test]
-fn clamp_keeps_the_10_agent_grid_safe_and_reaching() {
+fn clamp_and_floor_keep_the_10_agent_grid_safe_and_reaching() {
     let scenarios = [
         grid10(Infeasible::Relax, ControllerKind::Distributed),
         grid10(Infeasible::Clamp, ControllerKind::Distributed),
         grid10(Infeasible::Relax, ControllerKind::Centralized),
+        grid10(Infeasible::Floor, ControllerKind::Distributed),
     ];
     let results = runner::run_each(Backend::Reference, &scenarios, &opts()).unwrap();
-    let [relax, clamp, central] = [0, 1, 2].map(|b| results[b].as_ref().unwrap().metrics.clone());
+    let [relax, clamp, central, floor] =
+        [0, 1, 2, 3].map(|b| results[b].as_ref().unwrap().metrics.clone());
+
+    assert_eq!((floor.safety_relaxed, floor.qp_failed), (0, 0));
+    assert!(floor.connectivity_relaxed > 0, "the floor stage ran");
+    assert!(floor.clamp.is_none(), "`floor` runs no cascade");
+    assert!(floor.safe, "closest pair {}", floor.min_pair_distance);
+    assert_eq!(
+        (
+            floor.agents_safe,
+            floor.agents_reached,
+            floor.agents_succeeded
+        ),
+        (1.0, 1.0, 1.0)
+    );
+    let tf = floor.reach_time.expect("floor reaches");
+    assert!(
+        tf <= clamp.reach_time.expect("clamp reaches"),
+        "floor reached at {tf}, clamp at {:?}",
+        clamp.reach_time
+    );
 
     assert!(relax.safety_relaxed > 0);
     let causes = relax
@@ -107,7 +130,8 @@ fn clamp_keeps_the_10_agent_grid_safe_and_reaching() {
 }
 
 /// On the paper scenario no QP needs the clamp: the run is the `relax` run bit for bit, and
-/// reaches Ω at 471.1 as docs/maths.md §8 has it.
+/// reaches Ω at 471.1 as docs/maths.md §8 has it. Under `floor` its pair rows lie 0.01 beyond
+/// d0 and hold the closest pair there, no QP is softened, and it reaches Ω at 471.1 as well.
 #[test]
 fn no_clamp_fires_on_the_paper_run() {
     let load = |policy| {
@@ -116,9 +140,30 @@ fn no_clamp_fires_on_the_paper_run() {
         s.sim.infeasible = policy;
         s
     };
-    let scenarios = [load(Infeasible::Relax), load(Infeasible::Clamp)];
+    let scenarios = [
+        load(Infeasible::Relax),
+        load(Infeasible::Clamp),
+        load(Infeasible::Floor),
+    ];
     let results = runner::run_each(Backend::Reference, &scenarios, &opts()).unwrap();
     let (relax, clamp) = (results[0].as_ref().unwrap(), results[1].as_ref().unwrap());
+    let floor = &results[2].as_ref().unwrap().metrics;
+    assert_eq!(
+        (
+            floor.safety_relaxed,
+            floor.connectivity_relaxed,
+            floor.qp_failed
+        ),
+        (0, 0, 0)
+    );
+    assert_eq!(floor.reach_time, Some(471.1));
+    // The pair rows' barrier at 0.31 holds to the exact solver's margin (1e-9 in the rows'
+    // normalised units), far inside 1e-6.
+    assert!(
+        floor.min_pair_distance >= 0.31 - 1e-6,
+        "closest pair {}",
+        floor.min_pair_distance
+    );
     let stats = clamp.metrics.clamp.expect("clamp stats");
     assert_eq!(
         (stats.steps, stats.clamped_pairs, stats.qps_solved_again),
@@ -251,6 +296,48 @@ fn the_lanes_clamp_as_the_reference_does() {
         ("clamp_qps_solved_again", r.qps_solved_again),
     ] {
         assert_eq!(cell(name), &want.to_string(), "{name}");
+    }
+}
+
+/// The batch-major lanes run `floor` as the reference does, bit for bit, and so does the GPU's
+/// neighbour layout (its substeps on the device in f32, the QPs on the CPU) up to the device's
+/// rounding: safe, no floor given up. The dense layouts refuse it with one line.
+#[test]
+fn the_cpu_backends_and_the_gpu_neighbour_layout_run_floor() {
+    let mut s = grid10(Infeasible::Floor, ControllerKind::Distributed);
+    s.sim.horizon = 100.0;
+    let reference = runner::run_one(Backend::Reference, &s, &opts()).unwrap();
+    assert!(
+        reference.metrics.connectivity_relaxed > 0,
+        "the floor stage ran by t = 100"
+    );
+    let lanes = runner::run_each(Backend::Cpu, std::slice::from_ref(&s), &opts()).unwrap();
+    let lanes = lanes[0].as_ref().unwrap();
+    assert_eq!(lanes.final_positions, reference.final_positions);
+    assert_eq!(
+        lanes.metrics.connectivity_relaxed,
+        reference.metrics.connectivity_relaxed
+    );
+    let Some(ctx) = common::gpu_or_skip(GpuContext::new(None)) else {
+        return;
+    };
+    let neighbours = distcbf::gpu::GpuOptions {
+        layout: Some(distcbf::gpu::GpuLayout::Neighbours),
+        ..Default::default()
+    };
+    let gpu = runner::run_each(
+        Backend::Gpu(&ctx, neighbours),
+        std::slice::from_ref(&s),
+        &opts(),
+    )
+    .unwrap();
+    let m = &gpu[0].as_ref().unwrap().metrics;
+    assert!(m.connectivity_relaxed > 0, "the floor stage ran on the GPU");
+    assert_eq!((m.safety_relaxed, m.qp_failed), (0, 0));
+    assert!(m.safe, "closest pair {}", m.min_pair_distance);
+    match runner::run_each(Backend::gpu(&ctx), std::slice::from_ref(&s), &opts()) {
+        Err(Error::GpuBatch(why)) => assert!(why.contains("\"floor\""), "{why}"),
+        other => panic!("the dense layout ran floor: {other:?}"),
     }
 }
 

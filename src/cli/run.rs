@@ -206,7 +206,7 @@ fn print_summary(s: &Scenario, r: &RunResult, dir: &Path) {
     }
     if m.connectivity_relaxed > 0 {
         println!(
-            "  connectivity relaxed (pair and obstacle rows hard) {}",
+            "  connectivity relaxed (pair rows at d0 and obstacle rows hard) {}",
             m.connectivity_relaxed
         );
     }

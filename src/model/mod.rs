@@ -20,7 +20,7 @@ pub mod spectrum;
 pub mod terms;
 
 use crate::error::Shown;
-use crate::scenario::{Eigensolver, GoalPlan, Scenario};
+use crate::scenario::{DEFAULT_BUFFER, Eigensolver, GoalPlan, Infeasible, Scenario};
 use glam::{DMat2, DVec2};
 
 /// A circular obstacle.
@@ -53,6 +53,10 @@ pub struct Model {
     pub xi: f64,
     /// Minimum separation d0.
     pub d0: f64,
+    /// The separation the local QPs' pair rows (and the fast dynamics' pair rows) are written
+    /// at: d0, or d0 + `sim.buffer` under the `floor` policy, whose floor rows stay at d0
+    /// (docs/maths.md §6).
+    pub pair_d0: f64,
     /// Actuator bound c.
     pub c: f64,
     /// Target shape Σ.
@@ -108,6 +112,10 @@ impl Model {
             eps: p.eps,
             xi: p.xi,
             d0: p.d0,
+            pair_d0: match s.sim.infeasible {
+                Infeasible::Floor => p.d0 + s.sim.buffer.unwrap_or(DEFAULT_BUFFER),
+                _ => p.d0,
+            },
             c: p.c,
             // glam matrices are column-major: columns (a, c) and (b, d) give rows [a b], [c d].
             target_sigma: DMat2::from_cols(DVec2::new(a, c), DVec2::new(b, d)),
@@ -131,6 +139,12 @@ impl Model {
             }),
             clf: s.nominal_kind() == crate::scenario::NominalKind::Clf,
         }
+    }
+
+    /// How far the floor rows' constant ½·gamma1·(‖D‖² − d0²) lies above the pair rows'
+    /// ½·gamma1·(‖D‖² − pair_d0²): ½·gamma1·(pair_d0² − d0²), zero but under `floor`.
+    pub fn floor_lift(&self) -> f64 {
+        0.5 * self.gamma[0] * (self.pair_d0 * self.pair_d0 - self.d0 * self.d0)
     }
 
     /// Whether the local and centralized QPs carry the CLF row (the paper's objective).

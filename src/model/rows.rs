@@ -193,8 +193,28 @@ pub fn normalise(psi: DVec2, kappa: f64) -> QpRow {
 /// Agent i's pair row with partner j (docs/maths.md §5 table) from h_ij and D_ij: (Ψ, φ, the
 /// constant ½·gamma1·(‖D_ij‖² − d0²) without the factor h_ij).
 pub fn pair_row(model: &Model, h: f64, d: DVec2) -> (DVec2, f64, f64) {
-    let pair_const = 0.5 * model.gamma[0] * (d.length_squared() - model.d0 * model.d0);
+    let pair_const = 0.5 * model.gamma[0] * (d.length_squared() - model.pair_d0 * model.pair_d0);
     (-h * 2.0 * d, -h * pair_const, pair_const)
+}
+
+/// The floor row of the `floor` policy beside the pair row of [`pair_qp_row`]'s arguments
+/// (docs/maths.md §6): the CBF row at d0 itself, its constant ½·gamma1·(‖D_ij‖² − d0²) =
+/// `pair_const` + `lift` ([`Model::floor_lift`]), and its term `dz` = Z[i][j] − Z[j][i] clipped
+/// to the budget max(that constant, 0), as fact (a)'s clamp does: odd in the term, the same at
+/// both ends of the pair, so the two floors sum to the centralized row at d0 and u = 0 meets
+/// each at a safe state.
+pub fn floor_qp_row(h: f64, d: DVec2, pair_const: f64, lift: f64, dz: f64) -> QpRow {
+    let floor_const = pair_const + lift;
+    let budget = floor_const.max(0.0);
+    let term = dz.clamp(-budget, budget);
+    pair_qp_row(
+        h,
+        d,
+        floor_const,
+        term,
+        -h * 2.0 * d,
+        h * (term - floor_const),
+    )
 }
 
 /// Agent i's rows other than its pair rows, in layout order: obstacles, connectivity (from the
@@ -276,6 +296,8 @@ pub struct LocalRows {
     pub nominal: Vec<DVec2>,
     /// The box bound c, for what the clamp lets an agent borrow.
     c: f64,
+    /// [`Model::floor_lift`], for the `floor` policy's floor rows.
+    lift: f64,
 }
 
 impl LocalRows {
@@ -315,6 +337,7 @@ impl LocalRows {
             pair_const,
             nominal: terms.nominal.clone(),
             c: model.c,
+            lift: model.floor_lift(),
         }
     }
 
@@ -393,6 +416,22 @@ impl LocalRows {
             }
             _ => normalise(psi, phi + self.theta_z(i, r, z)),
         }
+    }
+
+    /// The floor row beside agent i's row r, a pair row ([`floor_qp_row`]); `None` for
+    /// another row.
+    pub fn floor_row(&self, i: usize, r: usize, z: &Mismatch) -> Option<QpRow> {
+        let RowKind::Pair(j) = self.layout.kind(i, r) else {
+            return None;
+        };
+        let ij = i * self.layout.n + j;
+        Some(floor_qp_row(
+            self.h[ij],
+            self.diff[ij],
+            self.pair_const[ij],
+            self.lift,
+            self.pair_term(i, j, z, None),
+        ))
     }
 
     /// Pair {i, j}'s mismatch term Z[i][j] − Z[j][i] as agent i's row takes it.

@@ -19,7 +19,8 @@ use super::clamp::{Clamp, RelaxCause, pair_violation, relax_cause};
 use super::fast::{DIVERGENCE_BOUND, FastState, dual_projection, flush_subnormal};
 use super::neighbours::Partners;
 use super::rows::{
-    Mismatch, QpRow, RowIndex, agent_rows, connectivity_row, normalise, pair_qp_row, pair_row,
+    Mismatch, QpRow, RowIndex, agent_rows, connectivity_row, floor_qp_row, normalise, pair_qp_row,
+    pair_row,
 };
 use super::terms::Terms;
 use glam::DVec2;
@@ -243,6 +244,8 @@ pub struct SparseFast {
     pair_const: Vec<f64>,
     /// The box bound c, for what the clamp lets an agent borrow.
     c: f64,
+    /// [`Model::floor_lift`], for the `floor` policy's floor rows.
+    lift: f64,
     /// Every remembered pair in increasing (i, j), and for each pair of the step its place
     /// there and its lower agent's slot.
     memory: Vec<Remembered>,
@@ -276,6 +279,7 @@ impl SparseFast {
             diff: Vec::new(),
             pair_const: Vec::new(),
             c: 0.0,
+            lift: 0.0,
             memory: Vec::new(),
             current: Vec::new(),
             steps: 0,
@@ -287,6 +291,7 @@ impl SparseFast {
     pub fn load(&mut self, model: &Model, terms: &Terms, positions: &[DVec2]) {
         let (n, own) = (self.n, self.own);
         self.c = model.c;
+        self.lift = model.floor_lift();
         self.nominal.clone_from(&terms.nominal);
         for (i, x) in positions.iter().enumerate() {
             for (r, (p, f)) in agent_rows(model, terms, *x, i).enumerate() {
@@ -587,6 +592,22 @@ impl SparseFast {
                 1.0,
             )
         }
+    }
+
+    /// The floor row beside agent i's row r of [`Self::qp_row_with`], a pair row of a partner
+    /// ([`floor_qp_row`]); `None` for another row.
+    pub fn floor_row(&self, i: usize, r: usize) -> Option<QpRow> {
+        let slots = self.nb.slots(i);
+        (r < slots.len()).then(|| {
+            let s = slots.start + r;
+            floor_qp_row(
+                self.h[s],
+                self.diff[s],
+                self.pair_const[s],
+                self.lift,
+                self.pair_term(i, s, None),
+            )
+        })
     }
 
     /// The mismatch term Z[i][j] − Z[j][i] of agent i's pair row in slot `s`, as its row takes it.

@@ -342,6 +342,74 @@ pub fn min_penalised_in(penalties: &[Penalty], lo: DVec2, hi: DVec2) -> Option<D
         .min_by(|a, b| cost(*a).total_cmp(&cost(*b)))
 }
 
+/// min ½‖u‖² + Σ ½·kappa_r·[row_r.value(u)]₊² subject to the `hard` rows (the box among them),
+/// each met to within `margin`: the floor stage of the `floor` policy, whose pair rows are
+/// penalised down to floor rows that stay hard (docs/maths.md §6). `None` when a weight or a
+/// row is not finite, Newton's method has not ended, or no point meets the hard rows. The
+/// answer meets the hard rows up to rounding, or to within `margin` where only that finds a
+/// point.
+///
+/// The cost f is strongly convex and the hard rows cut a convex polygon, so the minimiser is
+/// f's unconstrained one ([`min_penalised`]'s Newton method) where that meets every hard row,
+/// and otherwise lies on the polygon's boundary: on one hard row's line, in the segment the other
+/// hard rows leave of it, where [`line_min`] finds f's minimiser exactly. The best of those
+/// segments' minimisers is the answer.
+pub fn min_penalised_within(
+    penalties: &[Penalty],
+    hard: &[HalfPlane],
+    margin: f64,
+) -> Option<DVec2> {
+    let finite = |p: &Penalty| {
+        p.kappa.is_finite() && p.kappa >= 0.0 && p.row.dir.is_finite() && p.row.rhs.is_finite()
+    };
+    let finite_row = |h: &HalfPlane| h.dir.is_finite() && h.rhs.is_finite();
+    if !(penalties.iter().all(finite) && hard.iter().all(finite_row)) {
+        return None;
+    }
+    let cost = |u: DVec2| {
+        penalties.iter().fold(0.5 * u.length_squared(), |f, p| {
+            f + 0.5 * p.kappa * p.row.value(u).max(0.0).powi(2)
+        })
+    };
+    let mut room = LineRoom::default();
+    let u = newton(penalties, &mut room)?;
+    if hard.iter().all(|h| h.value(u) <= 0.0) {
+        return Some(u);
+    }
+    // The segments are cut exactly first; only where rounding leaves none (a feasible set of a
+    // point or a sliver) are the rows taken to within the margin.
+    [0.0, margin].into_iter().find_map(|slack| {
+        let mut best: Option<(f64, DVec2)> = None;
+        for (k, row) in hard.iter().enumerate() {
+            let (from, along) = (row.rhs * row.dir, row.dir.perp());
+            // The segment t ∈ [t0, t1] of the line from + t·along that the other rows leave.
+            let (mut t0, mut t1) = (f64::NEG_INFINITY, f64::INFINITY);
+            for (l, other) in hard.iter().enumerate() {
+                if l == k {
+                    continue;
+                }
+                let (rate, left) = (other.dir.dot(along), slack - other.value(from));
+                if rate > 0.0 {
+                    t1 = t1.min(left / rate);
+                } else if rate < 0.0 {
+                    t0 = t0.max(left / rate);
+                } else if left < 0.0 {
+                    t1 = f64::NEG_INFINITY;
+                }
+            }
+            if !(t0 <= t1 && t0.is_finite() && t1.is_finite()) {
+                continue;
+            }
+            let u = from + line_min(penalties, from, along, t0, t1, &mut room) * along;
+            let f = cost(u);
+            if best.is_none_or(|(b, _)| f < b) {
+                best = Some((f, u));
+            }
+        }
+        best.map(|(_, u)| u)
+    })
+}
+
 /// The unconstrained minimiser of the cost of [`min_penalised`] by Newton's method with exact
 /// line searches from the origin; `None` if it has not ended within [`NEWTON_ITER`] steps or
 /// left the finite numbers.
@@ -864,6 +932,63 @@ mod tests {
             kappa: f64::INFINITY,
         };
         assert_eq!(min_penalised(&[bad], 1.0), None);
+    }
+
+    /// The floor stage: with hard rows that the origin meets (the floors and obstacle rows of a
+    /// safe state), its answer meets them, and no point of a dense grid that meets them costs
+    /// less; with the box alone it is the all-rows-relaxed problem's answer.
+    #[test]
+    fn penalised_within_minimises_over_the_hard_rows() {
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let c = 1.0;
+        for case in 0..300 {
+            let penalties: Vec<Penalty> = (0..rng.random_range(0..12))
+                .map(|_| Penalty {
+                    row: random_plane(&mut rng, -3.0..0.5),
+                    kappa: 10f64.powf(rng.random_range(-2.0..9.0)),
+                })
+                .collect();
+            let mut hard = box_rows(c).to_vec();
+            if case % 4 == 0 {
+                let alone = min_penalised_within(&penalties, &hard, FEASIBILITY_MARGIN);
+                assert_eq!(alone, min_penalised(&penalties, c), "case {case}");
+                continue;
+            }
+            hard.extend((0..rng.random_range(1..6)).map(|_| random_plane(&mut rng, 0.0..0.4)));
+            let cost = |u: DVec2| {
+                penalties.iter().fold(0.5 * u.length_squared(), |f, p| {
+                    f + 0.5 * p.kappa * p.row.value(u).max(0.0).powi(2)
+                })
+            };
+            let u = min_penalised_within(&penalties, &hard, FEASIBILITY_MARGIN)
+                .expect("the origin meets every hard row");
+            for h in &hard {
+                assert!(
+                    h.value(u) <= FEASIBILITY_MARGIN,
+                    "case {case}: {u} breaks {h:?}"
+                );
+            }
+            let steps = 100;
+            for i in 0..=steps {
+                for j in 0..=steps {
+                    let p = DVec2::new(
+                        -c + 2.0 * c * i as f64 / steps as f64,
+                        -c + 2.0 * c * j as f64 / steps as f64,
+                    );
+                    if hard.iter().any(|h| h.value(p) > 0.0) {
+                        continue;
+                    }
+                    // The answer may use the margin; 1e-9 of the cost's scale bounds what that
+                    // and the rounding of a vertex buy.
+                    assert!(
+                        cost(u) <= cost(p) * (1.0 + 1e-9) + 1e-12,
+                        "case {case}: {} at {u} > {} at {p}",
+                        cost(u),
+                        cost(p)
+                    );
+                }
+            }
+        }
     }
 
     /// Two opposite rows, one weighted 1.5e11 (a safety slack weight 1e6 at scale 389, seen in

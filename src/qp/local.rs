@@ -149,6 +149,7 @@ impl LocalQp {
         self.solve_rows(
             fast.nominal(i),
             |r| fast.qp_row_with(i, r, m, terms),
+            |r| fast.floor_row(i, r),
             |r| fast.partner(i, r),
             changed,
         )
@@ -190,7 +191,8 @@ impl LocalQp {
             (row, natural)
         };
         let changed = changed.map(|c| (c, n - 1));
-        self.solve_rows(rows.nominal[i], row, |s| other(i, s), changed)
+        let floor = |r| rows.floor_row(i, r, z).filter(|_| !held(r));
+        self.solve_rows(rows.nominal[i], row, floor, |s| other(i, s), changed)
     }
 
     /// Solves (19) from its non-box rows already normalised: `row(r)` gives row r and the factor
@@ -203,28 +205,54 @@ impl LocalQp {
         row: impl Fn(usize) -> (QpRow, f64),
     ) -> Result<LocalSolution> {
         let i = self.agent;
-        self.solve_rows(nominal, row, |s| other(i, s), None)
+        self.solve_rows(nominal, row, |_| None, |s| other(i, s), None)
     }
 
     /// [`Self::solve_normalised`] for rows whose pair row s is that of the partner `partner(s)`.
     /// With `changed` = (the indices of the terms that alone differ from this QP's last solve,
     /// the number of pair terms), the terms laid out as [`SparseFast::clamped_terms`] lays them
     /// out (the pair rows' in order, then the connectivity row's), only their rows are made
-    /// again.
+    /// again. Under the `floor` policy `floor(r)` gives the floor row beside pair row r.
     fn solve_rows(
         &mut self,
         nominal: DVec2,
         row: impl Fn(usize) -> (QpRow, f64),
+        floor: impl Fn(usize) -> Option<QpRow>,
         partner: impl Fn(usize) -> usize,
         changed: Option<(&[usize], usize)>,
     ) -> Result<LocalSolution> {
         let m = self.m_nonbox();
         let connectivity = self.pairs + self.k;
+        let obstacles = self.pairs..self.pairs + self.k;
+        let mut floors = (self.infeasible == Infeasible::Floor).then(|| {
+            self.policy.floors.reset(m, obstacles);
+            &mut self.policy.floors
+        });
+        debug_assert!(
+            floors.is_none() || changed.is_none(),
+            "`floor` runs no cascade"
+        );
         let set = &mut self.policy.rows;
         set.nominal.copy_from_slice(&[nominal.x, nominal.y]);
         let c = set.bound;
         let mut make = |r: usize| {
-            let (q, natural) = row(r);
+            let (mut q, natural) = row(r);
+            if let Some(f) = floors.as_deref_mut()
+                && let Some(fq) = floor(r)
+            {
+                // The two rows are parallel: stated, the pair is held by the tighter of them.
+                // Where that is the floor the pair row is the floor, hard in every stage;
+                // otherwise the floor waits for the stage that softens the pair rows.
+                match (q, fq) {
+                    (QpRow::Active { rhs, .. }, QpRow::Active { rhs: floor_rhs, .. })
+                        if floor_rhs < rhs =>
+                    {
+                        q = fq;
+                        f.hard[r] = true;
+                    }
+                    _ => f.push(decide(fq, c)),
+                }
+            }
             match decide(q, c) {
                 QpRow::Active { dir, rhs, scale } => {
                     set.coef[r][0] = dir.x;
@@ -254,6 +282,7 @@ impl LocalQp {
         }
         self.policy.clamp_connectivity =
             (self.infeasible == Infeasible::Clamp).then_some(connectivity);
+        self.policy.floor = self.infeasible == Infeasible::Floor;
         let out = self.policy.solve(self.solver)?;
         // Outcome rows are the non-box rows, then the box rows +x, +y, −x, −y: the layout order.
         let (pairs, k) = (self.pairs, self.k);

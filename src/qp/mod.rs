@@ -204,6 +204,38 @@ impl RowSet {
     }
 }
 
+/// The `floor` policy's rows of one solve beyond its row set (docs/maths.md §6): which of the
+/// set's rows stay hard in its floor stage (the obstacle rows, and the pair rows whose floor is
+/// tighter, which the floor then stands in for) and the floor rows beside the other pair rows.
+#[derive(Debug, Clone, Default)]
+pub(crate) struct Floors {
+    /// Per row of the set: hard in the floor stage.
+    pub hard: Vec<bool>,
+    /// The floor rows beside pair rows that may be softened, in the set's normalised units.
+    pub rows: Vec<exact::HalfPlane>,
+    /// Whether a floor row is a violated constant row (an unsafe state: no control meets it).
+    pub violated: bool,
+}
+
+impl Floors {
+    /// Nothing yet for a set of `m` rows, of which `obstacles` are the obstacle rows.
+    pub fn reset(&mut self, m: usize, obstacles: std::ops::Range<usize>) {
+        self.hard.clear();
+        self.hard.extend((0..m).map(|r| obstacles.contains(&r)));
+        self.rows.clear();
+        self.violated = false;
+    }
+
+    /// The floor row beside a pair row, decided against the box ([`crate::model::rows::decide`]).
+    pub fn push(&mut self, row: crate::model::rows::QpRow) {
+        use crate::model::rows::QpRow;
+        match row {
+            QpRow::Active { dir, rhs, .. } => self.rows.push(exact::HalfPlane::unit(dir, rhs)),
+            QpRow::Constant { value } => self.violated |= value > 0.0,
+        }
+    }
+}
+
 /// The result of one QP through the policy.
 #[derive(Debug, Clone)]
 pub(crate) struct Outcome {
@@ -355,6 +387,9 @@ enum Relax {
     Clf,
     /// The CLF and connectivity rows, pair and obstacle rows hard (the `clamp` policy's stage).
     ClfAndConnectivity,
+    /// Every row but those the `floor` policy holds hard, the floor rows added hard (its floor
+    /// stage).
+    Floor,
     /// Every non-box row that is not satisfied (§6 step 3).
     All,
 }
@@ -366,6 +401,12 @@ pub(crate) struct PolicySolver {
     /// before every row is, and a solver failure holds the agent (u = 0) rather than apply the
     /// fully relaxed control.
     pub clamp_connectivity: Option<usize>,
+    /// Under the `floor` policy: a stage after the CLF relaxation gives the pair rows (and the
+    /// CLF and connectivity rows) slacks with `floors` hard, and a solver failure holds the
+    /// agent.
+    pub floor: bool,
+    /// The `floor` policy's rows of the current solve.
+    pub floors: Floors,
     /// Stop where a QP is infeasible with its CLF row relaxed, the later stages not run: it
     /// returns at once as safety-relaxed with u = 0, for the clamp's cascade, which tightens that
     /// agent's clamp and solves it again (so such an outcome is never applied).
@@ -393,6 +434,8 @@ impl PolicySolver {
         PolicySolver {
             rows,
             clamp_connectivity: None,
+            floor: false,
+            floors: Floors::default(),
             probe: false,
             cached: Vec::new(),
             rho,
@@ -524,6 +567,7 @@ impl PolicySolver {
                 Relax::ClfAndConnectivity => {
                     rs.clf_row == Some(r) || self.clamp_connectivity == Some(r)
                 }
+                Relax::Floor => !self.floors.hard[r],
                 Relax::All => true,
             };
             let weight = rs.slack_weight(self.rho, r);
@@ -558,6 +602,16 @@ impl PolicySolver {
                     slack_rows.push(p_diag.len());
                     p_diag.push(weight);
                 }
+            }
+        }
+        if relax == Relax::Floor {
+            if self.floors.violated {
+                return Ok((SolverStatus::PrimalInfeasible, vec![0.0; n]));
+            }
+            for f in &self.floors.rows {
+                cols.push(vec![0, 1]);
+                vals.push(vec![f.dir.x, f.dir.y]);
+                b.push(f.rhs);
             }
         }
         Self::push_box(n, rs.bound, &mut cols, &mut vals, &mut b);
@@ -643,6 +697,16 @@ impl PolicySolver {
                     failing,
                 });
             }
+        }
+        if self.floor
+            && let Some(x) = self.floor_stage()?
+        {
+            return Ok(Outcome {
+                x,
+                status: QpStatus::ConnectivityRelaxed,
+                duals: None,
+                failing,
+            });
         }
         let exact = match solver {
             QpSolver::Exact => self.all_relaxed_exact(),
@@ -868,12 +932,69 @@ impl PolicySolver {
         Some(vec![u.x, u.y])
     }
 
+    /// The `floor` policy's floor stage: min ½‖u‖² plus the slacks' costs of every row but the
+    /// hard ones (obstacle rows, pair rows the floor stands in for), the floor rows hard; `None`
+    /// where the hard rows have no common point (an unsafe state) or the solvers give no
+    /// answer. The exact method solves it for both solvers, Clarabel where that gives none.
+    fn floor_stage(&mut self) -> Result<Option<Vec<f64>>> {
+        let rs = &self.rows;
+        let hard_violated = (0..rs.m())
+            .any(|r| self.floors.hard[r] && matches!(rs.state[r], RowState::Violated { .. }));
+        if self.floors.violated || hard_violated {
+            return Ok(None);
+        }
+        if rs.n_vars == 2
+            && let Some(x) = self.floor_exact()
+        {
+            return Ok(Some(x));
+        }
+        let (status, x) = self.solve_relaxed(Relax::Floor)?;
+        Ok(is_solved(status).then_some(x))
+    }
+
+    /// [`Self::floor_stage`] with [`exact::min_penalised_within`] (two variables), for v = u −
+    /// u_nom where there is a nominal control.
+    fn floor_exact(&mut self) -> Option<Vec<f64>> {
+        let (rs, units) = (&self.rows, &mut self.unit_planes);
+        let mut penalties = Vec::with_capacity(rs.m());
+        let mut hard: Vec<exact::HalfPlane> = exact::box_rows(rs.bound).to_vec();
+        for r in 0..rs.m() {
+            if let RowState::Active { slack, .. } = rs.state[r] {
+                let row = unit_row(units, rs, r);
+                if self.floors.hard[r] {
+                    hard.push(row);
+                } else {
+                    let coef = DVec2::new(rs.coef[r][0], rs.coef[r][1]);
+                    penalties.push(exact::Penalty {
+                        row,
+                        kappa: rs.slack_weight(self.rho, r) / (slack * slack)
+                            * coef.length_squared(),
+                    });
+                }
+            }
+        }
+        hard.extend(&self.floors.rows);
+        let p = rs.shift();
+        if let Some(p) = p {
+            for row in hard
+                .iter_mut()
+                .chain(penalties.iter_mut().map(|q| &mut q.row))
+            {
+                row.rhs -= row.dir.dot(p);
+            }
+        }
+        let v = exact::min_penalised_within(&penalties, &hard, exact::FEASIBILITY_MARGIN)?;
+        let u = p.map_or(v, |p| v + p);
+        Some(vec![u.x, u.y])
+    }
+
     /// A solver failure: the fully relaxed control if that solves, else zero (hold position);
-    /// under the `clamp` policy always zero, which meets every row that holds at zero.
+    /// under the `clamp` and `floor` policies always zero, which meets every row that holds at
+    /// zero.
     fn fallback_failed(&self) -> Result<Outcome> {
-        let (status, x) = match self.clamp_connectivity {
-            Some(_) => (SolverStatus::Unsolved, Vec::new()),
-            None => self.solve_relaxed(Relax::All)?,
+        let (status, x) = match self.clamp_connectivity.is_some() || self.floor {
+            true => (SolverStatus::Unsolved, Vec::new()),
+            false => self.solve_relaxed(Relax::All)?,
         };
         let x = if is_solved(status) {
             x
