@@ -32,11 +32,12 @@
 //!   positions after S plant steps within S·dt·1e-4 (each step moves an agent by dt·u, its u
 //!   within the controls' tolerance: a swarm of 200 has QPs whose active rows meet at narrow
 //!   angles, where the f32 error of z moves the vertex by more than in the paper's world).
-//! - the neighbour layout under `sim.infeasible = "clamp"`, on the generated 10-agent grid from
-//!   t = 80 for 200 plant steps: the cascade runs on both paths, no safety-relaxed QP on either
-//!   (exact: the policy gives none up), and the closest pairs within 1e-6 of each other (the
-//!   margin `safe` is judged by); positions are not compared, as one QP that f32 rounding tips
-//!   across its margin changes the cascade's discrete choices.
+//! - the neighbour layout under `sim.infeasible = "clamp"` and `"floor"`, on the generated
+//!   10-agent grid from t = 80 for 200 plant steps: the policy's own stage (the cascade, the
+//!   floor stage) runs on both paths, no safety-relaxed QP on either (exact: the policies give
+//!   none up), and the closest pairs within 1e-6 of each other (the margin `safe` is judged
+//!   by); positions are not compared, as one QP that f32 rounding tips across its margin
+//!   changes the policies' discrete choices.
 //! - positions after S plant steps: abs 1e-5 (each step moves agents by dt·|u| ≤ 0.07, and the
 //!   control error above enters once per step, damped by the barrier dynamics). Compared with
 //!   the scenario's QP solver, then with the exact QPs and the plant step on the GPU
@@ -1048,82 +1049,92 @@ fn check_neighbours(
         0.0,
         pos,
     );
-    check_neighbours_clamp(ctx, neighbours, t)
+    check_neighbours_policies(ctx, neighbours, t)
 }
 
-/// Where the neighbour layout's `clamp` rows start: t = 80 of the generated 10-agent grid's
-/// `clamp` run on the CPU, around its first cascades (none of its steps clamps to t = 60, 302
-/// do to t = 100). The runs start there with their fast variables at zero, which forgets
-/// little: run from there to t = 100 the CPU clamps in the same 302 steps, with the same
-/// rounds and clamped pairs, as the run from t = 0.
-const CLAMP_CHECK_FROM: f64 = 80.0;
+/// Where the neighbour layout's `clamp` and `floor` rows start: t = 80 of the generated
+/// 10-agent grid's run under the policy on the CPU, around its first cascades (none of the
+/// `clamp` run's steps clamps to t = 60, 302 do to t = 100) and floor stages. The runs start
+/// there with their fast variables at zero, which forgets little: run from there to t = 100 the
+/// CPU clamps in the same 302 steps, with the same rounds and clamped pairs, as the run from
+/// t = 0.
+const POLICY_CHECK_FROM: f64 = 80.0;
 
-/// How long the `clamp` rows run from [`CLAMP_CHECK_FROM`]: 200 slow steps, 116 of them
-/// clamping on the CPU.
-const CLAMP_CHECK_FOR: f64 = 10.0;
+/// How long the policies' rows run from [`POLICY_CHECK_FROM`]: 200 slow steps, 116 of them
+/// clamping on the CPU under `clamp`.
+const POLICY_CHECK_FOR: f64 = 10.0;
 
-/// The neighbour layout under `sim.infeasible = "clamp"` (the substeps on the device, the QPs
-/// and the cascade on the CPU) against the reference path on the generated 10-agent grid, from
-/// t = [`CLAMP_CHECK_FROM`] of its CPU run for [`CLAMP_CHECK_FOR`] time units: the cascade runs
-/// on both, neither gives up a safety row, and their closest pairs agree to 1e-6, the margin
-/// `safe` is judged by. Positions are not compared: the cascade's choices are discrete, so one
-/// QP that f32 rounding tips across its margin parts the two trajectories; what the policy
-/// guarantees (docs/maths.md §6) is compared instead.
+/// The neighbour layout under the safety-first policies `clamp` and `floor` (the substeps on
+/// the device, the QPs, the clamp's cascade and the floor stage on the CPU) against the
+/// reference path on the generated 10-agent grid, from t = [`POLICY_CHECK_FROM`] of its CPU run
+/// for [`POLICY_CHECK_FOR`] time units: the policy's own stage runs on both (the cascade, the
+/// floor stage), neither gives up a safety row, and their closest pairs agree to 1e-6, the
+/// margin `safe` is judged by. Positions are not compared: the policies' choices are discrete,
+/// so one QP that f32 rounding tips across its margin parts the two trajectories; what the
+/// policies guarantee (docs/maths.md §6) is compared instead.
 /// `neighbours`: the neighbour layout's GPU options, those of the rows above.
-fn check_neighbours_clamp(ctx: &GpuContext, neighbours: GpuOptions, t: &mut Table) -> Result<()> {
-    let mut s = crate::generate::generate(crate::generate::Shape::Grid, 10, 0, 0)?;
-    s.sim.qp = QpSolver::Exact;
-    s.sim.infeasible = crate::scenario::Infeasible::Clamp;
-    let dt = s.sim.dt;
-    let opts = RunOptions {
-        // The clamp holds pairs at d0 up to the solver's margin, so the start may be a hair
-        // inside it.
-        allow_invalid_start: true,
-        ..RunOptions::default()
-    };
-    s.sim.horizon = CLAMP_CHECK_FROM + dt;
-    let from = positions_after(
-        Backend::Reference,
-        &s,
-        &opts,
-        (CLAMP_CHECK_FROM / dt).round() as usize,
-    )?;
-    for (a, x) in s.agents.iter_mut().zip(&from) {
-        a.position = [x.x, x.y];
+fn check_neighbours_policies(ctx: &GpuContext, neighbours: GpuOptions, t: &mut Table) -> Result<()> {
+    use crate::scenario::Infeasible;
+    for policy in [Infeasible::Clamp, Infeasible::Floor] {
+        let mut s = crate::generate::generate(crate::generate::Shape::Grid, 10, 0, 0)?;
+        s.sim.qp = QpSolver::Exact;
+        s.sim.infeasible = policy;
+        let dt = s.sim.dt;
+        let opts = RunOptions {
+            // The clamp holds pairs at d0 up to the solver's margin, so the start may be a hair
+            // inside it.
+            allow_invalid_start: true,
+            ..RunOptions::default()
+        };
+        s.sim.horizon = POLICY_CHECK_FROM + dt;
+        let from = positions_after(
+            Backend::Reference,
+            &s,
+            &opts,
+            (POLICY_CHECK_FROM / dt).round() as usize,
+        )?;
+        for (a, x) in s.agents.iter_mut().zip(&from) {
+            a.position = [x.x, x.y];
+        }
+        s.sim.horizon = POLICY_CHECK_FOR;
+        let cpu = crate::runner::run_one(Backend::Reference, &s, &opts)?.metrics;
+        let gpu = crate::runner::run_one(Backend::Gpu(ctx, neighbours), &s, &opts)?.metrics;
+        // The policy's own stage: the steps clamping, the QPs through the floor stage.
+        let (stage, ran): (&str, fn(&crate::metrics::Metrics) -> usize) = match policy {
+            Infeasible::Floor => ("QPs through the floor stage", |m| m.connectivity_relaxed),
+            _ => ("steps clamping", |m| m.clamp.map_or(0, |c| c.steps)),
+        };
+        let name = policy.name();
+        let place = format!(
+            "10-agent grid, t = {POLICY_CHECK_FROM} to {}, {stage}: gpu {}, cpu {}",
+            POLICY_CHECK_FROM + POLICY_CHECK_FOR,
+            ran(&gpu),
+            ran(&cpu),
+        );
+        // Without the policy's stage on both paths the rows below would not check it.
+        let both_ran = f64::from(u8::from(ran(&gpu) > 0 && ran(&cpu) > 0));
+        t.compare(
+            &format!("neighbour layout, {name}: its stage ran on both (1 = yes)"),
+            0.0,
+            0.0,
+            [(both_ran, 1.0, place.clone())],
+        );
+        t.compare(
+            &format!("neighbour layout, {name}: safety-relaxed QPs"),
+            0.0,
+            0.0,
+            [
+                (gpu.safety_relaxed as f64, 0.0, format!("gpu, {place}")),
+                (cpu.safety_relaxed as f64, 0.0, format!("cpu, {place}")),
+            ],
+        );
+        t.compare(
+            &format!("neighbour layout, {name}: closest pair"),
+            1e-6,
+            0.0,
+            [(gpu.min_pair_distance, cpu.min_pair_distance, place)],
+        );
     }
-    s.sim.horizon = CLAMP_CHECK_FOR;
-    let cpu = crate::runner::run_one(Backend::Reference, &s, &opts)?.metrics;
-    let gpu = crate::runner::run_one(Backend::Gpu(ctx, neighbours), &s, &opts)?.metrics;
-    let clamping = |m: &crate::metrics::Metrics| m.clamp.map_or(0, |c| c.steps);
-    let place = format!(
-        "10-agent grid, t = {CLAMP_CHECK_FROM} to {}, steps clamping: gpu {}, cpu {}",
-        CLAMP_CHECK_FROM + CLAMP_CHECK_FOR,
-        clamping(&gpu),
-        clamping(&cpu),
-    );
-    // Without a cascade on both paths the rows below would not check the policy.
-    let both_ran = f64::from(u8::from(clamping(&gpu) > 0 && clamping(&cpu) > 0));
-    t.compare(
-        "neighbour layout, clamp: cascades on both (1 = yes)",
-        0.0,
-        0.0,
-        [(both_ran, 1.0, place.clone())],
-    );
-    t.compare(
-        "neighbour layout, clamp: safety-relaxed QPs",
-        0.0,
-        0.0,
-        [
-            (gpu.safety_relaxed as f64, 0.0, format!("gpu, {place}")),
-            (cpu.safety_relaxed as f64, 0.0, format!("cpu, {place}")),
-        ],
-    );
-    t.compare(
-        "neighbour layout, clamp: closest pair",
-        1e-6,
-        0.0,
-        [(gpu.min_pair_distance, cpu.min_pair_distance, place)],
-    );
     Ok(())
 }
 
