@@ -59,8 +59,12 @@ pub struct Metrics {
     pub safety_relaxed_causes: Option<RelaxCauses>,
     /// QPs solved with the CLF and connectivity rows relaxed and the pair rows at d0 and the
     /// obstacle rows hard: the `clamp` policy's connectivity stage, and the `floor` policy's
-    /// floor stage, which also softens the pair rows down to their floor rows at d0.
+    /// floor stage where its connectivity floor cannot be met as well (λ2 below chi).
     pub connectivity_relaxed: usize,
+    /// QPs solved in the `floor` policy's floor stage: the pair rows softened down to their
+    /// floor rows at d0, the CLF and connectivity rows relaxed, every floor row (the
+    /// connectivity floor included) and obstacle row hard (0 under the other policies).
+    pub softened: usize,
     /// The `clamp` policy's cascades (null under `relax` and `floor`).
     pub clamp: Option<ClampStats>,
     /// Sampled states whose weighted λ2 was below chi.
@@ -181,6 +185,7 @@ pub struct Observer {
     safety_relaxed: usize,
     causes: Option<RelaxCauses>,
     connectivity_relaxed: usize,
+    softened: usize,
     clamp: Option<ClampStats>,
     below_chi: usize,
     qp_failed: usize,
@@ -285,6 +290,7 @@ impl Observer {
             safety_relaxed: 0,
             causes: Some(RelaxCauses::default()),
             connectivity_relaxed: 0,
+            softened: 0,
             clamp: None,
             below_chi: 0,
             qp_failed: 0,
@@ -436,6 +442,7 @@ impl Observer {
             QpStatus::Solved => {}
             QpStatus::ClfRelaxed => self.clf_relaxed += 1,
             QpStatus::ConnectivityRelaxed => self.connectivity_relaxed += 1,
+            QpStatus::Softened => self.softened += 1,
             QpStatus::SafetyRelaxed => {
                 self.safety_relaxed += 1;
                 match cause {
@@ -498,6 +505,7 @@ impl Observer {
             safety_relaxed: self.safety_relaxed,
             safety_relaxed_causes: self.causes,
             connectivity_relaxed: self.connectivity_relaxed,
+            softened: self.softened,
             clamp: self.clamp.map(|c| ClampStats {
                 rounds_mean: c.rounds_total as f64 / c.steps.max(1) as f64,
                 ..c

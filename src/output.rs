@@ -226,7 +226,7 @@ pub fn write_run(
 /// 5: runs.csv (`clamp_qps_solved_again`) and metrics.json (`clamp.qps_solved_again`) gained the
 /// local QPs the cascades solved again; summary.json the cascades' quantiles over the runs, and
 /// sweep.csv `clamp_rounds_max` and `clamp_qps_solved_again_median`.
-pub const SCHEMA_VERSION: u32 = 5;
+pub const SCHEMA_VERSION: u32 = 6;
 
 /// Where a result comes from: the schema, the crate version, the git commit when built from a
 /// checkout, and the CPU features the build and this machine offer (the batch-major lanes use

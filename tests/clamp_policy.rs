@@ -1,7 +1,7 @@
 //! The `clamp` and `floor` infeasibility policies (docs/maths.md §6) at safe states with
-//! mismatch variables of any size: they end with no pair or obstacle row relaxed, and the
-//! controls meet the centralized controller's pair and obstacle constraints at d0 (§4), which
-//! the local rows (`floor`'s floor rows) sum to; `clamp`'s meet its connectivity constraint too.
+//! mismatch variables of any size: they end with no safety row relaxed, and the controls meet
+//! the centralized controller's pair, obstacle and connectivity constraints at d0 (§4), which
+//! the local rows (`floor`'s floor rows) sum to.
 
 use distcbf::generate::{Shape, generate};
 use distcbf::model::clamp::{Clamp, RelaxCause};
@@ -191,24 +191,30 @@ proptest! {
             prop_assert!(
                 matches!(
                     s.status,
-                    QpStatus::Solved | QpStatus::ClfRelaxed | QpStatus::ConnectivityRelaxed
+                    QpStatus::Solved | QpStatus::ClfRelaxed | QpStatus::Softened
                 ),
                 "agent {i} of {n} ended {:?} ({:?})", s.status, s.failing
             );
         }
         let u: Vec<glam::DVec2> = sols.iter().map(|s| s.u).collect();
         let h = terms.h_matrix();
+        let edge_sizes: f64 = (0..n)
+            .flat_map(|i| (0..n).map(move |j| (i, j)))
+            .map(|(i, j)| (h[i * n + j] * (z[n * n + i] - z[n * n + j])).abs())
+            .sum();
         for row in central_rows(&model, &terms, &x) {
             let scale: f64 = row.coeffs.iter().map(|(_, c)| c.length()).sum::<f64>() + row.rhs.abs();
             // As for `clamp`: each floor and obstacle row holds to the exact solver's margin
-            // 1e-9 in its normalised units, at most N of them summed.
-            match row.kind {
-                CentralKind::Clf | CentralKind::Connectivity => continue,
+            // 1e-9 in its normalised units, at most N of them summed; an agent held by its
+            // connectivity row rather than its floor carries unclipped edge terms, which cancel
+            // to within a few ulps of their sizes.
+            let tol = match row.kind {
+                CentralKind::Clf => continue,
                 CentralKind::Pair(i, j) if h[i * n + j] == 0.0 => continue,
-                _ => {}
-            }
+                CentralKind::Connectivity => 1e-8 * scale + 8.0 * f64::EPSILON * edge_sizes,
+                _ => 1e-8 * scale,
+            };
             let v = row.value(&u);
-            let tol = 1e-8 * scale;
             prop_assert!(v <= tol, "{} broken by {v:e} (tolerance {tol:e})", row.kind);
         }
     }

@@ -55,7 +55,8 @@ fn clamp_and_floor_keep_the_10_agent_grid_safe_and_reaching() {
         [0, 1, 2, 3].map(|b| results[b].as_ref().unwrap().metrics.clone());
 
     assert_eq!((floor.safety_relaxed, floor.qp_failed), (0, 0));
-    assert!(floor.connectivity_relaxed > 0, "the floor stage ran");
+    assert!(floor.softened > 0, "the floor stage ran");
+    assert_eq!(floor.connectivity_relaxed, 0, "λ2 stays above chi");
     assert!(floor.clamp.is_none(), "`floor` runs no cascade");
     assert!(floor.safe, "closest pair {}", floor.min_pair_distance);
     assert_eq!(
@@ -308,16 +309,13 @@ fn the_cpu_backends_and_the_gpu_neighbour_layout_run_floor() {
     s.sim.horizon = 100.0;
     let reference = runner::run_one(Backend::Reference, &s, &opts()).unwrap();
     assert!(
-        reference.metrics.connectivity_relaxed > 0,
+        reference.metrics.softened > 0,
         "the floor stage ran by t = 100"
     );
     let lanes = runner::run_each(Backend::Cpu, std::slice::from_ref(&s), &opts()).unwrap();
     let lanes = lanes[0].as_ref().unwrap();
     assert_eq!(lanes.final_positions, reference.final_positions);
-    assert_eq!(
-        lanes.metrics.connectivity_relaxed,
-        reference.metrics.connectivity_relaxed
-    );
+    assert_eq!(lanes.metrics.softened, reference.metrics.softened);
     let Some(ctx) = common::gpu_or_skip(GpuContext::new(None)) else {
         return;
     };
@@ -332,7 +330,7 @@ fn the_cpu_backends_and_the_gpu_neighbour_layout_run_floor() {
     )
     .unwrap();
     let m = &gpu[0].as_ref().unwrap().metrics;
-    assert!(m.connectivity_relaxed > 0, "the floor stage ran on the GPU");
+    assert!(m.softened > 0, "the floor stage ran on the GPU");
     assert_eq!((m.safety_relaxed, m.qp_failed), (0, 0));
     assert!(m.safe, "closest pair {}", m.min_pair_distance);
     match runner::run_each(Backend::gpu(&ctx), std::slice::from_ref(&s), &opts()) {

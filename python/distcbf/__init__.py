@@ -258,7 +258,8 @@ class SafetyFilter:
     the safety argument assumes you integrate x ← x + dt·u with the
     scenario's ``sim.dt``. ``f.reset()`` forgets the teams (required before a call with another
     B or N). ``f.info`` describes the last call as numpy arrays: ``status`` (each agent's QP:
-    ``solved``, ``clf_relaxed``, ``connectivity_relaxed``, ``safety_relaxed``, ``failed``),
+    ``solved``, ``clf_relaxed``, ``connectivity_relaxed``, ``softened``, ``safety_relaxed``,
+    ``failed``),
     ``active_rows`` (rows active at each agent's solution, box rows included; −1 where its QP
     was not solved as stated), ``tracking_error`` (‖w_i − u_i‖ of the fast variables; NaN but
     for the distributed controller), ``lambda2`` (of the weighted graph at x), ``violations``

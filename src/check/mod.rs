@@ -1073,7 +1073,11 @@ const POLICY_CHECK_FOR: f64 = 10.0;
 /// so one QP that f32 rounding tips across its margin parts the two trajectories; what the
 /// policies guarantee (docs/maths.md §6) is compared instead.
 /// `neighbours`: the neighbour layout's GPU options, those of the rows above.
-fn check_neighbours_policies(ctx: &GpuContext, neighbours: GpuOptions, t: &mut Table) -> Result<()> {
+fn check_neighbours_policies(
+    ctx: &GpuContext,
+    neighbours: GpuOptions,
+    t: &mut Table,
+) -> Result<()> {
     use crate::scenario::Infeasible;
     for policy in [Infeasible::Clamp, Infeasible::Floor] {
         let mut s = crate::generate::generate(crate::generate::Shape::Grid, 10, 0, 0)?;
@@ -1101,7 +1105,7 @@ fn check_neighbours_policies(ctx: &GpuContext, neighbours: GpuOptions, t: &mut T
         let gpu = crate::runner::run_one(Backend::Gpu(ctx, neighbours), &s, &opts)?.metrics;
         // The policy's own stage: the steps clamping, the QPs through the floor stage.
         let (stage, ran): (&str, fn(&crate::metrics::Metrics) -> usize) = match policy {
-            Infeasible::Floor => ("QPs through the floor stage", |m| m.connectivity_relaxed),
+            Infeasible::Floor => ("QPs through the floor stage", |m| m.softened),
             _ => ("steps clamping", |m| m.clamp.map_or(0, |c| c.steps)),
         };
         let name = policy.name();

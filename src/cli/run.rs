@@ -210,6 +210,12 @@ fn print_summary(s: &Scenario, r: &RunResult, dir: &Path) {
             m.connectivity_relaxed
         );
     }
+    if m.softened > 0 {
+        println!(
+            "  softened to the floor (floor and obstacle rows hard) {}",
+            m.softened
+        );
+    }
     if let Some(c) = m.clamp {
         println!(
             "  clamp: {} steps, rounds max {} (mean {:.2}), {} pairs clamped, {} QPs solved again",

@@ -127,7 +127,7 @@ pub enum Kind {
 
 /// The metric columns of `runs.csv`, in order, after `index`, `seed`, `redraws` and the start,
 /// each with what it holds.
-pub const METRIC_COLUMNS: [(&str, Kind); 35] = [
+pub const METRIC_COLUMNS: [(&str, Kind); 36] = [
     ("min_pair_distance", Kind::Number),
     ("min_obstacle_clearance", Kind::OptNumber),
     ("min_lambda2_binary", Kind::Number),
@@ -152,6 +152,7 @@ pub const METRIC_COLUMNS: [(&str, Kind); 35] = [
     ("safety_relaxed_connectivity_mismatch", Kind::OptCount),
     ("safety_relaxed_unsafe_state", Kind::OptCount),
     ("connectivity_relaxed", Kind::Count),
+    ("softened", Kind::Count),
     ("lambda2_below_chi", Kind::Count),
     ("clamp_steps", Kind::OptCount),
     ("clamp_rounds_max", Kind::OptCount),
@@ -239,6 +240,7 @@ pub fn row(index: usize, seed: u64, draw: &Draw, m: &Metrics) -> Vec<String> {
         count(causes.map(|c| c.connectivity_mismatch)),
         count(causes.map(|c| c.unsafe_state)),
         m.connectivity_relaxed.to_string(),
+        m.softened.to_string(),
         m.lambda2_below_chi.to_string(),
         count(m.clamp.map(|c| c.steps)),
         count(m.clamp.map(|c| c.rounds_max)),

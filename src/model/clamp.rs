@@ -62,6 +62,18 @@ impl Clamp {
         }
     }
 
+    /// Sets agent `i`'s connectivity budget (gamma4/N)(λ2_i − chi), its λ2 as it knows it.
+    pub fn set_budget(&mut self, i: usize, budget: f64) {
+        self.budget[i] = budget;
+    }
+
+    /// Every agent on the last rung, where every pair and edge term is clipped to its budget:
+    /// the clip of fact (a), which the `floor` policy's floor rows take.
+    pub fn clip_all(mut self) -> Clamp {
+        self.rung.fill(STRICT);
+        self
+    }
+
     /// Lowers pair {i, j}'s term Z_ij − Z_ji by `v`, at both ends alike (agent j's term
     /// Z_ji − Z_ij rises by `v`): i's share of the pair row asks `v` less of it and j's `v` more,
     /// and the two still sum to the centralized pair row. The ladder clips the shifted term.

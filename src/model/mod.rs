@@ -57,6 +57,9 @@ pub struct Model {
     /// at: d0, or d0 + `sim.buffer` under the `floor` policy, whose floor rows stay at d0
     /// (docs/maths.md §6).
     pub pair_d0: f64,
+    /// Whether the local QPs run the `floor` policy, with floor rows beside their pair and
+    /// connectivity rows.
+    pub floor: bool,
     /// Actuator bound c.
     pub c: f64,
     /// Target shape Σ.
@@ -116,6 +119,7 @@ impl Model {
                 Infeasible::Floor => p.d0 + s.sim.buffer.unwrap_or(DEFAULT_BUFFER),
                 _ => p.d0,
             },
+            floor: s.sim.infeasible == Infeasible::Floor,
             c: p.c,
             // glam matrices are column-major: columns (a, c) and (b, d) give rows [a b], [c d].
             target_sigma: DMat2::from_cols(DVec2::new(a, c), DVec2::new(b, d)),

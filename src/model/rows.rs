@@ -298,6 +298,9 @@ pub struct LocalRows {
     c: f64,
     /// [`Model::floor_lift`], for the `floor` policy's floor rows.
     lift: f64,
+    /// Under the `floor` policy, every term clipped to its budget ([`Clamp::clip_all`]): the
+    /// floor rows' terms.
+    floor_clip: Option<Clamp>,
 }
 
 impl LocalRows {
@@ -327,7 +330,7 @@ impl LocalRows {
                 ) = own;
             }
         }
-        LocalRows {
+        let mut rows = LocalRows {
             layout,
             psi,
             phi,
@@ -338,7 +341,12 @@ impl LocalRows {
             nominal: terms.nominal.clone(),
             c: model.c,
             lift: model.floor_lift(),
+            floor_clip: None,
+        };
+        if model.floor {
+            rows.floor_clip = Some(rows.clamp().clip_all());
         }
+        rows
     }
 
     /// Agent i's connectivity row from λ2 and ∂λ2/∂x_i as agent i knows them (exact, or its
@@ -346,6 +354,9 @@ impl LocalRows {
     pub fn set_connectivity(&mut self, model: &Model, i: usize, lambda2: f64, grad: DVec2) {
         let r = i * self.layout.m() + self.layout.connectivity();
         (self.psi[r], self.phi[r]) = connectivity_row(model, self.layout.n, lambda2, grad);
+        if let Some(c) = &mut self.floor_clip {
+            c.set_budget(i, -self.phi[r]);
+        }
     }
 
     /// Rows per agent.
@@ -418,20 +429,31 @@ impl LocalRows {
         }
     }
 
-    /// The floor row beside agent i's row r, a pair row ([`floor_qp_row`]); `None` for
-    /// another row.
+    /// The floor row beside agent i's row r under the `floor` policy: for a pair row
+    /// [`floor_qp_row`], for the connectivity row the row with each edge term clipped to its
+    /// budget (fact (a)); `None` for another row or another policy.
     pub fn floor_row(&self, i: usize, r: usize, z: &Mismatch) -> Option<QpRow> {
-        let RowKind::Pair(j) = self.layout.kind(i, r) else {
-            return None;
-        };
-        let ij = i * self.layout.n + j;
-        Some(floor_qp_row(
-            self.h[ij],
-            self.diff[ij],
-            self.pair_const[ij],
-            self.lift,
-            self.pair_term(i, j, z, None),
-        ))
+        let clip = self.floor_clip.as_ref()?;
+        match self.layout.kind(i, r) {
+            RowKind::Pair(j) => {
+                let ij = i * self.layout.n + j;
+                Some(floor_qp_row(
+                    self.h[ij],
+                    self.diff[ij],
+                    self.pair_const[ij],
+                    self.lift,
+                    self.pair_term(i, j, z, None),
+                ))
+            }
+            RowKind::Connectivity => {
+                let q = i * self.m() + r;
+                Some(normalise(
+                    self.psi[q],
+                    self.phi[q] + self.conn_term(i, &z.zc, Some(clip)),
+                ))
+            }
+            _ => None,
+        }
     }
 
     /// Pair {i, j}'s mismatch term Z[i][j] − Z[j][i] as agent i's row takes it.

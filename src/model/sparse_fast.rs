@@ -246,6 +246,9 @@ pub struct SparseFast {
     c: f64,
     /// [`Model::floor_lift`], for the `floor` policy's floor rows.
     lift: f64,
+    /// Under the `floor` policy, every term clipped to its budget ([`Clamp::clip_all`]): the
+    /// floor rows' terms.
+    floor_clip: Option<Clamp>,
     /// Every remembered pair in increasing (i, j), and for each pair of the step its place
     /// there and its lower agent's slot.
     memory: Vec<Remembered>,
@@ -280,6 +283,7 @@ impl SparseFast {
             pair_const: Vec::new(),
             c: 0.0,
             lift: 0.0,
+            floor_clip: None,
             memory: Vec::new(),
             current: Vec::new(),
             steps: 0,
@@ -346,6 +350,7 @@ impl SparseFast {
             self.memory.push(entry);
         }
         self.memory.extend(old.filter(|m| !m.is_zero()));
+        self.floor_clip = model.floor.then(|| self.clamp().clip_all());
     }
 
     /// For each pair of the step, the slot of its lower agent.
@@ -364,6 +369,9 @@ impl SparseFast {
     pub fn set_connectivity(&mut self, model: &Model, i: usize, lambda2: f64, grad: DVec2) {
         let r = i * self.own + self.layout.k;
         (self.psi_own[r], self.phi_own[r]) = connectivity_row(model, self.n, lambda2, grad);
+        if let Some(c) = &mut self.floor_clip {
+            c.set_budget(i, -self.phi_own[r]);
+        }
     }
 
     /// Advances `count` forward–backward substeps of size `eta` at the frozen rows: stage 3 of
@@ -594,20 +602,32 @@ impl SparseFast {
         }
     }
 
-    /// The floor row beside agent i's row r of [`Self::qp_row_with`], a pair row of a partner
-    /// ([`floor_qp_row`]); `None` for another row.
-    pub fn floor_row(&self, i: usize, r: usize) -> Option<QpRow> {
+    /// The floor row beside agent i's row r of [`Self::qp_row_with`] (`m_nonbox` rows) under
+    /// the `floor` policy: for a partner's pair row [`floor_qp_row`], for the connectivity row
+    /// the row with each edge term clipped to its budget (fact (a)); `None` for another row or
+    /// another policy.
+    pub fn floor_row(&self, i: usize, r: usize, m_nonbox: usize) -> Option<QpRow> {
+        let clip = self.floor_clip.as_ref()?;
         let slots = self.nb.slots(i);
-        (r < slots.len()).then(|| {
+        let connectivity = m_nonbox - (self.own - 4) + self.layout.k;
+        if r < slots.len() {
             let s = slots.start + r;
-            floor_qp_row(
+            Some(floor_qp_row(
                 self.h[s],
                 self.diff[s],
                 self.pair_const[s],
                 self.lift,
                 self.pair_term(i, s, None),
-            )
-        })
+            ))
+        } else if r == connectivity {
+            let q = i * self.own + self.layout.k;
+            Some(normalise(
+                self.psi_own[q],
+                self.phi_own[q] + self.conn_term(i, Some(clip)),
+            ))
+        } else {
+            None
+        }
     }
 
     /// The mismatch term Z[i][j] − Z[j][i] of agent i's pair row in slot `s`, as its row takes it.

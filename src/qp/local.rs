@@ -149,7 +149,7 @@ impl LocalQp {
         self.solve_rows(
             fast.nominal(i),
             |r| fast.qp_row_with(i, r, m, terms),
-            |r| fast.floor_row(i, r),
+            |r| fast.floor_row(i, r, m),
             |r| fast.partner(i, r),
             changed,
         )
@@ -225,7 +225,7 @@ impl LocalQp {
         let connectivity = self.pairs + self.k;
         let obstacles = self.pairs..self.pairs + self.k;
         let mut floors = (self.infeasible == Infeasible::Floor).then(|| {
-            self.policy.floors.reset(m, obstacles);
+            self.policy.floors.reset(m, obstacles, connectivity);
             &mut self.policy.floors
         });
         debug_assert!(
@@ -248,9 +248,9 @@ impl LocalQp {
                         if floor_rhs < rhs =>
                     {
                         q = fq;
-                        f.hard[r] = true;
+                        f.stand_in(r);
                     }
-                    _ => f.push(decide(fq, c)),
+                    _ => f.push(r, decide(fq, c)),
                 }
             }
             match decide(q, c) {

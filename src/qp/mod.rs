@@ -78,8 +78,13 @@ pub enum QpStatus {
     /// Infeasible as stated; solved with the CLF row relaxed.
     ClfRelaxed,
     /// Infeasible with the CLF row relaxed; solved with the CLF and connectivity rows relaxed,
-    /// every pair and obstacle row hard (the `clamp` policy only).
+    /// every pair and obstacle row hard at d0 (the `clamp` policy's connectivity stage; the
+    /// `floor` policy's floor stage where its connectivity floor cannot be met too).
     ConnectivityRelaxed,
+    /// Infeasible with the CLF row relaxed; solved in the `floor` policy's floor stage: the
+    /// pair rows softened down to their floor rows at d0, the CLF and connectivity rows relaxed,
+    /// the floor rows (the connectivity floor included) and obstacle rows hard.
+    Softened,
     /// Infeasible even with the CLF row relaxed; solved with every non-box row relaxed.
     SafetyRelaxed,
     /// The solver failed for a reason other than infeasibility.
@@ -93,6 +98,7 @@ impl QpStatus {
             QpStatus::Solved => "solved",
             QpStatus::ClfRelaxed => "clf_relaxed",
             QpStatus::ConnectivityRelaxed => "connectivity_relaxed",
+            QpStatus::Softened => "softened",
             QpStatus::SafetyRelaxed => "safety_relaxed",
             QpStatus::Failed => "failed",
         }
@@ -205,34 +211,87 @@ impl RowSet {
 }
 
 /// The `floor` policy's rows of one solve beyond its row set (docs/maths.md §6): which of the
-/// set's rows stay hard in its floor stage (the obstacle rows, and the pair rows whose floor is
-/// tighter, which the floor then stands in for) and the floor rows beside the other pair rows.
+/// set's rows stay hard in its floor stage (the obstacle rows, and the pair and connectivity
+/// rows whose floor is tighter, which the floor then stands in for) and the floor rows beside
+/// the other pair rows and the connectivity row.
 #[derive(Debug, Clone, Default)]
 pub(crate) struct Floors {
     /// Per row of the set: hard in the floor stage.
-    pub hard: Vec<bool>,
-    /// The floor rows beside pair rows that may be softened, in the set's normalised units.
-    pub rows: Vec<exact::HalfPlane>,
-    /// Whether a floor row is a violated constant row (an unsafe state: no control meets it).
-    pub violated: bool,
+    hard: Vec<bool>,
+    /// The set's connectivity row.
+    conn_row: usize,
+    /// The floor rows beside rows that may be softened, in the set's normalised units.
+    rows: Vec<exact::HalfPlane>,
+    /// Which of `rows` is the connectivity row's floor.
+    conn_floor: Option<usize>,
+    /// Whether a pair's floor row is a violated constant row (an unsafe state).
+    violated: bool,
+    /// Whether the connectivity floor row is one (λ2 below chi, its gradient zero).
+    conn_violated: bool,
 }
 
 impl Floors {
-    /// Nothing yet for a set of `m` rows, of which `obstacles` are the obstacle rows.
-    pub fn reset(&mut self, m: usize, obstacles: std::ops::Range<usize>) {
+    /// Nothing yet for a set of `m` rows, of which `obstacles` are the obstacle rows and
+    /// `conn_row` the connectivity row.
+    pub fn reset(&mut self, m: usize, obstacles: std::ops::Range<usize>, conn_row: usize) {
         self.hard.clear();
         self.hard.extend((0..m).map(|r| obstacles.contains(&r)));
+        self.conn_row = conn_row;
         self.rows.clear();
+        self.conn_floor = None;
         self.violated = false;
+        self.conn_violated = false;
     }
 
-    /// The floor row beside a pair row, decided against the box ([`crate::model::rows::decide`]).
-    pub fn push(&mut self, row: crate::model::rows::QpRow) {
+    /// Row `r`'s floor is tighter and stands in for it: hard in the floor stage.
+    pub fn stand_in(&mut self, r: usize) {
+        self.hard[r] = true;
+    }
+
+    /// The floor row beside row `r`, decided against the box ([`crate::model::rows::decide`]).
+    pub fn push(&mut self, r: usize, row: crate::model::rows::QpRow) {
         use crate::model::rows::QpRow;
+        let conn = r == self.conn_row;
         match row {
-            QpRow::Active { dir, rhs, .. } => self.rows.push(exact::HalfPlane::unit(dir, rhs)),
-            QpRow::Constant { value } => self.violated |= value > 0.0,
+            QpRow::Active { dir, rhs, .. } => {
+                if conn {
+                    self.conn_floor = Some(self.rows.len());
+                }
+                self.rows.push(exact::HalfPlane::unit(dir, rhs));
+            }
+            QpRow::Constant { value } if value > 0.0 => match conn {
+                true => self.conn_violated = true,
+                false => self.violated = true,
+            },
+            QpRow::Constant { .. } => {}
         }
+    }
+
+    /// Whether the connectivity row has a floor, beside it or standing in for it: where it has,
+    /// the floor stage is tried again without it.
+    fn holds_connectivity(&self) -> bool {
+        self.conn_floor.is_some() || self.conn_violated || self.hard[self.conn_row]
+    }
+
+    /// Whether set row `r` is hard in the floor stage, with the connectivity floor (`conn`) or
+    /// without it (then a connectivity floor standing in for its row is softened in its place).
+    fn is_hard(&self, r: usize, conn: bool) -> bool {
+        self.hard[r] && (conn || r != self.conn_row)
+    }
+
+    /// The floor rows beside softened rows, with the connectivity floor or without it.
+    fn beside(&self, conn: bool) -> impl Iterator<Item = &exact::HalfPlane> {
+        let skip = if conn { None } else { self.conn_floor };
+        self.rows
+            .iter()
+            .enumerate()
+            .filter(move |(k, _)| Some(*k) != skip)
+            .map(|(_, f)| f)
+    }
+
+    /// Whether a floor row of the stage is a violated constant row.
+    fn blocked(&self, conn: bool) -> bool {
+        self.violated || (conn && self.conn_violated)
     }
 }
 
@@ -388,8 +447,8 @@ enum Relax {
     /// The CLF and connectivity rows, pair and obstacle rows hard (the `clamp` policy's stage).
     ClfAndConnectivity,
     /// Every row but those the `floor` policy holds hard, the floor rows added hard (its floor
-    /// stage).
-    Floor,
+    /// stage), with the connectivity floor or without it.
+    Floor { conn: bool },
     /// Every non-box row that is not satisfied (§6 step 3).
     All,
 }
@@ -567,7 +626,7 @@ impl PolicySolver {
                 Relax::ClfAndConnectivity => {
                     rs.clf_row == Some(r) || self.clamp_connectivity == Some(r)
                 }
-                Relax::Floor => !self.floors.hard[r],
+                Relax::Floor { conn } => !self.floors.is_hard(r, conn),
                 Relax::All => true,
             };
             let weight = rs.slack_weight(self.rho, r);
@@ -604,11 +663,11 @@ impl PolicySolver {
                 }
             }
         }
-        if relax == Relax::Floor {
-            if self.floors.violated {
+        if let Relax::Floor { conn } = relax {
+            if self.floors.blocked(conn) {
                 return Ok((SolverStatus::PrimalInfeasible, vec![0.0; n]));
             }
-            for f in &self.floors.rows {
+            for f in self.floors.beside(conn) {
                 cols.push(vec![0, 1]);
                 vals.push(vec![f.dir.x, f.dir.y]);
                 b.push(f.rhs);
@@ -698,15 +757,28 @@ impl PolicySolver {
                 });
             }
         }
-        if self.floor
-            && let Some(x) = self.floor_stage()?
-        {
-            return Ok(Outcome {
-                x,
-                status: QpStatus::ConnectivityRelaxed,
-                duals: None,
-                failing,
-            });
+        if self.floor {
+            // With the connectivity floor hard, then (where it has one) without it: the second
+            // only where λ2 is below chi as the agent knows it, or at an unsafe state.
+            let tries = [
+                (true, QpStatus::Softened),
+                (false, QpStatus::ConnectivityRelaxed),
+            ];
+            let tries = &tries[..if self.floors.holds_connectivity() {
+                2
+            } else {
+                1
+            }];
+            for &(conn, status) in tries {
+                if let Some(x) = self.floor_stage(conn)? {
+                    return Ok(Outcome {
+                        x,
+                        status,
+                        duals: None,
+                        failing,
+                    });
+                }
+            }
         }
         let exact = match solver {
             QpSolver::Exact => self.all_relaxed_exact(),
@@ -933,35 +1005,37 @@ impl PolicySolver {
     }
 
     /// The `floor` policy's floor stage: min ½‖u‖² plus the slacks' costs of every row but the
-    /// hard ones (obstacle rows, pair rows the floor stands in for), the floor rows hard; `None`
+    /// hard ones (obstacle rows, rows a floor stands in for), the floor rows hard (the
+    /// connectivity floor only with `conn`); `None`
     /// where the hard rows have no common point (an unsafe state) or the solvers give no
     /// answer. The exact method solves it for both solvers, Clarabel where that gives none.
-    fn floor_stage(&mut self) -> Result<Option<Vec<f64>>> {
+    fn floor_stage(&mut self, conn: bool) -> Result<Option<Vec<f64>>> {
         let rs = &self.rows;
-        let hard_violated = (0..rs.m())
-            .any(|r| self.floors.hard[r] && matches!(rs.state[r], RowState::Violated { .. }));
-        if self.floors.violated || hard_violated {
+        let hard_violated = (0..rs.m()).any(|r| {
+            self.floors.is_hard(r, conn) && matches!(rs.state[r], RowState::Violated { .. })
+        });
+        if self.floors.blocked(conn) || hard_violated {
             return Ok(None);
         }
         if rs.n_vars == 2
-            && let Some(x) = self.floor_exact()
+            && let Some(x) = self.floor_exact(conn)
         {
             return Ok(Some(x));
         }
-        let (status, x) = self.solve_relaxed(Relax::Floor)?;
+        let (status, x) = self.solve_relaxed(Relax::Floor { conn })?;
         Ok(is_solved(status).then_some(x))
     }
 
     /// [`Self::floor_stage`] with [`exact::min_penalised_within`] (two variables), for v = u −
     /// u_nom where there is a nominal control.
-    fn floor_exact(&mut self) -> Option<Vec<f64>> {
+    fn floor_exact(&mut self, conn: bool) -> Option<Vec<f64>> {
         let (rs, units) = (&self.rows, &mut self.unit_planes);
         let mut penalties = Vec::with_capacity(rs.m());
         let mut hard: Vec<exact::HalfPlane> = exact::box_rows(rs.bound).to_vec();
         for r in 0..rs.m() {
             if let RowState::Active { slack, .. } = rs.state[r] {
                 let row = unit_row(units, rs, r);
-                if self.floors.hard[r] {
+                if self.floors.is_hard(r, conn) {
                     hard.push(row);
                 } else {
                     let coef = DVec2::new(rs.coef[r][0], rs.coef[r][1]);
@@ -973,7 +1047,7 @@ impl PolicySolver {
                 }
             }
         }
-        hard.extend(&self.floors.rows);
+        hard.extend(self.floors.beside(conn));
         let p = rs.shift();
         if let Some(p) = p {
             for row in hard
