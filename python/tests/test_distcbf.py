@@ -270,6 +270,13 @@ def test_a_generator_is_a_scenario_and_runs_every_controller_and_policy():
         "unsafe_state": 0,
     }
     assert (m["agents_safe"], m["agents_reached"]) == (1.0, 0.0)
+    # `floor` writes the pair rows sim.buffer beyond d0; setting it under another policy is refused.
+    s["sim.infeasible"] = "floor"
+    s["sim.buffer"] = 0.02
+    f = distcbf.run(s, qp="exact").metrics
+    assert f["clamp"] is None and f["softened"] == 0 and f["safe"]
+    with pytest.raises(ValueError, match=r"sim\.buffer.*applies only with"):
+        s["sim.infeasible"] = "relax"
     with pytest.raises(ValueError, match="grid:x"):
         distcbf.load_scenario("grid:x")
 
