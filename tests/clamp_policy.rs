@@ -129,40 +129,7 @@ proptest! {
         let carried = cascade.map(|c| c.clamp);
         let (second, _) = solve_after(&model, &terms, &x, &negated, Infeasible::Clamp, carried);
         for (z, sols) in [(&z, first), (&negated, second)] {
-            for (i, s) in sols.iter().enumerate() {
-                prop_assert!(
-                    matches!(s.status, QpStatus::Solved | QpStatus::ClfRelaxed),
-                    "agent {i} of {n} ended {:?} ({:?})", s.status, s.failing
-                );
-            }
-            let u: Vec<glam::DVec2> = sols.iter().map(|s| s.u).collect();
-            // The sum of the local rows' z terms is zero in exact arithmetic; in f64 the
-            // connectivity terms of unclamped edges cancel to within a few ulps of their sizes.
-            let h = terms.h_matrix();
-            let edge_sizes: f64 = (0..n)
-                .flat_map(|i| (0..n).map(move |j| (i, j)))
-                .map(|(i, j)| (h[i * n + j] * (z[n * n + i] - z[n * n + j])).abs())
-                .sum();
-            for row in central_rows(&model, &terms, &x) {
-                let scale: f64 = row.coeffs.iter().map(|(_, c)| c.length()).sum::<f64>() + row.rhs.abs();
-                // Each local row holds to the exact solver's margin 1e-9 in its normalised units;
-                // summed over at most N rows of scale `scale`, 1e-8·scale bounds that.
-                let tol = match row.kind {
-                    CentralKind::Clf => continue,
-                    CentralKind::Connectivity => 1e-8 * scale + 8.0 * f64::EPSILON * edge_sizes,
-                    _ => 1e-8 * scale,
-                };
-                // The local pair rows carry the factor h_ij: they sum to h_ij times the pair's
-                // constraint, and a pair whose h_ij underflows to 0 just inside d_c (d_c − d below
-                // about 1/745) has no row. Such a pair is too far apart to close to d0 in a step.
-                if let CentralKind::Pair(i, j) = row.kind
-                    && h[i * n + j] == 0.0
-                {
-                    continue;
-                }
-                let v = row.value(&u);
-                prop_assert!(v <= tol, "{} broken by {v:e} (tolerance {tol:e})", row.kind);
-            }
+            meets_the_centralized_rows(&model, &terms, &x, z, &sols, &[QpStatus::ClfRelaxed])?;
         }
     }
 }
@@ -187,37 +154,56 @@ proptest! {
             .collect();
         let (sols, cascade) = solve(&model, &terms, &x, &z, Infeasible::Floor);
         prop_assert!(cascade.is_none(), "`floor` runs no cascade");
-        for (i, s) in sols.iter().enumerate() {
-            prop_assert!(
-                matches!(
-                    s.status,
-                    QpStatus::Solved | QpStatus::ClfRelaxed | QpStatus::Softened
-                ),
-                "agent {i} of {n} ended {:?} ({:?})", s.status, s.failing
-            );
-        }
-        let u: Vec<glam::DVec2> = sols.iter().map(|s| s.u).collect();
-        let h = terms.h_matrix();
-        let edge_sizes: f64 = (0..n)
-            .flat_map(|i| (0..n).map(move |j| (i, j)))
-            .map(|(i, j)| (h[i * n + j] * (z[n * n + i] - z[n * n + j])).abs())
-            .sum();
-        for row in central_rows(&model, &terms, &x) {
-            let scale: f64 = row.coeffs.iter().map(|(_, c)| c.length()).sum::<f64>() + row.rhs.abs();
-            // As for `clamp`: each floor and obstacle row holds to the exact solver's margin
-            // 1e-9 in its normalised units, at most N of them summed; an agent held by its
-            // connectivity row rather than its floor carries unclipped edge terms, which cancel
-            // to within a few ulps of their sizes.
-            let tol = match row.kind {
-                CentralKind::Clf => continue,
-                CentralKind::Pair(i, j) if h[i * n + j] == 0.0 => continue,
-                CentralKind::Connectivity => 1e-8 * scale + 8.0 * f64::EPSILON * edge_sizes,
-                _ => 1e-8 * scale,
-            };
-            let v = row.value(&u);
-            prop_assert!(v <= tol, "{} broken by {v:e} (tolerance {tol:e})", row.kind);
-        }
+        let stages = [QpStatus::ClfRelaxed, QpStatus::Softened];
+        meets_the_centralized_rows(&model, &terms, &x, &z, &sols, &stages)?;
     }
+}
+
+/// Every agent ended solved as stated or in one of the stages `stages` (no safety row given up),
+/// and the controls meet every pair, obstacle and connectivity row of the centralized controller
+/// at d0 (§4) at mismatch variables `z`.
+fn meets_the_centralized_rows(
+    model: &Model,
+    terms: &Terms,
+    x: &[glam::DVec2],
+    z: &[f64],
+    sols: &[LocalSolution],
+    stages: &[QpStatus],
+) -> Result<(), TestCaseError> {
+    let n = model.n;
+    for (i, s) in sols.iter().enumerate() {
+        prop_assert!(
+            s.status == QpStatus::Solved || stages.contains(&s.status),
+            "agent {i} of {n} ended {:?} ({:?})",
+            s.status,
+            s.failing
+        );
+    }
+    let u: Vec<glam::DVec2> = sols.iter().map(|s| s.u).collect();
+    // The sum of the local rows' z terms is zero in exact arithmetic; in f64 the connectivity
+    // terms of unclipped edges cancel to within a few ulps of their sizes.
+    let h = terms.h_matrix();
+    let edge_sizes: f64 = (0..n)
+        .flat_map(|i| (0..n).map(move |j| (i, j)))
+        .map(|(i, j)| (h[i * n + j] * (z[n * n + i] - z[n * n + j])).abs())
+        .sum();
+    for row in central_rows(model, terms, x) {
+        let scale: f64 = row.coeffs.iter().map(|(_, c)| c.length()).sum::<f64>() + row.rhs.abs();
+        // Each local row (`floor`'s floor rows) holds to the exact solver's margin 1e-9 in its
+        // normalised units; summed over at most N rows of scale `scale`, 1e-8·scale bounds that.
+        // The local pair rows carry the factor h_ij: they sum to h_ij times the pair's
+        // constraint, and a pair whose h_ij underflows to 0 just inside d_c (d_c − d below about
+        // 1/745) has no row. Such a pair is too far apart to close to d0 in a step.
+        let tol = match row.kind {
+            CentralKind::Clf => continue,
+            CentralKind::Pair(i, j) if h[i * n + j] == 0.0 => continue,
+            CentralKind::Connectivity => 1e-8 * scale + 8.0 * f64::EPSILON * edge_sizes,
+            _ => 1e-8 * scale,
+        };
+        let v = row.value(&u);
+        prop_assert!(v <= tol, "{} broken by {v:e} (tolerance {tol:e})", row.kind);
+    }
+    Ok(())
 }
 
 /// A pair term far over its budget: `relax` gives up the pair rows and says why; `clamp`

@@ -27,19 +27,20 @@ fn assert_check_passes(ctx: &GpuContext, s: &Scenario, states: usize, steps: usi
     assert!(report.pass(), "parity failed:\n{}", report.table());
     assert_eq!(
         report.rows.len(),
-        31 + position_kinds(ctx).len() + if ctx.adapter.f64 { 2 } else { 0 },
+        34 + position_kinds(ctx).len() + if ctx.adapter.f64 { 2 } else { 0 },
         "every quantity is compared (the fast ones in both dense layouts, the λ2 estimator, the \
          closed loop with the QPs on the CPU and on the device, the neighbour layout's fast \
-         variables, controls and closed loop, its `clamp` runs, and the sparse λ2 with L·X on \
-         the device where the adapter has f64)"
+         variables, controls and closed loop, its `clamp` and `floor` runs, and the sparse λ2 \
+         with L·X on the device where the adapter has f64)"
     );
     let neighbour = report
         .rows
         .iter()
         .filter(|r| r.quantity.starts_with("neighbour layout"))
         .count();
-    // Five of its fast variables, controls and closed loop, three of its `clamp` runs.
-    assert_eq!(neighbour, 8);
+    // Five of its fast variables, controls and closed loop, three each of its `clamp` and
+    // `floor` runs.
+    assert_eq!(neighbour, 11);
     let flags = report
         .rows
         .iter()
@@ -656,8 +657,8 @@ fn a_thousand_agent_grid_runs_on_the_neighbour_layout() {
 
 /// `check` on a scenario past the dense layouts' 16 agents (a generated 40-agent grid) checks
 /// the one layout that runs it, the neighbour layout, on that scenario itself, rather than
-/// refusing it on the dense limits: its five rows, its three `clamp` rows (on the generated
-/// 10-agent grid) and, where the adapter has f64, the sparse λ2 with its products on the device,
+/// refusing it on the dense limits: its five rows, its three `clamp` and three `floor` rows (on
+/// the generated 10-agent grid) and, where the adapter has f64, the sparse λ2 with its products on the device,
 /// each within tolerance.
 #[test]
 fn check_takes_a_scenario_past_the_dense_limits() {
@@ -673,10 +674,10 @@ fn check_takes_a_scenario_past_the_dense_limits() {
         .iter()
         .filter(|r| r.quantity.starts_with("neighbour layout") && r.count > 0)
         .count();
-    assert_eq!(neighbour, 8, "{}", report.table());
+    assert_eq!(neighbour, 11, "{}", report.table());
     assert_eq!(
         report.rows.len(),
-        8 + if ctx.adapter.f64 { 2 } else { 0 },
+        11 + if ctx.adapter.f64 { 2 } else { 0 },
         "{}",
         report.table()
     );

@@ -21,6 +21,16 @@ fn grid10(policy: Infeasible, controller: ControllerKind) -> Scenario {
     s
 }
 
+/// `s`'s metrics on the GPU's neighbour layout.
+fn on_the_neighbour_layout(ctx: &GpuContext, s: &Scenario) -> distcbf::metrics::Metrics {
+    let neighbours = distcbf::gpu::GpuOptions {
+        layout: Some(distcbf::gpu::GpuLayout::Neighbours),
+        ..Default::default()
+    };
+    let gpu = runner::run_each(Backend::Gpu(ctx, neighbours), std::slice::from_ref(s), &opts());
+    gpu.unwrap()[0].as_ref().unwrap().metrics.clone()
+}
+
 /// Runs `cmd`, which must succeed, and returns what it printed.
 fn succeeds(cmd: &mut std::process::Command) -> std::process::Output {
     let out = cmd.output().unwrap();
@@ -319,17 +329,7 @@ fn the_cpu_backends_and_the_gpu_neighbour_layout_run_floor() {
     let Some(ctx) = common::gpu_or_skip(GpuContext::new(None)) else {
         return;
     };
-    let neighbours = distcbf::gpu::GpuOptions {
-        layout: Some(distcbf::gpu::GpuLayout::Neighbours),
-        ..Default::default()
-    };
-    let gpu = runner::run_each(
-        Backend::Gpu(&ctx, neighbours),
-        std::slice::from_ref(&s),
-        &opts(),
-    )
-    .unwrap();
-    let m = &gpu[0].as_ref().unwrap().metrics;
+    let m = on_the_neighbour_layout(&ctx, &s);
     assert!(m.softened > 0, "the floor stage ran on the GPU");
     assert_eq!((m.safety_relaxed, m.qp_failed), (0, 0));
     assert!(m.safe, "closest pair {}", m.min_pair_distance);
@@ -417,17 +417,7 @@ fn the_gpu_neighbour_layout_clamps() {
     };
     let mut s = grid10(Infeasible::Clamp, ControllerKind::Distributed);
     s.sim.horizon = 100.0;
-    let neighbours = distcbf::gpu::GpuOptions {
-        layout: Some(distcbf::gpu::GpuLayout::Neighbours),
-        ..Default::default()
-    };
-    let gpu = runner::run_each(
-        Backend::Gpu(&ctx, neighbours),
-        std::slice::from_ref(&s),
-        &opts(),
-    )
-    .unwrap();
-    let m = &gpu[0].as_ref().unwrap().metrics;
+    let m = on_the_neighbour_layout(&ctx, &s);
     let stats = m.clamp.expect("clamp stats");
     assert!(stats.steps > 0, "the cascade ran: {stats:?}");
     assert_eq!((m.safety_relaxed, m.qp_failed), (0, 0));

@@ -623,6 +623,34 @@ mod tests {
         }
     }
 
+    /// Up to `most` − 1 penalties of random rows (the origin outside some) with weights
+    /// 10^e, e uniform in `exponent`.
+    fn random_penalties(
+        rng: &mut ChaCha8Rng,
+        most: usize,
+        exponent: std::ops::Range<f64>,
+    ) -> Vec<Penalty> {
+        (0..rng.random_range(0..most))
+            .map(|_| Penalty {
+                row: random_plane(rng, -3.0..0.5),
+                kappa: 10f64.powf(rng.random_range(exponent.clone())),
+            })
+            .collect()
+    }
+
+    /// The cost ½‖u‖² + Σ ½·kappa·[value]₊² of [`min_penalised`].
+    fn penalised_cost(penalties: &[Penalty], u: DVec2) -> f64 {
+        penalties.iter().fold(0.5 * u.length_squared(), |f, p| {
+            f + 0.5 * p.kappa * p.row.value(u).max(0.0).powi(2)
+        })
+    }
+
+    /// The (steps + 1)² points of a regular grid over the box |u|∞ ≤ c.
+    fn box_grid(c: f64, steps: usize) -> impl Iterator<Item = DVec2> {
+        let at = move |k: usize| -c + 2.0 * c * k as f64 / steps as f64;
+        (0..=steps).flat_map(move |i| (0..=steps).map(move |j| DVec2::new(at(i), at(j))))
+    }
+
     fn with_box(rows: &[HalfPlane], c: f64) -> Vec<HalfPlane> {
         box_rows(c).iter().chain(rows).copied().collect()
     }
@@ -870,17 +898,8 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(9);
         let c = 1.0;
         for case in 0..400 {
-            let penalties: Vec<Penalty> = (0..rng.random_range(0..16))
-                .map(|_| Penalty {
-                    row: random_plane(&mut rng, -3.0..0.5),
-                    kappa: 10f64.powf(rng.random_range(-2.0..12.0)),
-                })
-                .collect();
-            let cost = |u: DVec2| {
-                penalties.iter().fold(0.5 * u.length_squared(), |f, p| {
-                    f + 0.5 * p.kappa * p.row.value(u).max(0.0).powi(2)
-                })
-            };
+            let penalties = random_penalties(&mut rng, 16, -2.0..12.0);
+            let cost = |u: DVec2| penalised_cost(&penalties, u);
             let u = min_penalised(&penalties, c).expect("finite problems end");
             assert!(
                 u.abs().max_element() <= c,
@@ -911,20 +930,13 @@ mod tests {
                 };
                 assert!(ok, "case {case}: gradient {g} at {u} (tolerance {tol:e})");
             }
-            let steps = 100;
-            for i in 0..=steps {
-                for j in 0..=steps {
-                    let p = DVec2::new(
-                        -c + 2.0 * c * i as f64 / steps as f64,
-                        -c + 2.0 * c * j as f64 / steps as f64,
-                    );
-                    assert!(
-                        cost(u) <= cost(p) * (1.0 + 1e-12) + 1e-15,
-                        "case {case}: {} at {u} > {} at {p}",
-                        cost(u),
-                        cost(p)
-                    );
-                }
+            for p in box_grid(c, 100) {
+                assert!(
+                    cost(u) <= cost(p) * (1.0 + 1e-12) + 1e-15,
+                    "case {case}: {} at {u} > {} at {p}",
+                    cost(u),
+                    cost(p)
+                );
             }
         }
         let bad = Penalty {
@@ -942,12 +954,7 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(11);
         let c = 1.0;
         for case in 0..300 {
-            let penalties: Vec<Penalty> = (0..rng.random_range(0..12))
-                .map(|_| Penalty {
-                    row: random_plane(&mut rng, -3.0..0.5),
-                    kappa: 10f64.powf(rng.random_range(-2.0..9.0)),
-                })
-                .collect();
+            let penalties = random_penalties(&mut rng, 12, -2.0..9.0);
             let mut hard = box_rows(c).to_vec();
             if case % 4 == 0 {
                 let alone = min_penalised_within(&penalties, &hard, FEASIBILITY_MARGIN);
@@ -955,11 +962,7 @@ mod tests {
                 continue;
             }
             hard.extend((0..rng.random_range(1..6)).map(|_| random_plane(&mut rng, 0.0..0.4)));
-            let cost = |u: DVec2| {
-                penalties.iter().fold(0.5 * u.length_squared(), |f, p| {
-                    f + 0.5 * p.kappa * p.row.value(u).max(0.0).powi(2)
-                })
-            };
+            let cost = |u: DVec2| penalised_cost(&penalties, u);
             let u = min_penalised_within(&penalties, &hard, FEASIBILITY_MARGIN)
                 .expect("the origin meets every hard row");
             for h in &hard {
@@ -968,25 +971,15 @@ mod tests {
                     "case {case}: {u} breaks {h:?}"
                 );
             }
-            let steps = 100;
-            for i in 0..=steps {
-                for j in 0..=steps {
-                    let p = DVec2::new(
-                        -c + 2.0 * c * i as f64 / steps as f64,
-                        -c + 2.0 * c * j as f64 / steps as f64,
-                    );
-                    if hard.iter().any(|h| h.value(p) > 0.0) {
-                        continue;
-                    }
-                    // The answer may use the margin; 1e-9 of the cost's scale bounds what that
-                    // and the rounding of a vertex buy.
-                    assert!(
-                        cost(u) <= cost(p) * (1.0 + 1e-9) + 1e-12,
-                        "case {case}: {} at {u} > {} at {p}",
-                        cost(u),
-                        cost(p)
-                    );
-                }
+            for p in box_grid(c, 100).filter(|p| hard.iter().all(|h| h.value(*p) <= 0.0)) {
+                // The answer may use the margin; 1e-9 of the cost's scale bounds what that and
+                // the rounding of a vertex buy.
+                assert!(
+                    cost(u) <= cost(p) * (1.0 + 1e-9) + 1e-12,
+                    "case {case}: {} at {u} > {} at {p}",
+                    cost(u),
+                    cost(p)
+                );
             }
         }
     }
