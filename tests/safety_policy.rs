@@ -27,7 +27,11 @@ fn on_the_neighbour_layout(ctx: &GpuContext, s: &Scenario) -> distcbf::metrics::
         layout: Some(distcbf::gpu::GpuLayout::Neighbours),
         ..Default::default()
     };
-    let gpu = runner::run_each(Backend::Gpu(ctx, neighbours), std::slice::from_ref(s), &opts());
+    let gpu = runner::run_each(
+        Backend::Gpu(ctx, neighbours),
+        std::slice::from_ref(s),
+        &opts(),
+    );
     gpu.unwrap()[0].as_ref().unwrap().metrics.clone()
 }
 

@@ -212,7 +212,8 @@ impl LocalQp {
     /// With `changed` = (the indices of the terms that alone differ from this QP's last solve,
     /// the number of pair terms), the terms laid out as [`SparseFast::clamped_terms`] lays them
     /// out (the pair rows' in order, then the connectivity row's), only their rows are made
-    /// again. Under the `floor` policy `floor(r)` gives the floor row beside pair row r.
+    /// again. Under the `floor` policy `floor(r)` gives the floor row beside row r (a pair row or
+    /// the connectivity row).
     fn solve_rows(
         &mut self,
         nominal: DVec2,
@@ -240,9 +241,9 @@ impl LocalQp {
             if let Some(f) = floors.as_deref_mut()
                 && let Some(fq) = floor(r)
             {
-                // The two rows are parallel: stated, the pair is held by the tighter of them.
-                // Where that is the floor the pair row is the floor, hard in every stage;
-                // otherwise the floor waits for the stage that softens the pair rows.
+                // The two rows are parallel: stated, the agent is held by the tighter of them.
+                // Where that is the floor the row is the floor, hard in every stage; otherwise
+                // the floor waits for the stage that softens the row.
                 match (q, fq) {
                     (QpRow::Active { rhs, .. }, QpRow::Active { rhs: floor_rhs, .. })
                         if floor_rhs < rhs =>
