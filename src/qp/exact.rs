@@ -279,6 +279,24 @@ pub struct Penalty {
     pub kappa: f64,
 }
 
+impl Penalty {
+    /// Whether its weight is finite and ≥ 0 and its row finite.
+    fn is_finite(&self) -> bool {
+        self.kappa.is_finite()
+            && self.kappa >= 0.0
+            && self.row.dir.is_finite()
+            && self.row.rhs.is_finite()
+    }
+}
+
+/// The cost ½‖u‖² + Σ ½·kappa·[row.value(u)]₊² of [`min_penalised`] and
+/// [`min_penalised_within`].
+fn penalised_cost(penalties: &[Penalty], u: DVec2) -> f64 {
+    penalties.iter().fold(0.5 * u.length_squared(), |f, p| {
+        f + 0.5 * p.kappa * p.row.value(u).max(0.0).powi(2)
+    })
+}
+
 /// Newton iterations allowed in [`min_penalised`]: the method ends in finitely many (a handful
 /// on every QP of `check`); a problem that has not ended by then goes to the caller's fallback.
 const NEWTON_ITER: usize = 100;
@@ -309,17 +327,11 @@ pub fn min_penalised(penalties: &[Penalty], c: f64) -> Option<DVec2> {
 /// not: the problem of a QP with a nominal control, solved for v = u − u_nom over the box
 /// shifted with it. The box |u|∞ ≤ c gives [`min_penalised`]'s arithmetic exactly.
 pub fn min_penalised_in(penalties: &[Penalty], lo: DVec2, hi: DVec2) -> Option<DVec2> {
-    let finite = |p: &Penalty| {
-        p.kappa.is_finite() && p.kappa >= 0.0 && p.row.dir.is_finite() && p.row.rhs.is_finite()
-    };
+    let finite = Penalty::is_finite;
     if !(lo.is_finite() && hi.is_finite() && lo.cmple(hi).all() && penalties.iter().all(finite)) {
         return None;
     }
-    let cost = |u: DVec2| {
-        penalties.iter().fold(0.5 * u.length_squared(), |f, p| {
-            f + 0.5 * p.kappa * p.row.value(u).max(0.0).powi(2)
-        })
-    };
+    let cost = |u: DVec2| penalised_cost(penalties, u);
     let mut room = LineRoom::default();
     let u = newton(penalties, &mut room)?;
     if lo.cmple(u).all() && u.cmple(hi).all() {
@@ -359,18 +371,11 @@ pub fn min_penalised_within(
     hard: &[HalfPlane],
     margin: f64,
 ) -> Option<DVec2> {
-    let finite = |p: &Penalty| {
-        p.kappa.is_finite() && p.kappa >= 0.0 && p.row.dir.is_finite() && p.row.rhs.is_finite()
-    };
     let finite_row = |h: &HalfPlane| h.dir.is_finite() && h.rhs.is_finite();
-    if !(penalties.iter().all(finite) && hard.iter().all(finite_row)) {
+    if !(penalties.iter().all(Penalty::is_finite) && hard.iter().all(finite_row)) {
         return None;
     }
-    let cost = |u: DVec2| {
-        penalties.iter().fold(0.5 * u.length_squared(), |f, p| {
-            f + 0.5 * p.kappa * p.row.value(u).max(0.0).powi(2)
-        })
-    };
+    let cost = |u: DVec2| penalised_cost(penalties, u);
     let mut room = LineRoom::default();
     let u = newton(penalties, &mut room)?;
     if hard.iter().all(|h| h.value(u) <= 0.0) {
@@ -636,13 +641,6 @@ mod tests {
                 kappa: 10f64.powf(rng.random_range(exponent.clone())),
             })
             .collect()
-    }
-
-    /// The cost ½‖u‖² + Σ ½·kappa·[value]₊² of [`min_penalised`].
-    fn penalised_cost(penalties: &[Penalty], u: DVec2) -> f64 {
-        penalties.iter().fold(0.5 * u.length_squared(), |f, p| {
-            f + 0.5 * p.kappa * p.row.value(u).max(0.0).powi(2)
-        })
     }
 
     /// The (steps + 1)² points of a regular grid over the box |u|∞ ≤ c.
