@@ -148,7 +148,7 @@ proptest! {
         let Some((model, terms, x)) = safe_state_under(n, k, seed, Infeasible::Floor) else {
             return Err(TestCaseError::reject("no start for these sizes"));
         };
-        prop_assert!(model.pair_d0 > model.d0, "the pair rows lie beyond d0");
+        prop_assert!(model.pair_d0() > model.d0, "the pair rows lie beyond d0");
         let z: Vec<f64> = (0..n * n + 2 * n)
             .map(|v| if zero[v] { 0.0 } else { draws[v] })
             .collect();

@@ -53,13 +53,10 @@ pub struct Model {
     pub xi: f64,
     /// Minimum separation d0.
     pub d0: f64,
-    /// The separation the local QPs' pair rows (and the fast dynamics' pair rows) are written
-    /// at: d0, or d0 + `sim.buffer` under the `floor` policy, whose floor rows stay at d0
-    /// (docs/maths.md §6).
-    pub pair_d0: f64,
-    /// Whether the local QPs run the `floor` policy, with floor rows beside their pair and
-    /// connectivity rows.
-    pub floor: bool,
+    /// Under the `floor` policy its buffer `sim.buffer`: the local QPs (and the fast dynamics)
+    /// write their pair rows at d0 + buffer and hold floor rows at d0 beside their pair and
+    /// connectivity rows (docs/maths.md §6); `None` under the other policies.
+    pub floor: Option<f64>,
     /// Actuator bound c.
     pub c: f64,
     /// Target shape Σ.
@@ -115,11 +112,8 @@ impl Model {
             eps: p.eps,
             xi: p.xi,
             d0: p.d0,
-            pair_d0: match s.sim.infeasible {
-                Infeasible::Floor => p.d0 + s.sim.buffer.unwrap_or(DEFAULT_BUFFER),
-                _ => p.d0,
-            },
-            floor: s.sim.infeasible == Infeasible::Floor,
+            floor: (s.sim.infeasible == Infeasible::Floor)
+                .then(|| s.sim.buffer.unwrap_or(DEFAULT_BUFFER)),
             c: p.c,
             // glam matrices are column-major: columns (a, c) and (b, d) give rows [a b], [c d].
             target_sigma: DMat2::from_cols(DVec2::new(a, c), DVec2::new(b, d)),
@@ -148,7 +142,13 @@ impl Model {
     /// How far the floor rows' constant ½·gamma1·(‖D‖² − d0²) lies above the pair rows'
     /// ½·gamma1·(‖D‖² − pair_d0²): ½·gamma1·(pair_d0² − d0²), zero but under `floor`.
     pub fn floor_lift(&self) -> f64 {
-        0.5 * self.gamma[0] * (self.pair_d0 * self.pair_d0 - self.d0 * self.d0)
+        let pair_d0 = self.pair_d0();
+        0.5 * self.gamma[0] * (pair_d0 * pair_d0 - self.d0 * self.d0)
+    }
+
+    /// The separation the local pair rows are written at: d0, or d0 + buffer under `floor`.
+    pub fn pair_d0(&self) -> f64 {
+        self.d0 + self.floor.unwrap_or(0.0)
     }
 
     /// Whether the local and centralized QPs carry the CLF row (the paper's objective).

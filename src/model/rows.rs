@@ -193,7 +193,8 @@ pub fn normalise(psi: DVec2, kappa: f64) -> QpRow {
 /// Agent i's pair row with partner j (docs/maths.md §5 table) from h_ij and D_ij: (Ψ, φ, the
 /// constant ½·gamma1·(‖D_ij‖² − d0²) without the factor h_ij).
 pub fn pair_row(model: &Model, h: f64, d: DVec2) -> (DVec2, f64, f64) {
-    let pair_const = 0.5 * model.gamma[0] * (d.length_squared() - model.pair_d0 * model.pair_d0);
+    let pair_d0 = model.pair_d0();
+    let pair_const = 0.5 * model.gamma[0] * (d.length_squared() - pair_d0 * pair_d0);
     (-h * 2.0 * d, -h * pair_const, pair_const)
 }
 
@@ -275,6 +276,26 @@ pub fn pair_qp_row(
     normalise(psi, phi_theta)
 }
 
+/// What the `floor` policy's floor rows need beyond the pair and connectivity rows, kept by the
+/// rows of a step ([`LocalRows`], [`super::sparse_fast::SparseFast`]).
+#[derive(Debug, Clone)]
+pub(crate) struct Floor {
+    /// Every term clipped to its budget ([`Clamp::clip_all`]): the floor rows' terms.
+    pub clip: Clamp,
+    /// [`Model::floor_lift`].
+    pub lift: f64,
+}
+
+impl Floor {
+    /// Under the `floor` policy, the floor of rows whose clamp `clamp` makes; `None` otherwise.
+    pub fn of(model: &Model, clamp: impl FnOnce() -> Clamp) -> Option<Floor> {
+        model.floor.map(|_| Floor {
+            clip: clamp().clip_all(),
+            lift: model.floor_lift(),
+        })
+    }
+}
+
 /// The local rows of every agent at one state: Ψ_i and φ_i, and the couplings h_ij, W_ij of Θ_i.
 #[derive(Debug, Clone)]
 pub struct LocalRows {
@@ -296,11 +317,8 @@ pub struct LocalRows {
     pub nominal: Vec<DVec2>,
     /// The box bound c, for what the clamp lets an agent borrow.
     c: f64,
-    /// [`Model::floor_lift`], for the `floor` policy's floor rows.
-    lift: f64,
-    /// Under the `floor` policy, every term clipped to its budget ([`Clamp::clip_all`]): the
-    /// floor rows' terms.
-    floor_clip: Option<Clamp>,
+    /// What the `floor` policy's floor rows need (`None` under the other policies).
+    floor: Option<Floor>,
 }
 
 impl LocalRows {
@@ -340,12 +358,9 @@ impl LocalRows {
             pair_const,
             nominal: terms.nominal.clone(),
             c: model.c,
-            lift: model.floor_lift(),
-            floor_clip: None,
+            floor: None,
         };
-        if model.floor {
-            rows.floor_clip = Some(rows.clamp().clip_all());
-        }
+        rows.floor = Floor::of(model, || rows.clamp());
         rows
     }
 
@@ -354,8 +369,8 @@ impl LocalRows {
     pub fn set_connectivity(&mut self, model: &Model, i: usize, lambda2: f64, grad: DVec2) {
         let r = i * self.layout.m() + self.layout.connectivity();
         (self.psi[r], self.phi[r]) = connectivity_row(model, self.layout.n, lambda2, grad);
-        if let Some(c) = &mut self.floor_clip {
-            c.set_budget(i, -self.phi[r]);
+        if let Some(f) = &mut self.floor {
+            f.clip.set_budget(i, -self.phi[r]);
         }
     }
 
@@ -433,7 +448,7 @@ impl LocalRows {
     /// [`floor_qp_row`], for the connectivity row the row with each edge term clipped to its
     /// budget (fact (a)); `None` for another row or another policy.
     pub fn floor_row(&self, i: usize, r: usize, z: &Mismatch) -> Option<QpRow> {
-        let clip = self.floor_clip.as_ref()?;
+        let floor = self.floor.as_ref()?;
         match self.layout.kind(i, r) {
             RowKind::Pair(j) => {
                 let ij = i * self.layout.n + j;
@@ -441,7 +456,7 @@ impl LocalRows {
                     self.h[ij],
                     self.diff[ij],
                     self.pair_const[ij],
-                    self.lift,
+                    floor.lift,
                     self.pair_term(i, j, z, None),
                 ))
             }
@@ -449,7 +464,7 @@ impl LocalRows {
                 let q = i * self.m() + r;
                 Some(normalise(
                     self.psi[q],
-                    self.phi[q] + self.conn_term(i, &z.zc, Some(clip)),
+                    self.phi[q] + self.conn_term(i, &z.zc, Some(&floor.clip)),
                 ))
             }
             _ => None,

@@ -19,8 +19,8 @@ use super::clamp::{Clamp, RelaxCause, pair_violation, relax_cause};
 use super::fast::{DIVERGENCE_BOUND, FastState, dual_projection, flush_subnormal};
 use super::neighbours::Partners;
 use super::rows::{
-    Mismatch, QpRow, RowIndex, agent_rows, connectivity_row, floor_qp_row, normalise, pair_qp_row,
-    pair_row,
+    Floor, Mismatch, QpRow, RowIndex, agent_rows, connectivity_row, floor_qp_row, normalise,
+    pair_qp_row, pair_row,
 };
 use super::terms::Terms;
 use glam::DVec2;
@@ -244,11 +244,8 @@ pub struct SparseFast {
     pair_const: Vec<f64>,
     /// The box bound c, for what the clamp lets an agent borrow.
     c: f64,
-    /// [`Model::floor_lift`], for the `floor` policy's floor rows.
-    lift: f64,
-    /// Under the `floor` policy, every term clipped to its budget ([`Clamp::clip_all`]): the
-    /// floor rows' terms.
-    floor_clip: Option<Clamp>,
+    /// What the `floor` policy's floor rows need (`None` under the other policies).
+    floor: Option<Floor>,
     /// Every remembered pair in increasing (i, j), and for each pair of the step its place
     /// there and its lower agent's slot.
     memory: Vec<Remembered>,
@@ -282,8 +279,7 @@ impl SparseFast {
             diff: Vec::new(),
             pair_const: Vec::new(),
             c: 0.0,
-            lift: 0.0,
-            floor_clip: None,
+            floor: None,
             memory: Vec::new(),
             current: Vec::new(),
             steps: 0,
@@ -295,7 +291,6 @@ impl SparseFast {
     pub fn load(&mut self, model: &Model, terms: &Terms, positions: &[DVec2]) {
         let (n, own) = (self.n, self.own);
         self.c = model.c;
-        self.lift = model.floor_lift();
         self.nominal.clone_from(&terms.nominal);
         for (i, x) in positions.iter().enumerate() {
             for (r, (p, f)) in agent_rows(model, terms, *x, i).enumerate() {
@@ -350,7 +345,7 @@ impl SparseFast {
             self.memory.push(entry);
         }
         self.memory.extend(old.filter(|m| !m.is_zero()));
-        self.floor_clip = model.floor.then(|| self.clamp().clip_all());
+        self.floor = Floor::of(model, || self.clamp());
     }
 
     /// For each pair of the step, the slot of its lower agent.
@@ -369,8 +364,8 @@ impl SparseFast {
     pub fn set_connectivity(&mut self, model: &Model, i: usize, lambda2: f64, grad: DVec2) {
         let r = i * self.own + self.layout.k;
         (self.psi_own[r], self.phi_own[r]) = connectivity_row(model, self.n, lambda2, grad);
-        if let Some(c) = &mut self.floor_clip {
-            c.set_budget(i, -self.phi_own[r]);
+        if let Some(f) = &mut self.floor {
+            f.clip.set_budget(i, -self.phi_own[r]);
         }
     }
 
@@ -607,7 +602,7 @@ impl SparseFast {
     /// the row with each edge term clipped to its budget (fact (a)); `None` for another row or
     /// another policy.
     pub fn floor_row(&self, i: usize, r: usize, m_nonbox: usize) -> Option<QpRow> {
-        let clip = self.floor_clip.as_ref()?;
+        let floor = self.floor.as_ref()?;
         let slots = self.nb.slots(i);
         let connectivity = m_nonbox - (self.own - 4) + self.layout.k;
         if r < slots.len() {
@@ -616,14 +611,14 @@ impl SparseFast {
                 self.h[s],
                 self.diff[s],
                 self.pair_const[s],
-                self.lift,
+                floor.lift,
                 self.pair_term(i, s, None),
             ))
         } else if r == connectivity {
             let q = i * self.own + self.layout.k;
             Some(normalise(
                 self.psi_own[q],
-                self.phi_own[q] + self.conn_term(i, Some(clip)),
+                self.phi_own[q] + self.conn_term(i, Some(&floor.clip)),
             ))
         } else {
             None
